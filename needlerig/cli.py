@@ -1,0 +1,104 @@
+"""The ``needlerig`` command: one subcommand per job.
+
+Each subcommand lives in ``needlerig/commands/<name>.py`` and provides
+``add_arguments(parser)`` and ``run(args) -> int``. This module only dispatches, so a
+subcommand's dependencies are imported when it runs, not at start-up.
+
+Exit codes shared by every subcommand: 0 ok, 2 bad input (argparse's own code too),
+other codes as each subcommand documents. Errors are one line on stderr, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import re
+import sys
+from collections.abc import Sequence
+
+from needlerig.errors import RigError
+
+#: subcommand -> (module under needlerig.commands, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "plan": ("plan", "compute an optimal multi-target insertion plan"),
+    "tmcl": ("tmcl", "send one TMCL request or scan the bus (rig bring-up)"),
+    "sim-firmware": ("sim_firmware", "serve the emulated drives on a pty or TCP port"),
+    "vision": ("vision", "needle tip, radius of curvature and camera calibration from images"),
+    "demo": ("demo", "run the whole procedure on the emulated rig"),
+    "states": ("states", "print the procedure's state machine as a Mermaid diagram"),
+    "daemon": ("daemon", "run the rig service that owns the bus"),
+    "ctl": ("ctl", "send one request to the rig service"),
+    "menu": ("menu", "terminal menu for the rig service"),
+}
+
+
+class CommandError(RigError):
+    """Raised by a subcommand to exit with ``exit_code`` and a one-line message."""
+
+    def __init__(self, message: str, exit_code: int = 2) -> None:
+        self.exit_code = exit_code
+        super().__init__(message)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse that takes ``-50,250`` or ``-1.5e3`` as a value, not as an option."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-\.?\d")
+
+
+def parse_numbers(text: str, count: int | None = None, name: str = "value") -> list[float]:
+    """Parse ``"1.5,-2"`` into floats; raise CommandError (exit 2) naming the bad text."""
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise CommandError(f"bad {name} {text!r}: expected comma-separated numbers") from None
+    if count is not None and len(values) != count:
+        raise CommandError(f"bad {name} {text!r}: expected {count} comma-separated numbers")
+    for v in values:
+        if v != v or v in (float("inf"), float("-inf")):
+            raise CommandError(f"bad {name} {text!r}: values must be finite")
+    return values
+
+
+def _available() -> dict[str, tuple[str, str]]:
+    found = {}
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        if importlib.util.find_spec(f"needlerig.commands.{module}") is not None:
+            found[name] = (module, help_text)
+    return found
+
+
+def build_parser() -> tuple[ArgumentParser, dict[str, str]]:
+    parser = ArgumentParser(prog="needlerig", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    modules = {}
+    for name, (module, help_text) in _available().items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod = importlib.import_module(f"needlerig.commands.{module}")
+        mod.add_arguments(p)
+        modules[name] = module
+    return parser, modules
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser, modules = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help(sys.stderr)
+        return 2
+    mod = importlib.import_module(f"needlerig.commands.{modules[args.command]}")
+    try:
+        return int(mod.run(args) or 0)
+    except CommandError as exc:
+        print(f"needlerig {args.command}: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"needlerig {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommand implementations of the ``needlerig`` command (see needlerig.cli)."""

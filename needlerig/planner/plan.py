@@ -1,0 +1,177 @@
+"""Plan and Step value types and their JSON round trip.
+
+Frames and units (DESIGN.md): tissue frame in mm, x along the surface, y into the tissue;
+angles in degrees counter-clockwise from +x. Bevel "left" curves counter-clockwise,
+"right" clockwise. Targets are numbered from 1 in the order the user gave them.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from needlerig.errors import PlanError
+
+Bevel = Literal["left", "right"]
+BEVELS: tuple[Bevel, Bevel] = ("left", "right")
+
+
+def bevel_sign(bevel: str) -> int:
+    """+1 for "left" (counter-clockwise), -1 for "right"."""
+    if bevel == "left":
+        return 1
+    if bevel == "right":
+        return -1
+    raise PlanError(f"bevel must be 'left' or 'right', got {bevel!r}")
+
+
+def flip(bevel: Bevel) -> Bevel:
+    return "right" if bevel == "left" else "left"
+
+
+@dataclass(frozen=True)
+class Step:
+    """One plan step: ``insert`` (reaches ``target``), ``retract`` or ``rotate`` (180 deg)."""
+
+    op: Literal["insert", "retract", "rotate"]
+    length_mm: float | None = None
+    target: int | None = None
+    angle_deg: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        if self.op == "insert":
+            return {"op": "insert", "length_mm": self.length_mm, "target": self.target}
+        if self.op == "retract":
+            return {"op": "retract", "length_mm": self.length_mm}
+        if self.op == "rotate":
+            return {"op": "rotate", "angle_deg": self.angle_deg}
+        raise PlanError(f"unknown step op {self.op!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Step":
+        op = d.get("op")
+        if op == "insert":
+            return cls("insert", length_mm=float(d["length_mm"]), target=int(d["target"]))
+        if op == "retract":
+            return cls("retract", length_mm=float(d["length_mm"]))
+        if op == "rotate":
+            return cls("rotate", angle_deg=float(d["angle_deg"]))
+        raise PlanError(f"unknown step op {op!r}")
+
+
+@dataclass(frozen=True)
+class Arc:
+    """One insertion arc of the plan, for drawing and simulation.
+
+    Starts at ``start_mm`` with heading ``start_heading_deg``, runs ``length_mm`` curving to
+    ``bevel`` about ``center_mm`` at radius ``radius_mm``.
+    """
+
+    start_mm: tuple[float, float]
+    start_heading_deg: float
+    length_mm: float
+    bevel: Bevel
+    center_mm: tuple[float, float]
+    radius_mm: float
+
+    def point_at(self, s_mm: float) -> tuple[float, float]:
+        """Point at arc length ``s_mm`` from the start."""
+        k = bevel_sign(self.bevel) / self.radius_mm
+        h = math.radians(self.start_heading_deg)
+        x0, y0 = self.start_mm
+        return (x0 + (math.sin(h + k * s_mm) - math.sin(h)) / k, y0 - (math.cos(h + k * s_mm) - math.cos(h)) / k)
+
+    @property
+    def end_mm(self) -> tuple[float, float]:
+        return self.point_at(self.length_mm)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """An insertion plan from one port.
+
+    ``order`` lists target numbers (1-based, as given) in visiting order. ``turning_points_mm``
+    are where the needle stops retracting and rotates 180 deg; ``steps`` is what the rig runs.
+    ``tissue_damage_mm`` is the sum of insertion lengths.
+    """
+
+    radius_mm: float
+    targets_mm: tuple[tuple[float, float], ...]
+    order: tuple[int, ...]
+    entry_mm: tuple[float, float]
+    insertion_angle_deg: float
+    initial_bevel: Bevel
+    turning_points_mm: tuple[tuple[float, float], ...]
+    steps: tuple[Step, ...]
+    tissue_damage_mm: float
+    extras: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @property
+    def turns(self) -> int:
+        return sum(1 for s in self.steps if s.op == "rotate")
+
+    def arcs(self) -> list[Arc]:
+        """The insertion arcs in order (retractions run back along them)."""
+        from needlerig.planner.geometry import Pose, advance  # local: keeps plan.py a value module
+
+        r = self.radius_mm
+        pose = Pose(self.entry_mm[0], self.entry_mm[1], math.radians(self.insertion_angle_deg))
+        bevel: Bevel = self.initial_bevel
+        arcs: list[Arc] = []
+        depth_stack: list[tuple[Pose, Bevel, float]] = []
+        for step in self.steps:
+            if step.op == "insert":
+                length = float(step.length_mm or 0.0)
+                s = bevel_sign(bevel)
+                cx = pose.x - s * r * math.sin(pose.heading_rad)
+                cy = pose.y + s * r * math.cos(pose.heading_rad)
+                arcs.append(Arc((pose.x, pose.y), math.degrees(pose.heading_rad), length, bevel, (cx, cy), r))
+                depth_stack.append((pose, bevel, length))
+                pose = advance(pose, length, r, bevel)
+            elif step.op == "retract":
+                remaining = float(step.length_mm or 0.0)
+                while remaining > 1e-12:
+                    if not depth_stack:
+                        raise PlanError("plan retracts past the port")
+                    start, seg_bevel, seg_len = depth_stack.pop()
+                    if remaining < seg_len - 1e-12:
+                        keep = seg_len - remaining
+                        depth_stack.append((start, seg_bevel, keep))
+                        pose = advance(start, keep, r, seg_bevel)
+                        remaining = 0.0
+                    else:
+                        pose = start
+                        remaining -= seg_len
+            elif step.op == "rotate":
+                bevel = flip(bevel)
+        return arcs
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "radius_mm": self.radius_mm,
+            "targets_mm": [list(t) for t in self.targets_mm],
+            "order": list(self.order),
+            "entry_mm": list(self.entry_mm),
+            "insertion_angle_deg": self.insertion_angle_deg,
+            "initial_bevel": self.initial_bevel,
+            "turning_points_mm": [list(t) for t in self.turning_points_mm],
+            "steps": [s.to_dict() for s in self.steps],
+            "tissue_damage_mm": self.tissue_damage_mm,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Plan":
+        try:
+            return cls(
+                radius_mm=float(d["radius_mm"]),
+                targets_mm=tuple((float(x), float(y)) for x, y in d["targets_mm"]),
+                order=tuple(int(i) for i in d["order"]),
+                entry_mm=(float(d["entry_mm"][0]), float(d["entry_mm"][1])),
+                insertion_angle_deg=float(d["insertion_angle_deg"]),
+                initial_bevel=d["initial_bevel"],
+                turning_points_mm=tuple((float(x), float(y)) for x, y in d["turning_points_mm"]),
+                steps=tuple(Step.from_dict(s) for s in d["steps"]),
+                tissue_damage_mm=float(d["tissue_damage_mm"]),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise PlanError(f"invalid plan data: {exc!r}") from None

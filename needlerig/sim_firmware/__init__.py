@@ -1,0 +1,1 @@
+"""needlerig.sim_firmware"""
