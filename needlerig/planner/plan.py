@@ -175,3 +175,18 @@ class Plan:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise PlanError(f"invalid plan data: {exc!r}") from None
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """Optional planning constraints (mm and degrees; None = unconstrained).
+
+    ``entry_range_mm``: allowed port x; ``angle_range_deg``: allowed insertion angle (CCW from
+    +x, inside (0, 180)); ``max_depth_mm``: maximum needle length inside the tissue, measured
+    from the port along the track; ``min_turn_depth_mm``: minimum y of every turning point.
+    """
+
+    entry_range_mm: tuple[float, float] | None = None
+    angle_range_deg: tuple[float, float] | None = None
+    max_depth_mm: float | None = None
+    min_turn_depth_mm: float | None = None

@@ -1,0 +1,389 @@
+"""Global optimisation of the port, the visiting order and the initial bevel.
+
+1. Every branch (order, initial bevel, centre choices, turning arcs) is evaluated on a dense
+   grid of port positions, depth first with branch and bound: a lane is dropped as soon as
+   its partial damage exceeds the best complete plan found so far (plus a margin that covers
+   what the grid may miss between two points).
+2. Every grid minimum of every surviving branch is refined: interior minima by golden-section
+   search, minima at the edge of a branch's domain (where a solution ceases to exist, or a
+   constraint becomes active) by bisection onto the edge, to ``X_TOL_MM``.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from needlerig.errors import PlanError
+from needlerig.planner.chains import REASONS, Chain, Limits, Rejections, first_arcs, follow, next_arcs
+
+X_TOL_MM = 1e-7
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+@dataclass(frozen=True)
+class Branch:
+    """One geometric branch: order (0-based), initial bevel sign, per-step (arc j, centre sign)."""
+
+    visited: tuple[int, ...]
+    first_bevel: int
+    choices: tuple[tuple[int, int], ...]
+
+
+@dataclass(frozen=True)
+class Optimum:
+    """Refined optimum of one branch."""
+
+    branch: Branch
+    x_mm: float
+    damage_mm: float
+    x_bracket_mm: float  # width of the final bracket (precision reached)
+
+
+@dataclass
+class SearchResult:
+    best: Optimum | None
+    grid_x: np.ndarray
+    rejections: Rejections
+    deepest: tuple[int, ...]  # longest visited prefix that had any valid lane
+    leaves: list[tuple[Branch, np.ndarray, np.ndarray]] = field(default_factory=list)
+    evaluated_nodes: int = 0
+
+
+class BranchFunction:
+    """Damage of one branch as a function of the port x (inf where the branch is invalid)."""
+
+    def __init__(self, branch: Branch, targets: np.ndarray, radius_mm: float, limits: Limits) -> None:
+        self.branch = branch
+        self.targets = targets
+        self.radius_mm = radius_mm
+        self.limits = limits
+
+    def __call__(self, x: np.ndarray | float) -> np.ndarray:
+        xs = np.atleast_1d(np.asarray(x, dtype=float))
+        out = np.full(xs.shape, np.inf)
+        history = follow(
+            xs, self.targets, self.radius_mm, self.limits,
+            self.branch.visited, self.branch.first_bevel, self.branch.choices,
+        )
+        if history and len(history) == len(self.branch.visited):
+            last = history[-1]
+            out[last.lane] = last.damage
+        return out
+
+    def scalar(self, x: float) -> float:
+        return float(self(x)[0])
+
+
+def grid_for(lo: float, hi: float, radius_mm: float) -> np.ndarray:
+    """Dense grid over the entry range: at most 0.2 mm apart, 512 to 16384 points."""
+    n = int(min(16384, max(512, math.ceil((hi - lo) / 0.2) + 1)))
+    return np.linspace(lo, hi, n)
+
+
+def branch_and_bound(
+    targets: np.ndarray,
+    radius_mm: float,
+    limits: Limits,
+    grid_x: np.ndarray,
+    orders: list[tuple[int, ...]] | None,
+    bevels: tuple[int, ...],
+    margin_mm: float,
+) -> SearchResult:
+    """Depth-first search over orders and branches on the grid (see module doc)."""
+    n = len(targets)
+    rej = Rejections()
+    state = {"best": math.inf, "deepest": (), "nodes": 0}
+    leaves: list[tuple[Branch, np.ndarray, np.ndarray]] = []
+    prefixes = None
+    if orders is not None:
+        prefixes = {o[:k] for o in orders for k in range(1, n + 1)}
+
+    def allowed(prefix: tuple[int, ...]) -> bool:
+        return prefixes is None or prefix in prefixes
+
+    def note_depth(chain: Chain) -> None:
+        if len(chain.visited) > len(state["deepest"]):
+            state["deepest"] = chain.visited
+
+    def prune(chain: Chain) -> Chain | None:
+        keep = chain.damage <= state["best"] + margin_mm
+        if not np.any(keep):
+            return None
+        return chain if np.all(keep) else chain.take(keep)
+
+    def dfs(chain: Chain, first_bevel: int) -> None:
+        state["nodes"] += 1
+        note_depth(chain)
+        if len(chain.visited) == n:
+            branch = Branch(chain.visited, first_bevel, chain.choices)
+            leaves.append((branch, chain.lane.copy(), chain.damage.copy()))
+            state["best"] = min(state["best"], float(chain.damage.min()))
+            return
+        children: list[Chain] = []
+        for t in range(n):
+            if t in chain.visited or not allowed(chain.visited + (t,)):
+                continue
+            children.extend(next_arcs(chain, tuple(targets[t]), t, radius_mm, limits, rej))
+        children.sort(key=lambda c: float(c.damage.min()))
+        for child in children:
+            pruned = prune(child)
+            if pruned is not None:
+                dfs(pruned, first_bevel)
+
+    lane = np.arange(grid_x.size)
+    roots: list[tuple[Chain, int]] = []
+    for t in range(n):
+        if not allowed((t,)):
+            continue
+        for chain in first_arcs(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels, rej):
+            roots.append((chain, chain.bevel))
+    roots.sort(key=lambda cb: float(cb[0].damage.min()))
+    for chain, bevel in roots:
+        pruned = prune(chain)
+        if pruned is not None:
+            dfs(pruned, bevel)
+    kept = [(b, l_, d) for b, l_, d in leaves if float(d.min()) <= state["best"] + margin_mm]
+    return SearchResult(None, grid_x, rej, state["deepest"], kept, state["nodes"])
+
+
+def _golden(f, a: float, b: float, tol: float) -> tuple[float, float, float]:
+    """Minimise ``f`` on [a, b]; returns (x, f(x), final bracket width)."""
+    c = b - GOLDEN * (b - a)
+    d = a + GOLDEN * (b - a)
+    fc, fd = f(c), f(d)
+    while b - a > tol:
+        if fc <= fd:
+            b, d, fd = d, c, fc
+            c = b - GOLDEN * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + GOLDEN * (b - a)
+            fd = f(d)
+    best = min(((fc, c), (fd, d), (f(a), a), (f(b), b)))
+    return best[1], best[0], b - a
+
+
+def _edge(f, valid_x: float, invalid_x: float, tol: float) -> tuple[float, float]:
+    """Bisect between a valid and an invalid port x onto the edge of the branch's domain."""
+    for _ in range(200):
+        if abs(invalid_x - valid_x) <= tol:
+            break
+        mid = 0.5 * (valid_x + invalid_x)
+        if math.isfinite(f(mid)):
+            valid_x = mid
+        else:
+            invalid_x = mid
+    return valid_x, f(valid_x)
+
+
+def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: float = X_TOL_MM) -> Optimum | None:
+    """Refine every grid minimum of one branch; return the best."""
+    n = grid_x.size
+    full = np.full(n, np.inf)
+    # evaluate the whole branch on the grid (lanes pruned by the bound are recomputed here)
+    lo_l, hi_l = max(int(lanes.min()) - 2, 0), min(int(lanes.max()) + 3, n)
+    full[lo_l:hi_l] = fun(grid_x[lo_l:hi_l])
+    finite = np.isfinite(full)
+    best: tuple[float, float, float] | None = None
+
+    def consider(x: float, val: float, width: float) -> None:
+        nonlocal best
+        if math.isfinite(val) and (best is None or val < best[1]):
+            best = (x, val, width)
+
+    for k in range(lo_l, hi_l):
+        if not finite[k]:
+            continue
+        left_ok = k > 0 and finite[k - 1]
+        right_ok = k < n - 1 and finite[k + 1]
+        left = full[k - 1] if left_ok else math.inf
+        right = full[k + 1] if right_ok else math.inf
+        if full[k] > left or full[k] > right:
+            continue
+        # a grid minimum (or a plateau point): refine on both sides
+        a = grid_x[k]
+        if left_ok:
+            x, v, w = _golden(fun.scalar, grid_x[k - 1], grid_x[k], tol)
+            consider(x, v, w)
+        elif k > 0:
+            x_e, v_e = _edge(fun.scalar, grid_x[k], grid_x[k - 1], tol)
+            consider(x_e, v_e, tol)
+            x, v, w = _golden(fun.scalar, x_e, a, tol)
+            consider(x, v, w)
+        else:
+            consider(a, full[k], 0.0)
+        if right_ok:
+            x, v, w = _golden(fun.scalar, grid_x[k], grid_x[k + 1], tol)
+            consider(x, v, w)
+        elif k < n - 1:
+            x_e, v_e = _edge(fun.scalar, grid_x[k], grid_x[k + 1], tol)
+            consider(x_e, v_e, tol)
+            x, v, w = _golden(fun.scalar, a, x_e, tol)
+            consider(x, v, w)
+        else:
+            consider(a, full[k], 0.0)
+    if best is None:
+        return None
+    return Optimum(fun.branch, best[0], best[1], best[2])
+
+
+def explain_infeasible(result: SearchResult, n_targets: int, radius_mm: float, fixed_order: bool) -> str:
+    """A one-line reason why no plan exists, naming the target that fails."""
+    counts = result.rejections.counts
+    if not result.deepest:
+        # no first arc at all: report the first target (fixed order) or every target
+        candidates = [t for (t, _reason) in counts]
+        target = min(candidates) if candidates else 0
+        reasons = {reason: c for (t, reason), c in counts.items() if t == target}
+    else:
+        # the failing target is one that could not follow the deepest prefix
+        failing = [t for (t, _reason) in counts if t not in result.deepest]
+        target = min(failing) if failing else 0
+        reasons = {reason: c for (t, reason), c in counts.items() if t == target and reason != "first_far"}
+        if not reasons:
+            reasons = {reason: c for (t, reason), c in counts.items() if t == target}
+    reason = max(reasons, key=reasons.get) if reasons else "first_far"
+    text = REASONS[reason].replace("2r", f"2r = {2 * radius_mm:g} mm").replace("3r", f"3r = {3 * radius_mm:g} mm")
+    if result.deepest:
+        after = ", ".join(f"P{t + 1}" for t in result.deepest)
+        return f"target P{target + 1} cannot be reached after {after}: {text}"
+    return f"target P{target + 1} cannot be reached first: {text}"
+
+
+def all_orders(n: int) -> list[tuple[int, ...]]:
+    return list(itertools.permutations(range(n)))
+
+
+def _validate(targets_mm, radius_mm) -> tuple[np.ndarray, float]:
+    try:
+        r = float(radius_mm)
+    except (TypeError, ValueError):
+        raise PlanError(f"radius must be a number, got {radius_mm!r}") from None
+    if not math.isfinite(r) or r <= 0:
+        raise PlanError(f"radius must be a finite number > 0 mm, got {radius_mm!r}")
+    try:
+        pts = np.array([[float(a), float(b)] for a, b in targets_mm], dtype=float)
+    except (TypeError, ValueError):
+        raise PlanError(f"targets must be (x, y) pairs in mm, got {targets_mm!r}") from None
+    if not 1 <= len(pts) <= 8:
+        raise PlanError(f"need 1 to 8 targets, got {len(pts)}")
+    for i, (x, y) in enumerate(pts):
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise PlanError(f"target P{i + 1} = ({x}, {y}) is not finite")
+        if y <= 0:
+            raise PlanError(f"target P{i + 1} = ({x:g}, {y:g}) is not inside the tissue (y must be > 0)")
+    for i in range(len(pts)):
+        for j in range(i):
+            if np.hypot(*(pts[i] - pts[j])) < 1e-6:
+                raise PlanError(f"targets P{j + 1} and P{i + 1} coincide")
+    return pts, r
+
+
+def _range(name: str, value, default: tuple[float, float]) -> tuple[float, float]:
+    if value is None:
+        return default
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise PlanError(f"{name} must be two numbers, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or not lo <= hi:
+        raise PlanError(f"{name} must be finite with min <= max, got {value!r}")
+    return lo, hi
+
+
+def _limits(constraints, angle_range) -> Limits:
+    lo_deg, hi_deg = angle_range
+    max_depth = math.inf if constraints is None or constraints.max_depth_mm is None else float(constraints.max_depth_mm)
+    min_turn = -math.inf if constraints is None or constraints.min_turn_depth_mm is None else float(constraints.min_turn_depth_mm)
+    if not max_depth > 0:
+        raise PlanError(f"max depth must be > 0 mm, got {max_depth!r}")
+    return Limits(math.radians(lo_deg), math.radians(hi_deg), max_depth, min_turn)
+
+
+def _orders(order, n: int) -> list[tuple[int, ...]] | None:
+    if order == "best" or order is None:
+        return None
+    try:
+        seq = tuple(int(i) for i in order)
+    except (TypeError, ValueError):
+        raise PlanError(f"order must be 'best' or a list of target numbers, got {order!r}") from None
+    if sorted(seq) != list(range(1, n + 1)):
+        raise PlanError(f"order {list(seq)} must list each target number 1..{n} once")
+    return [tuple(i - 1 for i in seq)]
+
+
+def _bevels(bevel: str) -> tuple[int, ...]:
+    if bevel == "any":
+        return (1, -1)
+    if bevel == "left":
+        return (1,)
+    if bevel == "right":
+        return (-1,)
+    raise PlanError(f"bevel must be 'any', 'left' or 'right', got {bevel!r}")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A validated planning problem (internal)."""
+
+    targets: np.ndarray
+    radius_mm: float
+    entry_range_mm: tuple[float, float]
+    limits: Limits
+    orders: list[tuple[int, ...]] | None
+    bevels: tuple[int, ...]
+
+
+def make_problem(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any", constraints=None) -> Problem:
+    targets, r = _validate(targets_mm, radius_mm)
+    default_range = (float(targets[:, 0].min() - 2 * r), float(targets[:, 0].max() + 2 * r))
+    if entry_range_mm is None and constraints is not None:
+        entry_range_mm = constraints.entry_range_mm
+    entry = _range("entry range", entry_range_mm, default_range)
+    angle = _range("angle range", None if constraints is None else constraints.angle_range_deg, (0.0, 180.0))
+    return Problem(targets, r, entry, _limits(constraints, angle), _orders(order, len(targets)), _bevels(bevel))
+
+
+def solve(problem: Problem, *, margin_mm: float | None = None) -> tuple[SearchResult, Optimum | None]:
+    """Branch and bound on the grid, then refinement of every candidate minimum."""
+    lo, hi = problem.entry_range_mm
+    grid = grid_for(lo, hi, problem.radius_mm) if hi > lo else np.array([lo])
+    spacing = (hi - lo) / max(grid.size - 1, 1)
+    if margin_mm is None:
+        margin_mm = max(0.5, 20.0 * spacing)
+    result = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders, problem.bevels, margin_mm)
+    best: Optimum | None = None
+    for branch, lanes, damage in sorted(result.leaves, key=lambda item: float(item[2].min())):
+        if best is not None and float(damage.min()) > best.damage_mm + margin_mm:
+            continue
+        fun = BranchFunction(branch, problem.targets, problem.radius_mm, problem.limits)
+        opt = refine(fun, grid, lanes) if grid.size > 1 else Optimum(branch, lo, float(damage.min()), 0.0)
+        if opt is not None and (best is None or opt.damage_mm < best.damage_mm):
+            best = opt
+    result.best = best
+    return result, best
+
+
+def plan(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any", constraints=None):
+    """The minimum-damage plan reaching every target from one port (see the package doc).
+
+    ``targets_mm``: (x, y) pairs in the tissue frame, numbered from 1; ``radius_mm``: the
+    needle's radius of curvature; ``entry_range_mm``: allowed port x (default: every x from
+    which some target is within 2r); ``order``: "best" or a permutation of target numbers;
+    ``bevel``: "any", "left" or "right" (initial curving side); ``constraints``: Constraints.
+    Raises PlanError when the input is invalid or no feasible plan exists.
+    """
+    from needlerig.planner.steps import build_plan
+
+    problem = make_problem(targets_mm, radius_mm, entry_range_mm=entry_range_mm, order=order, bevel=bevel, constraints=constraints)
+    result, best = solve(problem)
+    if best is None:
+        raise PlanError(explain_infeasible(result, len(problem.targets), problem.radius_mm, problem.orders is not None))
+    b = best.branch
+    built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel, b.choices, best.x_mm)
+    built.extras.update({"x_precision_mm": best.x_bracket_mm, "grid_points": int(result.grid_x.size), "nodes": result.evaluated_nodes})
+    return built

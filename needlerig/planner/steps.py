@@ -1,0 +1,164 @@
+"""Turn an optimised branch into plan steps, and normalise them.
+
+Normalisation: a target reached by a zero-length insertion right after a rotation lies on
+the needle's body; it is reached instead by stopping there during the insertion that cut
+that part of the body (two inserts in a row), and the pointless rotate/retract pair around
+it is removed. Consecutive retractions merge; pairs of rotations cancel.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from needlerig.planner.chains import Chain, Limits, follow
+from needlerig.planner.geometry import Pose, advance
+from needlerig.planner.plan import BEVELS, Bevel, Plan, Step, flip
+
+ZERO_MM = 1e-6
+
+
+def raw_steps(chains: list[Chain], radius_mm: float) -> tuple[list[Step], list[tuple[float, float]]]:
+    """Steps and turning points along one branch evaluated at a single port (1-lane chains)."""
+    r = radius_mm
+    first = chains[0]
+    steps = [Step("insert", length_mm=float(first.damage[0]), target=first.visited[0] + 1)]
+    turning: list[tuple[float, float]] = []
+    for prev, cur in zip(chains, chains[1:]):
+        j = cur.choices[-1][0]
+        # retraction: what prev had beyond the turning point on arc j
+        beyond = float(prev.arcs[j].sweep[0] - cur.arcs[j].sweep[0])
+        beyond += sum(float(a.sweep[0]) for a in prev.arcs[j + 1 :])
+        new = cur.arcs[-1]
+        tx = float(new.cx[0] + r * math.cos(new.phi0[0]))
+        ty = float(new.cy[0] + r * math.sin(new.phi0[0]))
+        turning.append((tx, ty))
+        steps.append(Step("retract", length_mm=r * beyond))
+        steps.append(Step("rotate", angle_deg=180.0))
+        steps.append(Step("insert", length_mm=float(r * new.sweep[0]), target=cur.visited[-1] + 1))
+    return steps, turning
+
+
+def _depths(steps: list[Step]) -> list[float]:
+    """Tip depth (needle length in tissue, mm) before each step."""
+    depth, out = 0.0, []
+    for s in steps:
+        out.append(depth)
+        if s.op == "insert":
+            depth += s.length_mm or 0.0
+        elif s.op == "retract":
+            depth -= s.length_mm or 0.0
+    return out
+
+
+def normalise(steps: list[Step]) -> list[Step]:
+    """Apply the rules of the module doc until nothing changes."""
+    steps = list(steps)
+    changed = True
+    while changed:
+        changed = False
+        depths = _depths(steps)
+        for z, s in enumerate(steps):
+            if not (s.op == "insert" and (s.length_mm or 0.0) < ZERO_MM and z > 0 and steps[z - 1].op == "rotate"):
+                continue
+            depth = depths[z]
+            cover = None
+            for i in range(z - 1, -1, -1):
+                if steps[i].op == "insert" and depths[i] < depth < depths[i] + (steps[i].length_mm or 0.0):
+                    cover = i
+                    break
+            if cover is None:
+                continue
+            c = steps[cover]
+            head = depth - depths[cover]
+            split = [Step("insert", length_mm=head, target=s.target), Step("insert", length_mm=c.length_mm - head, target=c.target)]
+            # drop the rotate before the zero insert and the zero insert itself; the next rotate
+            # (if any) cancels with the dropped one
+            rest = steps[z + 1 :]
+            nxt_rot = next((k for k, t in enumerate(rest) if t.op == "rotate"), None)
+            nxt_ins = next((k for k, t in enumerate(rest) if t.op == "insert"), None)
+            if nxt_rot is not None and (nxt_ins is None or nxt_rot < nxt_ins):
+                rest = rest[:nxt_rot] + rest[nxt_rot + 1 :]
+                steps = steps[:cover] + split + steps[cover + 1 : z - 1] + rest
+            else:
+                # last target: the needle stays where it ends; drop the trailing retract too
+                steps = steps[:cover] + split + steps[cover + 1 : z - 1] + rest
+                while steps and steps[-1].op == "retract":
+                    steps.pop()
+            changed = True
+            break
+        merged: list[Step] = []
+        for s in steps:
+            if s.op == "retract" and (s.length_mm or 0.0) < ZERO_MM:
+                continue
+            if merged and s.op == "retract" and merged[-1].op == "retract":
+                merged[-1] = Step("retract", length_mm=(merged[-1].length_mm or 0.0) + (s.length_mm or 0.0))
+                continue
+            if merged and s.op == "rotate" and merged[-1].op == "rotate":
+                merged.pop()
+                continue
+            merged.append(s)
+        if len(merged) != len(steps):
+            changed = True
+        steps = merged
+    return steps
+
+
+def simulate(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, steps: list[Step], radius_mm: float) -> list[tuple[Pose, Bevel]]:
+    """Tip pose and bevel after each step (retraction follows the body back)."""
+    pose = Pose(entry_mm[0], entry_mm[1], math.radians(angle_deg))
+    body: list[tuple[Pose, Bevel, float]] = []
+    out = []
+    for s in steps:
+        if s.op == "insert":
+            body.append((pose, bevel, s.length_mm or 0.0))
+            pose = advance(pose, s.length_mm or 0.0, radius_mm, bevel)
+        elif s.op == "retract":
+            remaining = s.length_mm or 0.0
+            while remaining > 0 and body:
+                start, b, length = body.pop()
+                if remaining < length:
+                    body.append((start, b, length - remaining))
+                    pose = advance(start, length - remaining, radius_mm, b)
+                    remaining = 0.0
+                else:
+                    pose = start
+                    remaining -= length
+        elif s.op == "rotate":
+            bevel = flip(bevel)
+        out.append((pose, bevel))
+    return out
+
+
+def build_plan(
+    targets: np.ndarray,
+    radius_mm: float,
+    limits: Limits,
+    visited: tuple[int, ...],
+    first_bevel: int,
+    choices: tuple[tuple[int, int], ...],
+    x_mm: float,
+) -> Plan:
+    """The Plan of one branch at port ``x_mm``."""
+    chains = follow(np.array([x_mm]), targets, radius_mm, limits, visited, first_bevel, choices)
+    if len(chains) != len(visited):
+        raise ValueError(f"branch is not valid at x = {x_mm!r}")
+    steps, _ = raw_steps(chains, radius_mm)
+    steps = normalise(steps)
+    bevel: Bevel = BEVELS[0] if first_bevel > 0 else BEVELS[1]
+    angle_deg = math.degrees(float(chains[0].heading0[0]))
+    poses = simulate((x_mm, 0.0), angle_deg, bevel, steps, radius_mm)
+    turning = tuple((p.x, p.y) for (p, _b), s in zip(poses, steps) if s.op == "retract")
+    order = tuple(s.target for s in steps if s.op == "insert")
+    damage = float(sum(s.length_mm for s in steps if s.op == "insert"))
+    return Plan(
+        radius_mm=float(radius_mm),
+        targets_mm=tuple((float(a), float(b)) for a, b in targets),
+        order=order,
+        entry_mm=(float(x_mm), 0.0),
+        insertion_angle_deg=angle_deg,
+        initial_bevel=bevel,
+        turning_points_mm=turning,
+        steps=tuple(steps),
+        tissue_damage_mm=damage,
+    )
