@@ -1,0 +1,329 @@
+"""Needle segmentation, ordered track and sub-pixel tip in image pixels.
+
+All coordinates are image px (u right, v down; pixel centres at integer coordinates).
+Given a reference frame taken before insertion and a current frame:
+
+1. both to grey; the current frame's slow illumination change is removed by a gain field
+   (ratio of area-downsampled frames, median-filtered, bilinearly upsampled);
+2. difference ``d = gain * reference - current`` (the needle is dark, so d > 0 on it),
+   Gaussian smoothing, threshold at ``threshold_sigmas`` robust noise sigmas, 3x3 closing;
+3. the connected part touching the port is flood-filled; blobs elsewhere are ignored;
+4. the track is walked from the port into the tissue (corridor-limited steps on the
+   component's pixels), then refined to sub-pixel centres by cross-track profiles;
+5. the tip is the half-maximum point of the along-track profile beyond the track's end
+   (unbiased for a blurred butt end), found with sub-pixel interpolation.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from needlerig.errors import VisionError
+
+
+@dataclass(frozen=True)
+class DetectorParams:
+    """Tuning of :class:`NeedleDetector`; lengths in px, levels in grey levels (0..255)."""
+
+    smooth_sigma_px: float = 1.0
+    threshold_sigmas: float = 5.0
+    min_threshold: float = 4.0
+    gain_cell_px: int = 16
+    port_radius_px: float = 6.0
+    step_px: float = 6.0
+    corridor_px: float = 3.0
+    max_turn_deg: float = 40.0
+    min_length_px: float = 5.0
+    sample_spacing_px: float = 1.0
+
+
+@dataclass(frozen=True)
+class NeedleDetection:
+    """A detected needle in image px.
+
+    ``track_px`` is the (N, 2) sub-pixel centreline ordered from the port to the tip (its
+    last row is ``tip_px``); ``tip_direction`` the unit tangent at the tip; ``contrast``
+    the needle's darkening and ``noise_sigma`` the smoothed difference noise (grey levels);
+    ``confidence`` in [0, 1] combines contrast-to-noise and track continuity.
+    """
+
+    tip_px: tuple[float, float]
+    track_px: np.ndarray = field(compare=False, repr=False)
+    confidence: float
+    tip_direction: tuple[float, float] = (0.0, 0.0)
+    contrast: float = 0.0
+    noise_sigma: float = 0.0
+    length_px: float = 0.0
+
+
+def to_gray(image: np.ndarray, what: str = "frame") -> np.ndarray:
+    """BGR / BGRA / grey uint8 (or float) image -> float32 grey."""
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
+        raise VisionError(f"{what} is not an image array")
+    if image.ndim == 3:
+        if image.shape[2] == 1:
+            image = image[:, :, 0]
+        elif image.shape[2] == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        elif image.shape[2] == 4:
+            image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+        else:
+            raise VisionError(f"{what} has {image.shape[2]} channels (expected 1, 3 or 4)")
+    return image.astype(np.float32, copy=False)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.hypot(v[0], v[1]))
+    return v / n if n > 0 else v
+
+
+class NeedleDetector:
+    """Detects the needle in frames against one reference frame (prepared once)."""
+
+    def __init__(self, reference: np.ndarray, port_px: tuple[float, float], *,
+                 into_tissue_px: tuple[float, float] = (0.0, 1.0),
+                 params: DetectorParams = DetectorParams()) -> None:
+        self.params = params
+        self.ref = to_gray(reference, "reference")
+        h, w = self.ref.shape
+        u, v = float(port_px[0]), float(port_px[1])
+        if not (math.isfinite(u) and math.isfinite(v)) or not (0 <= u <= w - 1 and 0 <= v <= h - 1):
+            raise VisionError(f"port ({u:g}, {v:g}) px lies outside the {w}x{h} image")
+        self.port = np.array([u, v])
+        inward = np.asarray(into_tissue_px, dtype=float)
+        if inward.shape != (2,) or not np.hypot(*inward) > 0:
+            raise VisionError(f"into_tissue_px must be a non-zero 2-vector, got {into_tissue_px!r}")
+        self.inward = _unit(inward)
+        c = max(int(params.gain_cell_px), 1)
+        self._small_size = (max(w // c, 1), max(h // c, 1))
+        self._ref_small = np.maximum(cv2.resize(self.ref, self._small_size, interpolation=cv2.INTER_AREA), 1.0)
+
+    # -- segmentation -------------------------------------------------------------------
+    def difference(self, frame: np.ndarray) -> np.ndarray:
+        """Smoothed, illumination-compensated darkening ``gain * ref - cur`` (float32 grey levels)."""
+        cur = to_gray(frame)
+        if cur.shape != self.ref.shape:
+            raise VisionError(f"frame size {cur.shape[1]}x{cur.shape[0]} differs from the reference "
+                              f"{self.ref.shape[1]}x{self.ref.shape[0]}")
+        small = cv2.resize(cur, self._small_size, interpolation=cv2.INTER_AREA)
+        ratio = small / self._ref_small
+        if min(ratio.shape) >= 5:
+            ratio = cv2.medianBlur(ratio, 5)
+        gain = cv2.resize(ratio, (cur.shape[1], cur.shape[0]), interpolation=cv2.INTER_LINEAR)
+        d = cv2.multiply(self.ref, gain)
+        cv2.subtract(d, cur, dst=d)
+        s = self.params.smooth_sigma_px
+        if s > 0:
+            d = cv2.GaussianBlur(d, (0, 0), s)
+        return d
+
+    def detect(self, frame: np.ndarray) -> NeedleDetection:
+        """Detect the needle in ``frame``; raise VisionError when there is none at the port."""
+        p = self.params
+        d = self.difference(frame)
+        sample = d[::4, ::4]
+        med = float(np.median(sample))
+        sigma = 1.4826 * float(np.median(np.abs(sample - med))) + 1e-6
+        thr = max(p.threshold_sigmas * sigma, p.min_threshold) + med
+        mask = (d > thr).astype(np.uint8)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        pix, weights = self._component_at_port(mask, d)
+        coarse = self._walk(pix, weights)
+        return self._refine(d, coarse, sigma, thr - med, med)
+
+    def _component_at_port(self, mask: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h, w = mask.shape
+        r = self.params.port_radius_px
+        u0, u1 = max(int(self.port[0] - r), 0), min(int(self.port[0] + r) + 2, w)
+        v0, v1 = max(int(self.port[1] - r), 0), min(int(self.port[1] + r) + 2, h)
+        vv, uu = np.nonzero(mask[v0:v1, u0:u1])
+        near = np.hypot(uu + u0 - self.port[0], vv + v0 - self.port[1]) <= r
+        seeds = list(zip((uu[near] + u0).tolist(), (vv[near] + v0).tolist()))
+        if not seeds:
+            raise VisionError(f"no needle found at the port ({self.port[0]:.1f}, {self.port[1]:.1f}) px")
+        box = None
+        for su, sv in seeds:
+            if mask[sv, su] != 1:
+                continue
+            _, _, _, rect = cv2.floodFill(mask, None, (su, sv), 2, flags=8)
+            x, y, bw, bh = rect
+            box = (x, y, x + bw, y + bh) if box is None else (
+                min(box[0], x), min(box[1], y), max(box[2], x + bw), max(box[3], y + bh))
+        assert box is not None
+        x0, y0, x1, y1 = box
+        vv, uu = np.nonzero(mask[y0:y1, x0:x1] == 2)
+        vv += y0
+        uu += x0
+        return np.column_stack([uu, vv]).astype(np.float64), d[vv, uu].astype(np.float64)
+
+    # -- ordered track ------------------------------------------------------------------
+    def _walk(self, pix: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """Coarse ordered polyline from the port along the component (px)."""
+        p = self.params
+        rel = pix - self.port
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        near = (dist > 1.0) & (dist <= 3.0 * p.step_px) & (rel @ self.inward > 0.0)
+        if not near.any():
+            raise VisionError(f"no needle found entering the tissue at the port "
+                              f"({self.port[0]:.1f}, {self.port[1]:.1f}) px")
+        t = _unit((weights[near, None] * rel[near] / dist[near, None]).sum(axis=0))
+        pts = [self.port.copy()]
+        cur = self.port.copy()
+        cos_max = math.cos(math.radians(p.max_turn_deg))
+        # only pixels near the current point matter: prune the set as the walk proceeds
+        reach = p.step_px + p.corridor_px + 1.0
+        max_steps = int(4 * (pix.shape[0] + 10) / max(p.step_px, 1.0)) + 10
+        for _ in range(max_steps):
+            rel = pix - cur
+            s = rel @ t
+            n = rel[:, 0] * -t[1] + rel[:, 1] * t[0]
+            sel = (s > 0.5) & (s <= p.step_px) & (np.abs(n) <= p.corridor_px)
+            if not sel.any():
+                break
+            smax = float(s[sel].max())
+            far = sel & (s >= smax - 2.0)
+            wf = weights[far]
+            q = (pix[far] * wf[:, None]).sum(axis=0) / wf.sum()
+            step = q - cur
+            ls = float(np.hypot(*step))
+            if ls < 1.0:
+                break
+            t_new = step / ls
+            if float(t_new @ t) < cos_max:
+                break
+            cur, t = q, t_new
+            pts.append(q)
+            if smax < p.step_px - 1.5:
+                break
+            if pix.shape[0] > 400:
+                ahead = (pix - cur) @ t > -reach
+                pix, weights = pix[ahead], weights[ahead]
+        if len(pts) < 2:
+            raise VisionError(f"no needle found entering the tissue at the port "
+                              f"({self.port[0]:.1f}, {self.port[1]:.1f}) px")
+        return np.array(pts)
+
+    # -- sub-pixel refinement -------------------------------------------------------------
+    def _refine(self, d: np.ndarray, coarse: np.ndarray, sigma: float, thr: float, base: float
+                ) -> NeedleDetection:
+        p = self.params
+        seg = np.hypot(*np.diff(coarse, axis=0).T)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        total = float(cum[-1])
+        if total < p.min_length_px:
+            raise VisionError(f"no needle found: only {total:.1f} px of track at the port")
+        s_samples = np.arange(0.0, total + 1e-9, p.sample_spacing_px)
+        c = np.column_stack([np.interp(s_samples, cum, coarse[:, 0]), np.interp(s_samples, cum, coarse[:, 1])])
+        tan = np.gradient(c, axis=0)
+        tan /= np.hypot(tan[:, 0], tan[:, 1])[:, None]
+        nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
+        dd = d - base if base != 0.0 else d
+        # pass 1: wide profile, centroid of the positive part above half the threshold
+        offs = np.arange(-8, 9, dtype=np.float64) * 0.5
+        prof = _sample(dd, c, nrm, offs)
+        wgt = np.clip(prof - 0.5 * thr, 0.0, None)
+        ws = wgt.sum(axis=1)
+        off1 = np.where(ws > 0, (wgt * offs).sum(axis=1) / np.where(ws > 0, ws, 1.0), 0.0)
+        c = c + off1[:, None] * nrm
+        # passes 2, 3: narrow symmetric window centred on the estimate
+        offs = np.arange(-5, 6, dtype=np.float64) * 0.5
+        for _ in range(2):
+            prof = _sample(dd, c, nrm, offs)
+            wgt = np.clip(prof, 0.0, None)
+            ws = wgt.sum(axis=1)
+            off = np.where(ws > 0, (wgt * offs).sum(axis=1) / np.where(ws > 0, ws, 1.0), 0.0)
+            c = c + off[:, None] * nrm
+        amp = _sample(dd, c, nrm, np.array([0.0]))[:, 0]
+        tip, tip_dir, s_tip_idx, contrast = self._tip(dd, c, amp)
+        keep = c[:s_tip_idx]
+        track = np.vstack([keep, tip[None, :]]) if len(keep) else tip[None, :]
+        track.setflags(write=False)
+        strong = amp[:s_tip_idx] > 0.5 * contrast if s_tip_idx > 0 else np.array([False])
+        coverage = float(strong.mean()) if strong.size else 0.0
+        snr = contrast / max(sigma, 1e-6)
+        confidence = coverage * snr * snr / (snr * snr + 25.0)
+        length = float(np.hypot(*np.diff(track, axis=0).T).sum()) if len(track) > 1 else 0.0
+        if length < p.min_length_px or contrast <= 0:
+            raise VisionError(f"no needle found: only {length:.1f} px of track at the port")
+        return NeedleDetection((float(tip[0]), float(tip[1])), track, float(confidence),
+                               (float(tip_dir[0]), float(tip_dir[1])), float(contrast), float(sigma), length)
+
+    def _tip(self, dd: np.ndarray, c: np.ndarray, amp: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """Half-maximum crossing of the along-track profile near the track's end."""
+        m = len(c)
+        k0 = max(0, m - 25)
+        q = c[k0:]
+        if len(q) >= 3:
+            o = q[0]
+            t = _unit(q[-1] - q[0])
+            nrm = np.array([-t[1], t[0]])
+            s = (q - o) @ t
+            n = (q - o) @ nrm
+            deg = 2 if len(q) >= 8 else 1
+            coef = np.polyfit(s, n, deg)
+        else:
+            o = c[-1]
+            t = _unit(c[-1] - c[0]) if m > 1 else self.inward
+            nrm = np.array([-t[1], t[0]])
+            s = np.zeros(1)
+            coef = np.array([0.0, 0.0])
+        s_last = float(s[-1])
+        s_axis = np.arange(s_last - 12.0, s_last + 12.0 + 1e-9, 0.25)
+        n_axis = np.polyval(coef, s_axis)
+        curve = o + s_axis[:, None] * t + n_axis[:, None] * nrm
+        slope = np.polyval(np.polyder(coef), s_axis)
+        ct = np.column_stack([np.ones_like(slope), slope])
+        ct /= np.hypot(ct[:, 0], ct[:, 1])[:, None]
+        tang = ct[:, :1] * t + ct[:, 1:] * nrm
+        cn = np.column_stack([-tang[:, 1], tang[:, 0]])
+        along = _sample(dd, curve, cn, np.array([-0.5, 0.0, 0.5])).mean(axis=1)
+        # the needle's level: behind the end, but not before the start of the track
+        s_first = float(((c[0] - o) @ t))
+        on = (s_axis <= s_last - 5.0) & (s_axis >= s_first)
+        if on.sum() < 4:
+            on = (s_axis <= s_last - 2.0) & (s_axis >= s_first)
+        if on.sum() < 2:
+            on = s_axis <= s_last
+        contrast = float(np.median(along[on]))
+        half = 0.5 * contrast
+        start = int(np.nonzero(on)[0][-1])
+        below = np.nonzero(along[start:] < half)[0]
+        if below.size:
+            i = start + int(below[0])
+            a0, a1 = along[i - 1], along[i]
+            f = (a0 - half) / (a0 - a1) if a0 != a1 else 0.0
+            s_tip = s_axis[i - 1] + f * (s_axis[i] - s_axis[i - 1])
+        else:
+            s_tip = s_axis[-1]
+        n_tip = float(np.polyval(coef, s_tip))
+        tip = o + s_tip * t + n_tip * nrm
+        sl = float(np.polyval(np.polyder(coef), s_tip))
+        tip_dir = _unit(t + sl * nrm)
+        # track samples beyond (or within 0.5 px of) the tip are dropped; the tail is short
+        # enough to be monotonic along the tip direction
+        beyond = (c[k0:] - tip) @ tip_dir
+        idx = k0 + int(np.count_nonzero(beyond < -0.5))
+        return tip, tip_dir, idx, contrast
+
+
+def _sample(img: np.ndarray, pts: np.ndarray, nrm: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``img`` at ``pts + offs * nrm``: array (len(pts), len(offs))."""
+    mu = (pts[:, 0:1] + offs[None, :] * nrm[:, 0:1]).astype(np.float32)
+    mv = (pts[:, 1:2] + offs[None, :] * nrm[:, 1:2]).astype(np.float32)
+    return cv2.remap(img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+
+
+def detect_needle(frame: np.ndarray, reference: np.ndarray, port_px: tuple[float, float], *,
+                  into_tissue_px: tuple[float, float] = (0.0, 1.0),
+                  params: DetectorParams = DetectorParams()) -> NeedleDetection:
+    """Detect the needle entering at ``port_px`` in ``frame`` against ``reference`` (px).
+
+    ``into_tissue_px`` is the image direction pointing into the tissue at the port (down
+    for the default camera). Raises VisionError when the images differ in size or no
+    needle is found at the port.
+    """
+    return NeedleDetector(reference, port_px, into_tissue_px=into_tissue_px, params=params).detect(frame)
