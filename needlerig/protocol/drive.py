@@ -1,0 +1,241 @@
+"""One stepper axis of a TMCL module, in physical units with soft limits.
+
+Units: the insertion axis works in mm (mm per microstep = lead_mm / (200 * 256)), the rotation
+axis in degrees (360 / (200 * 256) = 0.00703125 deg per microstep). Positions on the drive are
+microsteps (``_usteps``). Soft limits are checked before any byte is sent.
+
+Speed and acceleration are written in the drive's internal units, which needlerig takes to be
+microsteps/s for axis parameter 4 (max positioning speed) and microsteps/s^2 for parameter 5
+(max acceleration): true on TMCM modules with unit mode set and on the TMC5xxx-based modules,
+and what needlerig's emulator implements. On a module using pulse/ramp dividers, convert first.
+
+Moves are absolute only (MVP ABS), so a retried request cannot move the axis twice. Until
+:meth:`Axis.zero` has defined the position, every move raises ``NotReadyError("run setup first")``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from needlerig.clock import Clock, MonotonicClock
+from needlerig.errors import ConfigError, LimitError, MoveTimeout, NotReadyError
+from needlerig.protocol.bus import TmclBus
+from needlerig.protocol.tmcl import AxisParameter, Command, MoveType, Request
+
+FULL_STEPS_PER_REV = 200
+MICROSTEPS = 256
+#: Degrees per microstep of the rotation axis (0.00703125).
+DEG_PER_USTEP = 360.0 / (FULL_STEPS_PER_REV * MICROSTEPS)
+
+
+@dataclass(frozen=True)
+class AxisUnits:
+    """Physical unit of an axis and its soft limits, both in that unit.
+
+    ``name``: "mm" (insertion) or "deg" (rotation); ``units_per_ustep``: unit per microstep;
+    ``min_value`` / ``max_value``: soft limits, inclusive.
+    """
+
+    name: Literal["mm", "deg"]
+    units_per_ustep: float
+    min_value: float
+    max_value: float
+
+    def __post_init__(self) -> None:
+        if self.name not in ("mm", "deg"):
+            raise ValueError(f"axis unit must be 'mm' or 'deg', got {self.name!r}")
+        for key in ("units_per_ustep", "min_value", "max_value"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{key} must be a finite number, got {v!r}")
+        if not self.units_per_ustep > 0:
+            raise ValueError(f"units_per_ustep must be > 0, got {self.units_per_ustep!r}")
+        if not self.min_value < self.max_value:
+            raise ValueError(f"min_value {self.min_value} must be below max_value {self.max_value}")
+
+    @classmethod
+    def insertion(cls, lead_mm: float, min_mm: float, max_mm: float, microsteps: int = MICROSTEPS) -> "AxisUnits":
+        """Linear stage: lead_mm of travel per motor revolution of 200 full steps."""
+        if not lead_mm > 0:
+            raise ValueError(f"lead_mm must be > 0, got {lead_mm!r}")
+        return cls("mm", lead_mm / (FULL_STEPS_PER_REV * microsteps), min_mm, max_mm)
+
+    @classmethod
+    def rotation(cls, min_deg: float, max_deg: float, microsteps: int = MICROSTEPS) -> "AxisUnits":
+        """Needle rotation: 360 deg per motor revolution of 200 full steps."""
+        return cls("deg", 360.0 / (FULL_STEPS_PER_REV * microsteps), min_deg, max_deg)
+
+    def to_usteps(self, value: float) -> int:
+        """Nearest microstep count for ``value`` (no limit check)."""
+        return int(round(value / self.units_per_ustep))
+
+    def from_usteps(self, usteps: int) -> float:
+        return usteps * self.units_per_ustep
+
+    def check(self, value: float) -> None:
+        """Raise LimitError naming the value and the limit when ``value`` is outside the soft limits."""
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise LimitError(f"position must be a finite number of {self.name}, got {value!r}")
+        # half a microstep of tolerance, so that a limit itself is always reachable after rounding
+        tol = self.units_per_ustep / 2
+        if value < self.min_value - tol:
+            raise LimitError(f"position {value:g} {self.name} is below the soft limit {self.min_value:g} {self.name}")
+        if value > self.max_value + tol:
+            raise LimitError(f"position {value:g} {self.name} is above the soft limit {self.max_value:g} {self.name}")
+
+
+@dataclass(frozen=True)
+class AxisMotion:
+    """Drive settings written by :meth:`Axis.configure` (see the module docstring for units).
+
+    max_speed_usteps_s: parameter 4; max_accel_usteps_s2: parameter 5; run_current /
+    standby_current: parameters 6 / 7 in the module's 0..255 scale; microsteps: per full
+    step, a power of two 1..256 (parameter 140 holds its log2).
+    """
+
+    max_speed_usteps_s: int
+    max_accel_usteps_s2: int
+    run_current: int
+    standby_current: int
+    microsteps: int = MICROSTEPS
+
+
+def microstep_code(microsteps: int) -> int:
+    """Parameter 140 value for a microstep count: log2 (256 -> 8)."""
+    if isinstance(microsteps, bool) or not isinstance(microsteps, int) or microsteps < 1 \
+            or microsteps > 256 or microsteps & (microsteps - 1):
+        raise LimitError(f"microsteps must be a power of two 1..256, got {microsteps!r}")
+    return microsteps.bit_length() - 1
+
+
+class Axis:
+    """Motor ``motor`` of the module at ``address`` on ``bus``, in the unit of ``units``."""
+
+    def __init__(self, bus: TmclBus, address: int, motor: int = 0, units: AxisUnits | None = None, *,
+                 clock: Clock | None = None, name: str | None = None) -> None:
+        if units is None:
+            raise ValueError("an Axis needs its AxisUnits (unit and soft limits)")
+        self.bus = bus
+        self.address = address
+        self.motor = motor
+        self.units = units
+        self.clock: Clock = clock or MonotonicClock()
+        self.name = name or f"axis {address}.{motor}"
+        self._zeroed = False
+
+    # -- set-up -----------------------------------------------------------------------------
+    def configure(self, max_speed: int, max_accel: int, run_current: int, standby_current: int,
+                  microsteps: int = MICROSTEPS) -> None:
+        """Write speed (usteps/s), acceleration (usteps/s^2), currents (0..255) and microsteps,
+        then read each back; raises ConfigError naming the parameter on a mismatch."""
+        for label, v in (("max_speed", max_speed), ("max_accel", max_accel),
+                         ("run_current", run_current), ("standby_current", standby_current)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise LimitError(f"{self.name}: {label} must be an integer >= 0, got {v!r}")
+        if run_current > 255 or standby_current > 255:
+            raise LimitError(f"{self.name}: currents must be 0..255, got {run_current}, {standby_current}")
+        writes = (
+            (AxisParameter.MAX_POSITIONING_SPEED, max_speed),
+            (AxisParameter.MAX_ACCELERATION, max_accel),
+            (AxisParameter.MAX_CURRENT, run_current),
+            (AxisParameter.STANDBY_CURRENT, standby_current),
+            (AxisParameter.MICROSTEP_RESOLUTION, microstep_code(microsteps)),
+        )
+        for param, value in writes:
+            self.bus.set_axis_parameter(self.address, param, value, self.motor)
+        for param, value in writes:
+            got = self.bus.get_axis_parameter(self.address, param, self.motor)
+            if got != value:
+                raise ConfigError(
+                    f"{self.name}: parameter {param.name.lower()} ({int(param)}) read back {got}, wrote {value}"
+                )
+
+    def configure_motion(self, motion: AxisMotion) -> None:
+        self.configure(motion.max_speed_usteps_s, motion.max_accel_usteps_s2, motion.run_current,
+                       motion.standby_current, motion.microsteps)
+
+    def zero(self, at_usteps: int = 0) -> None:
+        """Stop, then declare the present position to be ``at_usteps`` (0: the loaded position).
+
+        Stopping first leaves the module in velocity mode, so rewriting the actual position does
+        not start a move. Reads the position back and allows moves from then on.
+        """
+        self.stop()
+        self.bus.set_axis_parameter(self.address, AxisParameter.ACTUAL_POSITION, at_usteps, self.motor)
+        got = self.position_usteps()
+        if got != at_usteps:
+            raise ConfigError(f"{self.name}: actual position read back {got} after setting {at_usteps}")
+        self._zeroed = True
+
+    @property
+    def is_zeroed(self) -> bool:
+        return self._zeroed
+
+    # -- motion -----------------------------------------------------------------------------
+    def move_to(self, value: float) -> int:
+        """Absolute move to ``value`` in the axis unit; returns the target in microsteps."""
+        self._require_ready()
+        self.units.check(value)
+        return self._move(self.units.to_usteps(value))
+
+    def move_to_usteps(self, target_usteps: int) -> int:
+        """Absolute move to ``target_usteps`` (soft limits apply); returns it."""
+        self._require_ready()
+        if isinstance(target_usteps, bool) or not isinstance(target_usteps, int):
+            raise LimitError(f"{self.name}: target must be an integer number of microsteps, got {target_usteps!r}")
+        self.units.check(self.units.from_usteps(target_usteps))
+        return self._move(target_usteps)
+
+    def _move(self, target_usteps: int) -> int:
+        self.bus.transact(Request(self.address, Command.MVP, MoveType.ABSOLUTE, self.motor, target_usteps))
+        return target_usteps
+
+    def stop(self) -> None:
+        """MST: stop the motor (allowed before setup)."""
+        self.bus.request(self.address, Command.MST, 0, self.motor, 0)
+
+    def position_usteps(self) -> int:
+        return self.bus.get_axis_parameter(self.address, AxisParameter.ACTUAL_POSITION, self.motor)
+
+    def position(self) -> float:
+        """Actual position in the axis unit."""
+        return self.units.from_usteps(self.position_usteps())
+
+    def target_usteps(self) -> int:
+        return self.bus.get_axis_parameter(self.address, AxisParameter.TARGET_POSITION, self.motor)
+
+    def is_moving(self) -> bool:
+        """True while the actual speed (parameter 3) is non-zero."""
+        return self.bus.get_axis_parameter(self.address, AxisParameter.ACTUAL_SPEED, self.motor) != 0
+
+    def is_reached(self) -> bool:
+        """Position-reached flag (parameter 8)."""
+        return self.bus.get_axis_parameter(self.address, AxisParameter.POSITION_REACHED, self.motor) != 0
+
+    def wait_reached(self, timeout_s: float, poll_s: float = 0.01) -> int:
+        """Poll the position-reached flag every ``poll_s`` until set; returns the actual position
+        in microsteps. Raises MoveTimeout (the move's own timeout) after ``timeout_s``."""
+        if not timeout_s >= 0 or not poll_s > 0:
+            raise ValueError(f"need timeout_s >= 0 and poll_s > 0, got {timeout_s!r}, {poll_s!r}")
+        deadline = self.clock.now() + timeout_s
+        while True:
+            if self.is_reached():
+                return self.position_usteps()
+            if self.clock.now() >= deadline:
+                pos = self.position_usteps()
+                raise MoveTimeout(
+                    f"{self.name}: target not reached within {timeout_s:g} s "
+                    f"(at {self.units.from_usteps(pos):g} {self.units.name}, {pos} usteps)"
+                )
+            self.clock.sleep(poll_s)
+
+    def firmware_version(self) -> str:
+        return self.bus.firmware_version(self.address)
+
+    def _require_ready(self) -> None:
+        if not self._zeroed:
+            raise NotReadyError(f"{self.name}: position not defined, run setup first")
+
+    def __repr__(self) -> str:
+        return f"Axis({self.name!r}, address={self.address}, motor={self.motor}, unit={self.units.name!r})"

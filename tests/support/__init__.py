@@ -1,0 +1,1 @@
+"""Test helpers: a fake TMCL peer on a pty."""
