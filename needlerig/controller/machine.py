@@ -1,0 +1,593 @@
+"""The procedure's finite state machine: states, triggers and guards declared as data.
+
+The machine is thin. It knows which trigger may move the procedure from which state to
+which, and which named guards must hold; the work is done by a *phases* object (see
+:class:`Phases`) that ``controller/procedure.py`` implements against the real rig:
+
+* on entering state ``S`` the machine calls ``phases.on_enter_S(firing)``. A phase that
+  starts motion returns at once; when the motion completes (or a measurement is ready)
+  the procedure fires the completion trigger (``reached``, ``measured``) with
+  :meth:`ProcedureMachine.fire`. Firing from inside a callback is queued (``queued=True``)
+  and runs after the current transition has finished.
+* a guard named ``g`` in the table is ``phases.g(firing) -> bool``. Guards are read-only.
+* internal transitions (``jog``; ``abort`` in ``disconnected``/``fault``) do not change
+  state; they call the action named in the table (``phases.jog``, ``phases.stop_all``).
+* an exception raised by a guard, a phase, an action or a listener routes the machine to
+  ``fault`` with the reason; pending queued triggers are dropped. ``fault`` is left only by
+  the operator's ``reset``.
+
+Listeners (the journal, the daemon's ``subscribe``) are registered with
+:meth:`ProcedureMachine.add_listener` and receive a :class:`StateChange` for every executed
+transition, *before* the destination's phase runs (so the journal holds the transition
+before any move it causes), and a :class:`Refusal` for every trigger a guard refused.
+Listeners run in the firing thread under the machine's lock: they must be quick (the
+daemon should put events on a queue). A listener that raises faults the machine (a journal
+that cannot write is a fault) but never keeps ``stopping``/``fault`` from stopping the axes.
+
+Threads: :meth:`fire` takes a re-entrant lock, so the daemon's socket thread and its motion
+poll thread may both fire; phases' callbacks must therefore return quickly.
+
+Deviations from the brief's state list, both for the same reason (a state per thing the
+needle may be doing, so that abort/fault and crash recovery know it):
+``calibrating`` (the calibration insertion and full retraction move the needle, so they
+need a moving state in which abort is served) and ``aligned_for_next`` (DESIGN.md's name:
+the needle is inside the tissue at a turning point with the bevel flipped, ready for the
+next insertion; unlike ``aligned`` it offers no re-planning or re-alignment).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import types
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, Literal, Protocol, runtime_checkable
+
+from transitions import Machine, MachineError
+
+from needlerig.errors import GuardError, RigError
+
+__all__ = [
+    "State", "TransitionSpec", "TRANSITIONS", "GUARDS", "ACTIONS", "MOTION_STATES", "REST_STATES",
+    "SAFETY_STATES", "Firing", "StateChange", "Refusal", "MachineEvent", "TriggerOption", "Phases",
+    "ProcedureMachine", "TriggerError", "GuardRefused", "to_mermaid",
+]
+
+_LOG = logging.getLogger(__name__)
+
+
+class State(str, Enum):
+    """Procedure states; the value is the name used in the journal and on the socket."""
+
+    disconnected = "disconnected"  # bus closed
+    idle = "idle"  # bus open, drives found, axes not yet zeroed
+    ready = "ready"  # drives configured, axes zeroed at the loaded position
+    calibrating = "calibrating"  # camera mapping + calibration insertion and full retraction
+    calibrated = "calibrated"  # radius of curvature known
+    targeted = "targeted"  # targets set and validated
+    planned = "planned"  # plan computed
+    aligned = "aligned"  # operator confirmed the needle at the port and angle (needle outside)
+    inserting = "inserting"
+    measuring = "measuring"
+    at_target = "at_target"
+    retracting = "retracting"
+    rotating = "rotating"
+    aligned_for_next = "aligned_for_next"  # inside, at a turning point, bevel flipped
+    withdrawing = "withdrawing"
+    done = "done"
+    fault = "fault"
+    stopping = "stopping"
+
+
+#: states in which an axis is driven by a procedure step
+MOTION_STATES: frozenset[State] = frozenset(
+    {State.calibrating, State.inserting, State.retracting, State.rotating, State.withdrawing}
+)
+#: states in which no procedure step runs: manual jog is allowed here
+REST_STATES: frozenset[State] = frozenset(
+    {State.ready, State.calibrated, State.targeted, State.planned, State.aligned, State.at_target,
+     State.aligned_for_next, State.done, State.stopping, State.fault}
+)
+#: states whose phase stops the axes: it runs even if a listener failed
+SAFETY_STATES: frozenset[State] = frozenset({State.stopping, State.fault})
+
+Who = Literal["operator", "procedure"]
+
+
+@dataclass(frozen=True)
+class TransitionSpec:
+    """One row of the transition table.
+
+    ``dest`` None means an internal transition: the state does not change and ``action``
+    (a phases method name) runs instead of an on-enter phase. ``by`` says who fires the
+    trigger: the operator (listed in the menu) or the procedure (completion events).
+    """
+
+    trigger: str
+    sources: tuple[State, ...]
+    dest: State | None
+    guards: tuple[str, ...] = ()
+    by: Who = "operator"
+    action: str | None = None
+
+    def dest_for(self, source: State) -> State:
+        return source if self.dest is None else self.dest
+
+
+_ALL = tuple(State)
+_S = State
+
+#: The procedure, as data (DESIGN.md "The procedure"). Order = menu order.
+TRANSITIONS: tuple[TransitionSpec, ...] = (
+    TransitionSpec("connect", (_S.disconnected,), _S.idle),
+    TransitionSpec("setup", (_S.idle,), _S.ready),
+    TransitionSpec("calibrate", (_S.ready, _S.calibrated, _S.targeted, _S.planned, _S.done),
+                   _S.calibrating, ("at_rest",)),
+    TransitionSpec("reached", (_S.calibrating,), _S.calibrated, ("radius_calibrated",), by="procedure"),
+    TransitionSpec("set_targets", (_S.calibrated, _S.targeted, _S.planned, _S.aligned, _S.done),
+                   _S.targeted, ("targets_valid",)),
+    TransitionSpec("plan", (_S.targeted, _S.planned), _S.planned, ("radius_calibrated", "targets_valid")),
+    TransitionSpec("align", (_S.planned, _S.aligned), _S.aligned),
+    TransitionSpec("insert", (_S.aligned, _S.aligned_for_next), _S.inserting,
+                   ("at_rest", "depth_within_limits")),
+    TransitionSpec("reached", (_S.inserting,), _S.measuring, by="procedure"),
+    TransitionSpec("measured", (_S.measuring,), _S.at_target, by="procedure"),
+    TransitionSpec("retract", (_S.at_target,), _S.retracting, ("at_rest", "retract_not_past_port")),
+    TransitionSpec("reached", (_S.retracting,), _S.rotating, ("at_rest",), by="procedure"),
+    TransitionSpec("rotate", (_S.at_target,), _S.rotating, ("at_rest",)),
+    TransitionSpec("reached", (_S.rotating,), _S.aligned_for_next, by="procedure"),
+    TransitionSpec("withdraw", (_S.at_target,), _S.withdrawing, ("at_rest", "plan_complete")),
+    TransitionSpec("withdraw", (_S.stopping,), _S.withdrawing, ("at_rest",)),
+    TransitionSpec("reached", (_S.withdrawing,), _S.done, by="procedure"),
+    TransitionSpec("release", (_S.stopping,), _S.idle, ("at_rest",)),
+    TransitionSpec("jog", tuple(s for s in _ALL if s in REST_STATES), None,
+                   ("at_rest", "jog_within_limits"), action="jog"),
+    TransitionSpec("abort", tuple(s for s in _ALL if s not in (_S.disconnected, _S.fault)), _S.stopping),
+    TransitionSpec("abort", (_S.disconnected, _S.fault), None, action="stop_all"),
+    TransitionSpec("fault", tuple(s for s in _ALL if s is not _S.fault), _S.fault, by="procedure"),
+    TransitionSpec("reset", (_S.fault,), _S.idle, ("at_rest",)),
+)
+
+
+def _names(table: Iterable[TransitionSpec], attr: str) -> frozenset[str]:
+    out: set[str] = set()
+    for spec in table:
+        value = getattr(spec, attr)
+        out.update(value if isinstance(value, tuple) else ([value] if value else []))
+    return frozenset(out)
+
+
+#: every guard name used by the table: each is a predicate on the phases object
+GUARDS: frozenset[str] = _names(TRANSITIONS, "guards")
+#: every action name used by internal transitions
+ACTIONS: frozenset[str] = _names(TRANSITIONS, "action")
+
+
+@dataclass(frozen=True)
+class Firing:
+    """What a guard, phase or action is told about the trigger being processed.
+
+    ``kwargs`` are the keyword arguments given to :meth:`ProcedureMachine.fire` (e.g.
+    ``targets_mm`` for ``set_targets``, ``axis``/``step`` for ``jog``, ``reason`` for
+    ``fault``). ``probe`` is True when a guard is evaluated only to list the menu's
+    options (no arguments yet): a guard that depends on arguments should then say whether
+    the trigger could be allowed at all.
+    """
+
+    trigger: str
+    source: State
+    dest: State
+    kwargs: Mapping[str, Any] = field(default_factory=lambda: types.MappingProxyType({}))
+    internal: bool = False
+    probe: bool = False
+
+
+@dataclass(frozen=True)
+class StateChange:
+    """An executed transition (``source == dest`` and ``internal`` for jog/abort-in-place)."""
+
+    trigger: str
+    source: State
+    dest: State
+    kwargs: Mapping[str, Any]
+    internal: bool = False
+    reason: str | None = None  # the fault reason when dest is fault
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"event": "transition", "trigger": self.trigger, "from": self.source.value,
+                             "to": self.dest.value, "internal": self.internal, "kwargs": dict(self.kwargs)}
+        if self.reason is not None:
+            d["reason"] = self.reason
+        return d
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A trigger that a guard refused; the state did not change."""
+
+    trigger: str
+    state: State
+    guard: str
+    queued: bool  # True when fired from inside a callback (so nobody got the GuardRefused)
+
+    @property
+    def message(self) -> str:
+        return f"{self.trigger!r} refused in state {self.state.value}: guard {self.guard} is false"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"event": "refusal", "trigger": self.trigger, "state": self.state.value, "guard": self.guard,
+                "queued": self.queued, "message": self.message}
+
+
+MachineEvent = StateChange | Refusal
+Listener = Callable[[MachineEvent], None]
+
+
+@dataclass(frozen=True)
+class TriggerOption:
+    """A trigger allowed in the current state, with its guards evaluated (probe) for a menu."""
+
+    trigger: str
+    dest: State
+    by: Who
+    allowed: bool
+    failed_guard: str | None = None
+    error: str | None = None  # a guard raised while probing (reported, never a fault)
+
+
+class TriggerError(RigError):
+    """A trigger is unknown, or not allowed in the current state (nothing happened)."""
+
+    def __init__(self, message: str, trigger: str, state: State, allowed: tuple[str, ...]) -> None:
+        self.trigger = trigger
+        self.state = state
+        self.allowed = allowed
+        super().__init__(message)
+
+
+class GuardRefused(GuardError):
+    """A guard refused a trigger; ``.guard`` names it (nothing happened)."""
+
+    def __init__(self, refusal: Refusal) -> None:
+        self.refusal = refusal
+        self.trigger = refusal.trigger
+        self.state = refusal.state
+        self.guard = refusal.guard
+        super().__init__(refusal.message)
+
+
+@runtime_checkable
+class Phases(Protocol):
+    """What the procedure provides. Every method gets the :class:`Firing` being processed.
+
+    On-enter phases start work and return quickly; motion completion comes back as a
+    trigger (``machine.fire("reached")``), a measurement as ``machine.fire("measured")``.
+    ``on_enter_stopping`` and ``on_enter_fault`` must stop every axis the phase touched.
+    Guards must not move anything and should not raise (an exception is a fault).
+    """
+
+    # --- phases (one per state) ---
+    def on_enter_disconnected(self, firing: Firing) -> None: ...
+    def on_enter_idle(self, firing: Firing) -> None: ...
+    def on_enter_ready(self, firing: Firing) -> None: ...
+    def on_enter_calibrating(self, firing: Firing) -> None: ...
+    def on_enter_calibrated(self, firing: Firing) -> None: ...
+    def on_enter_targeted(self, firing: Firing) -> None: ...
+    def on_enter_planned(self, firing: Firing) -> None: ...
+    def on_enter_aligned(self, firing: Firing) -> None: ...
+    def on_enter_inserting(self, firing: Firing) -> None: ...
+    def on_enter_measuring(self, firing: Firing) -> None: ...
+    def on_enter_at_target(self, firing: Firing) -> None: ...
+    def on_enter_retracting(self, firing: Firing) -> None: ...
+    def on_enter_rotating(self, firing: Firing) -> None: ...
+    def on_enter_aligned_for_next(self, firing: Firing) -> None: ...
+    def on_enter_withdrawing(self, firing: Firing) -> None: ...
+    def on_enter_done(self, firing: Firing) -> None: ...
+    def on_enter_fault(self, firing: Firing) -> None: ...
+    def on_enter_stopping(self, firing: Firing) -> None: ...
+
+    # --- actions of internal transitions ---
+    def jog(self, firing: Firing) -> None:
+        """Start a manual move of ``firing.kwargs['axis']`` by ``firing.kwargs['step']``."""
+
+    def stop_all(self, firing: Firing) -> None:
+        """Stop every axis (no-op when the bus is closed)."""
+
+    # --- guards ---
+    def at_rest(self, firing: Firing) -> bool:
+        """Both axes stopped (no move, jog included, in progress)."""
+
+    def radius_calibrated(self, firing: Firing) -> bool:
+        """A radius of curvature has been measured."""
+
+    def targets_valid(self, firing: Firing) -> bool:
+        """The targets (``kwargs['targets_mm']`` for set_targets, else the stored ones) are valid."""
+
+    def depth_within_limits(self, firing: Firing) -> bool:
+        """The next insertion's planned depth lies within the configured limits."""
+
+    def retract_not_past_port(self, firing: Firing) -> bool:
+        """The next retraction ends inside the tissue (never past the port)."""
+
+    def plan_complete(self, firing: Firing) -> bool:
+        """Every target of the plan has been reached and measured."""
+
+    def jog_within_limits(self, firing: Firing) -> bool:
+        """The requested jog ends within the soft limits."""
+
+
+def _phase_method(state: State) -> str:
+    return f"on_enter_{state.value}"
+
+
+def validate_table(table: Iterable[TransitionSpec]) -> tuple[TransitionSpec, ...]:
+    """Check the table: known states, one row per (trigger, source), actions for internal rows."""
+    table = tuple(table)
+    seen: dict[tuple[str, State], TransitionSpec] = {}
+    for spec in table:
+        if not spec.trigger.isidentifier():
+            raise ValueError(f"trigger {spec.trigger!r} is not an identifier")
+        if not spec.sources:
+            raise ValueError(f"trigger {spec.trigger!r} has no source state")
+        for s in (*spec.sources, *(() if spec.dest is None else (spec.dest,))):
+            if not isinstance(s, State):
+                raise ValueError(f"trigger {spec.trigger!r}: {s!r} is not a State")
+        for s in spec.sources:
+            if (spec.trigger, s) in seen:
+                raise ValueError(f"trigger {spec.trigger!r} has two rows from state {s.value}")
+            seen[(spec.trigger, s)] = spec
+        if spec.dest is None and not spec.action:
+            raise ValueError(f"internal trigger {spec.trigger!r} needs an action")
+    return table
+
+
+class ProcedureMachine:
+    """The procedure's state machine around a :class:`Phases` object (see module doc).
+
+    ``initial`` is the state to start in without running its phase (a restarted daemon
+    passes the recovered state; ``State.fault`` with ``fault_reason`` for "position lost").
+    """
+
+    def __init__(self, phases: Phases, *, initial: State = State.disconnected,
+                 fault_reason: str | None = None,
+                 table: Iterable[TransitionSpec] = TRANSITIONS) -> None:
+        self._table = validate_table(table)
+        self._phases = phases
+        self._check_phases()
+        self._by_key: dict[tuple[str, State], TransitionSpec] = {
+            (spec.trigger, s): spec for spec in self._table for s in spec.sources}
+        self._triggers = tuple(dict.fromkeys(spec.trigger for spec in self._table))
+        self._listeners: list[Listener] = []
+        self._lock = threading.RLock()
+        self._processing = False
+        self._current_refusal: str | None = None
+        self._first_outcome: tuple[bool, str | None] | None = None  # (executed, refused guard)
+        self._refusals: list[Refusal] = []
+        self._fault_reason: str | None = fault_reason if initial is State.fault else None
+        if initial is State.fault and not fault_reason:
+            self._fault_reason = "fault (no reason given)"
+
+        self._model = types.SimpleNamespace()
+        self._m = Machine(model=self._model, states=list(State), initial=initial, transitions=[],
+                          auto_transitions=False, queued=True, send_event=True,
+                          ignore_invalid_triggers=False, on_exception=self._on_exception,
+                          prepare_event=self._prepare_event, finalize_event=self._finalize_event)
+        for state in State:
+            self._m.get_state(state).add_callback("enter", self._entered)
+        for spec in self._table:
+            cond = [lambda ev, spec=spec: self._guards_pass(spec, ev)]
+            for source in spec.sources:
+                after = [lambda ev, spec=spec: self._internal(spec, ev)] if spec.dest is None else None
+                self._m.add_transition(spec.trigger, source, spec.dest, conditions=cond, after=after)
+
+    # ----------------------------------------------------------------- queries
+    @property
+    def state(self) -> State:
+        return self._model.state
+
+    @property
+    def fault_reason(self) -> str | None:
+        """Why the machine is in fault (None outside fault)."""
+        return self._fault_reason
+
+    @property
+    def table(self) -> tuple[TransitionSpec, ...]:
+        return self._table
+
+    @property
+    def triggers(self) -> tuple[str, ...]:
+        """Every trigger name of the table, in table order."""
+        return self._triggers
+
+    def allowed_triggers(self, *, by: Who | None = None) -> tuple[str, ...]:
+        """Triggers whose sources include the current state (table order); ``by`` filters."""
+        state = self.state
+        return tuple(t for t in self._triggers
+                     if (spec := self._by_key.get((t, state))) is not None and (by is None or spec.by == by))
+
+    def options(self, *, by: Who | None = "operator") -> tuple[TriggerOption, ...]:
+        """The allowed triggers with their guards probed (``Firing.probe``), for a menu."""
+        with self._lock:
+            state = self.state
+            out = []
+            for trigger in self.allowed_triggers(by=by):
+                spec = self._by_key[(trigger, state)]
+                firing = Firing(trigger, state, spec.dest_for(state), internal=spec.dest is None, probe=True)
+                failed = error = None
+                for guard in spec.guards:
+                    try:
+                        ok = bool(getattr(self._phases, guard)(firing))
+                    except Exception as exc:  # probing never faults; report it
+                        failed, error = guard, f"{type(exc).__name__}: {exc}"
+                        break
+                    if not ok:
+                        failed = guard
+                        break
+                out.append(TriggerOption(trigger, spec.dest_for(state), spec.by, failed is None, failed, error))
+            return tuple(out)
+
+    def spec(self, trigger: str, state: State | None = None) -> TransitionSpec | None:
+        """The table row for ``trigger`` from ``state`` (default: the current state)."""
+        return self._by_key.get((trigger, self.state if state is None else state))
+
+    def to_mermaid(self) -> str:
+        return to_mermaid(self._table)
+
+    # ----------------------------------------------------------------- listeners
+    def add_listener(self, listener: Listener) -> Callable[[], None]:
+        """Register ``listener(event)`` for StateChange/Refusal events; returns an unsubscribe function."""
+        with self._lock:
+            self._listeners.append(listener)
+
+        def remove() -> None:
+            with self._lock:
+                if listener in self._listeners:
+                    self._listeners.remove(listener)
+        return remove
+
+    # ----------------------------------------------------------------- firing
+    def fire(self, trigger: str, **kwargs: Any) -> State:
+        """Fire ``trigger`` with keyword arguments for the guards and phases.
+
+        From outside the machine: runs the trigger and everything the phases queue meanwhile,
+        then returns the resulting state. Raises :class:`TriggerError` (unknown or not allowed
+        in this state) or :class:`GuardRefused` (naming the guard); in both cases nothing
+        happened. An exception in a callback does not propagate: the machine goes to fault
+        and ``fault_reason`` says why.
+
+        From inside a callback (queued): returns at once with the current state; the trigger
+        runs after the current transition. A guard refusal then reaches the listeners only;
+        a trigger not allowed by then is a fault.
+        """
+        with self._lock:
+            if trigger not in self._m.events:
+                raise TriggerError(f"unknown trigger {trigger!r} (known: {', '.join(self._triggers)})",
+                                   trigger, self.state, self.allowed_triggers())
+            if self._processing:
+                self._m.events[trigger].trigger(self._model, **kwargs)
+                return self.state
+            state = self.state
+            if (trigger, state) not in self._by_key:
+                allowed = self.allowed_triggers()
+                raise TriggerError(f"trigger {trigger!r} is not allowed in state {state.value} "
+                                   f"(allowed: {', '.join(allowed) or 'none'})", trigger, state, allowed)
+            self._processing = True
+            self._first_outcome = None
+            try:
+                self._m.events[trigger].trigger(self._model, **kwargs)
+            finally:
+                self._processing = False
+                refusals, self._refusals = self._refusals, []
+            for refusal in refusals:
+                self._notify_quietly(refusal)
+            outcome = self._first_outcome
+            if outcome is not None and not outcome[0] and outcome[1] is not None:
+                refusal = Refusal(trigger, state, outcome[1], queued=False)
+                self._notify_quietly(refusal)
+                raise GuardRefused(refusal)
+            return self.state
+
+    # ----------------------------------------------------------------- internals
+    def _check_phases(self) -> None:
+        needed = [_phase_method(s) for s in State] + sorted(_names(self._table, "guards")) + sorted(
+            _names(self._table, "action"))
+        missing = [n for n in needed if not callable(getattr(self._phases, n, None))]
+        if missing:
+            raise TypeError(f"phases object {type(self._phases).__name__} lacks: {', '.join(missing)}")
+
+    def _firing(self, spec: TransitionSpec, ev: Any) -> Firing:
+        source = State[ev.transition.source]
+        return Firing(spec.trigger, source, spec.dest_for(source), types.MappingProxyType(dict(ev.kwargs)),
+                      internal=spec.dest is None)
+
+    def _guards_pass(self, spec: TransitionSpec, ev: Any) -> bool:
+        firing = self._firing(spec, ev)
+        for guard in spec.guards:
+            if not getattr(self._phases, guard)(firing):
+                self._current_refusal = guard
+                return False
+        return True
+
+    def _prepare_event(self, ev: Any) -> None:
+        self._current_refusal = None
+
+    def _finalize_event(self, ev: Any) -> None:
+        refused = None if ev.result or ev.error is not None else self._current_refusal
+        self._current_refusal = None
+        if self._first_outcome is None:  # the event fire() was called with: it reports its own refusal
+            self._first_outcome = (bool(ev.result), refused)
+        elif refused is not None:
+            state = State[ev.state.name] if ev.state is not None else self.state
+            self._refusals.append(Refusal(ev.event.name, state, refused, queued=True))
+
+    def _entered(self, ev: Any) -> None:
+        spec = self._by_key[(ev.event.name, State[ev.transition.source])]
+        firing = self._firing(spec, ev)
+        reason = None
+        if firing.dest is State.fault:
+            reason = str(firing.kwargs.get("reason") or "fault (no reason given)")
+            self._fault_reason = reason
+        elif firing.source is State.fault:
+            self._fault_reason = None
+        self._run(firing, _phase_method(firing.dest), reason)
+
+    def _internal(self, spec: TransitionSpec, ev: Any) -> None:
+        firing = self._firing(spec, ev)
+        assert spec.action is not None
+        self._run(firing, spec.action, None)
+
+    def _run(self, firing: Firing, method: str, reason: str | None) -> None:
+        change = StateChange(firing.trigger, firing.source, firing.dest, firing.kwargs, firing.internal, reason)
+        errors = []
+        for listener in list(self._listeners):
+            try:
+                listener(change)
+            except Exception as exc:
+                errors.append(exc)
+        safety = firing.dest in SAFETY_STATES or method == "stop_all"
+        if errors and not safety:
+            raise errors[0]
+        getattr(self._phases, method)(firing)
+        if errors:
+            raise errors[0]
+
+    def _notify_quietly(self, event: MachineEvent) -> None:
+        for listener in list(self._listeners):
+            try:
+                listener(event)
+            except Exception:
+                _LOG.exception("listener failed on %r", event)
+
+    def _on_exception(self, ev: Any) -> None:
+        err = ev.error
+        if not isinstance(err, Exception):
+            raise err  # KeyboardInterrupt, SystemExit: not ours to handle
+        name = ev.event.name
+        where = ev.state.name if ev.state is not None else self.state.value
+        if isinstance(err, MachineError):
+            reason = f"trigger {name!r} is not allowed in state {where}"
+        else:
+            reason = f"{type(err).__name__}: {err} (during {name!r} from {where})"
+        # drop what the failed phase queued: nothing may run after an error but the fault
+        queue = self._m._transition_queue  # transitions 0.9: deque, [0] is the running event
+        while len(queue) > 1:
+            queue.pop()
+        if self.state is State.fault:
+            self._fault_reason = f"{self._fault_reason}; then {reason}" if self._fault_reason else reason
+            _LOG.error("error while in fault: %s", reason)
+            return
+        _LOG.error("fault: %s", reason)
+        self._m.events["fault"].trigger(self._model, reason=reason)
+
+
+def to_mermaid(table: Iterable[TransitionSpec] = TRANSITIONS, *, initial: State = State.disconnected) -> str:
+    """A Mermaid ``stateDiagram-v2`` of the table: one ``A --> B : trigger [guards]`` line per edge."""
+    lines = ["stateDiagram-v2", f"    [*] --> {initial.value}"]
+    for spec in table:
+        label = spec.trigger
+        if spec.guards:
+            label += " [" + ", ".join(spec.guards) + "]"
+        for source in spec.sources:
+            lines.append(f"    {source.value} --> {spec.dest_for(source).value} : {label}")
+    return "\n".join(lines) + "\n"
