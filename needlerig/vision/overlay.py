@@ -1,0 +1,142 @@
+"""Drawing on camera frames: the plan (port, guide line, arcs, turning points, targets),
+measured tips with their errors, and needle detections.
+
+Plan geometry is in tissue mm and mapped to px through a :class:`CameraCalibration`.
+Every function returns a new BGR uint8 image and leaves its input untouched. Lines are
+drawn anti-aliased with sub-pixel positions (OpenCV ``shift``).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+
+from needlerig.vision.calibrate import CameraCalibration
+from needlerig.vision.camera import as_bgr
+
+if TYPE_CHECKING:  # pragma: no cover
+    from needlerig.planner.plan import Plan
+    from needlerig.vision.needle import NeedleDetection
+
+_SHIFT = 4
+_ONE = 1 << _SHIFT
+
+BGR = tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class OverlayStyle:
+    """Colours (BGR) and sizes (px) of the overlay."""
+
+    surface: BGR = (200, 200, 200)
+    port: BGR = (0, 255, 255)
+    guide: BGR = (0, 200, 255)
+    arc: BGR = (255, 128, 0)
+    turning_point: BGR = (255, 0, 255)
+    target: BGR = (0, 0, 255)
+    tip: BGR = (0, 255, 0)
+    error: BGR = (0, 0, 255)
+    track: BGR = (0, 255, 0)
+    line_px: int = 1
+    marker_px: int = 6
+    font_scale: float = 0.4
+
+
+def _fixed(p: Any) -> tuple[int, int]:
+    u, v = (float(c) for c in np.asarray(p, dtype=float).reshape(2))
+    return int(round(u * _ONE)), int(round(v * _ONE))
+
+
+def _polyline(img: np.ndarray, pts_px: np.ndarray, color: BGR, thickness: int) -> None:
+    pts = np.asarray(pts_px, dtype=float).reshape(-1, 2)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < 2:
+        return
+    fixed = np.rint(pts * _ONE).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(img, [fixed], False, color, thickness, cv2.LINE_AA, _SHIFT)
+
+
+def _cross(img: np.ndarray, p: Any, color: BGR, size: int, thickness: int) -> None:
+    u, v = (float(c) for c in np.asarray(p, dtype=float).reshape(2))
+    cv2.line(img, _fixed((u - size, v)), _fixed((u + size, v)), color, thickness, cv2.LINE_AA, _SHIFT)
+    cv2.line(img, _fixed((u, v - size)), _fixed((u, v + size)), color, thickness, cv2.LINE_AA, _SHIFT)
+
+
+def _text(img: np.ndarray, text: str, p: Any, color: BGR, scale: float) -> None:
+    u, v = (int(round(float(c))) for c in np.asarray(p, dtype=float).reshape(2))
+    cv2.putText(img, text, (u, v), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+
+
+def draw_plan(image: np.ndarray, plan: "Plan", calibration: CameraCalibration, *,
+              guide_length_mm: float = 30.0, samples_per_mm: float = 2.0,
+              style: OverlayStyle = OverlayStyle()) -> np.ndarray:
+    """Draw the tissue surface, the port, the guide line (through the port at the insertion
+    angle, ``guide_length_mm`` each side), the planned arcs, turning points and targets."""
+    img = as_bgr(image).copy()
+    h, w = img.shape[:2]
+    lw = style.line_px
+    # tissue surface (y = 0), across the image
+    corners_mm = calibration.px_to_mm(np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], float))
+    x0, x1 = float(corners_mm[:, 0].min()), float(corners_mm[:, 0].max())
+    _polyline(img, calibration.mm_to_px(np.array([[x0, 0.0], [x1, 0.0]])), style.surface, lw)
+    port_mm = np.array(plan.entry_mm, dtype=float)
+    a = math.radians(plan.insertion_angle_deg)
+    d = np.array([math.cos(a), math.sin(a)])
+    guide = calibration.mm_to_px(np.array([port_mm - guide_length_mm * d, port_mm + guide_length_mm * d]))
+    _polyline(img, guide, style.guide, lw)
+    for arc in plan.arcs():
+        n = max(int(math.ceil(arc.length_mm * samples_per_mm)), 2)
+        pts_mm = np.array([arc.point_at(s) for s in np.linspace(0.0, arc.length_mm, n + 1)])
+        _polyline(img, calibration.mm_to_px(pts_mm), style.arc, lw + 1)
+    pp = calibration.mm_to_px(port_mm)
+    cv2.circle(img, _fixed(pp), style.marker_px * _ONE, style.port, lw, cv2.LINE_AA, _SHIFT)
+    for tp in plan.turning_points_mm:
+        q = calibration.mm_to_px(np.array(tp, dtype=float))
+        m = style.marker_px
+        diamond = np.array([[q[0], q[1] - m], [q[0] + m, q[1]], [q[0], q[1] + m], [q[0] - m, q[1]], [q[0], q[1] - m]])
+        _polyline(img, diamond, style.turning_point, lw)
+    for number, t in enumerate(plan.targets_mm, start=1):
+        q = calibration.mm_to_px(np.array(t, dtype=float))
+        cv2.circle(img, _fixed(q), style.marker_px * _ONE, style.target, lw, cv2.LINE_AA, _SHIFT)
+        _text(img, str(number), q + np.array([style.marker_px + 2, -style.marker_px]), style.target, style.font_scale)
+    return img
+
+
+def tip_errors_mm(measured_px: Sequence[Any], expected_mm: Sequence[Any],
+                  calibration: CameraCalibration) -> np.ndarray:
+    """Distances (mm) between measured tips (px) and their expected positions (tissue mm)."""
+    m = calibration.px_to_mm(np.asarray(measured_px, dtype=float).reshape(-1, 2))
+    e = np.asarray(expected_mm, dtype=float).reshape(-1, 2)
+    if len(m) != len(e):
+        raise ValueError(f"{len(m)} measured tips but {len(e)} expected positions")
+    return np.hypot(m[:, 0] - e[:, 0], m[:, 1] - e[:, 1])
+
+
+def draw_tips(image: np.ndarray, measured_px: Sequence[Any], calibration: CameraCalibration, *,
+              expected_mm: Sequence[Any] | None = None, style: OverlayStyle = OverlayStyle()) -> np.ndarray:
+    """Mark measured tips (px) with crosses; with ``expected_mm``, also draw each error as a
+    line to the expected position and label it with the distance in mm."""
+    img = as_bgr(image).copy()
+    pts = np.asarray(measured_px, dtype=float).reshape(-1, 2)
+    errors = tip_errors_mm(pts, expected_mm, calibration) if expected_mm is not None else None
+    exp_px = calibration.mm_to_px(np.asarray(expected_mm, dtype=float).reshape(-1, 2)) if expected_mm is not None else None
+    for i, p in enumerate(pts):
+        _cross(img, p, style.tip, style.marker_px, style.line_px)
+        if errors is not None and exp_px is not None:
+            _polyline(img, np.array([exp_px[i], p]), style.error, style.line_px)
+            _text(img, f"{errors[i]:.2f} mm", p + np.array([style.marker_px + 2, style.marker_px + 10]),
+                  style.error, style.font_scale)
+    return img
+
+
+def draw_detection(image: np.ndarray, detection: "NeedleDetection", *,
+                   style: OverlayStyle = OverlayStyle()) -> np.ndarray:
+    """Draw a detected track (polyline) and its tip (cross) in px."""
+    img = as_bgr(image).copy()
+    _polyline(img, detection.track_px, style.track, style.line_px)
+    _cross(img, detection.tip_px, style.tip, style.marker_px, style.line_px)
+    return img
