@@ -1,0 +1,148 @@
+"""Every guard of the table refuses its trigger; the semantic guards refuse for the right reason."""
+from __future__ import annotations
+
+import pytest
+
+from needlerig.controller.machine import TRANSITIONS, GuardRefused, Refusal, State, TriggerError
+from needlerig.errors import GuardError
+from tests.unit.test_machine_fakes import THREE_TARGETS_MM, make
+
+S = State
+
+GUARDED = [(spec.trigger, source, guard)
+           for spec in TRANSITIONS for source in spec.sources for guard in spec.guards]
+
+
+def test_every_guard_of_the_table_is_exercised_below() -> None:
+    assert {g for _, _, g in GUARDED} == {"at_rest", "radius_calibrated", "targets_valid", "depth_within_limits",
+                                          "retract_not_past_port", "plan_complete", "jog_within_limits"}
+
+
+@pytest.mark.parametrize(("trigger", "source", "guard"), GUARDED,
+                         ids=[f"{t}-{s.value}-{g}" for t, s, g in GUARDED])
+def test_each_guard_refuses_and_nothing_happens(trigger: str, source: State, guard: str) -> None:
+    m, fake = make(initial=source, auto=False)
+    spec = m.spec(trigger)
+    fake.overrides = {g: True for g in spec.guards}
+    fake.overrides[guard] = False
+    events: list = []
+    m.add_listener(events.append)
+    with pytest.raises(GuardRefused) as info:
+        m.fire(trigger, axis="insertion", step=1.0, targets_mm=THREE_TARGETS_MM)
+    err = info.value
+    assert isinstance(err, GuardError)
+    assert err.guard == guard and err.trigger == trigger and err.state is source
+    assert guard in str(err) and trigger in str(err)
+    assert m.state is source
+    assert not [c for c in fake.calls if not c[0].startswith("guard:")]  # no phase, no action ran
+    assert events == [Refusal(trigger, source, guard, queued=False)]
+
+
+def _at(state: State, **kw):
+    m, fake = make(auto=True, **kw)
+    m.fire("connect")
+    m.fire("setup")
+    m.fire("calibrate")
+    m.fire("set_targets", targets_mm=THREE_TARGETS_MM)
+    return m, fake
+
+
+def test_insert_beyond_the_depth_limit_is_refused() -> None:
+    m, fake = _at(S.targeted, max_depth_mm=30.0)  # the first insertion is 40 mm
+    m.fire("plan")
+    m.fire("align")
+    with pytest.raises(GuardRefused, match="depth_within_limits"):
+        m.fire("insert")
+    assert m.state is S.aligned and fake.depth_mm == 0.0
+
+
+def test_insert_is_refused_while_an_axis_moves() -> None:
+    m, fake = _at(S.targeted)
+    m.fire("plan")
+    m.fire("align")
+    fake.moving = True  # e.g. a jog still running
+    with pytest.raises(GuardRefused, match="at_rest"):
+        m.fire("insert")
+
+
+def test_insert_before_alignment_is_not_allowed() -> None:
+    m, _ = _at(S.targeted)
+    m.fire("plan")
+    with pytest.raises(TriggerError, match="not allowed in state planned"):
+        m.fire("insert")
+
+
+def test_retract_past_the_port_is_refused() -> None:
+    m, fake = _at(S.targeted)
+    m.fire("plan", steps=(("insert", 5.0), ("retract", 6.0), ("rotate", 180.0), ("insert", 3.0)))
+    m.fire("align")
+    m.fire("insert")
+    assert m.state is S.at_target
+    with pytest.raises(GuardRefused, match="retract_not_past_port"):
+        m.fire("retract")
+    assert fake.depth_mm == 5.0
+
+
+def test_rotate_refused_while_moving_and_allowed_at_rest() -> None:
+    m, fake = _at(S.targeted)
+    m.fire("plan", steps=(("insert", 5.0), ("rotate", 180.0), ("insert", 3.0)))
+    m.fire("align")
+    m.fire("insert")
+    fake.moving = True
+    with pytest.raises(GuardRefused, match="at_rest"):
+        m.fire("rotate")
+    fake.moving = False
+    assert m.fire("rotate") is S.aligned_for_next and fake.bevel_deg == 180.0
+
+
+def test_plan_needs_a_calibrated_radius_and_valid_targets() -> None:
+    m, fake = make(initial=S.targeted)
+    fake.targets_mm = THREE_TARGETS_MM
+    with pytest.raises(GuardRefused, match="radius_calibrated"):
+        m.fire("plan")
+    fake.radius_mm = 50.0
+    fake.targets_mm = ((1.0, -2.0),)  # outside the tissue
+    with pytest.raises(GuardRefused, match="targets_valid"):
+        m.fire("plan")
+    fake.targets_mm = THREE_TARGETS_MM
+    assert m.fire("plan") is S.planned
+
+
+def test_set_targets_validates_the_given_targets() -> None:
+    m, _ = make(initial=S.calibrated)
+    with pytest.raises(GuardRefused, match="targets_valid"):
+        m.fire("set_targets", targets_mm=[])
+    assert m.fire("set_targets", targets_mm=[(1.0, 3.0)]) is S.targeted
+
+
+def test_withdraw_before_the_last_target_is_refused() -> None:
+    m, _ = _at(S.targeted)
+    m.fire("plan")
+    m.fire("align")
+    m.fire("insert")
+    with pytest.raises(GuardRefused, match="plan_complete"):
+        m.fire("withdraw")
+
+
+def test_jog_outside_the_soft_limits_is_refused() -> None:
+    m, fake = make(initial=S.ready, max_depth_mm=20.0)
+    with pytest.raises(GuardRefused, match="jog_within_limits"):
+        m.fire("jog", axis="insertion", step=-0.1)  # behind the loaded position
+    with pytest.raises(GuardRefused, match="jog_within_limits"):
+        m.fire("jog", axis="sideways", step=1.0)
+    m.fire("jog", axis="insertion", step=10.0)
+    m.fire("jog", axis="rotation", step=180.0)
+    assert fake.jogs == [("insertion", 10.0), ("rotation", 180.0)]
+
+
+def test_queued_refusal_reaches_listeners_without_raising() -> None:
+    m, fake = _at(S.targeted, max_depth_mm=44.0)
+    m.fire("plan")
+    m.fire("align")
+    fake.auto_advance = True  # aligned_for_next fires insert itself; 30 + 15 > 44 is refused
+    events: list = []
+    m.add_listener(events.append)
+    assert m.fire("insert") is S.aligned_for_next
+    refusals = [e for e in events if isinstance(e, Refusal)]
+    assert refusals == [Refusal("insert", S.aligned_for_next, "depth_within_limits", queued=True)]
+    assert refusals[0].to_dict()["guard"] == "depth_within_limits"
