@@ -117,7 +117,7 @@ def _radius(args: argparse.Namespace) -> int:
     if len(det.track_px) < 5:
         raise CommandError(f"no needle arc to fit: only {len(det.track_px)} track points", EXIT_NOT_FOUND)
     try:
-        fit = fit_circle(det.track_px, ransac=args.ransac, ransac_threshold=1.0)
+        fit = fit_circle(det.track_px, ransac=args.ransac, ransac_threshold=1.0, ordered=True)
     except VisionError as exc:
         raise CommandError(f"no circle fits the needle track: {exc}", EXIT_NOT_FOUND) from None
     out = {"radius_mm": _r(fit.radius * scale, 4), "center_px": [_r(fit.center[0]), _r(fit.center[1])],

@@ -150,14 +150,34 @@ def _ransac(p: np.ndarray, threshold: float, iterations: int, seed: int) -> np.n
     return best_mask
 
 
+def _correlation_inflation(res: np.ndarray, max_lag: int = 30) -> float:
+    """Variance inflation 1 + 2 * sum(rho_k) of ordered residuals (initial positive sequence)."""
+    n = len(res)
+    r = res - res.mean()
+    var = float(r @ r) / n
+    if n < 8 or var <= 0:
+        return 1.0
+    total = 0.0
+    for k in range(1, min(max_lag, n // 4) + 1):
+        rho = float(r[:-k] @ r[k:]) / (n * var)
+        if rho <= 0:
+            break
+        total += rho
+    return 1.0 + 2.0 * total
+
+
 def fit_circle(points: np.ndarray | list, *, ransac: bool = False, ransac_threshold: float = 1.0,
                ransac_iterations: int = 200, seed: int = 0, max_iter: int = 50,
-               tol: float = 1e-10) -> CircleFit:
+               tol: float = 1e-10, ordered: bool = False) -> CircleFit:
     """Fit a circle to ``points`` (N, 2), N >= 3.
 
     With ``ransac``, points farther than ``ransac_threshold`` (input units) from the best
     3-point circle are rejected before the final fit; ``seed`` makes the sampling
-    reproducible. Raises VisionError for too few, non-finite or collinear points.
+    reproducible. With ``ordered`` (points sampled in order along a curve, e.g. a needle
+    track, whose errors are correlated between neighbours), the radius standard error is
+    inflated by the residuals' autocorrelation (effective sample size); otherwise it
+    assumes independent residuals. Raises VisionError for too few, non-finite or
+    collinear points.
     """
     p = _as_points(points)
     if len(p) < 3:
@@ -194,6 +214,8 @@ def fit_circle(points: np.ndarray | list, *, ransac: bool = False, ransac_thresh
         try:
             cov = sigma2 * np.linalg.inv(jac.T @ jac)
             stderr = float(math.sqrt(max(cov[2, 2], 0.0)))
+            if ordered:
+                stderr *= math.sqrt(_correlation_inflation(res))
         except np.linalg.LinAlgError:
             stderr = math.inf
     return CircleFit((cx, cy), r, rms, stderr, tuple(bool(m) for m in mask), iterations)

@@ -28,7 +28,7 @@ from needlerig.errors import VisionError
 class DetectorParams:
     """Tuning of :class:`NeedleDetector`; lengths in px, levels in grey levels (0..255)."""
 
-    smooth_sigma_px: float = 1.0
+    smooth_sigma_px: float = 0.7
     threshold_sigmas: float = 5.0
     min_threshold: float = 4.0
     gain_cell_px: int = 16
@@ -38,6 +38,8 @@ class DetectorParams:
     max_turn_deg: float = 40.0
     min_length_px: float = 5.0
     sample_spacing_px: float = 1.0
+    centroid_sigma_px: float = 1.0
+    centroid_passes: int = 3
 
 
 @dataclass(frozen=True)
@@ -230,9 +232,10 @@ class NeedleDetector:
         c = c + off1[:, None] * nrm
         # passes 2, 3: narrow symmetric window centred on the estimate
         offs = np.arange(-5, 6, dtype=np.float64) * 0.5
-        for _ in range(2):
+        win = np.exp(-0.5 * (offs / p.centroid_sigma_px) ** 2) if p.centroid_sigma_px > 0 else np.ones_like(offs)
+        for _ in range(p.centroid_passes):
             prof = _sample(dd, c, nrm, offs)
-            wgt = np.clip(prof, 0.0, None)
+            wgt = np.clip(prof, 0.0, None) * win
             ws = wgt.sum(axis=1)
             off = np.where(ws > 0, (wgt * offs).sum(axis=1) / np.where(ws > 0, ws, 1.0), 0.0)
             c = c + off[:, None] * nrm
