@@ -191,7 +191,7 @@ class NeedleSim:
             raise ValueError(f"insertion angle must point into the tissue (0..180 deg), got {angle_deg}")
         with self.lock:
             now = self.clock.now()
-            if getattr(self, "_s_tip", 0.0) > _EPS:
+            if hasattr(self, "_s_tip"):
                 self.update(now)
                 if self._s_tip > _EPS:
                     raise NotReadyError(f"cannot place the needle: its tip is {self._s_tip:.2f} mm inside the tissue")

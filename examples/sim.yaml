@@ -1,0 +1,61 @@
+# The emulated rig. Other sections of a rig config (bus:, axes:, camera:, procedure:) sit
+# next to `sim:` at the top level; `needlerig sim-firmware` reads only `sim:`.
+sim:
+  clock:
+    kind: real            # real | scaled (factor x real time) | fake (tests only)
+    factor: 1.0
+  bus:
+    baud: 115200
+    turnaround_s: 0.0005
+    wire_timing: false     # true: 10 bits per byte at `baud`
+    echo: false            # true: every byte written is read back first
+    frame_gap_s: 0.05
+    modules:
+      - address: 1         # linear insertion stage
+        firmware: "1161V130"
+        max_speed_usteps_s: 51200        # axis parameter 4, usteps/s (2 mm/s at 2 mm lead)
+        max_accel_usteps_s2: 102400      # axis parameter 5, usteps/s^2
+        max_current: 128
+        standby_current: 8
+      - address: 2         # needle rotation (25600 usteps = 180 deg)
+        firmware: "1161V130"
+        max_speed_usteps_s: 25600
+        max_accel_usteps_s2: 51200
+  faults:                  # all off; see needlerig/sim_firmware/bus.py
+    seed: 1
+    drop_probability: 0.0
+    corrupt_probability: 0.0
+    delay_probability: 0.0
+    delay_s: 1.0
+    noise_probability: 0.0
+    stall_addresses: []
+  phantom:                 # tissue frame mm: 0 <= y <= depth_mm, xmin_mm <= x <= xmax_mm
+    xmin_mm: 0.0
+    xmax_mm: 250.0
+    depth_mm: 150.0
+  needle:
+    true_radius_mm: 60.0
+    bevel_at_zero: left
+    insertion_address: 1
+    rotation_address: 2
+    insertion_mm_per_ustep: 0.0000390625   # 2 mm lead / (200 * 256)
+    insertion_sign: 1
+    rotation_deg_per_ustep: 0.00703125
+    placement_sigma_x_mm: 0.2
+    placement_sigma_angle_deg: 0.5
+    curvature_noise_rel: 0.01
+    noise_bin_mm: 1.0
+    initial_entry_x_mm: 100.0
+    initial_angle_deg: 90.0
+    seed: 7
+  camera:
+    width_px: 640
+    height_px: 480
+    mm_per_px: 0.4265
+    origin_px: [20.0, 40.0]
+    rotation_deg: 0.0
+    needle_width_mm: 0.71
+    noise_sigma: 2.0
+    show_targets: true
+    targets_mm: [[80.0, 40.0], [120.0, 60.0]]
+    seed: 3
