@@ -231,7 +231,8 @@ class HttpSnapshotSource(_PollingSource):
 
     Connection errors and HTTP errors are retried until the timeout (then CameraTimeout);
     a response that is not an image raises VisionError. The timestamp is the
-    ``X-Timestamp`` response header if the server sends one, else the clock's time.
+    ``X-Timestamp-S`` (or ``X-Timestamp``) response header if the server sends one (the
+    emulator does: simulation time), else the clock's time.
     """
 
     def __init__(self, url: str, *, timeout_s: float = 2.0, poll_s: float = 0.05,
@@ -247,7 +248,7 @@ class HttpSnapshotSource(_PollingSource):
         try:
             with urllib.request.urlopen(self.url, timeout=remaining) as resp:
                 data = resp.read()
-                stamp = resp.headers.get("X-Timestamp")
+                stamp = resp.headers.get("X-Timestamp-S") or resp.headers.get("X-Timestamp")
         except urllib.error.HTTPError as exc:
             self._last_problem = f"HTTP {exc.code}"
             return None
