@@ -209,3 +209,40 @@ def render_pair(scene: NeedleScene) -> RenderedPair:
     tip = pts[-1]
     return RenderedPair(reference, frame, (float(port[0]), float(port[1])), (float(tip[0]), float(tip[1])),
                         pts, (float(center[0]), float(center[1])), float(r_px))
+
+
+def render_checkerboard(board_to_px: np.ndarray, pattern: tuple[int, int] = (9, 6), square_mm: float = 10.0,
+                        size: tuple[int, int] = (640, 480), texels_per_mm: float = 8.0,
+                        noise_sigma: float = 1.5, seed: int = 0) -> np.ndarray:
+    """A checkerboard photographed through ``board_to_px`` (3x3 homography board mm -> px).
+
+    Board mm: the first inner corner (row 0, column 0 of the ``pattern`` = (inner corners
+    per row, per column) grid) is (0, 0), x along the rows, y along the columns; one square
+    of white margin surrounds the board. Returns a BGR uint8 image on a grey background.
+    """
+    cols, rows = pattern
+    nx, ny = cols + 1, rows + 1
+    margin = square_mm
+    t = texels_per_mm
+    width = int(round((nx * square_mm + 2 * margin) * t))
+    height = int(round((ny * square_mm + 2 * margin) * t))
+    tex = np.full((height, width), 235.0, np.float32)
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    bx = (xx + 0.5) / t - margin  # board mm of the texel centre, measured from the board's outer corner
+    by = (yy + 0.5) / t - margin
+    inside = (bx >= 0) & (bx < nx * square_mm) & (by >= 0) & (by < ny * square_mm)
+    dark = ((np.floor(bx / square_mm) + np.floor(by / square_mm)) % 2 == 0) & inside
+    tex[dark] = 25.0
+    # texel (i, j) -> board mm with the first inner corner at the origin
+    tex_to_board = np.array([[1 / t, 0, 0.5 / t - margin - square_mm],
+                             [0, 1 / t, 0.5 / t - margin - square_mm],
+                             [0, 0, 1]])
+    m = np.asarray(board_to_px, dtype=float) @ tex_to_board
+    scale = math.sqrt(abs(np.linalg.det(m[:2, :2])))  # px per texel, roughly
+    tex = cv2.GaussianBlur(tex, (0, 0), max(0.5 / scale, 0.3))
+    img = cv2.warpPerspective(tex, m, size, flags=cv2.INTER_LINEAR, borderValue=140.0)
+    img = cv2.GaussianBlur(img, (0, 0), 0.5)
+    rng = np.random.default_rng(seed)
+    img = img + rng.normal(0.0, noise_sigma, img.shape).astype(np.float32)
+    gray = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    return cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
