@@ -130,9 +130,7 @@ def _jsonable(value: Any) -> Any:
         return _jsonable(dataclasses.asdict(value))
     if hasattr(value, "to_dict"):
         return _jsonable(value.to_dict())
-    if hasattr(value, "item") and callable(value.item):  # numpy scalars
-        return _jsonable(value.item())
-    if hasattr(value, "tolist") and callable(value.tolist):  # numpy arrays
+    if hasattr(value, "tolist") and callable(value.tolist):  # numpy arrays and scalars
         return _jsonable(value.tolist())
     return repr(value)
 
@@ -309,19 +307,19 @@ class Journal:
             raise
 
     # ------------------------------------------------------------- writing
-    def append(self, kind: str, **fields: Any) -> Record:
+    def append(self, record_type: str, /, **fields: Any) -> Record:
         """Write one record and fsync it; returns it. Fields are made JSON-safe first."""
         clash = [k for k in fields if k in _RESERVED]
         if clash:
             raise JournalError(f"record field {clash[0]!r} is reserved")
         safe = _jsonable(fields)
-        problem = _check_fields(kind, safe)
+        problem = _check_fields(record_type, safe)
         if problem:
             raise JournalError(problem)
         with self._lock:
             if self._fd is None:
                 raise JournalError(f"{self.path}: journal is closed")
-            record = Record(self._next_seq, float(self._wall_clock()), kind, types.MappingProxyType(safe))
+            record = Record(self._next_seq, float(self._wall_clock()), record_type, types.MappingProxyType(safe))
             line = record.to_line()
             try:
                 view = memoryview(line)
