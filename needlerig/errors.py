@@ -78,3 +78,7 @@ class CameraTimeout(TimeoutError, VisionError):
 
 class GuardError(RigError):
     """A state-machine trigger was refused by a guard; the message names the guard."""
+
+
+class InfeasiblePlanError(PlanError):
+    """The input is valid but no plan reaches every target under the constraints."""

@@ -26,8 +26,9 @@ TWO_PI = 2.0 * math.pi
 #: reasons a lane is dropped, used to explain infeasible problems
 REASONS = {
     "first_far": "beyond 2r from every port in range",
-    "wrong_side": "the circle through it would leave the port pointing out of the tissue",
-    "angle": "the insertion angle would be outside the allowed range",
+    "first_side": "every circle through it and a port would leave the port pointing out of the tissue",
+    "first_angle": "the insertion angle would be outside the allowed range",
+    "first_depth": "the insertion depth would exceed the maximum",
     "far": "beyond 3r from the previous arc's centre (or closer than r to it)",
     "off_track": "the turning point would not lie on the needle's own track",
     "tissue": "the path would leave the tissue (y < 0)",
@@ -147,9 +148,9 @@ def first_arcs(
             ok_depth = length <= limits.max_depth_mm
             keep = ok_side & ok_angle & ok_depth
             if rejections is not None:
-                rejections.add(target_index, "wrong_side", int(np.count_nonzero(~ok_side)))
-                rejections.add(target_index, "angle", int(np.count_nonzero(ok_side & ~ok_angle)))
-                rejections.add(target_index, "depth", int(np.count_nonzero(ok_side & ok_angle & ~ok_depth)))
+                rejections.add(target_index, "first_side", int(np.count_nonzero(~ok_side)))
+                rejections.add(target_index, "first_angle", int(np.count_nonzero(ok_side & ~ok_angle)))
+                rejections.add(target_index, "first_depth", int(np.count_nonzero(ok_side & ok_angle & ~ok_depth)))
             if not np.any(keep):
                 continue
             arc = BodyArc(ox[keep], oy[keep], phi0[keep], sweep[keep], s)

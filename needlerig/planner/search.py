@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from needlerig.errors import PlanError
+from needlerig.errors import InfeasiblePlanError, PlanError
 from needlerig.planner.chains import REASONS, Chain, Limits, Rejections, first_arcs, follow, next_arcs
 
 X_TOL_MM = 1e-7
@@ -167,6 +167,27 @@ def _golden(f, a: float, b: float, tol: float) -> tuple[float, float, float]:
     return best[1], best[0], b - a
 
 
+def _polish(fun: "BranchFunction", x: float, val: float, half_width_mm: float = 0.02) -> tuple[float, float]:
+    """Locate a smooth interior minimum beyond what comparisons of nearly equal costs allow.
+
+    Near a minimum the cost is flat to rounding over ~1e-5 mm, so golden section alone cannot
+    place x to 1e-6 mm; the vertex of a least-squares parabola through samples spanning
+    +-``half_width_mm`` can. Kept only when every sample is valid and it is no worse.
+    """
+    xs = x + np.linspace(-half_width_mm, half_width_mm, 41)
+    ys = fun(xs)
+    if not np.all(np.isfinite(ys)):
+        return x, val
+    a, b, _c = np.polyfit(xs - x, ys, 2)
+    if a <= 0:
+        return x, val
+    vertex = x - b / (2.0 * a)
+    if abs(vertex - x) > half_width_mm:
+        return x, val
+    v = fun.scalar(vertex)
+    return (vertex, v) if v <= val + 1e-12 else (x, val)
+
+
 def _edge(f, valid_x: float, invalid_x: float, tol: float) -> tuple[float, float]:
     """Bisect between a valid and an invalid port x onto the edge of the branch's domain."""
     for _ in range(200):
@@ -206,6 +227,11 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
             continue
         # a grid minimum (or a plateau point): refine on both sides
         a = grid_x[k]
+        if left_ok and right_ok:
+            x, v, w = _golden(fun.scalar, grid_x[k - 1], grid_x[k + 1], tol)
+            x, v = _polish(fun, x, v)
+            consider(x, v, w)
+            continue
         if left_ok:
             x, v, w = _golden(fun.scalar, grid_x[k - 1], grid_x[k], tol)
             consider(x, v, w)
@@ -243,7 +269,7 @@ def explain_infeasible(result: SearchResult, n_targets: int, radius_mm: float, f
         # the failing target is one that could not follow the deepest prefix
         failing = [t for (t, _reason) in counts if t not in result.deepest]
         target = min(failing) if failing else 0
-        reasons = {reason: c for (t, reason), c in counts.items() if t == target and reason != "first_far"}
+        reasons = {reason: c for (t, reason), c in counts.items() if t == target and not reason.startswith("first_")}
         if not reasons:
             reasons = {reason: c for (t, reason), c in counts.items() if t == target}
     reason = max(reasons, key=reasons.get) if reasons else "first_far"
@@ -382,8 +408,28 @@ def plan(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any
     problem = make_problem(targets_mm, radius_mm, entry_range_mm=entry_range_mm, order=order, bevel=bevel, constraints=constraints)
     result, best = solve(problem)
     if best is None:
-        raise PlanError(explain_infeasible(result, len(problem.targets), problem.radius_mm, problem.orders is not None))
+        raise InfeasiblePlanError(explain_infeasible(result, len(problem.targets), problem.radius_mm, problem.orders is not None))
     b = best.branch
     built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel, b.choices, best.x_mm)
-    built.extras.update({"x_precision_mm": best.x_bracket_mm, "grid_points": int(result.grid_x.size), "nodes": result.evaluated_nodes})
+    built.extras.update({"x_precision_mm": float(best.x_bracket_mm), "grid_points": int(result.grid_x.size), "nodes": result.evaluated_nodes})
     return built
+
+
+def cost_curves(problem: Problem, max_orders: int = 24) -> tuple[np.ndarray, dict[tuple[tuple[int, ...], int], np.ndarray]]:
+    """Damage against port x on the grid for every (order, initial bevel): min over branches.
+
+    Orders are 1-based in the keys. With more than ``max_orders`` orders only the best ones
+    (by their grid minimum) are returned. Costs are inf where no branch exists.
+    """
+    lo, hi = problem.entry_range_mm
+    grid = grid_for(lo, hi, problem.radius_mm) if hi > lo else np.array([lo])
+    result = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders, problem.bevels, math.inf)
+    curves: dict[tuple[tuple[int, ...], int], np.ndarray] = {}
+    for branch, lanes, damage in result.leaves:
+        key = (tuple(t + 1 for t in branch.visited), branch.first_bevel)
+        curve = curves.setdefault(key, np.full(grid.size, np.inf))
+        np.minimum.at(curve, lanes, damage)
+    if len(curves) > max_orders:
+        keep = sorted(curves, key=lambda k: float(curves[k].min()))[:max_orders]
+        curves = {k: curves[k] for k in keep}
+    return grid, curves

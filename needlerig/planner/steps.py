@@ -16,6 +16,10 @@ from needlerig.planner.geometry import Pose, advance
 from needlerig.planner.plan import BEVELS, Bevel, Plan, Step, flip
 
 ZERO_MM = 1e-6
+#: inserts shorter than this after a rotation are candidates for reaching the target on the way
+SNAP_MM = 0.05
+#: a target counts as lying on the needle's track when it is this close to it
+ON_TRACK_MM = 1e-6
 
 
 def raw_steps(chains: list[Chain], radius_mm: float) -> tuple[list[Step], list[tuple[float, float]]]:
@@ -51,15 +55,20 @@ def _depths(steps: list[Step]) -> list[float]:
     return out
 
 
-def normalise(steps: list[Step]) -> list[Step]:
-    """Apply the rules of the module doc until nothing changes."""
+def normalise(steps: list[Step], locate=None) -> list[Step]:
+    """Apply the rules of the module doc until nothing changes.
+
+    ``locate(steps, cover_index, target) -> float | None`` gives the length into insert step
+    ``cover_index`` at which the needle passes through ``target`` (None when it does not pass
+    within tolerance); without it the turning point's depth is used.
+    """
     steps = list(steps)
     changed = True
     while changed:
         changed = False
         depths = _depths(steps)
         for z, s in enumerate(steps):
-            if not (s.op == "insert" and (s.length_mm or 0.0) < ZERO_MM and z > 0 and steps[z - 1].op == "rotate"):
+            if not (s.op == "insert" and (s.length_mm or 0.0) < SNAP_MM and z > 0 and steps[z - 1].op == "rotate"):
                 continue
             depth = depths[z]
             cover = None
@@ -70,21 +79,24 @@ def normalise(steps: list[Step]) -> list[Step]:
             if cover is None:
                 continue
             c = steps[cover]
-            head = depth - depths[cover]
-            split = [Step("insert", length_mm=head, target=s.target), Step("insert", length_mm=c.length_mm - head, target=c.target)]
-            # drop the rotate before the zero insert and the zero insert itself; the next rotate
-            # (if any) cancels with the dropped one
+            head = depth - depths[cover] if locate is None else locate(steps, cover, s.target)
+            if head is None or not 0.0 < head < (c.length_mm or 0.0):
+                continue
             rest = steps[z + 1 :]
             nxt_rot = next((k for k, t in enumerate(rest) if t.op == "rotate"), None)
             nxt_ins = next((k for k, t in enumerate(rest) if t.op == "insert"), None)
             if nxt_rot is not None and (nxt_ins is None or nxt_rot < nxt_ins):
-                rest = rest[:nxt_rot] + rest[nxt_rot + 1 :]
-                steps = steps[:cover] + split + steps[cover + 1 : z - 1] + rest
-            else:
-                # last target: the needle stays where it ends; drop the trailing retract too
-                steps = steps[:cover] + split + steps[cover + 1 : z - 1] + rest
-                while steps and steps[-1].op == "retract":
-                    steps.pop()
+                # the next retraction no longer runs back over the dropped short insert,
+                # and the next rotation cancels the one before the dropped insert
+                if not (rest and rest[0].op == "retract" and (rest[0].length_mm or 0.0) >= (s.length_mm or 0.0)):
+                    continue
+                rest = [Step("retract", length_mm=(rest[0].length_mm or 0.0) - (s.length_mm or 0.0))] + rest[1:nxt_rot] + rest[nxt_rot + 1 :]
+            elif nxt_ins is not None:
+                continue
+            split = [Step("insert", length_mm=head, target=s.target), Step("insert", length_mm=c.length_mm - head, target=c.target)]
+            steps = steps[:cover] + split + steps[cover + 1 : z - 1] + rest
+            while steps and steps[-1].op == "retract":
+                steps.pop()
             changed = True
             break
         merged: list[Step] = []
@@ -102,6 +114,20 @@ def normalise(steps: list[Step]) -> list[Step]:
             changed = True
         steps = merged
     return steps
+
+
+def arc_position(start: Pose, bevel: Bevel, radius_mm: float, point: tuple[float, float], length_mm: float) -> float | None:
+    """Arc length from ``start`` at which the arc passes through ``point`` (within ON_TRACK_MM),
+    or None if it does not within ``length_mm``."""
+    s = 1 if bevel == "left" else -1
+    cx = start.x - s * radius_mm * math.sin(start.heading_rad)
+    cy = start.y + s * radius_mm * math.cos(start.heading_rad)
+    if abs(math.hypot(point[0] - cx, point[1] - cy) - radius_mm) > ON_TRACK_MM:
+        return None
+    phi0 = math.atan2(start.y - cy, start.x - cx)
+    phi = math.atan2(point[1] - cy, point[0] - cx)
+    along = radius_mm * ((s * (phi - phi0)) % (2 * math.pi))
+    return along if along <= length_mm else None
 
 
 def simulate(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, steps: list[Step], radius_mm: float) -> list[tuple[Pose, Bevel]]:
@@ -144,11 +170,17 @@ def build_plan(
     if len(chains) != len(visited):
         raise ValueError(f"branch is not valid at x = {x_mm!r}")
     steps, _ = raw_steps(chains, radius_mm)
-    steps = normalise(steps)
     bevel: Bevel = BEVELS[0] if first_bevel > 0 else BEVELS[1]
     angle_deg = math.degrees(float(chains[0].heading0[0]))
+
+    def locate(current: list[Step], cover: int, target: int) -> float | None:
+        start = simulate((x_mm, 0.0), angle_deg, bevel, current[:cover], radius_mm)
+        pose, b = start[-1] if start else (Pose(x_mm, 0.0, math.radians(angle_deg)), bevel)
+        return arc_position(pose, b, radius_mm, tuple(targets[target - 1]), current[cover].length_mm or 0.0)
+
+    steps = normalise(steps, locate)
     poses = simulate((x_mm, 0.0), angle_deg, bevel, steps, radius_mm)
-    turning = tuple((p.x, p.y) for (p, _b), s in zip(poses, steps) if s.op == "retract")
+    turning = tuple((float(p.x), float(p.y)) for (p, _b), s in zip(poses, steps) if s.op == "retract")
     order = tuple(s.target for s in steps if s.op == "insert")
     damage = float(sum(s.length_mm for s in steps if s.op == "insert"))
     return Plan(

@@ -1,0 +1,101 @@
+"""``needlerig plan``: compute an optimal plan and print it as a table or JSON.
+
+Exit 0 with a plan, 2 for bad input, 3 when no feasible plan exists.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from needlerig.cli import CommandError, parse_numbers
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--radius", type=float, required=True, metavar="MM", help="needle radius of curvature (mm)")
+    p.add_argument("--target", action="append", required=True, metavar="X,Y", help="target in mm (repeat; numbered from 1)")
+    p.add_argument("--entry-range", metavar="MIN,MAX", help="allowed port x range (mm)")
+    p.add_argument("--order", default="best", help="'best' or a visiting order such as 2,1")
+    p.add_argument("--bevel", default="any", choices=["any", "left", "right"], help="initial curving side")
+    p.add_argument("--angle-range", metavar="MIN,MAX", help="allowed insertion angle (deg, CCW from +x)")
+    p.add_argument("--max-depth", type=float, metavar="MM", help="maximum needle length in the tissue (mm)")
+    p.add_argument("--min-turn-depth", type=float, metavar="MM", help="minimum depth y of turning points (mm)")
+    p.add_argument("--json", action="store_true", help="print the plan as JSON")
+    p.add_argument("--plot", metavar="PNG", help="write the cost against port position")
+    p.add_argument("--overlay", metavar="PNG", help="write the plan drawn in the tissue frame")
+
+
+def format_table(plan) -> str:
+    """A readable table like the paper's Table I."""
+    rows = [
+        ("radius of curvature r", f"{plan.radius_mm:.2f} mm"),
+        ("targets", "  ".join(f"P{i + 1} ({x:.2f}, {y:.2f})" for i, (x, y) in enumerate(plan.targets_mm))),
+        ("target sequence", " - ".join(f"P{t}" for t in plan.order)),
+        ("insertion point P_in", f"({plan.entry_mm[0]:.3f}, 0)"),
+        ("insertion direction theta", f"{plan.insertion_angle_deg:.3f} deg"),
+        ("initial bevel", plan.initial_bevel),
+    ]
+    for i, (x, y) in enumerate(plan.turning_points_mm):
+        rows.append((f"turning point {i + 1}", f"({x:.3f}, {y:.3f})"))
+    n_ins = n_ret = n_rot = 0
+    for s in plan.steps:
+        if s.op == "insert":
+            n_ins += 1
+            rows.append((f"l{n_ins}: insertion {n_ins} (to P{s.target})", f"{s.length_mm:.3f} mm"))
+        elif s.op == "retract":
+            n_ret += 1
+            rows.append((f"b{n_ret}: retraction {n_ret}", f"{s.length_mm:.3f} mm"))
+        else:
+            n_rot += 1
+            rows.append((f"turning angle {n_rot}", f"{s.angle_deg:g} deg"))
+    rows.append(("total tissue damage", f"{plan.tissue_damage_mm:.3f} mm"))
+    width = max(len(a) for a, _ in rows)
+    return "\n".join(f"{a:<{width}}  {b}" for a, b in rows)
+
+
+def run(args: argparse.Namespace) -> int:
+    from needlerig.errors import InfeasiblePlanError, PlanError
+    from needlerig.planner import Constraints, plan
+    from needlerig.planner.search import cost_curves, make_problem
+
+    targets = [parse_numbers(t, 2, "--target") for t in args.target]
+    entry = parse_numbers(args.entry_range, 2, "--entry-range") if args.entry_range else None
+    angle = parse_numbers(args.angle_range, 2, "--angle-range") if args.angle_range else None
+    if args.order == "best":
+        order = "best"
+    else:
+        values = parse_numbers(args.order, None, "--order")
+        if any(v != int(v) for v in values):
+            raise CommandError(f"bad --order {args.order!r}: expected target numbers such as 2,1")
+        order = [int(v) for v in values]
+    constraints = Constraints(
+        entry_range_mm=tuple(entry) if entry else None,
+        angle_range_deg=tuple(angle) if angle else None,
+        max_depth_mm=args.max_depth,
+        min_turn_depth_mm=args.min_turn_depth,
+    )
+    kwargs = dict(order=order, bevel=args.bevel, constraints=constraints)
+    try:
+        result = plan(targets, args.radius, **kwargs)
+    except InfeasiblePlanError as exc:
+        raise CommandError(f"no feasible plan: {exc}", 3) from None
+    except PlanError as exc:
+        raise CommandError(str(exc), 2) from None
+    if args.json:
+        json.dump(result.to_dict(), sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        print(format_table(result))
+    try:
+        if args.plot:
+            from needlerig.plots import plot_costs
+
+            grid, curves = cost_curves(make_problem(targets, args.radius, **kwargs))
+            plot_costs(grid, curves, result, args.plot)
+        if args.overlay:
+            from needlerig.plots import plot_plan
+
+            plot_plan(result, args.overlay)
+    except OSError as exc:
+        raise CommandError(f"cannot write plot: {exc}", 2) from None
+    return 0

@@ -1,0 +1,108 @@
+"""Matplotlib figures (Agg backend, written to files): planner cost curves and plans in mm.
+
+Image-frame drawing on camera frames lives in ``needlerig.vision.overlay``; this module draws
+in the tissue frame (x along the surface, y into the tissue, drawn downwards like the camera).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from needlerig.planner.plan import Plan
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_costs(grid_x: np.ndarray, curves: dict, plan: Plan | None, path: str | Path) -> None:
+    """Damage against port x for every order and bevel side, minima marked (like the paper's Fig. 7)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    styles = ["-", "--", ":", "-."]
+    for i, ((order, bevel), cost) in enumerate(sorted(curves.items(), key=lambda kv: float(np.min(kv[1])))):
+        if not np.any(np.isfinite(cost)):
+            continue
+        label = "-".join(f"P{t}" for t in order) + (" left" if bevel > 0 else " right")
+        (line,) = ax.plot(grid_x, np.where(np.isfinite(cost), cost, np.nan), styles[i % 4], lw=1.2, label=label)
+        k = int(np.argmin(cost))
+        ax.plot(grid_x[k], cost[k], "o", color=line.get_color(), ms=4)
+    if plan is not None:
+        ax.plot(plan.entry_mm[0], plan.tissue_damage_mm, "k*", ms=11, label=f"optimum {plan.tissue_damage_mm:.2f} mm")
+    ax.set_xlabel("port x (mm)")
+    ax.set_ylabel("tissue damage (mm)")
+    ax.set_title("Tissue damage against port position")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_plan(plan: Plan, path: str | Path, *, measured_mm: list | None = None, title: str | None = None) -> None:
+    """The plan in the tissue frame: port, insertion arcs (solid), retractions (dashed),
+    turning points, targets and a 10 mm scale bar; y grows downwards as in the camera view."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 5), dpi=110)
+    arcs = plan.arcs()
+    for i, arc in enumerate(arcs):
+        s = np.linspace(0.0, arc.length_mm, max(int(arc.length_mm / 0.5), 2))
+        pts = np.array([arc.point_at(v) for v in s])
+        ax.plot(pts[:, 0], pts[:, 1], "-", color="C0", lw=2, label="insertion" if i == 0 else None)
+    # retractions run back along the track: drawn dashed over it
+    from needlerig.planner.plan import Step
+    from needlerig.planner.steps import simulate
+
+    steps = list(plan.steps)
+    for i, step in enumerate(steps):
+        if step.op != "retract":
+            continue
+        pts = []
+        for b in np.linspace(0.0, step.length_mm, 60):
+            pose, _ = simulate(plan.entry_mm, plan.insertion_angle_deg, plan.initial_bevel, steps[:i] + [Step("retract", length_mm=float(b))], plan.radius_mm)[-1]
+            pts.append((pose.x, pose.y))
+        pts = np.array(pts)
+        ax.plot(pts[:, 0], pts[:, 1], "--", color="C1", lw=2.2, label="retraction" if i == steps.index(step) and not any(s.op == "retract" for s in steps[:i]) else None)
+    xs = [p[0] for p in plan.targets_mm]
+    ys = [p[1] for p in plan.targets_mm]
+    ax.plot(xs, ys, "rx", ms=9, mew=2, label="targets")
+    for i, (x, y) in enumerate(plan.targets_mm):
+        ax.annotate(f"P{i + 1}", (x, y), textcoords="offset points", xytext=(5, -10), color="r")
+    if plan.turning_points_mm:
+        t = np.array(plan.turning_points_mm)
+        ax.plot(t[:, 0], t[:, 1], "o", mfc="none", mec="C2", ms=8, mew=1.5, label="turning points")
+    ax.plot(*plan.entry_mm, "k^", ms=10, label="port")
+    h = math.radians(plan.insertion_angle_deg)
+    ax.plot([plan.entry_mm[0] - 15 * math.cos(h), plan.entry_mm[0]], [-15 * math.sin(h), 0], "k-", lw=4, alpha=0.5)
+    if measured_mm:
+        m = np.array(measured_mm, dtype=float)
+        ax.plot(m[:, 0], m[:, 1], "+", color="m", ms=10, mew=1.5, label="measured tips")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_aspect("equal")
+    pts_all = np.array([p for a in arcs for p in (a.start_mm, a.end_mm)] + list(plan.targets_mm) + [(plan.entry_mm[0], -15.0)])
+    (x_lo, y_lo), (x_hi, y_hi) = pts_all.min(axis=0), pts_all.max(axis=0)
+    span = max(x_hi - x_lo, y_hi - y_lo) * 1.15 + 10.0
+    cx, cy = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
+    ax.set_xlim(cx - 0.5 * span, cx + 0.5 * span)
+    ax.set_ylim(cy - 0.5 * span, cy + 0.5 * span)
+    ax.invert_yaxis()
+    ax.set_xlabel("x (mm, along the tissue surface)")
+    ax.set_ylabel("y (mm, depth)")
+    xmin, xmax = ax.get_xlim()
+    ymin, ymax = ax.get_ylim()
+    x0, y0 = xmin + 0.05 * (xmax - xmin), ymin - 0.06 * (ymin - ymax)
+    ax.plot([x0, x0 + 10], [y0, y0], "k-", lw=3)
+    ax.text(x0 + 5, y0, "10 mm", ha="center", va="bottom", fontsize=8)
+    ax.set_title(title or f"plan: damage {plan.tissue_damage_mm:.2f} mm, {plan.turns} turn(s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,80 @@
+"""An independent constant-curvature needle integrator for tests (complex numbers, closed form).
+
+It does not use needlerig.planner's geometry: the tip is a complex number z, the heading a
+unit complex number; pushing L with curvature k (+1/r left, -1/r right) moves the tip by
+(e^{i(theta + kL)} - e^{i theta}) / (i k). Retraction walks back along the stored body.
+"""
+from __future__ import annotations
+
+import cmath
+import math
+
+
+class NeedleIntegrator:
+    def __init__(self, entry_mm, angle_deg: float, bevel: str, radius_mm: float) -> None:
+        self.z = complex(entry_mm[0], entry_mm[1])
+        self.theta = math.radians(angle_deg)
+        self.k = (1.0 if bevel == "left" else -1.0) / radius_mm
+        self.body: list[tuple[complex, float, float, float]] = []  # (start z, start theta, k, length)
+        self.min_y = entry_mm[1]
+
+    def _point(self, z0: complex, th0: float, k: float, s: float) -> complex:
+        return z0 + (cmath.exp(1j * (th0 + k * s)) - cmath.exp(1j * th0)) / (1j * k)
+
+    def insert(self, length_mm: float) -> complex:
+        self.body.append((self.z, self.theta, self.k, length_mm))
+        for i in range(1, 201):  # sample the arc for the tissue check
+            self.min_y = min(self.min_y, self._point(self.z, self.theta, self.k, length_mm * i / 200).imag)
+        self.z = self._point(self.z, self.theta, self.k, length_mm)
+        self.theta += self.k * length_mm
+        return self.z
+
+    def retract(self, length_mm: float) -> complex:
+        remaining = length_mm
+        while remaining > 1e-12:
+            if not self.body:
+                raise AssertionError("retracted past the port")
+            z0, th0, k, seg = self.body.pop()
+            if remaining < seg:
+                self.body.append((z0, th0, k, seg - remaining))
+                self.z = self._point(z0, th0, k, seg - remaining)
+                self.theta = th0 + k * (seg - remaining)
+                remaining = 0.0
+            else:
+                self.z, self.theta = z0, th0
+                remaining -= seg
+        return self.z
+
+    def rotate(self, angle_deg: float) -> None:
+        assert abs(angle_deg - 180.0) < 1e-9
+        self.k = -self.k
+
+    def depth_mm(self) -> float:
+        return sum(seg for *_, seg in self.body)
+
+
+def run_plan(plan_dict: dict) -> tuple[dict[int, complex], NeedleIntegrator]:
+    """Run a plan's steps; return where the tip was after each insert, by target number."""
+    n = NeedleIntegrator(plan_dict["entry_mm"], plan_dict["insertion_angle_deg"], plan_dict["initial_bevel"], plan_dict["radius_mm"])
+    reached: dict[int, complex] = {}
+    for step in plan_dict["steps"]:
+        if step["op"] == "insert":
+            reached[step["target"]] = n.insert(step["length_mm"])
+        elif step["op"] == "retract":
+            n.retract(step["length_mm"])
+        else:
+            n.rotate(step["angle_deg"])
+    return reached, n
+
+
+def assert_plan_hits(plan_dict: dict, tol_mm: float = 1e-6) -> None:
+    reached, needle = run_plan(plan_dict)
+    targets = plan_dict["targets_mm"]
+    assert sorted(reached) == list(range(1, len(targets) + 1)), f"targets reached: {sorted(reached)}"
+    for t, z in reached.items():
+        x, y = targets[t - 1]
+        err = abs(z - complex(x, y))
+        assert err <= tol_mm, f"target P{t} missed by {err:.3g} mm"
+    assert needle.min_y >= -1e-9, f"path leaves the tissue (y = {needle.min_y})"
+    damage = sum(s["length_mm"] for s in plan_dict["steps"] if s["op"] == "insert")
+    assert abs(damage - plan_dict["tissue_damage_mm"]) < 1e-9
