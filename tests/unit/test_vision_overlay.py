@@ -1,0 +1,89 @@
+"""Overlay drawing: plan (port, guide line, arcs, turning points, targets) and measured tips."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from needlerig.planner.plan import Plan, Step
+from needlerig.vision.calibrate import CameraCalibration
+from needlerig.vision.needle import NeedleDetection
+from needlerig.vision.overlay import OverlayStyle, draw_detection, draw_plan, draw_tips, tip_errors_mm
+
+S = 0.4265
+CAL = CameraCalibration.from_scale(S, (20.0, 40.0))
+STYLE = OverlayStyle()
+
+
+def hand_plan() -> Plan:
+    steps = (Step("insert", length_mm=40.0, target=1), Step("retract", length_mm=15.0),
+             Step("rotate", angle_deg=180.0), Step("insert", length_mm=30.0, target=2))
+    draft = Plan(150.0, ((0.0, 0.0), (0.0, 0.0)), (1, 2), (60.0, 0.0), 60.0, "left", (), steps, 70.0)
+    a1, a2 = draft.arcs()
+    return Plan(150.0, (a1.end_mm, a2.end_mm), (1, 2), (60.0, 0.0), 60.0, "left", (a2.start_mm,), steps, 70.0)
+
+
+def background() -> np.ndarray:
+    return np.full((480, 640, 3), 128, np.uint8)
+
+
+def near_color(img: np.ndarray, p_px, color, radius: int = 1, tol: int = 60) -> bool:
+    u, v = int(round(p_px[0])), int(round(p_px[1]))
+    patch = img[v - radius:v + radius + 1, u - radius:u + radius + 1].astype(int)
+    return bool((np.abs(patch - np.array(color)).max(axis=2) <= tol).any())
+
+
+def test_plan_overlay_draws_every_element_at_its_mapped_position():
+    plan = hand_plan()
+    base = background()
+    out = draw_plan(base, plan, CAL, guide_length_mm=20.0, style=STYLE)
+    assert (base == 128).all()  # input untouched
+    assert out.shape == base.shape and out.dtype == np.uint8
+    arcs = plan.arcs()
+    assert len(arcs) == 2 and arcs[1].bevel == "right"
+    for arc in arcs:
+        for s in np.linspace(2.0, arc.length_mm - 2.0, 6):
+            assert near_color(out, CAL.mm_to_px(arc.point_at(float(s))), STYLE.arc)
+    a = math.radians(plan.insertion_angle_deg)
+    outside = CAL.mm_to_px(np.array(plan.entry_mm) - 12.0 * np.array([math.cos(a), math.sin(a)]))
+    assert near_color(out, outside, STYLE.guide)
+    port = CAL.mm_to_px(plan.entry_mm)
+    assert near_color(out, port + [STYLE.marker_px, 0], STYLE.port)
+    for t in plan.targets_mm:
+        c = CAL.mm_to_px(t)
+        assert near_color(out, c + [0, STYLE.marker_px], STYLE.target)
+    tp = CAL.mm_to_px(plan.turning_points_mm[0])
+    assert near_color(out, tp + [STYLE.marker_px / 2, -STYLE.marker_px / 2], STYLE.turning_point)
+    # the surface line y = 0 runs across the image
+    assert near_color(out, CAL.mm_to_px((250.0, 0.0)), STYLE.surface)
+    # nothing is drawn far from the plan
+    assert (out[400:470, 500:630] == 128).all()
+
+
+def test_tips_with_errors():
+    expected = [(30.0, 40.0), (80.0, 60.0)]
+    measured_mm = np.array([[30.3, 40.4], [80.0, 60.0]])
+    measured_px = CAL.mm_to_px(measured_mm)
+    errs = tip_errors_mm(measured_px, expected, CAL)
+    assert errs == pytest.approx([0.5, 0.0], abs=1e-9)
+    out = draw_tips(background(), measured_px, CAL, expected_mm=expected)
+    for p in measured_px:
+        assert near_color(out, p + [STYLE.marker_px - 1, 0], STYLE.tip)
+    # the error label is drawn (red text) to the lower right of the first tip
+    label = out[int(measured_px[0][1]) + 2:int(measured_px[0][1]) + 20,
+                int(measured_px[0][0]) + 6:int(measured_px[0][0]) + 70].astype(int)
+    assert (np.abs(label - np.array(STYLE.error)).max(axis=2) < 60).sum() > 20
+    with pytest.raises(ValueError, match="2 measured tips but 1"):
+        tip_errors_mm(measured_px, expected[:1], CAL)
+    plain = draw_tips(background(), measured_px, CAL)
+    assert not (np.abs(plain.astype(int) - np.array(STYLE.error)).max(axis=2) < 30).any()
+
+
+def test_detection_overlay():
+    track = np.column_stack([np.linspace(100, 150, 51), np.linspace(40, 140, 51)])
+    det = NeedleDetection((150.0, 140.0), track, 0.9)
+    out = draw_detection(np.zeros((200, 200), np.uint8), det)
+    assert out.shape == (200, 200, 3)
+    assert near_color(out, (125.0, 90.0), STYLE.track)
+    assert near_color(out, (150.0 + STYLE.marker_px - 1, 140.0), STYLE.tip)
