@@ -24,6 +24,25 @@ Listeners run in the firing thread under the machine's lock: they must be quick 
 daemon should put events on a queue). A listener that raises faults the machine (a journal
 that cannot write is a fault) but never keeps ``stopping``/``fault`` from stopping the axes.
 
+A procedure implements the phases like this (sketch)::
+
+    class Procedure:                                  # satisfies Phases
+        def on_enter_inserting(self, firing):
+            target_mm = self.depth_mm + self.plan.steps[self.next_step].length_mm
+            self.journal.commanded("insertion", usteps(target_mm), target_mm, "mm")  # before sending
+            self.rig.start_insertion_to(target_mm)    # MVP ABS, returns at once
+            self.poller.on_reached(lambda: self.machine.fire("reached"))
+        def depth_within_limits(self, firing):
+            return self.limits.contains(self.depth_mm + self.next_insert_mm())
+
+and the daemon wires it up and subscribes::
+
+    machine = ProcedureMachine(procedure, initial=decision.state, fault_reason=...)
+    machine.add_listener(journal.record_event)              # durable, may fault the machine
+    unsubscribe = machine.add_listener(lambda e: client_queue.put(e.to_dict()))  # never raise here
+    machine.fire("insert")                          # GuardRefused / TriggerError -> error response
+    machine.state, machine.fault_reason, machine.options()  # for status and the menu
+
 Threads: :meth:`fire` takes a re-entrant lock, so the daemon's socket thread and its motion
 poll thread may both fire; phases' callbacks must therefore return quickly.
 
@@ -55,6 +74,9 @@ __all__ = [
 ]
 
 _LOG = logging.getLogger(__name__)
+# transitions logs every callback at INFO; keep a daemon's INFO log readable unless configured otherwise
+if logging.getLogger("transitions").level == logging.NOTSET:
+    logging.getLogger("transitions").setLevel(logging.WARNING)
 
 
 class State(str, Enum):
