@@ -393,12 +393,24 @@ class TmclBus:
         except (serial.SerialException, OSError) as exc:
             raise PortError(f"reading {self.port_name} failed: {exc}") from None
 
+    def _waiting(self) -> int | None:
+        """Bytes readable now, or None when the port cannot tell."""
+        try:
+            return int(self._port.in_waiting)
+        except (AttributeError, NotImplementedError, TypeError):
+            return None
+        except (serial.SerialException, OSError) as exc:
+            raise PortError(f"reading {self.port_name} failed: {exc}") from None
+
     def _discard_stale_input(self) -> None:
+        """Read (and count) whatever arrived since the last transaction."""
         for _ in range(64):
-            try:
-                waiting = self._port.in_waiting
-            except (serial.SerialException, OSError) as exc:
-                raise PortError(f"reading {self.port_name} failed: {exc}") from None
+            waiting = self._waiting()
+            if waiting is None:
+                reset = getattr(self._port, "reset_input_buffer", None)
+                if reset is not None:
+                    reset()
+                return
             if not waiting:
                 return
             self._set_timeout(0)
@@ -454,11 +466,7 @@ class TmclBus:
             if t >= quiet_until or t - start >= self.max_drain_s:
                 return
             self._set_timeout(min(quiet_until, start + self.max_drain_s) - t)
-            try:
-                waiting = self._port.in_waiting
-            except (serial.SerialException, OSError):
-                waiting = 0
-            chunk = self._read(max(1, waiting))
+            chunk = self._read(max(1, self._waiting() or 0))
             if chunk:
                 self._counts["late_bytes_discarded"] += len(chunk)
                 quiet_until = now() + self.quiet_s
