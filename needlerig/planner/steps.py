@@ -29,18 +29,28 @@ def raw_steps(chains: list[Chain], radius_mm: float) -> tuple[list[Step], list[t
     steps = [Step("insert", length_mm=float(first.damage[0]), target=first.visited[0] + 1)]
     turning: list[tuple[float, float]] = []
     for prev, cur in zip(chains, chains[1:]):
-        j = cur.choices[-1][0]
-        # retraction: what prev had beyond the turning point on arc j
-        beyond = float(prev.arcs[j].sweep[0] - cur.arcs[j].sweep[0])
-        beyond += sum(float(a.sweep[0]) for a in prev.arcs[j + 1 :])
-        new = cur.arcs[-1]
-        tx = float(new.cx[0] + r * math.cos(new.phi0[0]))
-        ty = float(new.cy[0] + r * math.sin(new.phi0[0]))
-        turning.append((tx, ty))
-        steps.append(Step("retract", length_mm=r * beyond))
-        steps.append(Step("rotate", angle_deg=180.0))
-        steps.append(Step("insert", length_mm=float(r * new.sweep[0]), target=cur.visited[-1] + 1))
+        more, point = transition_steps(prev, cur, r, cur.visited[-1] + 1)
+        steps.extend(more)
+        turning.append(point)
     return steps, turning
+
+
+def transition_steps(prev: Chain, cur: Chain, radius_mm: float, target_number: int) -> tuple[list[Step], tuple[float, float]]:
+    """Retract, rotate and insert steps from 1-lane chain ``prev`` to its extension ``cur``."""
+    r = radius_mm
+    j = cur.choices[-1][0]
+    # retraction: what prev had beyond the turning point on arc j
+    beyond = float(prev.arcs[j].sweep[0] - cur.arcs[j].sweep[0])
+    beyond += sum(float(a.sweep[0]) for a in prev.arcs[j + 1 :])
+    new = cur.arcs[-1]
+    tx = float(new.cx[0] + r * math.cos(new.phi0[0]))
+    ty = float(new.cy[0] + r * math.sin(new.phi0[0]))
+    steps = [
+        Step("retract", length_mm=r * beyond),
+        Step("rotate", angle_deg=180.0),
+        Step("insert", length_mm=float(r * new.sweep[0]), target=target_number),
+    ]
+    return steps, (tx, ty)
 
 
 def _depths(steps: list[Step]) -> list[float]:
