@@ -175,8 +175,6 @@ class NeedleDetector:
         pts = [self.port.copy()]
         cur = self.port.copy()
         cos_max = math.cos(math.radians(p.max_turn_deg))
-        # only pixels near the current point matter: prune the set as the walk proceeds
-        reach = p.step_px + p.corridor_px + 1.0
         max_steps = int(4 * (pix.shape[0] + 10) / max(p.step_px, 1.0)) + 10
         for _ in range(max_steps):
             rel = pix - cur
@@ -196,13 +194,16 @@ class NeedleDetector:
             t_new = step / ls
             if float(t_new @ t) < cos_max:
                 break
+            # drop the pixels this step walked past (keeps later steps cheap; pixels of the
+            # track elsewhere, e.g. beyond a U-turn, stay)
+            passed = (s > -p.step_px) & (s <= ls - 2.0) & (np.abs(n) <= p.corridor_px + 1.5)
+            if passed.any():
+                keep = ~passed
+                pix, weights = pix[keep], weights[keep]
             cur, t = q, t_new
             pts.append(q)
             if smax < p.step_px - 1.5:
                 break
-            if pix.shape[0] > 400:
-                ahead = (pix - cur) @ t > -reach
-                pix, weights = pix[ahead], weights[ahead]
         if len(pts) < 2:
             raise VisionError(f"no needle found entering the tissue at the port "
                               f"({self.port[0]:.1f}, {self.port[1]:.1f}) px")
