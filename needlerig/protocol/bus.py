@@ -314,9 +314,7 @@ class TmclBus:
                     continue
                 if isinstance(reply, Reply) and check_status and not reply.is_ok:
                     err = TmclStatusError(
-                        f"module {request.address} answered {describe(request)} with status "
-                        f"{status_name(reply.status)}",
-                        reply.status,
+                        f"{describe(request)}: answered with status {status_name(reply.status)}", reply.status
                     )
                     if reply.status == Status.WRONG_CHECKSUM:  # our request was garbled on the wire
                         last = err

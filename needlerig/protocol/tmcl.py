@@ -172,6 +172,8 @@ class Reply:
     def __post_init__(self) -> None:
         for name in ("reply_address", "module_address", "status", "command"):
             _check_byte(name, getattr(self, name))
+        if not isinstance(self.value, int) or isinstance(self.value, bool):
+            raise LimitError(f"TMCL value must be an integer, got {self.value!r}")
         if not INT32_MIN <= self.value <= INT32_MAX:
             raise LimitError(f"TMCL value {self.value} is outside the 32-bit range")
 

@@ -194,3 +194,9 @@ def test_matcher_ascii_version_after_stray_bytes() -> None:
 def test_matcher_rejects_bad_echo_mode() -> None:
     with pytest.raises(ValueError):
         ReplyMatcher(GAP1, echo="maybe")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("value", [2**31, 0.5, False])
+def test_reply_values_must_be_int32(value: object) -> None:
+    with pytest.raises(LimitError):
+        Reply(2, 1, 100, 6, value)  # type: ignore[arg-type]
