@@ -33,6 +33,17 @@ from needlerig.sim_firmware.config import BusConfig, FaultConfig
 from needlerig.sim_firmware.module import EmulatedModule
 
 FAULT_KINDS = ("drop", "corrupt", "delay", "noise", "stall", "reboot", "reboot_at", "clear")
+#: parameters each fault kind accepts in :meth:`EmulatedBus.inject`
+FAULT_PARAMETERS: dict[str, frozenset[str]] = {
+    "drop": frozenset({"nth", "probability"}),
+    "corrupt": frozenset({"nth", "probability", "byte_index"}),
+    "delay": frozenset({"nth", "probability", "delay_s"}),
+    "noise": frozenset({"nth", "probability", "count"}),
+    "stall": frozenset({"address", "on"}),
+    "reboot": frozenset({"address"}),
+    "reboot_at": frozenset({"request"}),
+    "clear": frozenset(),
+}
 
 
 @dataclass
@@ -166,25 +177,34 @@ class EmulatedBus:
     # ------------------------------------------------------------- faults
     def inject(self, kind: str, **params: object) -> None:
         """Set a fault at run time; ``kind`` is one of :data:`FAULT_KINDS` (see module doc)."""
+        if kind not in FAULT_PARAMETERS:
+            raise ValueError(f"unknown fault {kind!r} (known: {', '.join(FAULT_KINDS)})")
+        unknown = sorted(set(params) - FAULT_PARAMETERS[kind])
+        if unknown:
+            raise ValueError(f"fault {kind}: unknown parameter {unknown[0]!r} "
+                             f"(known: {', '.join(sorted(FAULT_PARAMETERS[kind])) or 'none'})")
         with self.lock:
             f = self.faults
             if kind in ("drop", "corrupt", "delay", "noise"):
-                nth = params.pop("nth", None)
-                probability = float(params.pop("probability", 0.0))  # type: ignore[arg-type]
+                nth = params.get("nth")
+                probability = float(params.get("probability", 0.0))  # type: ignore[arg-type]
                 if nth is None and probability == 0.0:
                     nth = 1
-                if nth is not None and int(nth) < 1:  # type: ignore[call-overload]
-                    raise ValueError(f"fault {kind}: nth must be >= 1, got {nth}")
+                if nth is not None and (isinstance(nth, bool) or not isinstance(nth, int) or nth < 1):
+                    raise ValueError(f"fault {kind}: nth must be an integer >= 1, got {nth!r}")
                 if not 0.0 <= probability <= 1.0:
                     raise ValueError(f"fault {kind}: probability must be within 0..1, got {probability}")
-                trigger = _Trigger(None if nth is None else int(nth), probability)  # type: ignore[call-overload]
-                setattr(f, kind, trigger)
-                if kind == "corrupt" and "byte_index" in params:
-                    f.corrupt_byte_index = int(params.pop("byte_index"))  # type: ignore[call-overload]
-                if kind == "delay" and "delay_s" in params:
-                    f.delay_s = float(params.pop("delay_s"))  # type: ignore[arg-type]
-                if kind == "noise" and "count" in params:
-                    f.noise_bytes = int(params.pop("count"))  # type: ignore[call-overload]
+                byte_index = int(params.get("byte_index", f.corrupt_byte_index))  # type: ignore[call-overload]
+                delay_s = float(params.get("delay_s", f.delay_s))  # type: ignore[arg-type]
+                count = int(params.get("count", f.noise_bytes))  # type: ignore[call-overload]
+                if not 0 <= byte_index <= 8:
+                    raise ValueError(f"fault corrupt: byte_index must be 0..8, got {byte_index}")
+                if delay_s < 0:
+                    raise ValueError(f"fault delay: delay_s must be >= 0, got {delay_s}")
+                if count < 1:
+                    raise ValueError(f"fault noise: count must be >= 1, got {count}")
+                setattr(f, kind, _Trigger(nth, probability))
+                f.corrupt_byte_index, f.delay_s, f.noise_bytes = byte_index, delay_s, count
             elif kind == "stall":
                 self._notify()
                 self.module(int(params.pop("address"))).set_stalled(bool(params.pop("on", True)))  # type: ignore[call-overload]
@@ -200,10 +220,6 @@ class EmulatedBus:
                 for m in self.modules:
                     if m.stalled:
                         m.set_stalled(False)
-            else:
-                raise ValueError(f"unknown fault {kind!r} (known: {', '.join(FAULT_KINDS)})")
-            if params:
-                raise ValueError(f"fault {kind}: unknown parameter {sorted(params)[0]!r}")
 
     # --------------------------------------------------------------- wire
     def _byte_time_s(self, n: int) -> float:

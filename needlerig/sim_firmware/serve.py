@@ -8,8 +8,10 @@ In process (tests, demo)::
     rig.inject("drop", nth=1); rig.truth(); rig.stop()
 
 The camera server answers ``GET /snapshot.png`` (header ``X-Timestamp-S``: simulation time),
-``GET /truth`` (JSON) and ``POST /place`` with ``{"entry_x_mm": .., "angle_deg": ..}`` (the
-align step of a controller in another process; 409 while the needle is in the tissue).
+``GET /truth`` (JSON), ``POST /place`` with ``{"entry_x_mm": .., "angle_deg": ..}`` (the
+align step of a controller in another process; 409 while the needle is in the tissue) and
+``POST /fault`` with ``{"kind": "drop", "nth": 1}`` (any :meth:`SimRig.inject` fault, for
+tests of a controller running in another process). 400 for a malformed request.
 """
 from __future__ import annotations
 
@@ -363,12 +365,20 @@ def _make_handler(rig: SimRig) -> type[BaseHTTPRequestHandler]:
 
         def do_POST(self) -> None:
             path = self.path.split("?", 1)[0]
-            if path != "/place":
+            if path not in ("/place", "/fault"):
                 self._json(404, {"error": f"unknown path {path}"})
                 return
             try:
                 length = int(self.headers.get("Content-Length", "0"))
                 body = json.loads(self.rfile.read(length) or b"{}")
+                if not isinstance(body, dict):
+                    raise ValueError("the body must be a JSON object")
+                if path == "/fault":
+                    params = dict(body)
+                    kind = params.pop("kind")
+                    rig.inject(str(kind), **params)
+                    self._json(200, {"injected": kind})
+                    return
                 x, a = body["entry_x_mm"], body["angle_deg"]
                 if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (x, a)):
                     raise ValueError("entry_x_mm and angle_deg must be numbers")
@@ -376,8 +386,8 @@ def _make_handler(rig: SimRig) -> type[BaseHTTPRequestHandler]:
             except NotReadyError as exc:
                 self._json(409, {"error": str(exc)})
                 return
-            except (KeyError, ValueError, json.JSONDecodeError) as exc:
-                self._json(400, {"error": f"bad placement request: {exc}"})
+            except (KeyError, ValueError, TypeError, json.JSONDecodeError) as exc:
+                self._json(400, {"error": f"bad {path[1:]} request: {exc}"})
                 return
             except RigError as exc:
                 self._json(500, {"error": str(exc)})

@@ -140,5 +140,10 @@ def test_clear_removes_pending_faults_and_bad_fault_names_are_refused():
         bus.inject("explode")
     with pytest.raises(ValueError, match="unknown parameter"):
         bus.inject("drop", nth=1, colour="red")
+    with pytest.raises(ValueError, match="byte_index must be 0..8"):
+        bus.inject("corrupt", byte_index=9)
+    with pytest.raises(ValueError, match="nth must be an integer"):
+        bus.inject("delay", nth=0)
+    assert bus.transact(gap(1)) != b""  # a refused fault changes nothing
     with pytest.raises(KeyError):
         bus.inject("stall", address=9)

@@ -73,6 +73,12 @@ def test_camera_http_place_conflict_and_unknown_paths():
         assert code == 409 and "inside the tissue" in err["error"]
         code, err = _post(base + "/place", {"entry_x_mm": 10.0, "angle_deg": 300.0})
         assert code == 400
+        code, ok = _post(base + "/fault", {"kind": "stall", "address": 2})
+        assert code == 200 and rig.module(2).stalled
+        code, err = _post(base + "/fault", {"kind": "meteor"})
+        assert code == 400 and "unknown fault" in err["error"]
+        code, err = _post(base + "/fault", {"kind": "drop", "nth": 1, "colour": "red"})
+        assert code == 400
         with pytest.raises(urllib.error.HTTPError) as exc:
             urllib.request.urlopen(base + "/nothing", timeout=5)
         assert exc.value.code == 404
