@@ -177,17 +177,20 @@ def next_arcs(
     limits: Limits,
     rejections: Rejections | None = None,
     choice: tuple[int, int] | None = None,
+    rotate: bool = True,
 ) -> list[Chain]:
     """All chains that extend ``chain`` to ``target`` by retract, rotate 180 and insert.
 
-    ``choice`` = (body arc j, centre sign) restricts the extension to one branch.
+    ``choice`` = (body arc j, centre sign) restricts the extension to one branch. With
+    ``rotate=False`` the extension retracts onto an arc cut with the other bevel and
+    re-inserts without rotating (the new circle is again externally tangent there).
     """
     r = radius_mm
     px, py = target
     out: list[Chain] = []
-    new_sign = -chain.bevel
+    new_sign = -chain.bevel if rotate else chain.bevel
     for j, arc_j in enumerate(chain.arcs):
-        if arc_j.sign != chain.bevel or (choice is not None and choice[0] != j):
+        if arc_j.sign != -new_sign or (choice is not None and choice[0] != j):
             continue
         vx, vy = px - arc_j.cx, py - arc_j.cy
         d = np.hypot(vx, vy)

@@ -104,7 +104,10 @@ def replan(
     order (the best visiting order is searched). A target within ``approach_tol_mm`` of the
     current arc's continuation may be reached by inserting further to its closest point (an
     optimal plan often puts a target exactly on the way to another, and a real needle then
-    passes it by a small miss that no retract/rotate branch can repair). Raises InfeasiblePlanError if no remaining
+    passes it by a small miss that no retract/rotate branch can repair). Besides
+    retract-rotate-insert, a retraction onto an arc cut with the other bevel followed by a
+    re-insertion without rotating is allowed: it is what a real needle off its planned body
+    often needs to reach a target the rotated branch can no longer reach. Raises InfeasiblePlanError if no remaining
     plan exists on the real body.
     """
     if not radius_mm > 0 or not math.isfinite(radius_mm):
@@ -136,6 +139,7 @@ def replan(
         for t in range(len(numbers)):
             if t not in chain.visited:
                 children.extend(next_arcs(chain, tuple(pts[t]), t, radius_mm, limits))
+                children.extend(next_arcs(chain, tuple(pts[t]), t, radius_mm, limits, rotate=False))
                 ahead = _continue_to(chain, tuple(pts[t]), t, radius_mm, limits, approach_tol_mm)
                 if ahead is not None:
                     children.append(ahead)

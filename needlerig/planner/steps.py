@@ -45,11 +45,10 @@ def transition_steps(prev: Chain, cur: Chain, radius_mm: float, target_number: i
     new = cur.arcs[-1]
     tx = float(new.cx[0] + r * math.cos(new.phi0[0]))
     ty = float(new.cy[0] + r * math.sin(new.phi0[0]))
-    steps = [
-        Step("retract", length_mm=r * beyond),
-        Step("rotate", angle_deg=180.0),
-        Step("insert", length_mm=float(r * new.sweep[0]), target=target_number),
-    ]
+    steps = [Step("retract", length_mm=r * beyond)]
+    if cur.bevel != prev.bevel:
+        steps.append(Step("rotate", angle_deg=180.0))
+    steps.append(Step("insert", length_mm=float(r * new.sweep[0]), target=target_number))
     return steps, (tx, ty)
 
 
