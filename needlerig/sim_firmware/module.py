@@ -7,24 +7,20 @@ pps-unit firmwares):
 
 Axis parameters (motor 0 only; any other motor byte -> status 4 INVALID_VALUE):
 
-====  =========================  ==============================  ======
-type  name                       range                           access
-====  =========================  ==============================  ======
-0     target position            int32 usteps (SAP starts a move) rw
-1     actual position            int32 usteps (SAP redefines the  rw
-                                 counter; the motor does not move)
-2     target speed               +-SPEED_MAX usteps/s (SAP = ROR) rw
-3     actual speed               usteps/s                         r
-4     max positioning speed      0..SPEED_MAX usteps/s            rw
-5     max acceleration           1..ACCEL_MAX usteps/s^2          rw
-6     max (run) current          0..255                           rw
-7     standby current            0..255                           rw
-8     position reached           0/1 (1: at rest on target)       r
-140   microstep resolution       0..8 (8 = 256 usteps)            rw
-====  =========================  ==============================  ======
+- 0 target position: int32 usteps, read/write (writing it starts a move, like MVP ABS)
+- 1 actual position: int32 usteps, read/write (writing redefines the counter; the motor
+  does not move and the target is shifted with it)
+- 2 target speed: -SPEED_MAX..SPEED_MAX usteps/s, read/write (writing it = ROR)
+- 3 actual speed: usteps/s, read only
+- 4 max positioning speed: 0..SPEED_MAX usteps/s, read/write
+- 5 max acceleration (and deceleration): 1..ACCEL_MAX usteps/s^2, read/write
+- 6 max (run) current, 7 standby current: 0..255, read/write
+- 8 position reached: 0/1 (1 = in positioning mode, at rest on the target), read only
+- 140 microstep resolution: 0..8 (8 = 256 usteps per full step), read/write
 
-SPEED_MAX = 7 999 774 usteps/s and ACCEL_MAX = 7 629 278 usteps/s^2 follow the pps ranges
-of TMCM-1160 firmware V1.4x manuals. Writing a read-only parameter or an unknown type
+SPEED_MAX = 7 999 774 usteps/s and ACCEL_MAX = 7 629 278 usteps/s^2 are the emulator's
+chosen limits, taken from the pps-unit ranges quoted for TMCM-1160 firmware V1.4x (from
+memory, not checked against a copy of the manual; the controller stays far below). Writing a read-only parameter or an unknown type
 gives status 3 WRONG_TYPE; a value out of range status 4 INVALID_VALUE; an unknown
 command status 2 INVALID_COMMAND; the bus answers a bad checksum with status 1.
 
