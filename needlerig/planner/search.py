@@ -91,10 +91,15 @@ def branch_and_bound(
     orders: list[tuple[int, ...]] | None,
     bevels: tuple[int, ...],
     margin_mm: float,
+    explain: bool = False,
 ) -> SearchResult:
-    """Depth-first search over orders and branches on the grid (see module doc)."""
+    """Depth-first search over orders and branches on the grid (see module doc).
+
+    With ``explain`` the reasons lanes are dropped are counted (slower; used to word the
+    error when no plan exists).
+    """
     n = len(targets)
-    rej = Rejections()
+    rej = Rejections() if explain else None
     state = {"best": math.inf, "deepest": (), "nodes": 0}
     leaves: list[tuple[Branch, np.ndarray, np.ndarray]] = []
     prefixes = None
@@ -146,7 +151,7 @@ def branch_and_bound(
         if pruned is not None:
             dfs(pruned, bevel)
     kept = [(b, l_, d) for b, l_, d in leaves if float(d.min()) <= state["best"] + margin_mm]
-    return SearchResult(None, grid_x, rej, state["deepest"], kept, state["nodes"])
+    return SearchResult(None, grid_x, rej or Rejections(), state["deepest"], kept, state["nodes"])
 
 
 def _golden(f, a: float, b: float, tol: float) -> tuple[float, float, float]:
@@ -165,6 +170,26 @@ def _golden(f, a: float, b: float, tol: float) -> tuple[float, float, float]:
             fd = f(d)
     best = min(((fc, c), (fd, d), (f(a), a), (f(b), b)))
     return best[1], best[0], b - a
+
+
+ZOOM_POINTS = 17
+
+
+def _zoom(fun: "BranchFunction", a: float, b: float, tol: float) -> tuple[float, float, float]:
+    """Minimise ``fun`` on [a, b] by vectorised zooming: evaluate 17 points, keep the
+    neighbours of the best, repeat until the bracket is below ``tol``; returns (x, f, width).
+    Each round shrinks the bracket 8-fold in one vectorised call (golden section: 1.6-fold
+    per scalar call)."""
+    best_x, best_f = a, math.inf
+    while True:
+        xs = np.linspace(a, b, ZOOM_POINTS)
+        ys = fun(xs)
+        i = int(np.argmin(ys))
+        if ys[i] < best_f:
+            best_x, best_f = float(xs[i]), float(ys[i])
+        if not math.isfinite(ys[i]) or b - a <= tol:
+            return best_x, best_f, b - a
+        a, b = float(xs[max(i - 1, 0)]), float(xs[min(i + 1, ZOOM_POINTS - 1)])
 
 
 def _polish(fun: "BranchFunction", x: float, val: float, half_width_mm: float = 0.02) -> tuple[float, float]:
@@ -188,17 +213,21 @@ def _polish(fun: "BranchFunction", x: float, val: float, half_width_mm: float = 
     return (vertex, v) if v <= val + 1e-12 else (x, val)
 
 
-def _edge(f, valid_x: float, invalid_x: float, tol: float) -> tuple[float, float]:
-    """Bisect between a valid and an invalid port x onto the edge of the branch's domain."""
-    for _ in range(200):
+def _edge(fun: "BranchFunction", valid_x: float, invalid_x: float, tol: float) -> tuple[float, float]:
+    """Search between a valid and an invalid port x for the edge of the branch's domain
+    (vectorised bisection: 16 sub-intervals per call); returns the last valid x and its cost."""
+    valid_f = fun.scalar(valid_x)
+    for _ in range(40):
         if abs(invalid_x - valid_x) <= tol:
             break
-        mid = 0.5 * (valid_x + invalid_x)
-        if math.isfinite(f(mid)):
-            valid_x = mid
-        else:
-            invalid_x = mid
-    return valid_x, f(valid_x)
+        xs = np.linspace(valid_x, invalid_x, ZOOM_POINTS)
+        ys = fun(xs)
+        ok = np.isfinite(ys)
+        # first invalid point after the valid start
+        bad = int(np.argmax(~ok[1:])) + 1 if not np.all(ok) else ZOOM_POINTS - 1
+        valid_x, invalid_x = float(xs[bad - 1]), float(xs[bad])
+        valid_f = float(ys[bad - 1])
+    return valid_x, valid_f
 
 
 def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: float = X_TOL_MM) -> Optimum | None:
@@ -228,27 +257,27 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
         # a grid minimum (or a plateau point): refine on both sides
         a = grid_x[k]
         if left_ok and right_ok:
-            x, v, w = _golden(fun.scalar, grid_x[k - 1], grid_x[k + 1], tol)
+            x, v, w = _zoom(fun, grid_x[k - 1], grid_x[k + 1], tol)
             x, v = _polish(fun, x, v)
             consider(x, v, w)
             continue
         if left_ok:
-            x, v, w = _golden(fun.scalar, grid_x[k - 1], grid_x[k], tol)
+            x, v, w = _zoom(fun, grid_x[k - 1], grid_x[k], tol)
             consider(x, v, w)
         elif k > 0:
-            x_e, v_e = _edge(fun.scalar, grid_x[k], grid_x[k - 1], tol)
+            x_e, v_e = _edge(fun, grid_x[k], grid_x[k - 1], tol)
             consider(x_e, v_e, tol)
-            x, v, w = _golden(fun.scalar, x_e, a, tol)
+            x, v, w = _zoom(fun, x_e, a, tol)
             consider(x, v, w)
         else:
             consider(a, full[k], 0.0)
         if right_ok:
-            x, v, w = _golden(fun.scalar, grid_x[k], grid_x[k + 1], tol)
+            x, v, w = _zoom(fun, grid_x[k], grid_x[k + 1], tol)
             consider(x, v, w)
         elif k < n - 1:
-            x_e, v_e = _edge(fun.scalar, grid_x[k], grid_x[k + 1], tol)
+            x_e, v_e = _edge(fun, grid_x[k], grid_x[k + 1], tol)
             consider(x_e, v_e, tol)
-            x, v, w = _golden(fun.scalar, a, x_e, tol)
+            x, v, w = _zoom(fun, a, x_e, tol)
             consider(x, v, w)
         else:
             consider(a, full[k], 0.0)
@@ -408,7 +437,10 @@ def plan(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any
     problem = make_problem(targets_mm, radius_mm, entry_range_mm=entry_range_mm, order=order, bevel=bevel, constraints=constraints)
     result, best = solve(problem)
     if best is None:
-        raise InfeasiblePlanError(explain_infeasible(result, len(problem.targets), problem.radius_mm, problem.orders is not None))
+        lo, hi = problem.entry_range_mm
+        grid = grid_for(lo, hi, problem.radius_mm) if hi > lo else np.array([lo])
+        why = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders, problem.bevels, math.inf, explain=True)
+        raise InfeasiblePlanError(explain_infeasible(why, len(problem.targets), problem.radius_mm, problem.orders is not None))
     b = best.branch
     built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel, b.choices, best.x_mm)
     built.extras.update({"x_precision_mm": float(best.x_bracket_mm), "grid_points": int(result.grid_x.size), "nodes": result.evaluated_nodes})
