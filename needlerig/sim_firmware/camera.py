@@ -10,6 +10,8 @@ Gaussian sensor noise per frame.
 from __future__ import annotations
 
 import math
+import threading
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -42,6 +44,7 @@ class SimCamera:
         self._rng = np.random.default_rng(config.seed)
         self._background = self._render_background()
         self._sheath_key: object = None
+        self._render_lock = threading.Lock()
         self._with_sheath = self._background
         self.frames = 0
 
@@ -144,25 +147,33 @@ class SimCamera:
         bbox = (px[:, 0].min() - half, px[:, 1].min() - half, px[:, 0].max() + half, px[:, 1].max() + half)
         self._blend(img, self._mask(draw, bbox), color)
 
-    def _sheath_background(self) -> np.ndarray:
-        pl = self.needle.placement
-        key = (pl.entry_x_mm, pl.angle_deg)
+    def set_targets(self, targets_mm: list[tuple[float, float]] | tuple[tuple[float, float], ...]) -> None:
+        """Replace the target markers drawn in the gel (tissue mm); re-renders the background."""
+        pts = tuple((float(x), float(y)) for x, y in targets_mm)
+        with self._render_lock:
+            self.config = replace(self.config, targets_mm=pts)
+            self._background = self._render_background()
+            self._sheath_key = None
+
+    def _sheath_background(self, entry_x_mm: float, angle_deg: float) -> np.ndarray:
+        key = (entry_x_mm, angle_deg)
         if key != self._sheath_key:
             img = self._background.copy()
-            a = math.radians(pl.angle_deg)
-            entry = np.array([pl.entry_x_mm, 0.0])
-            back = entry - self.config.sheath_length_mm * np.array([math.cos(a), math.sin(a)])
-            self._draw_polyline(img, np.stack([back, entry - 0.3 * np.array([math.cos(a), math.sin(a)])]),
-                                self.config.sheath_width_mm, SHEATH_BGR)
+            a = math.radians(angle_deg)
+            direction = np.array([math.cos(a), math.sin(a)])
+            entry = np.array([entry_x_mm, 0.0])
+            back = entry - self.config.sheath_length_mm * direction
+            self._draw_polyline(img, np.stack([back, entry - 0.3 * direction]), self.config.sheath_width_mm,
+                                SHEATH_BGR)
             self._with_sheath = img
             self._sheath_key = key
         return self._with_sheath
 
-    def render(self) -> np.ndarray:
-        """One frame (BGR uint8) of the current true state, without advancing time."""
+    def render(self, body_mm: np.ndarray, entry_x_mm: float, angle_deg: float) -> np.ndarray:
+        """One frame (BGR uint8) with the needle body ``body_mm`` (N, 2) and the port's sheath."""
         c = self.config
-        img = self._sheath_background().copy()
-        self._draw_polyline(img, self.needle.body_mm(), c.needle_width_mm, NEEDLE_BGR)
+        img = self._sheath_background(entry_x_mm, angle_deg).copy()
+        self._draw_polyline(img, body_mm, c.needle_width_mm, NEEDLE_BGR)
         if c.noise_sigma > 0:
             img += self._rng.standard_normal(img.shape, dtype=np.float32) * np.float32(c.noise_sigma)
         np.clip(img, 0.0, 255.0, out=img)
@@ -170,8 +181,11 @@ class SimCamera:
         return img.astype(np.uint8)
 
     def frame(self) -> tuple[np.ndarray, float]:
-        """(image BGR uint8 HxWx3, timestamp_s on the simulation clock)."""
-        with self.needle.lock:
+        """(image BGR uint8 HxWx3, timestamp_s on the simulation clock) of the true state now."""
+        with self.needle.lock:  # snapshot the state; render outside the lock
             t = self.clock.now()
             self.needle.update(t)
-            return self.render(), t
+            body = self.needle.body_mm()
+            placement = self.needle.placement
+        with self._render_lock:
+            return self.render(body, placement.entry_x_mm, placement.angle_deg), t

@@ -112,3 +112,12 @@ def test_simcamera_can_wrap_a_needle_directly():
     cam = SimCamera(CameraConfig(width_px=320, height_px=240, mm_per_px=0.9), rig.needle)
     image, _ = cam.frame()
     assert image.shape == (240, 320, 3)
+
+
+def test_targets_can_be_set_at_run_time():
+    rig, _ = rig_with(CameraConfig(noise_sigma=0.0))
+    u, v = np.round(rig.camera.mm_to_px((90.0, 70.0))).astype(int)
+    before = rig.camera.frame()[0][v, u].astype(int)
+    rig.camera.set_targets([(90.0, 70.0)])
+    after = rig.camera.frame()[0][v, u].astype(int)
+    assert after[2] > after[0] + 60 and abs(before[2] - before[0]) < 40
