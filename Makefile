@@ -13,13 +13,18 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	MPLBACKEND=Agg $(BIN)/python -m needlerig.demo_examples examples out
+	mkdir -p out
+	for f in examples/targets/*.yaml; do \
+	  name=$$(basename $$f .yaml); echo "== $$name"; \
+	  MPLBACKEND=Agg $(BIN)/needlerig plan --targets-file $$f --plot out/$$name-cost.png --overlay out/$$name-plan.png || exit 1; \
+	done
+	@echo "plots written to out/"
 
 test: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q -p no:cacheprovider tests
 
 bench: $(STAMP)
-	MPLBACKEND=Agg $(BIN)/python benchmarks/run_all.py
+	for b in benchmarks/*.py; do echo "== $$b"; MPLBACKEND=Agg $(BIN)/python $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

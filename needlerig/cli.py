@@ -101,4 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run through the package module so CommandError is the one the subcommands raise
+    from needlerig.cli import main as _main
+
+    sys.exit(_main())

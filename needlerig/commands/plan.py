@@ -7,13 +7,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 
 from needlerig.cli import CommandError, parse_numbers
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--radius", type=float, required=True, metavar="MM", help="needle radius of curvature (mm)")
-    p.add_argument("--target", action="append", required=True, metavar="X,Y", help="target in mm (repeat; numbered from 1)")
+    p.add_argument("--radius", type=float, metavar="MM", help="needle radius of curvature (mm)")
+    p.add_argument("--target", action="append", metavar="X,Y", help="target in mm (repeat; numbered from 1)")
+    p.add_argument("--targets-file", metavar="YAML", help="targets_mm (and optionally radius_mm, entry_range_mm) from a file")
     p.add_argument("--entry-range", metavar="MIN,MAX", help="allowed port x range (mm)")
     p.add_argument("--order", default="best", help="'best' or a visiting order such as 2,1")
     p.add_argument("--bevel", default="any", choices=["any", "left", "right"], help="initial curving side")
@@ -23,6 +25,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the plan as JSON")
     p.add_argument("--plot", metavar="PNG", help="write the cost against port position")
     p.add_argument("--overlay", metavar="PNG", help="write the plan drawn in the tissue frame")
+
+
+@dataclass(frozen=True)
+class TargetsFile:
+    """A target set on disk (YAML or JSON): targets in mm, optional radius and entry range."""
+
+    targets_mm: list[list[float]]
+    radius_mm: float | None = None
+    entry_range_mm: list[float] | None = None
+
+
+def load_targets_file(path: str) -> TargetsFile:
+    from needlerig.config import from_mapping, load_yaml
+    from needlerig.errors import ConfigError
+
+    try:
+        spec = from_mapping(TargetsFile, load_yaml(path), "")
+    except ConfigError as exc:
+        raise CommandError(f"bad targets file {path}: {exc}") from None
+    for i, t in enumerate(spec.targets_mm):
+        if len(t) != 2:
+            raise CommandError(f"bad targets file {path}: targets_mm[{i}] must be [x, y]")
+    if spec.entry_range_mm is not None and len(spec.entry_range_mm) != 2:
+        raise CommandError(f"bad targets file {path}: entry_range_mm must be [min, max]")
+    return spec
 
 
 def format_table(plan) -> str:
@@ -58,8 +85,18 @@ def run(args: argparse.Namespace) -> int:
     from needlerig.planner import Constraints, plan
     from needlerig.planner.search import cost_curves, make_problem
 
-    targets = [parse_numbers(t, 2, "--target") for t in args.target]
+    targets = [parse_numbers(t, 2, "--target") for t in args.target or []]
+    radius = args.radius
     entry = parse_numbers(args.entry_range, 2, "--entry-range") if args.entry_range else None
+    if args.targets_file:
+        spec = load_targets_file(args.targets_file)
+        targets = targets or spec.targets_mm
+        radius = radius if radius is not None else spec.radius_mm
+        entry = entry or spec.entry_range_mm
+    if not targets:
+        raise CommandError("no targets: give --target X,Y (repeatable) or --targets-file")
+    if radius is None:
+        raise CommandError("no radius: give --radius MM (or radius_mm in the targets file)")
     angle = parse_numbers(args.angle_range, 2, "--angle-range") if args.angle_range else None
     if args.order == "best":
         order = "best"
@@ -76,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     )
     kwargs = dict(order=order, bevel=args.bevel, constraints=constraints)
     try:
-        result = plan(targets, args.radius, **kwargs)
+        result = plan(targets, radius, **kwargs)
     except InfeasiblePlanError as exc:
         raise CommandError(f"no feasible plan: {exc}", 3) from None
     except PlanError as exc:
@@ -90,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         if args.plot:
             from needlerig.plots import plot_costs
 
-            grid, curves = cost_curves(make_problem(targets, args.radius, **kwargs))
+            grid, curves = cost_curves(make_problem(targets, radius, **kwargs))
             plot_costs(grid, curves, result, args.plot)
         if args.overlay:
             from needlerig.plots import plot_plan

@@ -442,7 +442,7 @@ def plan(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any
         why = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders, problem.bevels, math.inf, explain=True)
         raise InfeasiblePlanError(explain_infeasible(why, len(problem.targets), problem.radius_mm, problem.orders is not None))
     b = best.branch
-    built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel, b.choices, best.x_mm)
+    built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel, b.choices, best.x_mm, reorder=problem.orders is None)
     built.extras.update({"x_precision_mm": float(best.x_bracket_mm), "grid_points": int(result.grid_x.size), "nodes": result.evaluated_nodes})
     return built
 

@@ -173,8 +173,13 @@ def build_plan(
     first_bevel: int,
     choices: tuple[tuple[int, int], ...],
     x_mm: float,
+    reorder: bool = True,
 ) -> Plan:
-    """The Plan of one branch at port ``x_mm``."""
+    """The Plan of one branch at port ``x_mm``.
+
+    With ``reorder`` (free order), a target reached by a zero-length insertion is reached
+    on the way instead (see ``normalise``); a user's fixed order is never changed.
+    """
     chains = follow(np.array([x_mm]), targets, radius_mm, limits, visited, first_bevel, choices)
     if len(chains) != len(visited):
         raise ValueError(f"branch is not valid at x = {x_mm!r}")
@@ -187,7 +192,7 @@ def build_plan(
         pose, b = start[-1] if start else (Pose(x_mm, 0.0, math.radians(angle_deg)), bevel)
         return arc_position(pose, b, radius_mm, tuple(targets[target - 1]), current[cover].length_mm or 0.0)
 
-    steps = normalise(steps, locate)
+    steps = normalise(steps, locate if reorder else (lambda *_: None))
     poses = simulate((x_mm, 0.0), angle_deg, bevel, steps, radius_mm)
     turning = tuple((float(p.x), float(p.y)) for (p, _b), s in zip(poses, steps) if s.op == "retract")
     order = tuple(s.target for s in steps if s.op == "insert")
