@@ -1,0 +1,455 @@
+"""The rig service's control protocol: JSON lines, one request and one response per line.
+
+Shared by the daemon (``controller/daemon.py``), ``needlerig ctl`` and ``needlerig menu``.
+Every line is one UTF-8 JSON object ending in ``\\n`` and at most :data:`MAX_LINE_BYTES`
+bytes long (newline included).
+
+Requests (unknown keys are errors, like typos in a config)::
+
+    {"cmd": "status"}                         -> result: the service's status dict (+ "client")
+    {"cmd": "triggers"}                       -> result: {"state": .., "triggers": [names allowed now]}
+    {"cmd": "trigger", "name": "insert", "args": {..}}   -> result: status after the trigger
+    {"cmd": "set_targets", "targets_mm": [[x, y], ...]}  -> result: status after set_targets
+    {"cmd": "abort"}                          -> result: status after the abort
+    {"cmd": "subscribe"}                      -> result: status; then event lines follow
+    {"cmd": "auth", "token": ".."}            -> only on the loopback TCP listener, first line
+
+Every request may carry ``"id"`` (an int or a short string), echoed in its response.
+Responses: ``{"ok": true, "id": .., "result": ..}`` or
+``{"ok": false, "id": .., "error": {"code": .., "message": ..}}``. Event lines (after
+``subscribe``) carry ``"event"`` and never ``"ok"``: ``transition`` / ``refusal`` (a
+machine event), ``status`` (periodic while an axis moves: ``{"event": "status", "status":
+{..}}``), ``progress`` or whatever else the service publishes.
+
+Tissue-frame targets are in mm (x along the surface, y depth into the tissue).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import time
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from needlerig.errors import RigError
+
+__all__ = [
+    "MAX_LINE_BYTES", "COMMANDS", "CONTROL_COMMANDS", "ErrorCode", "ProtocolError", "Request",
+    "parse_request", "encode", "ok_response", "error_response", "event_line", "parse_message",
+    "ControlError", "ControlClient", "MAX_TARGETS", "check_targets", "request_once", "targets_arg",
+]
+
+#: longest accepted line in bytes, newline included (64 KiB)
+MAX_LINE_BYTES = 64 * 1024
+#: most targets accepted by set_targets
+MAX_TARGETS = 64
+#: longest trigger or argument name, and longest string id/argument value
+MAX_NAME_CHARS = 64
+MAX_STRING_CHARS = 1024
+
+
+class ErrorCode:
+    """The ``error.code`` strings of a failed response."""
+
+    MALFORMED = "malformed_json"  # not UTF-8, not JSON, not an object
+    BAD_REQUEST = "bad_request"  # missing/unknown/wrongly typed fields
+    UNKNOWN_COMMAND = "unknown_command"
+    TOO_LONG = "line_too_long"  # the connection is then closed
+    SLOW = "slow_client"  # a partial line waited too long; the connection is then closed
+    NOT_CONTROLLER = "not_controller"  # another client controls the rig
+    NOT_ALLOWED = "not_allowed"  # unknown trigger, or not allowed in this state
+    REFUSED = "refused"  # a guard refused the trigger
+    RIG = "rig_error"  # the rig raised (bus, limits, ...)
+    UNAUTHORIZED = "unauthorized"
+    BUSY = "too_many_clients"
+    INTERNAL = "internal"
+
+
+class ProtocolError(RigError):
+    """A request is invalid; ``code`` is an :class:`ErrorCode` string."""
+
+    def __init__(self, code: str, message: str, request_id: Any = None) -> None:
+        self.code = code
+        self.request_id = request_id
+        super().__init__(message)
+
+
+#: command -> {argument: required?}; types are checked in parse_request
+COMMANDS: dict[str, dict[str, bool]] = {
+    "status": {},
+    "triggers": {},
+    "trigger": {"name": True, "args": False},
+    "set_targets": {"targets_mm": True},
+    "abort": {},
+    "subscribe": {},
+    "auth": {"token": True},
+}
+#: commands that change the procedure and need the controlling client (abort does not: anyone may stop)
+CONTROL_COMMANDS: frozenset[str] = frozenset({"trigger", "set_targets"})
+
+
+@dataclass(frozen=True)
+class Request:
+    """A validated request. ``args`` holds the command's arguments (targets as tuples of floats)."""
+
+    cmd: str
+    args: Mapping[str, Any] = field(default_factory=dict)
+    id: int | str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"cmd": self.cmd}
+        if self.id is not None:
+            out["id"] = self.id
+        for k, v in self.args.items():
+            out[k] = [list(t) for t in v] if k == "targets_mm" else v
+        return out
+
+    def to_line(self) -> bytes:
+        return encode(self.to_dict())
+
+
+def _is_number(v: Any) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _check_id(obj: Mapping[str, Any]) -> int | str | None:
+    rid = obj.get("id")
+    if rid is None:
+        return None
+    if isinstance(rid, bool) or not isinstance(rid, (int, str)):
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"'id' must be an integer or a string, got {type(rid).__name__}")
+    if isinstance(rid, str) and len(rid) > MAX_NAME_CHARS:
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"'id' longer than {MAX_NAME_CHARS} characters")
+    if isinstance(rid, int) and not -2**63 <= rid < 2**63:
+        raise ProtocolError(ErrorCode.BAD_REQUEST, "'id' out of the 64-bit range")
+    return rid
+
+
+def _check_name(value: Any, what: str) -> str:
+    if not isinstance(value, str):
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{what} must be a string, got {type(value).__name__}")
+    if not value.isidentifier() or not value.isascii() or len(value) > MAX_NAME_CHARS:
+        raise ProtocolError(ErrorCode.BAD_REQUEST, f"{what} {value[:80]!r} is not a name (ASCII identifier, "
+                            f"at most {MAX_NAME_CHARS} characters)")
+    return value
+
+
+def _check_arg_value(name: str, value: Any) -> Any:
+    """Trigger arguments: numbers, strings, booleans, null, or flat lists of numbers / [x, y] pairs."""
+    if value is None or isinstance(value, bool) or _is_number(value):
+        return value
+    if isinstance(value, str):
+        if len(value) > MAX_STRING_CHARS:
+            raise ProtocolError(ErrorCode.BAD_REQUEST, f"argument {name!r} longer than {MAX_STRING_CHARS} characters")
+        return value
+    if isinstance(value, list) and len(value) <= MAX_TARGETS:
+        if all(_is_number(v) for v in value):
+            return tuple(float(v) for v in value)
+        if all(isinstance(v, list) and len(v) == 2 and all(_is_number(c) for c in v) for v in value):
+            return tuple((float(v[0]), float(v[1])) for v in value)
+    raise ProtocolError(ErrorCode.BAD_REQUEST, f"argument {name!r} must be a finite number, a string, a boolean, "
+                        f"null or a list of up to {MAX_TARGETS} numbers or [x, y] pairs")
+
+
+def check_targets(value: Any) -> tuple[tuple[float, float], ...]:
+    """``[[x_mm, y_mm], ...]`` (1..MAX_TARGETS finite pairs) -> tuple of float pairs; ProtocolError otherwise."""
+    if not isinstance(value, list) or not 1 <= len(value) <= MAX_TARGETS:
+        raise ProtocolError(ErrorCode.BAD_REQUEST,
+                            f"'targets_mm' must be a list of 1 to {MAX_TARGETS} [x_mm, y_mm] pairs")
+    out = []
+    for i, pair in enumerate(value):
+        if not (isinstance(pair, list) and len(pair) == 2 and all(_is_number(c) for c in pair)):
+            raise ProtocolError(ErrorCode.BAD_REQUEST,
+                                f"'targets_mm'[{i}] must be [x_mm, y_mm] with finite numbers, got {_short(pair)}")
+        out.append((float(pair[0]), float(pair[1])))
+    return tuple(out)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def parse_request(line: bytes | str) -> Request:
+    """Decode and validate one request line (with or without its newline).
+
+    Raises :class:`ProtocolError` with the code the response should carry; ``request_id``
+    is set when the id could be read, so the error response can echo it.
+    """
+    raw = line.encode("utf-8") if isinstance(line, str) else bytes(line)
+    if len(raw) > MAX_LINE_BYTES:
+        raise ProtocolError(ErrorCode.TOO_LONG, f"request line of {len(raw)} bytes exceeds {MAX_LINE_BYTES}")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProtocolError(ErrorCode.MALFORMED, f"request is not UTF-8 (byte {exc.start})") from None
+    try:
+        obj = json.loads(text, parse_constant=_reject_constant)
+    except (json.JSONDecodeError, ValueError, RecursionError) as exc:
+        detail = exc.msg if isinstance(exc, json.JSONDecodeError) else str(exc) or type(exc).__name__
+        raise ProtocolError(ErrorCode.MALFORMED, f"request is not JSON ({detail})") from None
+    if not isinstance(obj, dict):
+        raise ProtocolError(ErrorCode.MALFORMED, f"request must be a JSON object, got {type(obj).__name__}")
+    rid = None
+    try:
+        rid = _check_id(obj)
+        cmd = obj.get("cmd")
+        if cmd is None:
+            raise ProtocolError(ErrorCode.BAD_REQUEST, "request lacks 'cmd'")
+        if not isinstance(cmd, str):
+            raise ProtocolError(ErrorCode.BAD_REQUEST, f"'cmd' must be a string, got {type(cmd).__name__}")
+        spec = COMMANDS.get(cmd)
+        if spec is None:
+            raise ProtocolError(ErrorCode.UNKNOWN_COMMAND,
+                                f"unknown command {cmd[:80]!r} (known: {', '.join(COMMANDS)})")
+        unknown = [k for k in obj if k not in ("cmd", "id") and k not in spec]
+        if unknown:
+            raise ProtocolError(ErrorCode.BAD_REQUEST, f"{cmd}: unknown field {str(unknown[0])[:80]!r}")
+        missing = [k for k, required in spec.items() if required and k not in obj]
+        if missing:
+            raise ProtocolError(ErrorCode.BAD_REQUEST, f"{cmd}: missing field {missing[0]!r}")
+        args: dict[str, Any] = {}
+        if cmd == "trigger":
+            args["name"] = _check_name(obj["name"], "'name'")
+            extra = obj.get("args", {})
+            if not isinstance(extra, dict):
+                raise ProtocolError(ErrorCode.BAD_REQUEST, f"'args' must be an object, got {type(extra).__name__}")
+            if len(extra) > 16:
+                raise ProtocolError(ErrorCode.BAD_REQUEST, "'args' has more than 16 entries")
+            args["args"] = {_check_name(k, "argument name"): _check_arg_value(k, v) for k, v in extra.items()}
+        elif cmd == "set_targets":
+            args["targets_mm"] = check_targets(obj["targets_mm"])
+        elif cmd == "auth":
+            token = obj["token"]
+            if not isinstance(token, str) or len(token) > MAX_STRING_CHARS:
+                raise ProtocolError(ErrorCode.BAD_REQUEST, "'token' must be a string")
+            args["token"] = token
+        return Request(cmd, args, rid)
+    except ProtocolError as exc:
+        exc.request_id = rid
+        raise
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a finite number")
+
+
+def _json_safe(value: Any) -> Any:
+    """Tuples -> lists, non-finite floats -> null, objects with to_dict() -> dicts, else repr."""
+    if value is None or isinstance(value, (bool, str, int)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if hasattr(value, "value") and hasattr(value, "name") and isinstance(getattr(value, "value"), (str, int)):
+        return value.value  # an Enum
+    if hasattr(value, "to_dict") and callable(value.to_dict):
+        return _json_safe(value.to_dict())
+    if hasattr(value, "tolist") and callable(value.tolist):
+        return _json_safe(value.tolist())
+    import dataclasses
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _json_safe(dataclasses.asdict(value))
+    return repr(value)
+
+
+def encode(obj: Mapping[str, Any]) -> bytes:
+    """One compact ASCII JSON line (newline included); values are made JSON-safe first."""
+    return (json.dumps(_json_safe(obj), separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+            + "\n").encode("ascii")
+
+
+def ok_response(result: Any, request_id: Any = None) -> bytes:
+    return encode({"ok": True, "id": request_id, "result": result})
+
+
+def error_response(code: str, message: str, request_id: Any = None) -> bytes:
+    return encode({"ok": False, "id": request_id, "error": {"code": code, "message": message}})
+
+
+def event_line(event: Any) -> bytes:
+    """An event line from a dict (must hold ``"event"``) or an object with ``to_dict()``."""
+    data = event.to_dict() if hasattr(event, "to_dict") else dict(event)
+    if "event" not in data:
+        data = {"event": type(event).__name__.lower(), **data}
+    data.pop("ok", None)
+    return encode(data)
+
+
+def parse_message(line: bytes) -> dict[str, Any]:
+    """Decode one line from the daemon: a response (has ``ok``) or an event (has ``event``)."""
+    try:
+        obj = json.loads(line.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ControlError(ErrorCode.MALFORMED, f"daemon sent an undecodable line ({exc})") from None
+    if not isinstance(obj, dict) or ("ok" not in obj and "event" not in obj):
+        raise ControlError(ErrorCode.MALFORMED, f"daemon sent an unexpected line: {_short(obj)}")
+    return obj
+
+
+# ====================================================================== client
+class ControlError(RigError):
+    """The daemon answered with an error, or could not be reached (``code`` "unreachable")."""
+
+    def __init__(self, code: str, message: str) -> None:
+        self.code = code
+        super().__init__(message)
+
+
+class ControlClient:
+    """A connection to the daemon: ``request()`` one at a time, events queued between them.
+
+    ``address`` is a Unix socket path, or ``(host, port)`` for the loopback TCP listener (then
+    ``token`` is sent first). ``timeout_s`` bounds connecting and each response (real time: the
+    daemon's answer does not follow a simulated clock).
+    """
+
+    def __init__(self, address: str | os.PathLike[str] | tuple[str, int], *, timeout_s: float = 10.0,
+                 token: str | None = None) -> None:
+        self.address = address
+        self.timeout_s = timeout_s
+        self._token = token
+        self._sock: socket.socket | None = None
+        self._buffer = b""
+        self._events: deque[dict[str, Any]] = deque()
+        self._next_id = 1
+
+    # ------------------------------------------------------------ connection
+    def connect(self) -> "ControlClient":
+        self.close()
+        try:
+            if isinstance(self.address, tuple):
+                sock = socket.create_connection(self.address, timeout=self.timeout_s)
+            else:
+                sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                sock.settimeout(self.timeout_s)
+                sock.connect(os.fspath(self.address))
+        except OSError as exc:
+            where = self.address if isinstance(self.address, tuple) else os.fspath(self.address)
+            raise ControlError("unreachable", f"cannot connect to the daemon at {where}: "
+                               f"{exc.strerror or exc}") from None
+        self._sock = sock
+        self._buffer = b""
+        self._events.clear()
+        if self._token is not None:
+            self.request("auth", token=self._token)
+        return self
+
+    @property
+    def connected(self) -> bool:
+        return self._sock is not None
+
+    def fileno(self) -> int:
+        if self._sock is None:
+            raise ControlError("unreachable", "not connected")
+        return self._sock.fileno()
+
+    def close(self) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            finally:
+                self._sock = None
+
+    def __enter__(self) -> "ControlClient":
+        if self._sock is None:
+            self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ requests
+    def send_raw(self, data: bytes) -> None:
+        """Send bytes as they are (tests, fuzzing)."""
+        if self._sock is None:
+            raise ControlError("unreachable", "not connected")
+        try:
+            self._sock.sendall(data)
+        except OSError as exc:
+            self.close()
+            raise ControlError("unreachable", f"daemon connection lost: {exc.strerror or exc}") from None
+
+    def request(self, cmd: str, **args: Any) -> Any:
+        """Send one request and return its ``result``; ControlError with the daemon's message."""
+        rid = self._next_id
+        self._next_id += 1
+        body: dict[str, Any] = {"cmd": cmd, "id": rid, **args}
+        self.send_raw(encode(body))
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            msg = self.read_message(deadline - time.monotonic())
+            if msg is None:
+                raise ControlError("timeout", f"no answer to {cmd!r} within {self.timeout_s:g} s")
+            if "ok" not in msg:
+                self._events.append(msg)
+                continue
+            if msg.get("id") not in (rid, None):
+                continue  # a stale answer to an earlier, timed-out request
+            if msg["ok"]:
+                return msg.get("result")
+            err = msg.get("error") or {}
+            raise ControlError(str(err.get("code", ErrorCode.INTERNAL)), str(err.get("message", "error")))
+
+    def pending_event(self) -> dict[str, Any] | None:
+        """An event already received (while waiting for a response), or None."""
+        return self._events.popleft() if self._events else None
+
+    def read_message(self, timeout_s: float | None) -> dict[str, Any] | None:
+        """The next line from the daemon (queued events first); None on timeout.
+
+        ControlError "unreachable" when the daemon closed the connection.
+        """
+        if self._events:
+            return self._events.popleft()
+        line = self._read_line(timeout_s)
+        return None if line is None else parse_message(line)
+
+    def _read_line(self, timeout_s: float | None) -> bytes | None:
+        if self._sock is None:
+            raise ControlError("unreachable", "not connected")
+        deadline = None if timeout_s is None else time.monotonic() + max(0.0, timeout_s)
+        while b"\n" not in self._buffer:
+            if len(self._buffer) > 16 * MAX_LINE_BYTES:
+                self.close()
+                raise ControlError(ErrorCode.TOO_LONG, "daemon sent an over-long line")
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                return None
+            self._sock.settimeout(remaining)
+            try:
+                chunk = self._sock.recv(65536)
+            except (socket.timeout, BlockingIOError):
+                return None
+            except OSError as exc:
+                self.close()
+                raise ControlError("unreachable", f"daemon connection lost: {exc.strerror or exc}") from None
+            if not chunk:
+                self.close()
+                raise ControlError("unreachable", "the daemon closed the connection")
+            self._buffer += chunk
+        line, _, self._buffer = self._buffer.partition(b"\n")
+        return line
+
+    def has_buffered_line(self) -> bool:
+        """True if a complete line (or a queued event) can be read without waiting."""
+        return bool(self._events) or b"\n" in self._buffer
+
+
+def request_once(address: str | os.PathLike[str] | tuple[str, int], cmd: str, *, timeout_s: float = 10.0,
+                 token: str | None = None, **args: Any) -> Any:
+    """Connect, send one request, return its result, close (``needlerig ctl``)."""
+    with ControlClient(address, timeout_s=timeout_s, token=token) as client:
+        return client.request(cmd, **args)
+
+
+def targets_arg(targets_mm: Sequence[Sequence[float]]) -> list[list[float]]:
+    """Targets as the JSON the protocol wants: ``[[x_mm, y_mm], ...]``."""
+    return [[float(x), float(y)] for x, y in targets_mm]
