@@ -37,6 +37,7 @@ class DetectorParams:
     corridor_px: float = 3.0
     max_turn_deg: float = 40.0
     min_length_px: float = 5.0
+    max_gap_px: float = 6.0
     sample_spacing_px: float = 1.0
     centroid_sigma_px: float = 1.0
     centroid_passes: int = 3
@@ -133,7 +134,7 @@ class NeedleDetector:
         mask = (d > thr).astype(np.uint8)
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
         pix, weights = self._component_at_port(mask, d)
-        coarse = self._walk(pix, weights)
+        coarse = self._walk(pix, weights, mask, d)
         return self._refine(d, coarse, sigma, thr - med, med)
 
     def _component_at_port(self, mask: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -155,15 +156,12 @@ class NeedleDetector:
             box = (x, y, x + bw, y + bh) if box is None else (
                 min(box[0], x), min(box[1], y), max(box[2], x + bw), max(box[3], y + bh))
         assert box is not None
-        x0, y0, x1, y1 = box
-        vv, uu = np.nonzero(mask[y0:y1, x0:x1] == 2)
-        vv += y0
-        uu += x0
-        return np.column_stack([uu, vv]).astype(np.float64), d[vv, uu].astype(np.float64)
+        return _filled_pixels(mask, d, box)
 
     # -- ordered track ------------------------------------------------------------------
-    def _walk(self, pix: np.ndarray, weights: np.ndarray) -> np.ndarray:
-        """Coarse ordered polyline from the port along the component (px)."""
+    def _walk(self, pix: np.ndarray, weights: np.ndarray, mask: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Coarse ordered polyline from the port along the component (px); short gaps to
+        another mask component straight ahead are bridged (that component joins the set)."""
         p = self.params
         rel = pix - self.port
         dist = np.hypot(rel[:, 0], rel[:, 1])
@@ -174,17 +172,40 @@ class NeedleDetector:
         t = _unit((weights[near, None] * rel[near] / dist[near, None]).sum(axis=0))
         pts = [self.port.copy()]
         cur = self.port.copy()
+        last_jump = -1  # index in pts of the point reached by the last gap jump
         cos_max = math.cos(math.radians(p.max_turn_deg))
         max_steps = int(4 * (pix.shape[0] + 10) / max(p.step_px, 1.0)) + 10
+        at_end = False  # the last step was short: the mask ends here, unless a gap follows
         for _ in range(max_steps):
             rel = pix - cur
             s = rel @ t
             n = rel[:, 0] * -t[1] + rel[:, 1] * t[0]
-            sel = (s > 0.5) & (s <= p.step_px) & (np.abs(n) <= p.corridor_px)
-            if not sel.any():
-                break
-            smax = float(s[sel].max())
-            far = sel & (s >= smax - 2.0)
+            inside = np.abs(n) <= p.corridor_px
+            sel = (s > 0.5) & (s <= p.step_px) & inside
+            if not at_end and sel.any():
+                smax = float(s[sel].max())
+                far = sel & (s >= smax - 2.0)
+                at_end = smax < p.step_px - 1.5
+            else:
+                # the mask ends: is there more needle after a short gap (faint stretch, occlusion)?
+                lo = 2.0 if at_end else 0.5
+                jump = (s > lo) & (s <= p.step_px + p.max_gap_px) & inside
+                if not jump.any():
+                    more = self._component_ahead(mask, d, cur, t)
+                    if more is None:
+                        break
+                    pix, weights = np.vstack([pix, more[0]]), np.concatenate([weights, more[1]])
+                    rel = pix - cur
+                    s = rel @ t
+                    n = rel[:, 0] * -t[1] + rel[:, 1] * t[0]
+                    inside = np.abs(n) <= p.corridor_px
+                    jump = (s > lo) & (s <= p.step_px + p.max_gap_px) & inside
+                    if not jump.any():
+                        break
+                smin = float(s[jump].min())
+                far = jump & (s <= smin + 2.0)
+                last_jump = len(pts)
+                at_end = False
             wf = weights[far]
             q = (pix[far] * wf[:, None]).sum(axis=0) / wf.sum()
             step = q - cur
@@ -202,12 +223,39 @@ class NeedleDetector:
                 pix, weights = pix[keep], weights[keep]
             cur, t = q, t_new
             pts.append(q)
-            if smax < p.step_px - 1.5:
-                break
+        if last_jump > 0:
+            # what lies beyond the last gap must be a real continuation, not a bubble
+            beyond = float(np.hypot(*np.diff(np.array(pts[last_jump:]), axis=0).T).sum()) if len(pts) > last_jump + 1 else 0.0
+            if beyond < 2.0 * p.step_px:
+                pts = pts[:last_jump]
         if len(pts) < 2:
             raise VisionError(f"no needle found entering the tissue at the port "
                               f"({self.port[0]:.1f}, {self.port[1]:.1f}) px")
         return np.array(pts)
+
+    def _component_ahead(self, mask: np.ndarray, d: np.ndarray, cur: np.ndarray, t: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Flood-fill an unvisited mask component within the gap corridor ahead of ``cur``."""
+        p = self.params
+        h, w = mask.shape
+        reach = p.step_px + p.max_gap_px
+        nrm = np.array([-t[1], t[0]])
+        s_probe = np.arange(1.0, reach + 1e-9, 1.0)
+        box = None
+        for off in (0.0, -1.0, 1.0, -2.0, 2.0, -p.corridor_px, p.corridor_px):
+            q = cur[None, :] + s_probe[:, None] * t[None, :] + off * nrm[None, :]
+            uu = np.rint(q[:, 0]).astype(int)
+            vv = np.rint(q[:, 1]).astype(int)
+            ok = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+            hits = np.nonzero(mask[vv[ok], uu[ok]] == 1)[0]
+            if hits.size:
+                su, sv = int(uu[ok][hits[0]]), int(vv[ok][hits[0]])
+                _, _, _, (x, y, bw, bh) = cv2.floodFill(mask, None, (su, sv), 3, flags=8)
+                box = (x, y, x + bw, y + bh)
+                break
+        if box is None:
+            return None
+        return _filled_pixels(mask, d, box, value=3, relabel=2)
 
     # -- sub-pixel refinement -------------------------------------------------------------
     def _refine(self, d: np.ndarray, coarse: np.ndarray, sigma: float, thr: float, base: float
@@ -242,10 +290,11 @@ class NeedleDetector:
             c = c + off[:, None] * nrm
         amp = _sample(dd, c, nrm, np.array([0.0]))[:, 0]
         tip, tip_dir, s_tip_idx, contrast = self._tip(dd, c, amp)
-        keep = c[:s_tip_idx]
+        # samples without needle signal (a bridged gap) carry no position: leave them out
+        keep = c[:s_tip_idx][amp[:s_tip_idx] >= 0.3 * contrast]
         track = np.vstack([keep, tip[None, :]]) if len(keep) else tip[None, :]
         track.setflags(write=False)
-        strong = amp[:s_tip_idx] > 0.5 * contrast if s_tip_idx > 0 else np.array([False])
+        strong = amp[:s_tip_idx] > 0.5 * contrast if s_tip_idx > 0 else np.array([False])  # continuity
         coverage = float(strong.mean()) if strong.size else 0.0
         snr = contrast / max(sigma, 1e-6)
         confidence = coverage * snr * snr / (snr * snr + 25.0)
@@ -297,7 +346,7 @@ class NeedleDetector:
         start = int(np.nonzero(on)[0][-1])
         below = np.nonzero(along[start:] < half)[0]
         if below.size:
-            i = start + int(below[0])
+            i = max(start + int(below[0]), 1)
             a0, a1 = along[i - 1], along[i]
             f = (a0 - half) / (a0 - a1) if a0 != a1 else 0.0
             s_tip = s_axis[i - 1] + f * (s_axis[i] - s_axis[i - 1])
@@ -312,6 +361,19 @@ class NeedleDetector:
         beyond = (c[k0:] - tip) @ tip_dir
         idx = k0 + int(np.count_nonzero(beyond < -0.5))
         return tip, tip_dir, idx, contrast
+
+
+def _filled_pixels(mask: np.ndarray, d: np.ndarray, box: tuple[int, int, int, int], value: int = 2,
+                   relabel: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Coordinates (N, 2: u, v) and darkening of the mask pixels equal to ``value`` in ``box``."""
+    x0, y0, x1, y1 = box
+    sub = mask[y0:y1, x0:x1]
+    vv, uu = np.nonzero(sub == value)
+    if relabel is not None:
+        sub[vv, uu] = relabel
+    vv = vv + y0
+    uu = uu + x0
+    return np.column_stack([uu, vv]).astype(np.float64), d[vv, uu].astype(np.float64)
 
 
 def _sample(img: np.ndarray, pts: np.ndarray, nrm: np.ndarray, offs: np.ndarray) -> np.ndarray:

@@ -127,3 +127,23 @@ def test_tip_moves_with_insertion_depth():
     steps = [math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(tips, tips[1:])]
     for s in steps:  # 0.5 mm = 1.17 px
         assert s == pytest.approx(0.5 / 0.4265, abs=0.25)
+
+
+def test_a_short_gap_in_the_needle_is_bridged_and_a_bubble_beyond_the_tip_is_not_the_tip():
+    scene = NeedleScene(radius_mm=150.0, length_mm=70.0, insertion_angle_deg=70.0, noise_sigma=2.0, seed=41)
+    pair = render_pair(scene)
+    frame = pair.frame.copy()
+    # hide 4 px of the needle half way (copy the reference there)
+    mid = pair.track_px[len(pair.track_px) // 2]
+    u, v = int(round(mid[0])), int(round(mid[1]))
+    frame[v - 2:v + 3, u - 2:u + 2] = pair.reference[v - 2:v + 3, u - 2:u + 2]
+    # and put a dark bubble 5 px beyond the tip, on the needle's line
+    tip = np.array(pair.tip_px)
+    direction = (pair.track_px[-1] - pair.track_px[-5]) / np.hypot(*(pair.track_px[-1] - pair.track_px[-5]))
+    b = tip + 6.0 * direction
+    bu, bv = int(round(b[0])), int(round(b[1]))
+    frame[bv - 1:bv + 2, bu - 1:bu + 2] = (frame[bv - 1:bv + 2, bu - 1:bu + 2] * 0.4).astype(np.uint8)
+    det = detect_needle(frame, pair.reference, pair.port_px)
+    assert math.hypot(det.tip_px[0] - tip[0], det.tip_px[1] - tip[1]) < 0.5
+    assert float(_track_distance(pair, det.track_px).max()) < TRACK_TOL_PX
+    assert det.length_px == pytest.approx(70.0 / scene.mm_per_px, abs=2.0)
