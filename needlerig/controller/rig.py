@@ -1,0 +1,191 @@
+"""The rig in physical terms: insertion depth in mm and bevel angle in degrees on two axes.
+
+Depth 0 mm is the loaded position (tip at the port), positive into the tissue; the bevel
+angle is the rotation axis's absolute angle (``axes.rotation.left_bevel_deg`` curves left).
+Moves are absolute only. Every commanded target is journaled BEFORE its request is sent and
+every position read back after a move is journaled as confirmed (when a journal is given).
+Setup writes a boot marker into a user variable (GGP/SGP bank 2) of each drive: a drive
+that rebooted reads 0 there, so a restarted controller knows its counter restarted.
+Thread-safety: the bus serialises transactions; :meth:`Rig.stop_all` may be called from any
+thread at any time and always tries both axes.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from needlerig.clock import Clock, MonotonicClock
+from needlerig.controller.rig_config import AxesSection
+from needlerig.errors import LimitError, RigError
+from needlerig.protocol.bus import TmclBus
+from needlerig.protocol.drive import Axis
+from needlerig.protocol.tmcl import GlobalBank
+
+if TYPE_CHECKING:
+    from needlerig.controller.journal import Journal
+
+_LOG = logging.getLogger(__name__)
+INSERTION = "insertion"
+ROTATION = "rotation"
+AXIS_NAMES = (INSERTION, ROTATION)
+
+
+@dataclass(frozen=True)
+class RigPosition:
+    """Both axes as read from the drives (mm, deg and the raw usteps)."""
+
+    depth_mm: float
+    bevel_deg: float
+    insertion_usteps: int
+    rotation_usteps: int
+
+    def to_dict(self) -> dict[str, float | int]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class SetupInfo:
+    """What setup found: firmware versions per axis name."""
+
+    firmware: dict[str, str]
+
+
+class Rig:
+    """Two :class:`Axis` objects on one bus, in physical units (see module doc)."""
+
+    def __init__(self, bus: TmclBus, axes: AxesSection, *, clock: Clock | None = None,
+                 journal: "Journal | None" = None) -> None:
+        self.bus = bus
+        self.config = axes
+        self.clock: Clock = clock or MonotonicClock()
+        self.journal = journal
+        self.insertion = Axis(bus, axes.insertion.address, axes.insertion.motor, axes.insertion.units(),
+                              clock=self.clock, name=INSERTION)
+        self.rotation = Axis(bus, axes.rotation.address, axes.rotation.motor, axes.rotation.units(),
+                             clock=self.clock, name=ROTATION)
+
+    # ------------------------------------------------------------------ set-up
+    def axis(self, name: str) -> Axis:
+        if name == INSERTION:
+            return self.insertion
+        if name == ROTATION:
+            return self.rotation
+        raise LimitError(f"unknown axis {name!r} (insertion or rotation)")
+
+    def firmware_versions(self) -> dict[str, str]:
+        return {name: self.axis(name).firmware_version() for name in AXIS_NAMES}
+
+    def setup(self) -> SetupInfo:
+        """Read both firmware versions, configure speed/acceleration/currents/microsteps (read
+        back), zero both axes at the present (loaded) position and write the boot markers."""
+        firmware = self.firmware_versions()
+        self.insertion.configure_motion(self.config.insertion.motion())
+        self.rotation.configure_motion(self.config.rotation.motion())
+        for name in AXIS_NAMES:
+            self.axis(name).zero(0)
+            self._confirm(name, 0)
+        self.write_boot_markers()
+        return SetupInfo(firmware)
+
+    def write_boot_markers(self) -> None:
+        for name in AXIS_NAMES:
+            a = self.axis(name)
+            self.bus.set_global_parameter(a.address, self.config.boot_marker_variable, self.config.boot_marker_value,
+                                          GlobalBank.USER_VARIABLES)
+
+    def boot_markers_present(self) -> dict[str, bool]:
+        """Per axis: True while the marker written at setup is still in the drive."""
+        out = {}
+        for name in AXIS_NAMES:
+            a = self.axis(name)
+            got = self.bus.get_global_parameter(a.address, self.config.boot_marker_variable, GlobalBank.USER_VARIABLES)
+            out[name] = got == self.config.boot_marker_value
+        return out
+
+    def adopt_positions(self) -> RigPosition:
+        """After a controller restart whose recovery agreed with the drives: allow moves from
+        the drives' present counters (no re-zeroing). Refused if a boot marker is gone."""
+        missing = [n for n, ok in self.boot_markers_present().items() if not ok]
+        if missing:
+            raise RigError(f"position lost: {', '.join(missing)} drive rebooted (boot marker gone)")
+        for name in AXIS_NAMES:
+            # Axis offers zero() only; its "position defined" flag is what setup sets.
+            self.axis(name)._zeroed = True  # noqa: SLF001 (see the report: Axis needs adopt())
+        return self.position()
+
+    @property
+    def is_set_up(self) -> bool:
+        return self.insertion.is_zeroed and self.rotation.is_zeroed
+
+    # ------------------------------------------------------------------ motion
+    def check_depth(self, depth_mm: float) -> None:
+        self.insertion.units.check(depth_mm)
+
+    def check_bevel(self, bevel_deg: float) -> None:
+        self.rotation.units.check(bevel_deg)
+
+    def move_depth(self, depth_mm: float) -> int:
+        """Absolute move of the insertion axis to ``depth_mm``; returns the target in usteps."""
+        return self._move(INSERTION, depth_mm)
+
+    def move_bevel(self, bevel_deg: float) -> int:
+        """Absolute move of the rotation axis to ``bevel_deg``; returns the target in usteps."""
+        return self._move(ROTATION, bevel_deg)
+
+    def _move(self, name: str, value: float) -> int:
+        a = self.axis(name)
+        if not a.is_zeroed:
+            a.move_to(value)  # raises NotReadyError("run setup first") before any byte is sent
+        a.units.check(value)
+        target = a.units.to_usteps(value)
+        if self.journal is not None:
+            self.journal.commanded(name, target, a.units.from_usteps(target), a.units.name)
+        return a.move_to_usteps(target)
+
+    def stop_all(self) -> list[str]:
+        """MST to both axes (each tried even if the other fails); returns the failures' texts."""
+        problems = []
+        for name in AXIS_NAMES:
+            try:
+                self.axis(name).stop()
+            except RigError as exc:
+                problems.append(f"{name}: {exc}")
+                _LOG.error("stop %s failed: %s", name, exc)
+        return problems
+
+    def confirm(self, name: str | None = None) -> RigPosition:
+        """Read the positions and journal them as confirmed (one axis or both)."""
+        pos = self.position()
+        for n in (AXIS_NAMES if name is None else (name,)):
+            self._confirm(n, pos.insertion_usteps if n == INSERTION else pos.rotation_usteps)
+        return pos
+
+    def _confirm(self, name: str, usteps: int) -> None:
+        if self.journal is not None:
+            a = self.axis(name)
+            self.journal.confirmed(name, usteps, a.units.from_usteps(usteps), a.units.name)
+
+    # ------------------------------------------------------------------ reading
+    def read_usteps(self) -> dict[str, int]:
+        return {name: self.axis(name).position_usteps() for name in AXIS_NAMES}
+
+    def position(self) -> RigPosition:
+        u = self.read_usteps()
+        return RigPosition(self.insertion.units.from_usteps(u[INSERTION]), self.rotation.units.from_usteps(u[ROTATION]),
+                           u[INSERTION], u[ROTATION])
+
+    def depth_mm(self) -> float:
+        return self.insertion.position()
+
+    def bevel_deg(self) -> float:
+        return self.rotation.position()
+
+    def moving(self) -> dict[str, bool]:
+        return {name: self.axis(name).is_moving() for name in AXIS_NAMES}
+
+    def is_moving(self) -> bool:
+        return any(self.moving().values())
+
+
+__all__ = ["AXIS_NAMES", "INSERTION", "ROTATION", "Rig", "RigPosition", "SetupInfo"]

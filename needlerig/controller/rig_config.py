@@ -1,0 +1,398 @@
+"""The whole-rig configuration: one YAML file, validated once into frozen dataclasses.
+
+Top-level sections (every key optional unless noted; unknown keys are errors naming the key
+path, see :func:`needlerig.config.from_mapping`)::
+
+    bus:        port url (/dev/ttyUSB0, a pty path, socket://.., tmclsim://..), baud, echo,
+                timeout_s, retries
+    axes:       insertion (address 1) and rotation (address 2): motor, lead_mm (insertion),
+                soft limits (min_mm/max_mm, min_deg/max_deg), speeds, accelerations, currents,
+                microsteps; rotation.left_bevel_deg (the angle at which the bevel curves left)
+    camera:     source kind + parameters, calibration (scale, points or a YAML file)
+    procedure:  closed_loop, radii, calibration insertion, entry range, depth limits, targets,
+                phantom bounds, poll period, stall detection, mid-course correction
+    journal:    path (None: no journal)
+    control:    the daemon's control socket (path, mode, group; optional loopback TCP + token)
+    sim:        the emulated rig, delegated to :mod:`needlerig.sim_firmware.config`
+
+Units are in the names: mm (tissue frame), deg, s, usteps (microsteps), px.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+from needlerig.config import from_mapping, load_yaml
+from needlerig.errors import ConfigError
+from needlerig.protocol.drive import AxisMotion, AxisUnits
+from needlerig.sim_firmware.config import SimConfig, sim_config_from_mapping
+
+Point = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class BusSection:
+    """The RS-485 line: ``port`` for serial.serial_for_url; timeouts per attempt in s."""
+
+    port: str = "/dev/ttyUSB0"
+    baud: int = 115200
+    echo: Literal["auto", "on", "off"] = "auto"
+    timeout_s: float = 0.2
+    retries: int = 2
+    host_address: int = 2
+
+    def __post_init__(self) -> None:
+        if not self.port:
+            raise ValueError("port must not be empty")
+        if self.baud <= 0:
+            raise ValueError(f"baud must be > 0, got {self.baud}")
+        if not self.timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
+        if self.retries < 0:
+            raise ValueError(f"retries must be >= 0, got {self.retries}")
+
+
+@dataclass(frozen=True)
+class InsertionAxisConfig:
+    """The linear insertion stage: depth in mm = usteps * lead_mm / (200 * microsteps)."""
+
+    address: int = 1
+    motor: int = 0
+    lead_mm: float = 2.0
+    min_mm: float = 0.0
+    max_mm: float = 150.0
+    max_speed_usteps_s: int = 51200
+    max_accel_usteps_s2: int = 102400
+    run_current: int = 128
+    standby_current: int = 8
+    microsteps: int = 256
+
+    def __post_init__(self) -> None:
+        _check_axis(self.address, self.motor, self.max_speed_usteps_s, self.max_accel_usteps_s2,
+                    self.run_current, self.standby_current, self.microsteps)
+        if not self.lead_mm > 0:
+            raise ValueError(f"lead_mm must be > 0, got {self.lead_mm}")
+        if not self.min_mm < self.max_mm:
+            raise ValueError(f"min_mm {self.min_mm} must be below max_mm {self.max_mm}")
+        if self.min_mm > 0:
+            raise ValueError(f"min_mm must be <= 0 (0 = the loaded position at the port), got {self.min_mm}")
+
+    def units(self) -> AxisUnits:
+        return AxisUnits.insertion(self.lead_mm, self.min_mm, self.max_mm, self.microsteps)
+
+    def motion(self) -> AxisMotion:
+        return AxisMotion(self.max_speed_usteps_s, self.max_accel_usteps_s2, self.run_current,
+                          self.standby_current, self.microsteps)
+
+    @property
+    def speed_mm_s(self) -> float:
+        return self.max_speed_usteps_s * self.units().units_per_ustep
+
+
+@dataclass(frozen=True)
+class RotationAxisConfig:
+    """The needle rotation: 360 deg per 200 * microsteps usteps; ``left_bevel_deg`` is the
+    angle at which the bevel makes the needle curve left (counter-clockwise)."""
+
+    address: int = 2
+    motor: int = 0
+    min_deg: float = -720.0
+    max_deg: float = 720.0
+    left_bevel_deg: float = 0.0
+    max_speed_usteps_s: int = 25600
+    max_accel_usteps_s2: int = 51200
+    run_current: int = 128
+    standby_current: int = 8
+    microsteps: int = 256
+
+    def __post_init__(self) -> None:
+        _check_axis(self.address, self.motor, self.max_speed_usteps_s, self.max_accel_usteps_s2,
+                    self.run_current, self.standby_current, self.microsteps)
+        if not self.min_deg < self.max_deg:
+            raise ValueError(f"min_deg {self.min_deg} must be below max_deg {self.max_deg}")
+        for angle in (self.left_bevel_deg, self.left_bevel_deg + 180.0):
+            if not self.min_deg <= angle <= self.max_deg:
+                raise ValueError(f"bevel angle {angle:g} deg (left_bevel_deg and +180) is outside "
+                                 f"{self.min_deg:g}..{self.max_deg:g} deg")
+
+    def units(self) -> AxisUnits:
+        return AxisUnits.rotation(self.min_deg, self.max_deg, self.microsteps)
+
+    def motion(self) -> AxisMotion:
+        return AxisMotion(self.max_speed_usteps_s, self.max_accel_usteps_s2, self.run_current,
+                          self.standby_current, self.microsteps)
+
+    def bevel_deg(self, bevel: str) -> float:
+        """Absolute axis angle for bevel "left" or "right"."""
+        if bevel == "left":
+            return self.left_bevel_deg
+        if bevel == "right":
+            return self.left_bevel_deg + 180.0
+        raise ValueError(f"bevel must be 'left' or 'right', got {bevel!r}")
+
+
+def _check_axis(address: int, motor: int, speed: int, accel: int, run: int, standby: int, microsteps: int) -> None:
+    if not 1 <= address <= 255:
+        raise ValueError(f"address must be 1..255, got {address}")
+    if not 0 <= motor <= 255:
+        raise ValueError(f"motor must be 0..255, got {motor}")
+    if speed <= 0 or accel <= 0:
+        raise ValueError(f"speed and acceleration must be > 0, got {speed}, {accel}")
+    if not (0 <= run <= 255 and 0 <= standby <= 255):
+        raise ValueError(f"currents must be 0..255, got {run}, {standby}")
+    if microsteps < 1 or microsteps > 256 or microsteps & (microsteps - 1):
+        raise ValueError(f"microsteps must be a power of two 1..256, got {microsteps}")
+
+
+@dataclass(frozen=True)
+class AxesSection:
+    insertion: InsertionAxisConfig = field(default_factory=InsertionAxisConfig)
+    rotation: RotationAxisConfig = field(default_factory=RotationAxisConfig)
+    boot_marker_variable: int = 42  # user variable (GGP/SGP bank 2) that setup writes
+    boot_marker_value: int = 0x4E524947  # "NRIG"; a rebooted drive reads 0
+
+    def __post_init__(self) -> None:
+        if self.insertion.address == self.rotation.address and self.insertion.motor == self.rotation.motor:
+            raise ValueError("insertion and rotation must be different motors")
+        if not 0 <= self.boot_marker_variable <= 255:
+            raise ValueError(f"boot_marker_variable must be 0..255, got {self.boot_marker_variable}")
+        if self.boot_marker_value == 0:
+            raise ValueError("boot_marker_value must be non-zero (a rebooted drive reads 0)")
+
+
+@dataclass(frozen=True)
+class CalibrationSection:
+    """px -> mm: ``kind`` "scale" (mm_per_px, origin_px, x_axis_angle_deg, flip_y),
+    "points" (px_points/mm_points, >= 2 pairs), "file" (a YAML written by CameraCalibration)
+    or "checkerboard" (``image`` of a board with ``pattern`` inner corners and ``square_mm``)."""
+
+    kind: Literal["scale", "points", "file", "checkerboard"] = "scale"
+    mm_per_px: float = 0.4265
+    origin_px: Point = (20.0, 40.0)
+    x_axis_angle_deg: float = 0.0
+    flip_y: bool = False
+    px_points: tuple[Point, ...] = ()
+    mm_points: tuple[Point, ...] = ()
+    file: str | None = None
+    image: str | None = None
+    pattern: tuple[int, int] = (9, 6)
+    square_mm: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.kind == "scale" and not self.mm_per_px > 0:
+            raise ValueError(f"mm_per_px must be > 0, got {self.mm_per_px}")
+        if self.kind == "points" and (len(self.px_points) < 2 or len(self.px_points) != len(self.mm_points)):
+            raise ValueError("points: px_points and mm_points need the same number (>= 2) of pairs")
+        if self.kind == "file" and not self.file:
+            raise ValueError("kind file needs `file`")
+        if self.kind == "checkerboard" and not self.image:
+            raise ValueError("kind checkerboard needs `image`")
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    """Frame source: ``source`` "sim" (the emulator's camera in this process), "device"
+    (V4L2 ``device`` index), "url" (``url``: file, rtsp, or an HTTP snapshot such as the
+    emulator's camera server), "folder" (``folder`` of images). ``place_url``: the emulator's
+    placement endpoint (POST /place) when the emulator runs in another process."""
+
+    source: Literal["sim", "device", "url", "folder"] = "sim"
+    device: int = 0
+    url: str | None = None
+    folder: str | None = None
+    timeout_s: float = 2.0
+    place_url: str | None = None
+    calibration: CalibrationSection = field(default_factory=CalibrationSection)
+
+    def __post_init__(self) -> None:
+        if self.source == "url" and not self.url:
+            raise ValueError("source url needs `url`")
+        if self.source == "folder" and not self.folder:
+            raise ValueError("source folder needs `folder`")
+        if not self.timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
+
+
+@dataclass(frozen=True)
+class CorrectionSection:
+    """Closed-loop mid-course correction: each insertion stops ``lead_mm`` before its target
+    (along the arc), measures, and finishes on the needle's measured state, flipping once if
+    the target lies off the continuation. The insertion aims ``margin_mm`` to the inner
+    side of the target so that the flip (which can only turn outwards) can correct it."""
+
+    enabled: bool = True
+    lead_mm: float = 22.0
+    min_first_mm: float = 8.0
+    margin_mm: float = 1.6
+    continue_tolerance_mm: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("lead_mm", "min_first_mm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.margin_mm < 0 or self.continue_tolerance_mm < 0:
+            raise ValueError("margin_mm and continue_tolerance_mm must be >= 0")
+
+
+@dataclass(frozen=True)
+class PhantomSection:
+    """Where targets may lie (tissue mm): xmin_mm <= x <= xmax_mm, 0 < y <= depth_mm."""
+
+    xmin_mm: float = 0.0
+    xmax_mm: float = 250.0
+    depth_mm: float = 150.0
+
+    def __post_init__(self) -> None:
+        if not self.xmax_mm > self.xmin_mm or not self.depth_mm > 0:
+            raise ValueError("phantom needs xmax_mm > xmin_mm and depth_mm > 0")
+
+
+@dataclass(frozen=True)
+class ProcedureSection:
+    """The procedure's parameters (tissue mm, deg, s).
+
+    ``nominal_radius_mm``: the needle's radius believed before calibration (the calibrated
+    radius must lie within ``radius_tolerance_rel`` of it). ``calibration_*``: where and how
+    deep the calibration insertion goes. ``entry_range_mm``: allowed port x.
+    ``max_depth_mm``: the deepest planned insertion (needle length in the tissue).
+    ``tolerance_mm``: a target counts as reached within this distance (report, tests).
+    ``poll_s``: motion poll period; ``stall_s``: no progress for this long = a stall.
+    """
+
+    closed_loop: bool = True
+    nominal_radius_mm: float = 60.0
+    radius_tolerance_rel: float = 0.3
+    calibration_entry_x_mm: float = 100.0
+    calibration_angle_deg: float = 90.0
+    calibration_depth_mm: float = 50.0
+    entry_range_mm: Point = (20.0, 230.0)
+    max_depth_mm: float = 140.0
+    min_turn_depth_mm: float | None = 2.0
+    targets_mm: tuple[Point, ...] = ()
+    phantom: PhantomSection = field(default_factory=PhantomSection)
+    tolerance_mm: float = 1.0
+    poll_s: float = 0.02
+    stall_s: float = 0.5
+    move_timeout_margin_s: float = 5.0
+    settle_s: float = 0.0
+    correction: CorrectionSection = field(default_factory=CorrectionSection)
+
+    def __post_init__(self) -> None:
+        for name in ("nominal_radius_mm", "calibration_depth_mm", "max_depth_mm", "tolerance_mm", "poll_s",
+                     "stall_s", "move_timeout_margin_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v}")
+        if not 0 < self.radius_tolerance_rel < 1:
+            raise ValueError(f"radius_tolerance_rel must be within 0..1, got {self.radius_tolerance_rel}")
+        if not 0 < self.calibration_angle_deg < 180:
+            raise ValueError(f"calibration_angle_deg must point into the tissue, got {self.calibration_angle_deg}")
+        lo, hi = self.entry_range_mm
+        if not lo < hi:
+            raise ValueError(f"entry_range_mm must be (low, high) with low < high, got {self.entry_range_mm}")
+        if self.settle_s < 0:
+            raise ValueError(f"settle_s must be >= 0, got {self.settle_s}")
+
+
+@dataclass(frozen=True)
+class JournalSection:
+    path: str | None = None
+
+
+@dataclass(frozen=True)
+class ControlSection:
+    """The daemon's control socket (see issue 7): a Unix socket created with ``mode``
+    (and ``group`` if set); a TCP listener only when ``tcp_port`` is set, on loopback, with
+    ``token`` required."""
+
+    socket_path: str = "/run/needlerig/control.sock"
+    mode: int = 0o600
+    group: str | None = None
+    tcp_port: int | None = None
+    token: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in (0o600, 0o660):
+            raise ValueError(f"mode must be 0600 or 0660, got {oct(self.mode)}")
+        if self.mode == 0o660 and not self.group:
+            raise ValueError("mode 0660 needs a group")
+        if self.tcp_port is not None and not self.token:
+            raise ValueError("a TCP control port needs a token")
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """The whole rig. ``sim`` is None when the file has no ``sim:`` section (real hardware)."""
+
+    bus: BusSection = field(default_factory=BusSection)
+    axes: AxesSection = field(default_factory=AxesSection)
+    camera: CameraSection = field(default_factory=CameraSection)
+    procedure: ProcedureSection = field(default_factory=ProcedureSection)
+    journal: JournalSection = field(default_factory=JournalSection)
+    control: ControlSection = field(default_factory=ControlSection)
+    sim: SimConfig | None = None
+
+    def with_port(self, port: str) -> "RigConfig":
+        return replace(self, bus=replace(self.bus, port=port))
+
+    def with_procedure(self, **changes: Any) -> "RigConfig":
+        return replace(self, procedure=replace(self.procedure, **changes))
+
+    def with_sim(self, sim: SimConfig) -> "RigConfig":
+        return replace(self, sim=sim)
+
+
+_SECTIONS = ("bus", "axes", "camera", "procedure", "journal", "control", "sim")
+
+
+def rig_config_from_mapping(data: Any, path: str = "") -> RigConfig:
+    """Build a :class:`RigConfig` from the whole YAML mapping; ``sim:`` goes to the emulator's loader."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path or '<root>'}: expected a mapping, got {type(data).__name__}")
+    unknown = sorted(set(map(str, data)) - set(_SECTIONS))
+    if unknown:
+        where = f"{path}.{unknown[0]}" if path else unknown[0]
+        raise ConfigError(f"{where}: unknown section (known: {', '.join(_SECTIONS)})")
+    rest = {k: v for k, v in data.items() if k != "sim"}
+    config = from_mapping(RigConfig, rest, path)
+    if "sim" in data:
+        sim_path = f"{path}.sim" if path else "sim"
+        config = replace(config, sim=sim_config_from_mapping(data["sim"], sim_path))
+    _cross_check(config)
+    return config
+
+
+def _cross_check(config: RigConfig) -> None:
+    p, ins = config.procedure, config.axes.insertion
+    if p.max_depth_mm > ins.max_mm:
+        raise ConfigError(f"procedure.max_depth_mm: {p.max_depth_mm:g} mm is beyond the insertion axis's "
+                          f"soft limit axes.insertion.max_mm {ins.max_mm:g} mm")
+    if p.calibration_depth_mm > p.max_depth_mm:
+        raise ConfigError(f"procedure.calibration_depth_mm: {p.calibration_depth_mm:g} mm is beyond "
+                          f"procedure.max_depth_mm {p.max_depth_mm:g} mm")
+    for i, (x, y) in enumerate(p.targets_mm):
+        ph = p.phantom
+        if not (ph.xmin_mm <= x <= ph.xmax_mm and 0 < y <= ph.depth_mm):
+            raise ConfigError(f"procedure.targets_mm[{i}]: ({x:g}, {y:g}) mm is outside the phantom")
+    if config.camera.source == "sim" and config.sim is None:
+        raise ConfigError("camera.source: 'sim' needs a sim: section (the emulated rig)")
+
+
+def load_rig_config(path: str | Path) -> RigConfig:
+    """Read and validate a whole rig YAML file (ConfigError names the file and the key path)."""
+    data = load_yaml(path)
+    try:
+        return rig_config_from_mapping(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+__all__ = [
+    "AxesSection", "BusSection", "CalibrationSection", "CameraSection", "ControlSection", "CorrectionSection",
+    "InsertionAxisConfig", "JournalSection", "PhantomSection", "ProcedureSection", "RigConfig",
+    "RotationAxisConfig", "load_rig_config", "rig_config_from_mapping",
+]
