@@ -115,3 +115,24 @@ def test_no_needle_before_insertion_on_sim_frames():
     port = cam.mm_to_px((needle.truth().entry_mm[0], 0.0))
     with pytest.raises(VisionError, match="no needle found"):
         NeedleDetector(ref, tuple(port)).detect(again)
+
+
+def test_http_snapshots_from_the_emulator_camera_server():
+    serve = pytest.importorskip("needlerig.sim_firmware.serve")
+    from needlerig.vision import HttpSnapshotSource, open_source
+
+    clock = FakeClock(5.0)
+    rig = serve.SimRig.start(transport="inprocess", clock=clock, camera_http=("127.0.0.1", 0))
+    try:
+        src = open_source(rig.camera_url + "/snapshot.png", timeout_s=2.0)
+        assert isinstance(src, HttpSnapshotSource)
+        a = src.read()
+        clock.advance(1.5)
+        b = src.read()
+        assert a.size == (640, 480) and a.image.dtype == np.uint8
+        assert (a.timestamp_s, b.timestamp_s) == pytest.approx((5.0, 6.5))
+        cam = rig.camera() if callable(rig.camera) else rig.camera
+        direct, _ = cam.frame()
+        assert np.abs(direct.astype(int) - b.image.astype(int)).mean() < 5.0  # same scene, new noise
+    finally:
+        rig.stop()
