@@ -101,3 +101,14 @@ def test_constraints_are_respected():
         assert depth <= 150.0 + 1e-9
     assert p.tissue_damage_mm >= free.tissue_damage_mm - 1e-9
     assert_plan_hits(p.to_dict())
+
+
+def test_arc_longer_than_half_a_turn_when_constraints_demand_it():
+    import math
+
+    # a target just left of and under the surface, ports to its right, heading <= 30 deg:
+    # only a long arc around the circle reaches it
+    p = plan([(95.0, 2.0)], 50.0, entry_range_mm=(100, 110), constraints=Constraints(angle_range_deg=(0, 30)))
+    assert p.steps[0].length_mm > math.pi * 50.0
+    assert p.insertion_angle_deg <= 30.0 + 1e-9
+    assert_plan_hits(p.to_dict())
