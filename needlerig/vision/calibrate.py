@@ -26,6 +26,7 @@ import numpy as np
 import yaml
 
 from needlerig.errors import VisionError
+from needlerig.vision.needle import to_gray
 
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 
@@ -191,8 +192,6 @@ class CameraCalibration:
             raise VisionError(f"checkerboard pattern needs at least 2x2 inner corners, got {pattern!r}")
         if not (square_mm > 0 and math.isfinite(square_mm)):
             raise VisionError(f"square_mm must be a positive number, got {square_mm!r}")
-        from needlerig.vision.needle import to_gray
-
         gray = to_gray(image, "checkerboard image")
         gray8 = np.clip(gray, 0, 255).astype(np.uint8)
         flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE

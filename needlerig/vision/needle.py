@@ -26,7 +26,17 @@ from needlerig.errors import VisionError
 
 @dataclass(frozen=True)
 class DetectorParams:
-    """Tuning of :class:`NeedleDetector`; lengths in px, levels in grey levels (0..255)."""
+    """Tuning of :class:`NeedleDetector`; lengths in px, levels in grey levels (0..255).
+
+    smooth_sigma_px: Gaussian smoothing of the difference image; threshold_sigmas /
+    min_threshold: the needle mask is ``d > max(k * robust noise sigma, min)``;
+    gain_cell_px: cell size of the illumination gain field; port_radius_px: how far from
+    the port the needle's mask must start; step_px / corridor_px / max_turn_deg: the
+    track walk's step, half-width and largest turn per step; max_gap_px: longest gap in
+    the mask bridged along the track; min_length_px: shorter tracks are "no needle";
+    sample_spacing_px: spacing of the refined track samples; centroid_sigma_px /
+    centroid_passes: Gaussian window and iterations of the cross-track centroid.
+    """
 
     smooth_sigma_px: float = 0.7
     threshold_sigmas: float = 5.0
