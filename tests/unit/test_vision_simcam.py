@@ -136,3 +136,27 @@ def test_http_snapshots_from_the_emulator_camera_server():
         assert np.abs(direct.astype(int) - b.image.astype(int)).mean() < 5.0  # same scene, new noise
     finally:
         rig.stop()
+
+
+@pytest.mark.parametrize("noise,gain_change", [(0.5, 0.0), (5.0, 0.0), (2.0, 0.12), (4.0, -0.12)])
+def test_sim_frames_with_noise_and_a_slow_illumination_change(noise, gain_change):
+    clock, ins, cfg, needle, cam = make_rig(100.0, 70.0, 90.0, noise=noise)
+    reference, _ = cam.frame()
+    insert(clock, ins, cfg, 65.0)
+    frame, _ = cam.frame()
+    h, w = frame.shape[:2]
+    ramp = np.add.outer(np.linspace(-1, 1, h), np.linspace(-1, 1, w)) * 0.5  # slow, across the image
+    gain = 1.0 + gain_change * (1.0 + ramp)
+    frame = np.clip(frame * gain[..., None], 0, 255).astype(np.uint8)
+    truth = needle.truth()
+    port = cam.mm_to_px((truth.entry_mm[0], 0.0))
+    det = NeedleDetector(reference, (float(port[0]), float(port[1]))).detect(frame)
+    tip = cam.mm_to_px(truth.tip_mm)
+    track_truth = cam.mm_to_px(truth.track_mm)
+    assert float(dist_to_polyline(det.track_px[:-1], track_truth).max()) < 0.5
+    end_dir = (track_truth[-1] - track_truth[-2]) / np.hypot(*(track_truth[-1] - track_truth[-2]))
+    extended = np.vstack([track_truth, track_truth[-1] + 2.0 * end_dir])
+    assert float(dist_to_polyline(np.array([det.tip_px]), extended)[0]) < 0.3  # on the needle's line
+    assert math.hypot(det.tip_px[0] - tip[0], det.tip_px[1] - tip[1]) < 0.5 + 0.5 * 0.71 / 0.4265
+    fit = fit_circle(det.track_px, ordered=True)
+    assert fit.radius * cam.config.mm_per_px == pytest.approx(100.0, rel=0.01)
