@@ -120,16 +120,14 @@ def _reply_json(reply: Any) -> str:
 
 def _send(args: argparse.Namespace) -> int:
     from needlerig.cli import CommandError
-    from needlerig.errors import FrameError, TmclStatusError, TmclTimeout
+    from needlerig.errors import FrameError, TmclTimeout
     from needlerig.protocol.bus import PortError
     from needlerig.protocol.tmcl import Reply, Status
 
     request = parse_request(args.words)
     with _open_bus(args) as bus:
         try:
-            reply = bus.transact(request, check_status=False)
-        except TmclStatusError as exc:  # WRONG_CHECKSUM after every retry
-            raise CommandError(str(exc), EXIT_STATUS) from None
+            reply = bus.transact(request, check_status=False)  # an error status is printed, then exit 4
         except (TmclTimeout, FrameError, PortError) as exc:
             raise CommandError(str(exc), EXIT_NO_REPLY) from None
     print(_reply_json(reply), flush=True)
