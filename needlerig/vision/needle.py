@@ -9,7 +9,9 @@ Given a reference frame taken before insertion and a current frame:
    Gaussian smoothing, threshold at ``threshold_sigmas`` robust noise sigmas, 3x3 closing;
 3. the connected part touching the port is flood-filled; blobs elsewhere are ignored;
 4. the track is walked from the port into the tissue (corridor-limited steps on the
-   component's pixels), then refined to sub-pixel centres by cross-track profiles;
+   component's pixels; a short gap straight ahead is bridged to the next mask component,
+   but only if the needle goes on beyond it), then refined to sub-pixel centres by
+   Gaussian-windowed centroids of cross-track profiles (samples without signal dropped);
 5. the tip is the half-maximum point of the along-track profile beyond the track's end
    (unbiased for a blurred butt end), found with sub-pixel interpolation.
 """
