@@ -31,3 +31,48 @@ def advance(pose: Pose, length_mm: float, radius_mm: float, bevel: str) -> Pose:
     h = pose.heading_rad
     h2 = h + k * length_mm
     return Pose(pose.x + (math.sin(h2) - math.sin(h)) / k, pose.y - (math.cos(h2) - math.cos(h)) / k, h2)
+
+
+@dataclass(frozen=True)
+class StepState:
+    """The needle after one step: tip pose, bevel, and the body (segments from the port)."""
+
+    pose: Pose
+    bevel: str
+    body: tuple[tuple[Pose, str, float], ...]  # (start pose, bevel, length mm) per segment
+
+
+def run_steps(entry_mm, angle_deg: float, bevel: str, steps, radius_mm: float) -> list[StepState]:
+    """Execute plan steps (``op`` insert/retract/rotate) on the constant-curvature model.
+
+    Inserting adds a segment to the body; retracting walks back along the body (raising
+    ValueError past the port); rotating 180 deg flips the bevel. Returns the state after
+    each step.
+    """
+    from needlerig.planner.plan import flip
+
+    pose = Pose(float(entry_mm[0]), float(entry_mm[1]), math.radians(angle_deg))
+    body: list[tuple[Pose, str, float]] = []
+    out: list[StepState] = []
+    for s in steps:
+        if s.op == "insert":
+            length = float(s.length_mm or 0.0)
+            body.append((pose, bevel, length))
+            pose = advance(pose, length, radius_mm, bevel)
+        elif s.op == "retract":
+            remaining = float(s.length_mm or 0.0)
+            while remaining > 1e-12:
+                if not body:
+                    raise ValueError("steps retract past the port")
+                start, b, length = body.pop()
+                if remaining < length:
+                    body.append((start, b, length - remaining))
+                    pose = advance(start, length - remaining, radius_mm, b)
+                    remaining = 0.0
+                else:
+                    pose = start
+                    remaining -= length
+        elif s.op == "rotate":
+            bevel = flip(bevel)
+        out.append(StepState(pose, bevel, tuple(body)))
+    return out

@@ -112,6 +112,90 @@ class Plan:
 
     def arcs(self) -> list[Arc]:
         """The insertion arcs in order (retractions run back along them)."""
+        from needlerig.planner.geometry import center_of, run_steps  # local: plan.py stays a value module
+
+        arcs: list[Arc] = []
+        states = run_steps(self.entry_mm, self.insertion_angle_deg, self.initial_bevel, self.steps, self.radius_mm)
+        for step, state in zip(self.steps, states):
+            if step.op == "insert":  # an insert appends its segment to the body
+                start, bevel, length = state.body[-1]
+                arcs.append(Arc((start.x, start.y), math.degrees(start.heading_rad), length, bevel, center_of(start, self.radius_mm, bevel), self.radius_mm))
+        return arcs
+
+    def to_dict(self) -> dict[str, Any]:
+        if self.op == "insert":
+            return {"op": "insert", "length_mm": self.length_mm, "target": self.target}
+        if self.op == "retract":
+            return {"op": "retract", "length_mm": self.length_mm}
+        if self.op == "rotate":
+            return {"op": "rotate", "angle_deg": self.angle_deg}
+        raise PlanError(f"unknown step op {self.op!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Step":
+        op = d.get("op")
+        if op == "insert":
+            return cls("insert", length_mm=float(d["length_mm"]), target=int(d["target"]))
+        if op == "retract":
+            return cls("retract", length_mm=float(d["length_mm"]))
+        if op == "rotate":
+            return cls("rotate", angle_deg=float(d["angle_deg"]))
+        raise PlanError(f"unknown step op {op!r}")
+
+
+@dataclass(frozen=True)
+class Arc:
+    """One insertion arc of the plan, for drawing and simulation.
+
+    Starts at ``start_mm`` with heading ``start_heading_deg``, runs ``length_mm`` curving to
+    ``bevel`` about ``center_mm`` at radius ``radius_mm``.
+    """
+
+    start_mm: tuple[float, float]
+    start_heading_deg: float
+    length_mm: float
+    bevel: Bevel
+    center_mm: tuple[float, float]
+    radius_mm: float
+
+    def point_at(self, s_mm: float) -> tuple[float, float]:
+        """Point at arc length ``s_mm`` from the start."""
+        k = bevel_sign(self.bevel) / self.radius_mm
+        h = math.radians(self.start_heading_deg)
+        x0, y0 = self.start_mm
+        return (x0 + (math.sin(h + k * s_mm) - math.sin(h)) / k, y0 - (math.cos(h + k * s_mm) - math.cos(h)) / k)
+
+    @property
+    def end_mm(self) -> tuple[float, float]:
+        return self.point_at(self.length_mm)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """An insertion plan from one port.
+
+    ``order`` lists target numbers (1-based, as given) in visiting order. ``turning_points_mm``
+    are where the needle stops retracting and rotates 180 deg; ``steps`` is what the rig runs.
+    ``tissue_damage_mm`` is the sum of insertion lengths.
+    """
+
+    radius_mm: float
+    targets_mm: tuple[tuple[float, float], ...]
+    order: tuple[int, ...]
+    entry_mm: tuple[float, float]
+    insertion_angle_deg: float
+    initial_bevel: Bevel
+    turning_points_mm: tuple[tuple[float, float], ...]
+    steps: tuple[Step, ...]
+    tissue_damage_mm: float
+    extras: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @property
+    def turns(self) -> int:
+        return sum(1 for s in self.steps if s.op == "rotate")
+
+    def arcs(self) -> list[Arc]:
+        """The insertion arcs in order (retractions run back along them)."""
         from needlerig.planner.geometry import Pose, advance  # local: keeps plan.py a value module
 
         r = self.radius_mm

@@ -16,8 +16,8 @@ import numpy as np
 
 from needlerig.errors import InfeasiblePlanError, PlanError
 from needlerig.planner.chains import BodyArc, Chain, Limits, next_arcs
-from needlerig.planner.geometry import Pose, advance
-from needlerig.planner.plan import Bevel, Constraints, Step, bevel_sign, flip
+from needlerig.planner.geometry import Pose, run_steps
+from needlerig.planner.plan import Bevel, Constraints, Step, bevel_sign
 from needlerig.planner.steps import arc_position, normalise, simulate, transition_steps
 
 
@@ -41,28 +41,13 @@ class Replan:
 
 def body_after(entry_mm, angle_deg: float, bevel: Bevel, steps, radius_mm: float) -> tuple[list[tuple[Pose, Bevel, float]], Bevel]:
     """The needle body (segments: start pose, bevel, length) and the bevel after ``steps``."""
-    pose = Pose(float(entry_mm[0]), float(entry_mm[1]), math.radians(angle_deg))
-    body: list[tuple[Pose, Bevel, float]] = []
-    for s in steps:
-        if s.op == "insert":
-            body.append((pose, bevel, float(s.length_mm)))
-            pose = advance(pose, float(s.length_mm), radius_mm, bevel)
-        elif s.op == "retract":
-            remaining = float(s.length_mm)
-            while remaining > 1e-12:
-                if not body:
-                    raise PlanError("executed steps retract past the port")
-                start, b, length = body.pop()
-                if remaining < length:
-                    body.append((start, b, length - remaining))
-                    pose = advance(start, length - remaining, radius_mm, b)
-                    remaining = 0.0
-                else:
-                    pose = start
-                    remaining -= length
-        elif s.op == "rotate":
-            bevel = flip(bevel)
-    return body, bevel
+    try:
+        states = run_steps(entry_mm, angle_deg, bevel, steps, radius_mm)
+    except ValueError as exc:
+        raise PlanError(f"executed steps: {exc}") from None
+    if not states:
+        return [], bevel
+    return list(states[-1].body), states[-1].bevel
 
 
 def _chain_of(body, bevel: Bevel, entry_mm, angle_deg: float, radius_mm: float) -> Chain:

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from needlerig.planner.chains import Chain, Limits, follow
-from needlerig.planner.geometry import Pose, advance
+from needlerig.planner.geometry import Pose, run_steps
 from needlerig.planner.plan import BEVELS, Bevel, Plan, Step, flip
 
 ZERO_MM = 1e-6
@@ -141,28 +141,7 @@ def arc_position(start: Pose, bevel: Bevel, radius_mm: float, point: tuple[float
 
 def simulate(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, steps: list[Step], radius_mm: float) -> list[tuple[Pose, Bevel]]:
     """Tip pose and bevel after each step (retraction follows the body back)."""
-    pose = Pose(entry_mm[0], entry_mm[1], math.radians(angle_deg))
-    body: list[tuple[Pose, Bevel, float]] = []
-    out = []
-    for s in steps:
-        if s.op == "insert":
-            body.append((pose, bevel, s.length_mm or 0.0))
-            pose = advance(pose, s.length_mm or 0.0, radius_mm, bevel)
-        elif s.op == "retract":
-            remaining = s.length_mm or 0.0
-            while remaining > 0 and body:
-                start, b, length = body.pop()
-                if remaining < length:
-                    body.append((start, b, length - remaining))
-                    pose = advance(start, length - remaining, radius_mm, b)
-                    remaining = 0.0
-                else:
-                    pose = start
-                    remaining -= length
-        elif s.op == "rotate":
-            bevel = flip(bevel)
-        out.append((pose, bevel))
-    return out
+    return [(st.pose, st.bevel) for st in run_steps(entry_mm, angle_deg, bevel, steps, radius_mm)]
 
 
 def build_plan(
