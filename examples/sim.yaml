@@ -59,3 +59,62 @@ sim:
     show_targets: true
     targets_mm: [[80.0, 40.0], [120.0, 60.0]]
     seed: 3
+
+# ---- the rig sections (controller): the same rig as examples/rig.yaml, on the emulator ----
+bus:
+  port: /dev/null          # replaced by the emulator's pty (needlerig demo) or --port
+  baud: 115200
+  echo: auto
+  timeout_s: 0.05          # per attempt; a dropped reply costs one timeout, then a retry
+  retries: 2
+axes:
+  insertion:               # module 1: linear stage, 2 mm lead -> 0.0000390625 mm/ustep
+    address: 1
+    lead_mm: 2.0
+    min_mm: 0.0
+    max_mm: 150.0
+    max_speed_usteps_s: 204800      # 8 mm/s (simulated time; the emulator is stepped)
+    max_accel_usteps_s2: 409600
+    run_current: 128
+    standby_current: 8
+    microsteps: 256
+  rotation:                # module 2: 25600 usteps = 180 deg
+    address: 2
+    min_deg: -720.0
+    max_deg: 720.0
+    left_bevel_deg: 0.0    # the emulated needle curves left at 0 deg (sim.needle.bevel_at_zero)
+    max_speed_usteps_s: 102400
+    max_accel_usteps_s2: 204800
+    run_current: 128
+    standby_current: 8
+  boot_marker_variable: 42
+camera:
+  source: sim              # the emulator's camera in this process; for another process:
+                           # source: url, url: http://127.0.0.1:PORT/snapshot.png, place_url: http://127.0.0.1:PORT
+  timeout_s: 2.0
+  calibration:             # matches sim.camera (0.4265 mm/px, tissue origin at px (20, 40))
+    kind: scale
+    mm_per_px: 0.4265
+    origin_px: [20.0, 40.0]
+procedure:
+  closed_loop: true
+  nominal_radius_mm: 64.0  # believed before the calibration insertion
+  calibration_entry_x_mm: 40.0
+  calibration_angle_deg: 90.0
+  calibration_depth_mm: 45.0
+  entry_range_mm: [20.0, 230.0]
+  max_depth_mm: 140.0
+  min_turn_depth_mm: 2.0
+  targets_mm: [[89.1, 68.2], [102.4, 64.0]]   # the paper's Example 1
+  tolerance_mm: 1.0
+  poll_s: 0.05
+  stall_s: 0.5
+  correction:
+    enabled: true
+    lead_mm: 22.0
+    margin_mm: 1.6
+journal:
+  path: null               # needlerig demo --out DIR writes DIR/journal.jsonl
+control:
+  socket_path: /tmp/needlerig-sim.sock
+  mode: "0600"

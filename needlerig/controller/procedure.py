@@ -16,12 +16,14 @@ Interface (for the daemon, ``needlerig ctl``/``menu`` and the demo) -- stable::
                      initial=State.disconnected,  # a restarted daemon passes the recovered state ...
                      fault_reason=None)           # ... and the reason when that is State.fault
     proc.machine            # the ProcedureMachine (its listeners, options(), to_mermaid())
-    proc.rig                # the Rig (depth_mm / bevel_deg, stop_all, read_usteps, boot markers)
+    proc.rig                # the Rig (depth_mm / bevel_deg, stop_all, read_usteps, boot markers);
+                            # None until connect
     proc.status() -> dict   # JSON-able: {"state", "fault_reason", "depth_mm", "bevel_deg" (read from
                             #  the drives, None when the bus is closed), "moving", "target" (number of
-                            #  the current/next target or None), "targets_mm", "plan" (dict or None),
-                            #  "next_step", "radius_mm", "closed_loop", "measurements" [list of dicts],
-                            #  "bus" (BusCounters as dict), "last_error", "phase_times_s"}
+                            #  the current/next target or None), "next_trigger", "targets_mm", "plan"
+                            #  (dict or None), "next_steps", "radius_mm", "closed_loop",
+                            #  "measurements" [list of dicts], "bus" (BusCounters as dict),
+                            #  "last_error", "phases"}
     proc.triggers() -> list[str]   # operator triggers allowed now (guards probed)
     proc.trigger(name, **kwargs) -> State
                             # fire one operator trigger; phases that move the needle run until
@@ -33,10 +35,1193 @@ Interface (for the daemon, ``needlerig ctl``/``menu`` and the demo) -- stable::
                             # both axes at once (MST on each), then the machine goes to stopping;
                             # the running motion wait ends within one poll period.
     proc.add_listener(callback) -> unsubscribe   # callback(StateChange | Refusal), see machine.py
+    proc.next_trigger() -> str | None             # what the plan does next (for run_all / a menu hint)
     proc.run_all(progress=None) -> ProcedureReport   # every phase automatically (demo, tests)
     proc.report() -> ProcedureReport               # needlerig.controller.report
     proc.close()            # stop the axes if moving, close bus, camera and journal (idempotent)
 
 Journal: every transition (machine listener), every commanded absolute target (before it is
-sent) and every confirmed position, measurements, plans and step progress.
+sent, by :class:`~needlerig.controller.rig.Rig`), every confirmed position, measurements,
+plans and step progress.
+
+Motion: a phase that moves the needle queues *segments* (absolute depth or bevel targets, and
+measurements between them) and returns; :meth:`Procedure.trigger` then runs them outside the
+machine's lock, polling position and the position-reached flag every ``poll_s`` on the clock,
+with a stall detector (no progress for ``stall_s``) and a move timeout, and fires the
+completion trigger. :meth:`Procedure.abort` can therefore always get in.
+
+Closed loop (``procedure.closed_loop``): after every measurement the port, insertion angle and
+radius are re-estimated from the observed track (a least-squares fit of the arc chain the
+executed steps make, seeded by a circle fit), and the remaining steps are re-planned on that
+body (``planner.replan``). With ``procedure.correction.enabled`` every insertion long enough
+stops ``lead_mm`` before its target, measures, and finishes on the measured state: straight on
+if the target lies on the continuation, else with one flip (an S-curve: the flip can only
+turn outwards, so insertions aim ``margin_mm`` to the inner side of their target). The extra
+turns are counted in the report.
+
+The machine table is :data:`PROCEDURE_TRANSITIONS`: machine.TRANSITIONS plus ``insert`` from
+``at_target`` (a plan may reach a target on the way to the next one: insert, insert) and the
+guard ``follows_plan`` on insert/retract/rotate (the operator cannot skip a plan step).
 """
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+import urllib.request
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from needlerig.clock import Clock, MonotonicClock
+from needlerig.controller.journal import Journal
+from needlerig.controller.machine import (MOTION_STATES, TRANSITIONS, Firing, ProcedureMachine, State,
+                                          StateChange, TransitionSpec, TriggerError)
+from needlerig.controller.report import PhaseTime, ProcedureReport, TargetResult
+from needlerig.controller.rig import INSERTION, ROTATION, Rig
+from needlerig.controller.rig_config import RigConfig
+from needlerig.errors import MoveTimeout, NotReadyError, PlanError, RigError, VisionError
+from needlerig.planner import Constraints, Plan, Step
+from needlerig.planner.geometry import Pose, advance
+from needlerig.planner.plan import Bevel, bevel_sign, flip
+
+_LOG = logging.getLogger(__name__)
+
+
+# ====================================================================== machine table
+def _procedure_table() -> tuple[TransitionSpec, ...]:
+    rows = []
+    for spec in TRANSITIONS:
+        if spec.trigger in ("insert", "retract", "rotate") and spec.by == "operator":
+            spec = replace(spec, guards=spec.guards + ("follows_plan",))
+        rows.append(spec)
+    insert = next(s for s in TRANSITIONS if s.trigger == "insert")
+    if State.at_target not in insert.sources:
+        rows.append(TransitionSpec("insert", (State.at_target,), State.inserting,
+                                   ("at_rest", "depth_within_limits", "follows_plan")))
+    return tuple(rows)
+
+
+PROCEDURE_TRANSITIONS: tuple[TransitionSpec, ...] = _procedure_table()
+
+
+class StallError(MoveTimeout):
+    """An axis made no progress towards its target for ``stall_s`` (it is stalled)."""
+
+
+# ====================================================================== values
+@dataclass(frozen=True)
+class Measurement:
+    """One vision measurement (tissue mm). ``true_tip_mm`` only on the emulated rig."""
+
+    kind: str  # "calibration" | "midcourse" | "target"
+    target: int | None
+    depth_mm: float
+    tip_mm: tuple[float, float]
+    track_points: int
+    confidence: float
+    true_tip_mm: tuple[float, float] | None = None
+    fit: dict[str, float] | None = None
+    time_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "target": self.target, "depth_mm": self.depth_mm, "tip_mm": list(self.tip_mm),
+                "track_points": self.track_points, "confidence": self.confidence,
+                "true_tip_mm": None if self.true_tip_mm is None else list(self.true_tip_mm),
+                "fit": self.fit, "time_s": self.time_s}
+
+
+@dataclass
+class _Segment:
+    kind: str  # "depth" | "bevel" | "call"
+    value: float = 0.0
+    fn: Callable[[], None] | None = None
+    step: Step | None = None  # the executed step this segment makes (insert/retract/rotate)
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class BodyEstimate:
+    """Port x, insertion angle and radius that best explain the observed track (mm, deg)."""
+
+    entry_x_mm: float
+    angle_deg: float
+    radius_mm: float
+    rms_mm: float
+    points: int
+
+
+# ====================================================================== sim link
+class HttpSimLink:
+    """The emulator's placement/truth endpoints when it runs in another process (POST /place, GET /truth)."""
+
+    def __init__(self, base_url: str, timeout_s: float = 2.0) -> None:
+        self.base = base_url.rstrip("/")
+        if self.base.endswith("/place"):
+            self.base = self.base[: -len("/place")]
+        self.timeout_s = timeout_s
+
+    def place(self, entry_x_mm: float, angle_deg: float) -> Any:
+        body = json.dumps({"entry_x_mm": entry_x_mm, "angle_deg": angle_deg}).encode()
+        req = urllib.request.Request(self.base + "/place", body, {"Content-Type": "application/json"})
+        with urllib.request.urlopen(req, timeout=self.timeout_s) as r:
+            return json.loads(r.read())
+
+    def true_tip_mm(self) -> tuple[float, float]:
+        with urllib.request.urlopen(self.base + "/truth", timeout=self.timeout_s) as r:
+            tip = json.loads(r.read())["needle"]["tip_mm"]
+        return float(tip[0]), float(tip[1])
+
+
+# ====================================================================== the procedure
+class Procedure:
+    """The machine's phases against a Rig, a frame source, vision and the planner (module doc)."""
+
+    def __init__(self, config: RigConfig, *, bus: Any = None, camera: Any = None, clock: Clock | None = None,
+                 journal: Journal | None = None, sim: Any = None, out_dir: str | Path | None = None,
+                 initial: State = State.disconnected, fault_reason: str | None = None,
+                 on_progress: Callable[[str], None] | None = None) -> None:
+        self.config = config
+        self.p = config.procedure
+        self.clock: Clock = clock or MonotonicClock()
+        self._injected_bus = bus
+        self._bus = None
+        self._camera = camera
+        self._own_camera = camera is None
+        self.sim = sim if sim is not None else (HttpSimLink(config.camera.place_url) if config.camera.place_url else None)
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._own_journal = journal is None and config.journal.path is not None
+        self.journal = journal if journal is not None else (Journal.open(config.journal.path) if config.journal.path else None)
+        self.rig: Rig | None = None
+        self._progress = on_progress
+        # procedure state
+        self.closed_loop = self.p.closed_loop
+        self.radius_mm: float | None = None
+        self.calibration = None  # CameraCalibration
+        self.targets_mm: tuple[tuple[float, float], ...] | None = None
+        self.plan: Plan | None = None
+        self.aim_angle_deg: float | None = None
+        self.queue: list[Step] = []
+        self.executed: list[Step] = []
+        self.executed_start_bevel: Bevel | None = None
+        self.body: BodyEstimate | None = None
+        self.measurements: list[Measurement] = []
+        self.reached: dict[int, Measurement] = {}
+        self.placement: Any = None
+        self.extra_turns = 0
+        self.replans = 0
+        self.last_error: str | None = None
+        self.phase_times: list[PhaseTime] = []
+        self._phase_start: tuple[str, str, float, float] | None = None
+        self._reference = None  # vision reference frame (needle outside)
+        self._port_mm: tuple[float, float] | None = None
+        self._segments: deque[_Segment] | None = None
+        self._completion: str | None = None
+        self._abort = threading.Event()
+        self._busy = threading.Lock()
+        self._moving_flag = False
+        self._overlay_index = 0
+        self._current_target: int | None = None
+        self._closed = False
+        self.machine = ProcedureMachine(self, initial=initial, fault_reason=fault_reason, table=PROCEDURE_TRANSITIONS)
+        if self.journal is not None:
+            self.machine.add_listener(self.journal.record_event)
+        self.machine.add_listener(self._time_phases)
+
+    # ------------------------------------------------------------------ public API
+    def add_listener(self, callback: Callable[[Any], None]) -> Callable[[], None]:
+        return self.machine.add_listener(callback)
+
+    @property
+    def state(self) -> State:
+        return self.machine.state
+
+    def triggers(self) -> list[str]:
+        """Operator triggers allowed now, guards probed (for a menu)."""
+        return [o.trigger for o in self.machine.options(by="operator") if o.allowed]
+
+    def next_trigger(self) -> str | None:
+        """The operator trigger the procedure would fire next (None when there is nothing to do)."""
+        s = self.machine.state
+        nxt = {State.disconnected: "connect", State.idle: "setup", State.ready: "calibrate",
+               State.planned: "align", State.aligned: "insert", State.aligned_for_next: "insert",
+               State.stopping: "withdraw"}
+        if s in nxt:
+            return nxt[s]
+        if s is State.calibrated:
+            return "set_targets" if (self.targets_mm or self.p.targets_mm) else None
+        if s is State.targeted:
+            return "plan"
+        if s is State.at_target:
+            return self.queue[0].op if self.queue else "withdraw"
+        return None
+
+    def trigger(self, name: str, **kwargs: Any) -> State:
+        """Fire operator trigger ``name`` and run the motion it starts to completion (module doc)."""
+        if not self._busy.acquire(blocking=False):
+            raise NotReadyError(f"cannot fire {name!r}: a phase is running (abort is always possible)")
+        try:
+            self._abort.clear()
+            self.machine.fire(name, **kwargs)
+            self._drive()
+            return self.machine.state
+        finally:
+            self._busy.release()
+
+    def set_targets(self, targets_mm: Any) -> State:
+        return self.trigger("set_targets", targets_mm=[(float(x), float(y)) for x, y in targets_mm])
+
+    def abort(self) -> None:
+        """Stop both axes now (any thread), then take the machine to stopping."""
+        self._abort.set()
+        if self.rig is not None:
+            problems = self.rig.stop_all()
+            if problems:
+                self.last_error = "; ".join(problems)
+        try:
+            self.machine.fire("abort")
+        except TriggerError:
+            pass
+
+    def run_all(self, progress: Callable[[str], None] | None = None) -> ProcedureReport:
+        """Run every phase automatically from the current state to done (or fault/stopping)."""
+        if progress is not None:
+            self._progress = progress
+        if self.machine.state is State.calibrated and not self.targets_mm and not self.p.targets_mm:
+            raise PlanError("no targets: give them in procedure.targets_mm or with set_targets")
+        while self.machine.state not in (State.done, State.fault):
+            name = self.next_trigger()
+            if name is None:
+                break
+            if name == "set_targets":
+                self.set_targets(self.targets_mm or self.p.targets_mm)
+            else:
+                self.trigger(name)
+            if self.machine.state is State.stopping and name != "withdraw":
+                break
+        if self.machine.state is State.fault:
+            self._say(f"fault: {self.machine.fault_reason}")
+        return self.report()
+
+    def status(self) -> dict[str, Any]:
+        depth = bevel = None
+        moving = None
+        if self.rig is not None:
+            try:
+                pos = self.rig.position()
+                depth, bevel = pos.depth_mm, pos.bevel_deg
+                moving = self.rig.is_moving()
+            except RigError as exc:
+                self.last_error = str(exc)
+        nxt = next((s.target for s in self.queue if s.op == "insert"), None)
+        return {
+            "state": self.machine.state.value, "fault_reason": self.machine.fault_reason,
+            "depth_mm": depth, "bevel_deg": bevel, "moving": moving,
+            "target": nxt, "next_trigger": self.next_trigger(),
+            "targets_mm": None if self.targets_mm is None else [list(t) for t in self.targets_mm],
+            "plan": None if self.plan is None else self.plan.to_dict(),
+            "next_steps": [s.to_dict() for s in self.queue],
+            "radius_mm": self.radius_mm, "closed_loop": self.closed_loop,
+            "measurements": [m.to_dict() for m in self.measurements],
+            "bus": None if self._bus is None else dict(vars(self._bus.counters)),
+            "last_error": self.last_error,
+            "phases": [t.to_dict() for t in self.phase_times],
+        }
+
+    def report(self) -> ProcedureReport:
+        targets = self.targets_mm or ()
+        rows = []
+        for k, t in enumerate(targets, start=1):
+            m = self.reached.get(k)
+            rows.append(TargetResult(k, (float(t[0]), float(t[1])), None if m is None else m.tip_mm,
+                                     None if m is None else m.true_tip_mm))
+        damage = float(sum(s.length_mm or 0.0 for s in self.executed if s.op == "insert"))
+        turns = sum(1 for s in self.executed if s.op == "rotate")
+        return ProcedureReport(
+            targets=tuple(rows), closed_loop=self.closed_loop, radius_estimate_mm=self.radius_mm,
+            tissue_damage_mm=damage, planned_damage_mm=None if self.plan is None else self.plan.tissue_damage_mm,
+            turns=turns, planned_turns=None if self.plan is None else self.plan.turns, extra_turns=self.extra_turns,
+            phases=tuple(self.phase_times), state=self.machine.state.value, fault_reason=self.machine.fault_reason,
+            entry_mm=None if self.plan is None else self.plan.entry_mm,
+            true_entry_mm=None if self.placement is None else self._placement_entry(),
+            replans=self.replans)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._bus is not None and self.rig is not None and self._moving_flag:
+                self.rig.stop_all()
+        finally:
+            if self._bus is not None and self._injected_bus is None:
+                self._bus.close()
+            if self._camera is not None and self._own_camera:
+                try:
+                    self._camera.close()
+                except Exception:  # closing a camera must not hide the real outcome
+                    _LOG.exception("closing the camera")
+            if self.journal is not None and self._own_journal:
+                self.journal.close()
+
+    def __enter__(self) -> "Procedure":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ motion driver
+    def _drive(self) -> None:
+        """Run queued segments of the current phase, then fire its completion trigger."""
+        while self._segments is not None:
+            segments, completion = self._segments, self._completion
+            self._segments, self._completion = None, None
+            state = self.machine.state
+            try:
+                done = self._run_segments(segments)
+            except Exception as exc:  # any error during motion: stop both axes, fault with the reason
+                reason = f"{type(exc).__name__}: {exc}"
+                self.last_error = reason
+                if self.rig is not None:
+                    self.rig.stop_all()
+                self._moving_flag = False
+                if self.machine.state is not State.fault:
+                    try:
+                        self.machine.fire("fault", reason=reason)
+                    except TriggerError:
+                        pass
+                return
+            self._moving_flag = False
+            if not done or self._abort.is_set():
+                return
+            if completion is not None and self.machine.state is state:
+                try:
+                    self.machine.fire(completion)
+                except TriggerError:
+                    if not self._abort.is_set():
+                        raise
+
+    def _run_segments(self, segments: deque[_Segment]) -> bool:
+        assert self.rig is not None
+        while segments:
+            if self._abort.is_set():
+                return False
+            seg = segments.popleft()
+            if seg.kind == "call":
+                assert seg.fn is not None
+                seg.fn()
+                continue
+            name = INSERTION if seg.kind == "depth" else ROTATION
+            axis = self.rig.axis(name)
+            start = axis.position_usteps()
+            self._moving_flag = True
+            target = self.rig.move_depth(seg.value) if name == INSERTION else self.rig.move_bevel(seg.value)
+            ok = self._wait(name, start, target)
+            pos = self.rig.confirm(name)
+            if not ok:
+                return False
+            if seg.step is not None:
+                self._record_step(seg.step, pos.depth_mm if name == INSERTION else None, start, name)
+        return True
+
+    def _record_step(self, step: Step, depth_after_mm: float | None, start_usteps: int, name: str) -> None:
+        if step.op in ("insert", "retract") and depth_after_mm is not None:
+            assert self.rig is not None
+            moved = abs(depth_after_mm - self.rig.insertion.units.from_usteps(start_usteps))
+            step = replace(step, length_mm=moved)
+        if step.op == "insert" and self.executed_start_bevel is None:
+            self.executed_start_bevel = self._current_bevel()
+        self.executed.append(step)
+
+    def _wait(self, name: str, start_usteps: int, target_usteps: int) -> bool:
+        """Poll until ``target_usteps`` is reached (True) or an abort (False); stall/timeout raise."""
+        assert self.rig is not None
+        axis = self.rig.axis(name)
+        cfg = self.config.axes.insertion if name == INSERTION else self.config.axes.rotation
+        distance = abs(target_usteps - start_usteps)
+        v, a = float(cfg.max_speed_usteps_s), float(cfg.max_accel_usteps_s2)
+        expected_s = distance / v + 2.0 * v / a
+        now = self.clock.now()
+        deadline = now + 2.0 * expected_s + self.p.move_timeout_margin_s
+        last_pos, last_change = start_usteps, now
+        while True:
+            if self._abort.is_set():
+                return False
+            pos = axis.position_usteps()
+            if pos == target_usteps and axis.is_reached():
+                return True
+            now = self.clock.now()
+            if pos != last_pos:
+                last_pos, last_change = pos, now
+            elif now - last_change >= self.p.stall_s:
+                raise StallError(f"{name} axis stalled at {axis.units.from_usteps(pos):.3f} {axis.units.name} "
+                                 f"(target {axis.units.from_usteps(target_usteps):.3f} {axis.units.name}, "
+                                 f"no progress for {now - last_change:.2f} s)")
+            if now >= deadline:
+                raise MoveTimeout(f"{name} axis did not reach {axis.units.from_usteps(target_usteps):.3f} "
+                                  f"{axis.units.name} in time (at {axis.units.from_usteps(pos):.3f})")
+            self.clock.sleep(self.p.poll_s)
+
+    def _start(self, segments: list[_Segment], completion: str | None) -> None:
+        self._segments = deque(segments)
+        self._completion = completion
+
+    # ------------------------------------------------------------------ helpers
+    def _say(self, text: str) -> None:
+        _LOG.info("%s", text)
+        if self._progress is not None:
+            self._progress(text)
+
+    def _time_phases(self, event: Any) -> None:
+        if not isinstance(event, StateChange) or event.internal:
+            return
+        now, wall = self.clock.now(), time.monotonic()
+        if self._phase_start is not None:
+            state, trig, t0, w0 = self._phase_start
+            self.phase_times.append(PhaseTime(state, trig, t0, now - t0, wall - w0))
+        self._phase_start = (event.dest.value, event.trigger, now, wall)
+
+    def _note(self, text: str, **fields: Any) -> None:
+        if self.journal is not None:
+            self.journal.note(text, **fields)
+
+    def _current_bevel(self) -> Bevel:
+        assert self.rig is not None
+        angle = self.rig.bevel_deg()
+        left = self.config.axes.rotation.left_bevel_deg
+        return "left" if math.cos(math.radians(angle - left)) > 0 else "right"
+
+    def _bevel_angle(self, bevel: Bevel) -> float:
+        return self.config.axes.rotation.bevel_deg(bevel)
+
+    def _depth_now(self) -> float:
+        assert self.rig is not None
+        return self.rig.depth_mm()
+
+    def _constraints(self) -> Constraints:
+        return Constraints(entry_range_mm=tuple(self.p.entry_range_mm), max_depth_mm=self.p.max_depth_mm,
+                           min_turn_depth_mm=self.p.min_turn_depth_mm)
+
+    def _placement_entry(self) -> tuple[float, float] | None:
+        pl = self.placement
+        if pl is None:
+            return None
+        x = pl["entry_x_mm"] if isinstance(pl, dict) else getattr(pl, "entry_x_mm", None)
+        return None if x is None else (float(x), 0.0)
+
+    def _frame(self):
+        return self._camera_source().read().image
+
+    def _camera_source(self):
+        if self._camera is None:
+            from needlerig.vision.camera import ImageFolderSource, SimulatedSource, VideoCaptureSource, open_source
+
+            c = self.config.camera
+            if c.source == "sim":
+                if self.sim is None or not hasattr(self.sim, "camera"):
+                    raise VisionError("camera.source sim needs the emulated rig in this process")
+                self._camera = SimulatedSource(self.sim.camera, timeout_s=c.timeout_s, clock=self.clock)
+            elif c.source == "device":
+                self._camera = VideoCaptureSource(c.device, timeout_s=c.timeout_s)
+            elif c.source == "folder":
+                self._camera = ImageFolderSource(c.folder, timeout_s=c.timeout_s)
+            else:
+                self._camera = open_source(c.url, timeout_s=c.timeout_s)
+        return self._camera
+
+    def _true_tip(self) -> tuple[float, float] | None:
+        if self.sim is None:
+            return None
+        try:
+            if hasattr(self.sim, "truth"):
+                t = self.sim.truth().needle.tip_mm
+                return float(t[0]), float(t[1])
+            return self.sim.true_tip_mm()
+        except Exception as exc:  # the truth is for the report only
+            _LOG.warning("no true tip from the emulator: %s", exc)
+            return None
+
+    def _save(self, name: str, image) -> None:
+        if self.out_dir is None:
+            return
+        import cv2
+
+        self._overlay_index += 1
+        cv2.imwrite(str(self.out_dir / f"{self._overlay_index:02d}_{name}.png"), image)
+
+    # ------------------------------------------------------------------ vision
+    def _make_calibration(self):
+        from needlerig.vision.calibrate import CameraCalibration
+        from needlerig.vision.camera import read_image
+
+        c = self.config.camera.calibration
+        if c.kind == "scale":
+            return CameraCalibration.from_scale(c.mm_per_px, tuple(c.origin_px), x_axis_angle_deg=c.x_axis_angle_deg,
+                                                flip_y=c.flip_y)
+        if c.kind == "points":
+            return CameraCalibration.from_points(np.array(c.px_points), np.array(c.mm_points))
+        if c.kind == "file":
+            return CameraCalibration.load_yaml(c.file)
+        return CameraCalibration.from_checkerboard(read_image(c.image), tuple(c.pattern), c.square_mm)
+
+    def _detect(self, port_x_mm: float):
+        """Detect the needle in a new frame; returns (detection, track_mm (N,2), tip_mm, frame)."""
+        from needlerig.vision.needle import detect_needle
+
+        if self._reference is None or self.calibration is None:
+            raise VisionError("no reference frame (align first)")
+        frame = self._frame()
+        cal = self.calibration
+        det = detect_needle(frame, self._reference, cal.port_px(port_x_mm), into_tissue_px=cal.into_tissue_px(port_x_mm))
+        track_mm = cal.px_to_mm(np.asarray(det.track_px, dtype=float))
+        tip = cal.px_to_mm(np.asarray(det.tip_px, dtype=float))
+        return det, track_mm, (float(tip[0]), float(tip[1])), frame
+
+    def _measure(self, kind: str, target: int | None) -> tuple[Measurement, np.ndarray]:
+        assert self._port_mm is not None
+        det, track, tip, frame = self._detect(self._port_mm[0])
+        true_tip = self._true_tip()
+        m = Measurement(kind, target, self._depth_now(), tip, int(len(track)), float(det.confidence), true_tip,
+                        time_s=self.clock.now())
+        if self.out_dir is not None:
+            from needlerig.vision.overlay import draw_detection, draw_tips
+
+            img = draw_detection(frame, det)
+            if target is not None and self.targets_mm:
+                img = draw_tips(img, [det.tip_px], self.calibration, expected_mm=[self.targets_mm[target - 1]])
+            self._save(f"{kind}_{target or 0}", img)
+        return m, track
+
+    def _record_measurement(self, m: Measurement) -> None:
+        self.measurements.append(m)
+        if self.journal is not None:
+            self.journal.measurement(m.kind, m.to_dict(), target=m.target, step=len(self.executed))
+
+    # ------------------------------------------------------------------ phases
+    def on_enter_disconnected(self, firing: Firing) -> None:
+        if self._bus is not None and self._injected_bus is None:
+            self._bus.close()
+        self._bus, self.rig = None, None
+
+    def on_enter_idle(self, firing: Firing) -> None:
+        if firing.trigger == "connect" or self.rig is None:
+            from needlerig.protocol.bus import TmclBus
+
+            b = self.config.bus
+            self._bus = self._injected_bus or TmclBus(b.port, baudrate=b.baud, echo=b.echo, timeout_s=b.timeout_s,
+                                                      retries=b.retries, host_address=b.host_address, clock=self.clock)
+            self.rig = Rig(self._bus, self.config.axes, clock=self.clock, journal=self.journal)
+            self._say(f"connect: bus {getattr(self._bus, 'port_name', self.config.bus.port)}")
+
+    def on_enter_ready(self, firing: Firing) -> None:
+        assert self.rig is not None
+        info = self.rig.setup()
+        self._note("setup done", firmware=info.firmware)
+        self._say("setup: firmware " + ", ".join(f"{k} {v}" for k, v in info.firmware.items())
+                  + "; speeds, currents, 256 microsteps configured and read back; axes zeroed")
+
+    def on_enter_calibrating(self, firing: Firing) -> None:
+        assert self.rig is not None
+        self.calibration = self._make_calibration()
+        p = self.p
+        x, a = p.calibration_entry_x_mm, p.calibration_angle_deg
+        if self.sim is not None and hasattr(self.sim, "place"):
+            self.sim.place(x, a)
+        self._port_mm = (x, 0.0)
+        self._reference = self._frame()
+        left = self._bevel_angle("left")
+        self._say(f"calibrate: camera mapping ({self.calibration.kind}); calibration insertion to "
+                  f"{p.calibration_depth_mm:g} mm at port x {x:g} mm")
+        self._start([_Segment("bevel", left), _Segment("depth", p.calibration_depth_mm),
+                     _Segment("call", fn=self._calibration_fit), _Segment("depth", 0.0)], "reached")
+
+    def _calibration_fit(self) -> None:
+        from needlerig.vision.circle import fit_circle
+
+        m, track = self._measure("calibration", None)
+        pts = track[track[:, 1] > 2.0]  # away from the sheath at the port
+        if len(pts) < 10:
+            raise VisionError(f"calibration track too short ({len(pts)} points)")
+        circle = fit_circle(pts, ordered=True)
+        h = math.radians(self.p.calibration_angle_deg)
+        to_centre = (circle.center[0] - self._port_mm[0], circle.center[1])
+        # the left normal of the insertion heading points to the centre of a left (CCW) curve
+        side = "left" if -math.sin(h) * to_centre[0] + math.cos(h) * to_centre[1] > 0 else "right"
+        r0 = self.p.nominal_radius_mm
+        if side != "left":
+            raise RigError(f"calibration: the needle curved {side} with the bevel at "
+                           f"{self._bevel_angle('left'):g} deg (axes.rotation.left_bevel_deg is wrong?)")
+        if abs(circle.radius - r0) > self.p.radius_tolerance_rel * r0:
+            raise RigError(f"calibration: radius {circle.radius:.1f} mm is more than "
+                           f"{100 * self.p.radius_tolerance_rel:.0f}% from the nominal {r0:g} mm")
+        self.radius_mm = float(circle.radius)
+        m = replace(m, fit={"radius_mm": circle.radius, "radius_stderr_mm": circle.radius_stderr, "rms_mm": circle.rms})
+        self._record_measurement(m)
+        self._say(f"calibrate: radius {circle.radius:.2f} mm (+- {circle.radius_stderr:.2f}) from "
+                  f"{len(pts)} track points; nominal was {r0:g} mm")
+
+    def on_enter_calibrated(self, firing: Firing) -> None:
+        self._note("calibrated", radius_mm=self.radius_mm)
+
+    def on_enter_targeted(self, firing: Firing) -> None:
+        targets = firing.kwargs.get("targets_mm")
+        self.targets_mm = tuple((float(x), float(y)) for x, y in (targets if targets is not None else self.p.targets_mm))
+        self.plan, self.queue = None, []
+        self._say("targets: " + ", ".join(f"P{i} ({x:g}, {y:g})" for i, (x, y) in enumerate(self.targets_mm, 1)))
+
+    def on_enter_planned(self, firing: Firing) -> None:
+        from needlerig.planner import plan as make_plan
+
+        assert self.targets_mm and self.radius_mm
+        self.plan = make_plan(list(self.targets_mm), self.radius_mm, entry_range_mm=tuple(self.p.entry_range_mm),
+                              constraints=self._constraints())
+        self.queue = list(self.plan.steps)
+        self.executed, self.executed_start_bevel, self.reached = [], None, {}
+        self.aim_angle_deg = self.plan.insertion_angle_deg
+        if self.journal is not None:
+            self.journal.plan(self.plan, first_step=0)
+        pl = self.plan
+        self._say(f"plan: port x {pl.entry_mm[0]:.2f} mm, angle {pl.insertion_angle_deg:.2f} deg, bevel "
+                  f"{pl.initial_bevel}, order {'-'.join(f'P{k}' for k in pl.order)}, damage "
+                  f"{pl.tissue_damage_mm:.2f} mm, {pl.turns} turn(s); steps: "
+                  + ", ".join(_step_text(s) for s in pl.steps))
+        if self.out_dir is not None:
+            from needlerig.plots import plot_plan
+            from needlerig.vision.overlay import draw_plan
+
+            plot_plan(pl, self.out_dir / "plan.png")
+            self._save("plan", draw_plan(self._frame(), pl, self.calibration))
+
+    def on_enter_aligned(self, firing: Firing) -> None:
+        assert self.plan is not None
+        pl = self.plan
+        angle = pl.insertion_angle_deg
+        corr = self.p.correction
+        if self.closed_loop and corr.enabled and self.queue and self.queue[0].op == "insert" \
+                and (self.queue[0].length_mm or 0.0) >= corr.lead_mm + corr.min_first_mm + 5.0:
+            angle, first_len = _biased_first_arc(pl.entry_mm, angle, pl.initial_bevel, self.radius_mm,
+                                                 pl.targets_mm[self.queue[0].target - 1], self.p.correction.margin_mm)
+            self.queue[0] = replace(self.queue[0], length_mm=first_len)
+        self.aim_angle_deg = angle
+        if self.sim is not None and hasattr(self.sim, "place"):
+            self.placement = self.sim.place(pl.entry_mm[0], angle)
+        self._port_mm = (pl.entry_mm[0], 0.0)
+        self._reference = self._frame()
+        if self.out_dir is not None:
+            from needlerig.vision.overlay import draw_plan
+
+            guide = replace(pl, insertion_angle_deg=angle)
+            self._save("align_guide", draw_plan(self._reference, guide, self.calibration, guide_length_mm=40.0))
+        self._say(f"align: needle at port x {pl.entry_mm[0]:.2f} mm, angle {angle:.2f} deg"
+                  + (f" (aimed {angle - pl.insertion_angle_deg:+.2f} deg for the correction)" if angle != pl.insertion_angle_deg else "")
+                  + "; operator confirmed")
+
+    def on_enter_inserting(self, firing: Firing) -> None:
+        step = self.queue.pop(0)
+        depth = self._depth_now()
+        bevel = self.plan.initial_bevel if not self.executed else self._current_bevel()
+        segs: list[_Segment] = []
+        if not self.executed:  # outside the tissue: set the initial bevel first
+            segs.append(_Segment("bevel", self._bevel_angle(bevel)))
+        length = float(step.length_mm or 0.0)
+        corr = self.p.correction
+        split = self.closed_loop and corr.enabled and length >= corr.lead_mm + corr.min_first_mm
+        self._current_target = step.target
+        if split:
+            first = length - corr.lead_mm
+            segs.append(_Segment("depth", depth + first, step=Step("insert", length_mm=first, target=None)))
+            segs.append(_Segment("call", fn=lambda: self._midcourse(step.target)))
+        else:
+            segs.append(_Segment("depth", depth + length, step=Step("insert", length_mm=length, target=step.target)))
+        if self.journal is not None:
+            self.journal.step(len(self.executed), "insert", "started")
+        self._say(f"insert: {length:.2f} mm towards P{step.target}" + (f" (stopping {corr.lead_mm:g} mm before it to "
+                                                                        f"measure)" if split else ""))
+        self._start(segs, "reached")
+
+    def _midcourse(self, target: int) -> None:
+        """Measure part way, re-estimate the body, and finish the insertion on the real state."""
+        m, track = self._measure("midcourse", target)
+        est = self._estimate_body(track, m.tip_mm)
+        m = replace(m, fit=_fit_dict(est))
+        self._record_measurement(m)
+        pose, bevel = self._model_tip(est)
+        tgt = self.targets_mm[target - 1]
+        finish = _finish_insertion(pose, bevel, est.radius_mm, tgt, self.p.correction.continue_tolerance_mm)
+        depth = self._depth_now()
+        segs: list[_Segment] = []
+        for st in finish:
+            if st.op == "insert":
+                depth += st.length_mm
+                segs.append(_Segment("depth", depth, step=st))
+            else:
+                ang = self._bevel_angle(flip(self._bevel_after(segs, bevel)))
+                segs.append(_Segment("bevel", ang, step=Step("rotate", angle_deg=180.0)))
+        flips = sum(1 for s in finish if s.op == "rotate")
+        self.extra_turns += flips
+        self._say(f"  mid-course: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, fit port x {est.entry_x_mm:.2f} "
+                  f"angle {est.angle_deg:.2f} r {est.radius_mm:.2f} (rms {est.rms_mm:.3f} mm); finish "
+                  + ", ".join(_step_text(s) for s in finish) + (f" (+{flips} turn)" if flips else ""))
+        assert self._segments is None
+        # run the finishing segments now, within this phase
+        pending = deque(segs)
+        if not self._run_segments(pending):
+            return
+        self.executed[-1] = replace(self.executed[-1], target=target)
+
+    def _bevel_after(self, segs: list[_Segment], bevel: Bevel) -> Bevel:
+        for s in segs:
+            if s.kind == "bevel":
+                bevel = flip(bevel)
+        return bevel
+
+    def on_enter_measuring(self, firing: Firing) -> None:
+        target = self._current_target
+        if self.journal is not None:
+            self.journal.step(len(self.executed) - 1, "insert", "done")
+        m, track = self._measure("target", target)
+        if self.closed_loop:
+            est = self._estimate_body(track, m.tip_mm)
+            m = replace(m, fit=_fit_dict(est))
+        self._record_measurement(m)
+        self.reached[target] = m
+        t = self.targets_mm[target - 1]
+        err = math.hypot(m.tip_mm[0] - t[0], m.tip_mm[1] - t[1])
+        true_txt = ""
+        if m.true_tip_mm is not None:
+            true_txt = f", true tip error {math.hypot(m.true_tip_mm[0] - t[0], m.true_tip_mm[1] - t[1]):.3f} mm"
+        self._say(f"measure: P{target} tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, measured error {err:.3f} mm"
+                  + true_txt)
+        if self.closed_loop:
+            self._replan_remaining()
+        self.machine.fire("measured")
+
+    def on_enter_at_target(self, firing: Firing) -> None:
+        pass
+
+    def on_enter_retracting(self, firing: Firing) -> None:
+        step = self.queue.pop(0)
+        depth = self._depth_now() - float(step.length_mm or 0.0)
+        self._say(f"retract: {step.length_mm:.2f} mm to depth {depth:.2f} mm")
+        self._start([_Segment("depth", depth, step=step)], "reached")
+
+    def on_enter_rotating(self, firing: Firing) -> None:
+        if self.queue and self.queue[0].op == "rotate":
+            step = self.queue.pop(0)
+            new = flip(self._current_bevel())
+            self._say(f"rotate: 180 deg (bevel {new})")
+            self._start([_Segment("bevel", self._bevel_angle(new), step=step)], "reached")
+        else:  # a plan may retract without flipping: nothing to turn
+            self._start([], "reached")
+
+    def on_enter_aligned_for_next(self, firing: Firing) -> None:
+        pass
+
+    def on_enter_withdrawing(self, firing: Firing) -> None:
+        self._say("withdraw: back to the port")
+        depth = self._depth_now()
+        self._start([_Segment("depth", 0.0, step=Step("retract", length_mm=depth) if depth > 0 else None)], "reached")
+
+    def on_enter_done(self, firing: Firing) -> None:
+        self.queue = []
+        self._say("done: needle withdrawn")
+        if self.out_dir is not None and self.plan is not None:
+            from needlerig.plots import plot_plan
+
+            tips = [self.reached[k].tip_mm for k in sorted(self.reached)]
+            plot_plan(self.plan, self.out_dir / "result.png", measured_mm=tips or None,
+                      title=f"{'closed' if self.closed_loop else 'open'} loop: measured tips")
+
+    def on_enter_fault(self, firing: Firing) -> None:
+        self._stop_quietly()
+        self._say(f"FAULT: {self.machine.fault_reason} (both axes stopped)")
+
+    def on_enter_stopping(self, firing: Firing) -> None:
+        self._abort.set()
+        self._stop_quietly()
+        self._say("abort: both axes stopped")
+
+    def _stop_quietly(self) -> None:
+        self._segments = None
+        if self.rig is not None:
+            problems = self.rig.stop_all()
+            if problems:
+                self.last_error = "; ".join(problems)
+            try:
+                self.rig.confirm()
+            except RigError as exc:
+                self.last_error = str(exc)
+
+    # ------------------------------------------------------------------ actions
+    def jog(self, firing: Firing) -> None:
+        assert self.rig is not None
+        axis, step = firing.kwargs["axis"], float(firing.kwargs["step"])
+        now = self.rig.depth_mm() if axis == INSERTION else self.rig.bevel_deg()
+        self._say(f"jog: {axis} by {step:+g} to {now + step:g}")
+        self._start([_Segment("depth" if axis == INSERTION else "bevel", now + step)], None)
+
+    def stop_all(self, firing: Firing) -> None:
+        if self.rig is not None:
+            self.rig.stop_all()
+
+    # ------------------------------------------------------------------ guards
+    def at_rest(self, firing: Firing) -> bool:
+        if self._moving_flag:
+            return False
+        if self.rig is None:
+            return True
+        try:
+            return not self.rig.is_moving()
+        except RigError:
+            return False
+
+    def radius_calibrated(self, firing: Firing) -> bool:
+        return self.radius_mm is not None
+
+    def targets_valid(self, firing: Firing) -> bool:
+        targets = firing.kwargs.get("targets_mm") if firing.trigger == "set_targets" else self.targets_mm
+        if targets is None and firing.trigger == "set_targets":
+            targets = self.p.targets_mm if not firing.probe else (self.p.targets_mm or [(1.0, 1.0)])
+        return self.target_problem(targets) is None
+
+    def target_problem(self, targets: Any) -> str | None:
+        """Why ``targets`` are not acceptable (None when they are)."""
+        try:
+            pts = [(float(x), float(y)) for x, y in targets]
+        except (TypeError, ValueError):
+            return f"targets must be (x, y) pairs in mm, got {targets!r}"
+        if not pts:
+            return "no targets"
+        ph, (lo, hi) = self.p.phantom, self.p.entry_range_mm
+        r = self.radius_mm or self.p.nominal_radius_mm
+        for i, (x, y) in enumerate(pts, 1):
+            if not (math.isfinite(x) and math.isfinite(y)):
+                return f"P{i} ({x}, {y}) is not finite"
+            if not (ph.xmin_mm <= x <= ph.xmax_mm and 0 < y <= ph.depth_mm):
+                return f"P{i} ({x:g}, {y:g}) mm lies outside the phantom"
+            if not (lo - 2 * r <= x <= hi + 2 * r) or y > 2 * r:
+                return f"P{i} ({x:g}, {y:g}) mm cannot be reached from the entry range {lo:g}..{hi:g} mm"
+        return None
+
+    def depth_within_limits(self, firing: Firing) -> bool:
+        if not self.queue or self.queue[0].op != "insert":
+            return False
+        if self.rig is None:
+            return False
+        try:
+            depth = self._depth_now() + float(self.queue[0].length_mm or 0.0)
+        except RigError:
+            return False
+        return 0.0 <= depth <= min(self.p.max_depth_mm, self.config.axes.insertion.max_mm)
+
+    def retract_not_past_port(self, firing: Firing) -> bool:
+        if not self.queue or self.queue[0].op != "retract" or self.rig is None:
+            return False
+        try:
+            return self._depth_now() - float(self.queue[0].length_mm or 0.0) > 1e-6
+        except RigError:
+            return False
+
+    def plan_complete(self, firing: Firing) -> bool:
+        return bool(self.targets_mm) and all(k in self.reached for k in range(1, len(self.targets_mm) + 1)) \
+            and not self.queue
+
+    def jog_within_limits(self, firing: Firing) -> bool:
+        if firing.probe:
+            return self.rig is not None and self.rig.is_set_up
+        if self.rig is None or not self.rig.is_set_up:
+            return False
+        axis, step = firing.kwargs.get("axis"), firing.kwargs.get("step")
+        if axis not in (INSERTION, ROTATION) or isinstance(step, bool) or not isinstance(step, (int, float)):
+            return False
+        try:
+            now = self.rig.depth_mm() if axis == INSERTION else self.rig.bevel_deg()
+            self.rig.axis(axis).units.check(now + float(step))
+        except RigError:
+            return False
+        return True
+
+    def follows_plan(self, firing: Firing) -> bool:
+        """The trigger is the plan's next step (insert/retract/rotate)."""
+        return bool(self.queue) and self.queue[0].op == firing.trigger
+
+    # ------------------------------------------------------------------ closed loop
+    def _estimate_body(self, track_mm: np.ndarray, tip_mm: tuple[float, float]) -> BodyEstimate:
+        assert self.plan is not None and self.radius_mm is not None
+        prior = self.body or BodyEstimate(self.plan.entry_mm[0], self.aim_angle_deg or self.plan.insertion_angle_deg,
+                                          self.radius_mm, 0.0, 0)
+        est = fit_body(track_mm, tip_mm, self.executed, self.executed_start_bevel or self.plan.initial_bevel, prior,
+                       radius_prior_mm=self.radius_mm)
+        self.body = est
+        return est
+
+    def _model_tip(self, est: BodyEstimate) -> tuple[Pose, Bevel]:
+        from needlerig.planner.steps import simulate
+
+        bevel0 = self.executed_start_bevel or self.plan.initial_bevel
+        poses = simulate((est.entry_x_mm, 0.0), est.angle_deg, bevel0, self.executed, est.radius_mm)
+        return poses[-1]
+
+    def _replan_remaining(self) -> None:
+        """Re-plan the remaining targets on the body the needle really made (closed loop)."""
+        from needlerig.planner.replan import replan
+
+        remaining = {k: self.targets_mm[k - 1] for k in range(1, len(self.targets_mm) + 1) if k not in self.reached}
+        if not remaining or self.body is None:
+            self.queue = [] if not remaining else self.queue
+            return
+        est = self.body
+        bevel0 = self.executed_start_bevel or self.plan.initial_bevel
+        args = ((est.entry_x_mm, 0.0), est.angle_deg, bevel0, list(self.executed), est.radius_mm)
+        try:
+            rp = replan(*args, remaining, constraints=self._constraints())
+            steps = list(rp.steps)
+            corr = self.p.correction
+            if corr.enabled and corr.margin_mm > 0 and len(steps) >= 3 and steps[0].op == "retract" \
+                    and steps[1].op == "rotate" and steps[2].op == "insert":
+                biased = _bias_targets(args, steps, remaining, corr.margin_mm)
+                if biased is not None:
+                    try:
+                        rb = replan(*args, biased, constraints=self._constraints())
+                        ins = next((st for st in rb.steps if st.op == "insert"), None)
+                        if rb.steps and rb.steps[0].op == "retract" and rb.order[:1] == rp.order[:1] \
+                                and ins is not None and (ins.length_mm or 0.0) >= corr.lead_mm + corr.min_first_mm:
+                            steps = list(rb.steps)
+                    except PlanError:
+                        pass
+        except PlanError as exc:
+            self._say(f"  re-plan failed ({exc}); keeping the remaining planned steps")
+            return
+        self.queue = steps
+        self.replans += 1
+        if self.journal is not None:
+            self.journal.note("re-plan", steps=[s.to_dict() for s in steps], entry_x_mm=est.entry_x_mm,
+                              angle_deg=est.angle_deg, radius_mm=est.radius_mm)
+        self.radius_mm = est.radius_mm
+        self._say("  re-plan on the measured body (port x %.2f, angle %.2f deg, r %.2f mm): %s"
+                  % (est.entry_x_mm, est.angle_deg, est.radius_mm, ", ".join(_step_text(s) for s in steps)))
+
+
+# ====================================================================== closed-loop geometry (pure)
+def _step_text(s: Step) -> str:
+    if s.op == "insert":
+        return f"insert {s.length_mm:.2f}" + (f" (P{s.target})" if s.target else "")
+    if s.op == "retract":
+        return f"retract {s.length_mm:.2f}"
+    return "rotate 180"
+
+
+def _fit_dict(est: BodyEstimate) -> dict[str, float]:
+    return {"entry_x_mm": est.entry_x_mm, "angle_deg": est.angle_deg, "radius_mm": est.radius_mm,
+            "rms_mm": est.rms_mm, "points": est.points}
+
+
+def _centre(pose: Pose, bevel: Bevel, r: float) -> np.ndarray:
+    s = bevel_sign(bevel)
+    return np.array([pose.x - s * r * math.sin(pose.heading_rad), pose.y + s * r * math.cos(pose.heading_rad)])
+
+
+def _along(pose: Pose, bevel: Bevel, r: float, point: np.ndarray) -> float:
+    """Arc length from ``pose`` (moving with ``bevel``) to the angular position of ``point`` (0..2 pi r)."""
+    c = _centre(pose, bevel, r)
+    s = bevel_sign(bevel)
+    phi0 = math.atan2(pose.y - c[1], pose.x - c[0])
+    phi = math.atan2(point[1] - c[1], point[0] - c[0])
+    return r * ((s * (phi - phi0)) % (2 * math.pi))
+
+
+def body_points(entry_x_mm: float, angle_deg: float, bevel: Bevel, steps: list[Step], radius_mm: float,
+                spacing_mm: float = 0.5) -> np.ndarray:
+    """The modelled needle body (N, 2) mm from the port to the tip after ``steps``."""
+    from needlerig.planner.replan import body_after
+
+    body, _ = body_after((entry_x_mm, 0.0), angle_deg, bevel, steps, radius_mm)
+    pts = [np.array([[entry_x_mm, 0.0]])]
+    for start, b, length in body:
+        n = max(int(math.ceil(length / spacing_mm)), 1)
+        s = np.linspace(0.0, length, n + 1)[1:]
+        k = bevel_sign(b) / radius_mm
+        h = start.heading_rad
+        pts.append(np.column_stack([start.x + (np.sin(h + k * s) - math.sin(h)) / k,
+                                    start.y - (np.cos(h + k * s) - math.cos(h)) / k]))
+    return np.vstack(pts)
+
+
+def _polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Distance (mm) of each point to a polyline."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    L2 = np.maximum((ab * ab).sum(axis=1), 1e-12)
+    ap = points[:, None, :] - a[None, :, :]
+    t = np.clip((ap * ab[None]).sum(axis=2) / L2[None], 0.0, 1.0)
+    proj = a[None] + t[..., None] * ab[None]
+    d = np.hypot(points[:, None, 0] - proj[..., 0], points[:, None, 1] - proj[..., 1])
+    return d.min(axis=1)
+
+
+def fit_body(track_mm: np.ndarray, tip_mm: tuple[float, float], steps: list[Step], bevel: Bevel,
+             prior: BodyEstimate, *, radius_prior_mm: float, tip_weight: float = 4.0,
+             prior_sigma: tuple[float, float, float] = (3.0, 3.0, 0.15), iterations: int = 30) -> BodyEstimate:
+    """Least-squares port x, angle and radius of the arc chain ``steps`` through the observed
+    track (distances of track points to the model body) and tip (model tip vs measured),
+    with weak priors (sigma: mm, deg, relative radius). Levenberg-Marquardt, numeric Jacobian."""
+    from needlerig.planner.steps import simulate
+
+    pts = np.asarray(track_mm, dtype=float)
+    pts = pts[pts[:, 1] > 1.5]  # the sheath region at the port is unreliable
+    if len(pts) > 160:
+        pts = pts[np.linspace(0, len(pts) - 1, 160).astype(int)]
+    tip = np.asarray(tip_mm, dtype=float)
+    p0 = np.array([prior.entry_x_mm, prior.angle_deg, prior.radius_mm])
+    sig = np.array([prior_sigma[0], prior_sigma[1], prior_sigma[2] * radius_prior_mm])
+    anchor = np.array([prior.entry_x_mm, prior.angle_deg, radius_prior_mm])
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        x, a, r = float(p[0]), float(p[1]), float(p[2])
+        line = body_points(x, a, bevel, steps, r)
+        d = _polyline_distance(pts, line) if len(pts) else np.zeros(0)
+        pose, _ = simulate((x, 0.0), a, bevel, steps, r)[-1]
+        return np.concatenate([d, tip_weight * (np.array([pose.x, pose.y]) - tip), (p - anchor) / sig])
+
+    p = p0.copy()
+    f = residuals(p)
+    cost = float(f @ f)
+    lam = 1e-3
+    steps_h = np.array([1e-4, 1e-4, 1e-3])
+    for _ in range(iterations):
+        J = np.empty((len(f), 3))
+        for j in range(3):
+            q = p.copy()
+            q[j] += steps_h[j]
+            J[:, j] = (residuals(q) - f) / steps_h[j]
+        A, g = J.T @ J, J.T @ f
+        improved = False
+        for _ in range(8):
+            try:
+                delta = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+            except np.linalg.LinAlgError:
+                break
+            q = p + delta
+            if q[2] <= 1.0:
+                lam *= 10
+                continue
+            fq = residuals(q)
+            cq = float(fq @ fq)
+            if cq < cost:
+                p, f, cost, lam, improved = q, fq, cq, max(lam / 10, 1e-9), True
+                break
+            lam *= 10
+        if not improved or np.all(np.abs(delta) < np.array([1e-5, 1e-5, 1e-4])):
+            break
+    d = f[: len(pts)]
+    rms = float(math.sqrt(float(d @ d) / max(len(d), 1)))
+    return BodyEstimate(float(p[0]), float(p[1]), float(p[2]), rms, int(len(pts)))
+
+
+def _finish_insertion(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], tol_mm: float) -> list[Step]:
+    """Steps from ``pose`` to ``target``: straight on if it lies on the continuation (within
+    ``tol_mm``), else one flip (insert s1, rotate, insert s2: an S-curve tangent to both
+    circles) when the target lies outside the present circle, else the closest point."""
+    T = np.asarray(target, dtype=float)
+    c1 = _centre(pose, bevel, r)
+    d1 = float(np.hypot(*(T - c1)))
+    along = _along(pose, bevel, r, T)
+    if abs(d1 - r) <= tol_mm or d1 < r or d1 > 3 * r:
+        return [Step("insert", length_mm=along)]
+    # circle C2 (radius r, other side) through T, tangent to C1: |c2 - c1| = 2r, |c2 - T| = r
+    base = T - c1
+    dd = d1
+    a = (4 * r * r - r * r + dd * dd) / (2 * dd)
+    h2 = 4 * r * r - a * a
+    if h2 < 0:
+        return [Step("insert", length_mm=along)]
+    h = math.sqrt(h2)
+    u = base / dd
+    perp = np.array([-u[1], u[0]])
+    best = None
+    for sgn in (1.0, -1.0):
+        c2 = c1 + a * u + sgn * h * perp
+        F = 0.5 * (c1 + c2)
+        s1 = _along(pose, bevel, r, F)
+        # heading at F along C1, then C2 with the other bevel
+        pf = advance(pose, s1, r, bevel)
+        s2 = _along(pf, flip(bevel), r, T)
+        total = s1 + s2
+        if best is None or total < best[0]:
+            best = (total, s1, s2)
+    assert best is not None
+    _, s1, s2 = best
+    steps = []
+    if s1 > 1e-6:
+        steps.append(Step("insert", length_mm=s1))
+    steps += [Step("rotate", angle_deg=180.0), Step("insert", length_mm=s2)]
+    return steps
+
+
+def _biased_first_arc(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, r: float,
+                      target: tuple[float, float], margin_mm: float) -> tuple[float, float]:
+    """Insertion angle whose arc from the port passes ``margin_mm`` inside ``target`` (so that
+    the target lies outside it, correctable by a flip), and the arc length to the target's
+    angular position on it. Falls back to the planned angle if no such angle is near."""
+    T = np.asarray(target, dtype=float)
+
+    def gap(a: float) -> float:
+        pose = Pose(entry_mm[0], entry_mm[1], math.radians(a))
+        return float(np.hypot(*(T - _centre(pose, bevel, r)))) - r - margin_mm
+
+    lo, hi = angle_deg - 10.0, angle_deg + 10.0
+    grid = np.linspace(lo, hi, 81)
+    vals = np.array([gap(a) for a in grid])
+    best = None
+    for i in range(len(grid) - 1):
+        if vals[i] == 0 or vals[i] * vals[i + 1] < 0:
+            a0, a1, f0 = grid[i], grid[i + 1], vals[i]
+            for _ in range(50):
+                m = 0.5 * (a0 + a1)
+                fm = gap(m)
+                if f0 * fm <= 0:
+                    a1 = m
+                else:
+                    a0, f0 = m, fm
+            cand = 0.5 * (a0 + a1)
+            if best is None or abs(cand - angle_deg) < abs(best - angle_deg):
+                best = cand
+    if best is None or not 0.0 < best < 180.0:
+        best = angle_deg
+    pose = Pose(entry_mm[0], entry_mm[1], math.radians(best))
+    return float(best), _along(pose, bevel, r, T)
+
+
+def _bias_targets(args: tuple, steps: list[Step], remaining: dict[int, tuple[float, float]],
+                  margin_mm: float) -> dict[int, tuple[float, float]] | None:
+    """Remaining targets with the next one moved ``margin_mm`` towards the centre of the arc
+    that reaches it after the planned retract and flip (aim inside: the flip corrects outwards)."""
+    from needlerig.planner.steps import simulate
+
+    entry, angle, bevel0, executed, r = args
+    poses = simulate(entry, angle, bevel0, executed + steps[:2], r)
+    pose, bevel = poses[-1]
+    k = steps[2].target
+    if k not in remaining:
+        return None
+    T = np.asarray(remaining[k], dtype=float)
+    c = _centre(pose, bevel, r)
+    d = c - T
+    n = float(np.hypot(*d))
+    if n < 1e-9:
+        return None
+    out = dict(remaining)
+    out[k] = tuple((T + margin_mm * d / n).tolist())
+    return out
+
+
+__all__ = ["BodyEstimate", "HttpSimLink", "Measurement", "PROCEDURE_TRANSITIONS", "Procedure", "StallError",
+           "body_points", "fit_body"]

@@ -308,18 +308,23 @@ class ControlSection:
     ``token`` required."""
 
     socket_path: str = "/run/needlerig/control.sock"
-    mode: int = 0o600
+    mode: str = "0600"  # octal text: "0600" or "0660"
     group: str | None = None
     tcp_port: int | None = None
     token: str | None = None
 
     def __post_init__(self) -> None:
-        if self.mode not in (0o600, 0o660):
-            raise ValueError(f"mode must be 0600 or 0660, got {oct(self.mode)}")
-        if self.mode == 0o660 and not self.group:
+        if self.mode not in ("0600", "0660"):
+            raise ValueError(f"mode must be '0600' or '0660', got {self.mode!r}")
+        if self.mode == "0660" and not self.group:
             raise ValueError("mode 0660 needs a group")
         if self.tcp_port is not None and not self.token:
             raise ValueError("a TCP control port needs a token")
+
+    @property
+    def mode_bits(self) -> int:
+        """The socket's permission bits (0o600 or 0o660)."""
+        return int(self.mode, 8)
 
 
 @dataclass(frozen=True)
