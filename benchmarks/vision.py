@@ -166,8 +166,8 @@ def main(argv: list[str] | None = None) -> int:
         along, across, rad = sim
         tot = np.hypot(along, across)
         print(f"tip error (SimCamera, {len(tot)} arcs): median {np.median(tot):.3f} px, p95 "
-              f"{np.percentile(tot, 95):.3f} px; along-track mean {along.mean():+.3f} px (its round needle "
-              f"cap adds ~{0.5 * 0.71 / MM_PER_PX:.2f} px), across-track p95 {np.percentile(np.abs(across), 95):.3f} px; "
+              f"{np.percentile(tot, 95):.3f} px; along-track mean {along.mean():+.3f} px, "
+              f"across-track p95 {np.percentile(np.abs(across), 95):.3f} px; "
               f"radius error mean {rad.mean():+.3f} %, p95 |err| {np.percentile(np.abs(rad), 95):.3f} %")
 
     print(f"radius error (%) by arc length (rows) and radius (columns), noise sigma 3, {n_rad} arcs each; "

@@ -173,7 +173,9 @@ class SimCamera:
         """One frame (BGR uint8) with the needle body ``body_mm`` (N, 2) and the port's sheath."""
         c = self.config
         img = self._sheath_background(entry_x_mm, angle_deg).copy()
-        self._draw_polyline(img, body_mm, c.needle_width_mm, NEEDLE_BGR)
+        # thick lines get round caps: end the drawn centre line half a width short of the
+        # tip so that the visible needle ends at the true tip
+        self._draw_polyline(img, _trim_end(body_mm, 0.5 * c.needle_width_mm), c.needle_width_mm, NEEDLE_BGR)
         if c.noise_sigma > 0:
             img += self._rng.standard_normal(img.shape, dtype=np.float32) * np.float32(c.noise_sigma)
         np.clip(img, 0.0, 255.0, out=img)
@@ -189,3 +191,20 @@ class SimCamera:
             placement = self.needle.placement
         with self._render_lock:
             return self.render(body, placement.entry_x_mm, placement.angle_deg), t
+
+
+def _trim_end(pts_mm: np.ndarray, length_mm: float) -> np.ndarray:
+    """The polyline ``pts_mm`` (N, 2) shortened by ``length_mm`` at its last point."""
+    pts = np.asarray(pts_mm, dtype=float)
+    if len(pts) < 2 or length_mm <= 0:
+        return pts
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    from_end = np.cumsum(seg[::-1])
+    if from_end[-1] <= length_mm:
+        return pts[:1]
+    k = int(np.searchsorted(from_end, length_mm))  # segments fully removed: k, partially: one
+    i = len(pts) - 1 - k  # index of the end point of the segment cut
+    excess = from_end[k] - length_mm  # length kept of segment (i-1 -> i)
+    a, b = pts[i - 1], pts[i]
+    cut = a + (b - a) * (excess / seg[i - 1])
+    return np.vstack([pts[:i], cut[None, :]])
