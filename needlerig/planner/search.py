@@ -230,8 +230,11 @@ def _edge(fun: "BranchFunction", valid_x: float, invalid_x: float, tol: float) -
     return valid_x, valid_f
 
 
-def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: float = X_TOL_MM) -> Optimum | None:
-    """Refine every grid minimum of one branch; return the best."""
+def refine(
+    fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: float = X_TOL_MM, threshold_mm: float = math.inf
+) -> Optimum | None:
+    """Refine every grid minimum of one branch whose grid cost is within ``threshold_mm``;
+    return the best."""
     n = grid_x.size
     full = np.full(n, np.inf)
     # evaluate the whole branch on the grid (lanes pruned by the bound are recomputed here)
@@ -246,7 +249,7 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
             best = (x, val, width)
 
     for k in range(lo_l, hi_l):
-        if not finite[k]:
+        if not finite[k] or full[k] > threshold_mm:
             continue
         left_ok = k > 0 and finite[k - 1]
         right_ok = k < n - 1 and finite[k + 1]
@@ -416,7 +419,8 @@ def solve(problem: Problem, *, margin_mm: float | None = None) -> tuple[SearchRe
         if best is not None and float(damage.min()) > best.damage_mm + margin_mm:
             continue
         fun = BranchFunction(branch, problem.targets, problem.radius_mm, problem.limits)
-        opt = refine(fun, grid, lanes) if grid.size > 1 else Optimum(branch, lo, float(damage.min()), 0.0)
+        bound = (best.damage_mm if best is not None else float(damage.min())) + margin_mm
+        opt = refine(fun, grid, lanes, threshold_mm=bound) if grid.size > 1 else Optimum(branch, lo, float(damage.min()), 0.0)
         if opt is not None and (best is None or opt.damage_mm < best.damage_mm):
             best = opt
     result.best = best
