@@ -754,13 +754,12 @@ class Procedure:
         m = replace(m, fit=_fit_dict(est))
         self._record_measurement(m)
         pose, bevel = self._model_tip(est)
-        tgt = self.targets_mm[target - 1]
-        finish = _finish_insertion(pose, bevel, est.radius_mm, tgt, self.p.correction.continue_tolerance_mm)
+        finish = self._choose_finish(est, pose, bevel, target)
         depth = self._depth_now()
         segs: list[_Segment] = []
         for st in finish:
-            if st.op == "insert":
-                depth += st.length_mm
+            if st.op in ("insert", "retract"):
+                depth += st.length_mm if st.op == "insert" else -st.length_mm
                 segs.append(_Segment("depth", depth, step=st))
             else:
                 ang = self._bevel_angle(flip(self._bevel_after(segs, bevel)))
@@ -776,6 +775,35 @@ class Procedure:
         if not self._run_segments(pending):
             return
         self.executed[-1] = replace(self.executed[-1], target=target)
+
+    def _choose_finish(self, est: BodyEstimate, pose: Pose, bevel: Bevel, target: int) -> list[Step]:
+        """The finishing steps that pay: the smallest miss first, then the least damage for this and
+        the remaining targets (each option is tried by re-planning the rest on its body)."""
+        from needlerig.planner.replan import replan
+
+        last = self.executed[-1] if self.executed and self.executed[-1].op == "insert" else None
+        options = finish_options(pose, bevel, est.radius_mm, self.targets_mm[target - 1],
+                                 max_back_mm=0.0 if last is None else max(0.0, (last.length_mm or 0.0) - 1.0))
+        if not options:
+            raise PlanError(f"P{target} cannot be reached from the measured needle state")
+        rest = {k: self.targets_mm[k - 1] for k in range(1, len(self.targets_mm) + 1)
+                if k not in self.reached and k != target}
+        bevel0 = self.executed_start_bevel or self.plan.initial_bevel
+        best = None
+        tol = self.p.correction.continue_tolerance_mm
+        for miss, steps in options:
+            cost = 1000.0 * (0.0 if miss <= tol else miss) + sum(st.length_mm or 0.0 for st in steps if st.op == "insert")
+            if rest:
+                try:
+                    rp = replan((est.entry_x_mm, 0.0), est.angle_deg, bevel0, self.executed + steps, est.radius_mm,
+                                rest, constraints=self._constraints())
+                    cost += rp.added_damage_mm
+                except (PlanError, ValueError):
+                    cost += 1e6  # the rest would be unreachable from this body
+            if best is None or cost < best[0]:
+                best = (cost, steps)
+        assert best is not None
+        return best[1]
 
     def _bevel_after(self, segs: list[_Segment], bevel: Bevel) -> Bevel:
         for s in segs:
@@ -1126,44 +1154,53 @@ def fit_body(track_mm: np.ndarray, tip_mm: tuple[float, float], steps: list[Step
     return BodyEstimate(float(p[0]), float(p[1]), float(p[2]), rms, int(len(pts)))
 
 
-def _finish_insertion(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], tol_mm: float) -> list[Step]:
-    """Steps from ``pose`` to ``target``: straight on if it lies on the continuation (within
-    ``tol_mm``), else one flip (insert s1, rotate, insert s2: an S-curve tangent to both
-    circles) when the target lies outside the present circle, else the closest point."""
+def _signed_along(pose: Pose, bevel: Bevel, r: float, point: np.ndarray) -> float:
+    """Arc length from ``pose`` to the angular position of ``point``, in (-pi r, pi r] (negative: behind)."""
+    a = _along(pose, bevel, r, point)
+    return a - 2 * math.pi * r if a > math.pi * r else a
+
+
+def finish_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], *,
+                   max_back_mm: float = 0.0) -> list[tuple[float, list[Step]]]:
+    """Ways to finish an insertion from ``pose`` at ``target``: (miss_mm, steps) pairs.
+
+    Always "straight on" to the target's angular position on the present circle (missing by
+    its distance from that circle). When the target lies outside the present circle, also
+    each short S-curve: one flip on a circle of radius r tangent to the present one through
+    the target -- the flip point ahead (insert s1, rotate, insert s2) or up to
+    ``max_back_mm`` behind the tip on the track (retract, rotate, insert s2)."""
     T = np.asarray(target, dtype=float)
     c1 = _centre(pose, bevel, r)
     d1 = float(np.hypot(*(T - c1)))
-    along = _along(pose, bevel, r, T)
-    if abs(d1 - r) <= tol_mm or d1 < r or d1 > 3 * r:
-        return [Step("insert", length_mm=along)]
+    out: list[tuple[float, list[Step]]] = []
+    along = _signed_along(pose, bevel, r, T)
+    if along > 0:
+        out.append((abs(d1 - r), [Step("insert", length_mm=along)]))
+    if not r < d1 <= 3 * r:
+        return out
     # circle C2 (radius r, other side) through T, tangent to C1: |c2 - c1| = 2r, |c2 - T| = r
-    base = T - c1
-    dd = d1
-    a = (4 * r * r - r * r + dd * dd) / (2 * dd)
+    u = (T - c1) / d1
+    a = (3 * r * r + d1 * d1) / (2 * d1)
     h2 = 4 * r * r - a * a
     if h2 < 0:
-        return [Step("insert", length_mm=along)]
-    h = math.sqrt(h2)
-    u = base / dd
+        return out
     perp = np.array([-u[1], u[0]])
-    best = None
     for sgn in (1.0, -1.0):
-        c2 = c1 + a * u + sgn * h * perp
+        c2 = c1 + a * u + sgn * math.sqrt(h2) * perp
         F = 0.5 * (c1 + c2)
-        s1 = _along(pose, bevel, r, F)
-        # heading at F along C1, then C2 with the other bevel
+        s1 = _signed_along(pose, bevel, r, F)
         pf = advance(pose, s1, r, bevel)
         s2 = _along(pf, flip(bevel), r, T)
-        total = s1 + s2
-        if best is None or total < best[0]:
-            best = (total, s1, s2)
-    assert best is not None
-    _, s1, s2 = best
-    steps = []
-    if s1 > 1e-6:
-        steps.append(Step("insert", length_mm=s1))
-    steps += [Step("rotate", angle_deg=180.0), Step("insert", length_mm=s2)]
-    return steps
+        if not 1e-6 < s2 < 0.5 * math.pi * r:
+            continue
+        if s1 >= 0:
+            steps = ([Step("insert", length_mm=s1)] if s1 > 1e-6 else []) + [Step("rotate", angle_deg=180.0)]
+        elif -s1 <= max_back_mm:
+            steps = [Step("retract", length_mm=-s1), Step("rotate", angle_deg=180.0)]
+        else:
+            continue
+        out.append((0.0, steps + [Step("insert", length_mm=s2)]))
+    return out
 
 
 def _biased_first_arc(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, r: float,
