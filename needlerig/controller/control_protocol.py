@@ -385,7 +385,8 @@ class ControlClient:
         self.send_raw(encode(body))
         deadline = time.monotonic() + self.timeout_s
         while True:
-            msg = self.read_message(deadline - time.monotonic())
+            line = self._read_line(deadline - time.monotonic())
+            msg = None if line is None else parse_message(line)
             if msg is None:
                 raise ControlError("timeout", f"no answer to {cmd!r} within {self.timeout_s:g} s")
             if "ok" not in msg:

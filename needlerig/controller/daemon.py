@@ -191,6 +191,13 @@ def sd_notify(message: str) -> bool:
 _CLOSE = object()
 
 
+@dataclass(frozen=True)
+class _Drain:
+    """Queued after the last line to send: the writer closes the connection when it gets here."""
+
+    reason: str
+
+
 class _Connection:
     """One client: a reader thread (requests) and a writer thread (responses and events)."""
 
@@ -233,6 +240,9 @@ class _Connection:
             item = self._out.get()
             if item is _CLOSE:
                 break
+            if isinstance(item, _Drain):
+                self.close(item.reason)
+                break
             try:
                 self.sock.sendall(item)
             except (socket.timeout, TimeoutError):
@@ -241,19 +251,15 @@ class _Connection:
             except OSError as exc:
                 self.close(f"send failed: {exc.strerror or exc}")
                 break
-            if item is self._last_line:
-                self.close(self._last_reason)
-                break
 
-    _last_line: bytes | None = None
-    _last_reason = ""
-
-    def finish(self, line: bytes, reason: str) -> None:
-        """Send ``line`` (an error response) and then close the connection."""
-        self._last_line, self._last_reason = line, reason
-        if not self.push(line):
+    def finish(self, line: bytes | None, reason: str) -> None:
+        """Send ``line`` (an error response) and whatever is queued before it, then close."""
+        if line is not None and not self.push(line):
             return
-        # stop reading; the writer closes after sending
+        try:
+            self._out.put_nowait(_Drain(reason))
+        except queue.Full:
+            self.close(reason)
 
     def close(self, reason: str) -> None:
         with self._close_lock:
@@ -286,7 +292,7 @@ class _Connection:
         buffer = bytearray()
         partial_since: float | None = None
         try:
-            while not self.closed.is_set() and self._last_line is None:
+            while not self.closed.is_set():
                 timeout = None
                 if buffer:
                     assert partial_since is not None
@@ -298,7 +304,7 @@ class _Connection:
                 if not readable:
                     self.finish(cp.error_response(ErrorCode.SLOW, f"incomplete request line for more than "
                                                   f"{limits.line_timeout_s:g} s: closing"), "slow sender")
-                    break
+                    return
                 try:
                     chunk = self.sock.recv(65536)
                 except (BlockingIOError, socket.timeout):
@@ -325,9 +331,10 @@ class _Connection:
                 if len(buffer) > limits.max_line_bytes:
                     self._too_long(len(buffer))
                     return
-        finally:
-            if self._last_line is None:
-                self.close("disconnected")
+        except BaseException:
+            self.close("reader failed")
+            raise
+        self.finish(None, "disconnected")  # answer what was asked before the client hung up
 
     def _too_long(self, n: int) -> None:
         self.finish(cp.error_response(ErrorCode.TOO_LONG, f"request line of {n}+ bytes exceeds "

@@ -1,0 +1,389 @@
+"""A plain terminal menu for the rig service (works over ssh and from a pipe).
+
+The header shows the state, depth (mm) and bevel (deg) read from the drives, the current
+target, the last measurement, the bus counters and who controls the rig; below it the
+operator triggers allowed now, numbered. The operator types:
+
+* ``N`` (a number) or a trigger's name, optionally followed by ``KEY=VALUE`` arguments;
+  ``set_targets`` and ``jog`` prompt for what they need when none are given;
+* ``t X,Y X,Y ...`` to set targets (tissue mm); ``a`` abort (always); ``r`` redraw; ``q`` quit.
+
+While a motion runs the menu prints progress lines (at most every ``progress_every_s``);
+it redraws on every state change and reconnects when the daemon restarts.
+
+From a pipe (stdin not a terminal) each input line waits until the previous command has
+finished (no trigger running, no motion state), so ``printf 'setup\\ncalibrate\\n' |
+needlerig menu`` runs a script; at end of input the menu waits for the rig to come to rest
+and exits 0, or 1 if any command was refused.
+"""
+from __future__ import annotations
+
+import os
+import select
+import sys
+import time
+from collections.abc import Callable
+from typing import Any, TextIO
+
+from needlerig.controller.control_protocol import ControlClient, ControlError, check_targets
+
+__all__ = ["Menu", "MOTION_STATES", "parse_choice"]
+
+#: machine motion states (names), for progress and pipe pacing
+MOTION_STATES = frozenset({"calibrating", "inserting", "retracting", "rotating", "withdrawing"})
+#: states a procedure step passes through without an operator (pipe mode waits through them)
+_TRANSIENT = MOTION_STATES | {"measuring"}
+
+
+def parse_choice(text: str, options: list[str]) -> tuple[str, Any]:
+    """Decode one input line into (action, payload).
+
+    Actions: ("quit", None), ("refresh", None), ("abort", None), ("targets", [(x, y), ...]),
+    ("trigger", (name, kwargs)), ("error", message).
+    """
+    words = text.split()
+    if not words:
+        return "refresh", None
+    head, rest = words[0], words[1:]
+    low = head.lower()
+    if low in ("q", "quit", "exit"):
+        return "quit", None
+    if low in ("r", "refresh"):
+        return "refresh", None
+    if low in ("a", "abort", "stop"):
+        return "abort", None
+    if low == "t":
+        return _targets(rest)
+    if head.isdigit():
+        n = int(head)
+        if not 1 <= n <= len(options):
+            return "error", f"no option {n}: choose 1..{len(options)}" if options else "no trigger is allowed now"
+        name = options[n - 1]
+    elif head.isidentifier():
+        name = head
+    else:
+        return "error", f"unknown choice {head!r}: type a number, a trigger name, a, r or q"
+    if name == "set_targets" and rest and "=" not in rest[0]:
+        return _targets(rest)
+    kwargs: dict[str, Any] = {}
+    for item in rest:
+        key, sep, value = item.partition("=")
+        if not sep or not key.isidentifier():
+            return "error", f"bad argument {item!r}: expected KEY=VALUE"
+        kwargs[key] = _value(value)
+    return "trigger", (name, kwargs)
+
+
+def _value(text: str) -> Any:
+    if text in ("true", "false"):
+        return text == "true"
+    try:
+        v = float(text)
+    except ValueError:
+        return text
+    return v if v == v and v not in (float("inf"), float("-inf")) else text
+
+
+def _targets(words: list[str]) -> tuple[str, Any]:
+    if not words:
+        return "error", "give targets as X,Y pairs in mm, e.g. t 80,40 120,60"
+    pairs = []
+    for w in words:
+        parts = w.split(",")
+        try:
+            pair = [float(p) for p in parts]
+        except ValueError:
+            return "error", f"bad target {w!r}: expected X,Y in mm"
+        if len(pair) != 2:
+            return "error", f"bad target {w!r}: expected X,Y in mm"
+        pairs.append(pair)
+    try:
+        return "targets", list(check_targets(pairs))
+    except ValueError as exc:
+        return "error", str(exc)
+
+
+class _Lines:
+    """Unbuffered line reader on a file descriptor (select-friendly, unlike sys.stdin)."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.buffer = b""
+        self.eof = False
+
+    def pop(self) -> str | None:
+        if b"\n" in self.buffer:
+            line, _, self.buffer = self.buffer.partition(b"\n")
+            return line.decode("utf-8", "replace").strip("\r")
+        if self.eof and self.buffer:
+            line, self.buffer = self.buffer, b""
+            return line.decode("utf-8", "replace")
+        return None
+
+    def fill(self) -> None:
+        try:
+            chunk = os.read(self.fd, 4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            chunk = b""
+        if not chunk:
+            self.eof = True
+        self.buffer += chunk
+
+
+class Menu:
+    """The menu loop (see module doc). ``address``: the control socket path (or (host, port))."""
+
+    def __init__(self, address: Any, *, stdin_fd: int | None = None, out: TextIO | None = None,
+                 interactive: bool | None = None, token: str | None = None, reconnect_s: float = 0.5,
+                 give_up_s: float | None = None, timeout_s: float = 10.0, progress_every_s: float = 0.5,
+                 monotonic: Callable[[], float] = time.monotonic) -> None:
+        self.address = address
+        self.fd = sys.stdin.fileno() if stdin_fd is None else stdin_fd
+        self.out = out or sys.stdout
+        self.interactive = os.isatty(self.fd) if interactive is None else interactive
+        self.client = ControlClient(address, timeout_s=timeout_s, token=token)
+        self.reconnect_s = reconnect_s
+        self.give_up_s = give_up_s if give_up_s is not None else (None if self.interactive else 30.0)
+        self.progress_every_s = progress_every_s
+        self._now = monotonic
+        self.lines = _Lines(self.fd)
+        self.status: dict[str, Any] = {}
+        self.options: list[str] = []
+        self.failures = 0
+        self._last_progress = -1e9
+        self._last_progress_text = ""
+        self._prompt: tuple[str, str] | None = None  # (trigger, what) while asking for arguments
+        self._busy = False  # pipe mode: a command is still in progress
+
+    # ---------------------------------------------------------------- output
+    def say(self, text: str = "") -> None:
+        self.out.write(text + "\n")
+        self.out.flush()
+
+    def prompt(self) -> None:
+        if self._prompt is not None:
+            self.out.write(self._prompt[1])
+        else:
+            self.out.write("choice> ")
+        self.out.flush()
+
+    def render(self) -> None:
+        from needlerig.commands.ctl import format_status
+
+        st = self.status
+        client = st.get("client") or {}
+        who = "you" if client.get("controller") else ("another client (read-only here)"
+                                                      if client.get("controlled") else "free")
+        running = st.get("running") or client.get("running")
+        self.say("")
+        self.say("=" * 64)
+        self.say(f"needlerig   control: {who}" + (f"   running: {running}" if running else ""))
+        self.say(format_status(st))
+        self.say("-" * 64)
+        if self.options:
+            for i, name in enumerate(self.options, 1):
+                self.say(f"  {i}) {name}")
+        else:
+            self.say("  (no trigger allowed now)")
+        self.say("  a) abort   r) refresh   q) quit   t X,Y ... set targets")
+        self.prompt()
+
+    def progress(self, st: dict[str, Any]) -> None:
+        now = self._now()
+        d, b = st.get("depth_mm"), st.get("bevel_deg")
+        depth = "-" if d is None else f"{d:.3f} mm"
+        bevel = "-" if b is None else f"{b:.2f} deg"
+        text = f"  ... {st.get('state')}: depth {depth}, bevel {bevel}"
+        if text == self._last_progress_text or now - self._last_progress < self.progress_every_s:
+            return
+        self._last_progress, self._last_progress_text = now, text
+        self.say(text)
+
+    # ---------------------------------------------------------------- connection
+    def connect(self) -> bool:
+        """Connect and subscribe, retrying every ``reconnect_s``; False if given up or quit."""
+        started = self._now()
+        announced = False
+        while True:
+            try:
+                self.client.connect()
+                self.status = self.client.request("subscribe")
+                self.options = self._triggers()
+                if announced:
+                    self.say("reconnected to the daemon")
+                return True
+            except ControlError as exc:
+                self.client.close()
+                if not announced:
+                    self.say(f"daemon not reachable ({exc}); retrying every {self.reconnect_s:g} s"
+                             + ("" if not self.interactive else " (q to quit)"))
+                    announced = True
+                if self.give_up_s is not None and self._now() - started > self.give_up_s:
+                    self.say(f"giving up after {self.give_up_s:g} s")
+                    return False
+                if self.interactive and self._wait_stdin(self.reconnect_s):
+                    self.lines.fill()
+                    line = self.lines.pop()
+                    if self.lines.eof or (line is not None and line.strip().lower() in ("q", "quit")):
+                        return False
+                else:
+                    time.sleep(self.reconnect_s)
+
+    def _wait_stdin(self, timeout_s: float) -> bool:
+        try:
+            r, _, _ = select.select([self.fd], [], [], timeout_s)
+        except (OSError, ValueError):
+            return False
+        return bool(r)
+
+    def _triggers(self) -> list[str]:
+        res = self.client.request("triggers")
+        return list(res.get("triggers", [])) if isinstance(res, dict) else []
+
+    def refresh(self) -> None:
+        self.status = self.client.request("status")
+        self.options = self._triggers()
+
+    # ---------------------------------------------------------------- main loop
+    def run(self) -> int:
+        if not self.connect():
+            return 3
+        self.render()
+        while True:
+            try:
+                done = self._step()
+            except ControlError as exc:
+                if exc.code not in ("unreachable", "timeout"):
+                    raise
+                self.say(f"\nconnection to the daemon lost ({exc})")
+                if not self.connect():
+                    return 3
+                self.render()
+                continue
+            if done:
+                return 1 if self.failures else 0
+
+    def _pipe_ready(self) -> bool:
+        """Pipe mode: may the next input line be taken now?"""
+        if self.interactive:
+            return True
+        st = self.status
+        running = st.get("running") or (st.get("client") or {}).get("running")
+        return not running and st.get("state") not in _TRANSIENT and not self._busy
+
+    def _step(self) -> bool:
+        """One turn of the loop; True when the menu should exit."""
+        ready = self._pipe_ready()
+        if ready:
+            line = self.lines.pop()
+            if line is not None:
+                return self.handle(line)
+            if self.lines.eof:
+                self.say("")
+                return True
+        # events first (they may have been queued while waiting for a response)
+        if self.client.has_buffered_line():
+            msg = self.client.read_message(0)
+            if msg is not None:
+                self.on_event(msg)
+            return False
+        fds = [self.client.fileno()] + ([self.fd] if ready and not self.lines.eof else [])
+        r, _, _ = select.select(fds, [], [], 1.0 if self.lines.eof or not ready else None)
+        if self.fd in r:
+            self.lines.fill()
+        if self.client.fileno() in r:
+            msg = self.client.read_message(0.5)
+            if msg is not None:
+                self.on_event(msg)
+        elif not r and not ready:
+            self.refresh()  # a safety net in pipe mode: do not wait on a missed event
+        return False
+
+    def on_event(self, msg: dict[str, Any]) -> None:
+        kind = msg.get("event")
+        if kind == "status" and isinstance(msg.get("status"), dict):
+            self.status = {**self.status, **msg["status"]}
+            self.progress(msg["status"])
+        elif kind == "transition":
+            if msg.get("internal"):
+                self.say(f"  {msg.get('trigger')} in {msg.get('from')}")
+            else:
+                self.say(f"  {msg.get('from')} -> {msg.get('to')} ({msg.get('trigger')})"
+                         + (f": {msg['reason']}" if msg.get("reason") else ""))
+            self.refresh()
+            if msg.get("to") not in _TRANSIENT:
+                self.render()
+        elif kind == "refusal":
+            self.say(f"  refused: {msg.get('message')}")
+        elif kind == "trigger_done":
+            self._busy = False
+            if not msg.get("succeeded"):
+                err = msg.get("error") or {}
+                self.failures += 1
+                self.say(f"  {msg.get('trigger')} failed: {err.get('message')}")
+            self.refresh()
+            self.render()
+
+    def handle(self, line: str) -> bool:
+        """Act on one input line; True to quit."""
+        if not self.interactive:
+            self.say(line)  # echo the scripted input so the log reads like a session
+        if self._prompt is not None:
+            name, _ = self._prompt
+            self._prompt = None
+            if name == "set_targets":
+                action, payload = _targets(line.split())
+            else:
+                action, payload = parse_choice(f"{name} {line}", self.options)
+        else:
+            action, payload = parse_choice(line, self.options)
+        if action == "quit":
+            return True
+        if action == "refresh":
+            self.refresh()
+            self.render()
+            return False
+        if action == "error":
+            self.failures += 0 if self.interactive else 1
+            self.say(f"  {payload}")
+            self.prompt()
+            return False
+        if action == "trigger":
+            name, kwargs = payload
+            if name == "set_targets" and "targets_mm" not in kwargs:
+                self._prompt = ("set_targets", "targets (X,Y mm, space-separated)> ")
+                self.prompt()
+                return False
+            if name == "jog" and not kwargs:
+                self._prompt = ("jog", "jog: axis=insertion|rotation step=<mm|deg>> ")
+                self.prompt()
+                return False
+        self._send(action, payload)
+        return False
+
+    def _send(self, action: str, payload: Any) -> None:
+        try:
+            if action == "abort":
+                self.status = self.client.request("abort")
+                self.say("  abort sent: both axes stopped")
+            elif action == "targets":
+                self.status = self.client.request("set_targets", targets_mm=[list(t) for t in payload])
+            else:
+                name, kwargs = payload
+                res = self.client.request("trigger", name=name, **({"args": kwargs} if kwargs else {}))
+                self.status = res
+                if isinstance(res, dict) and res.get("running"):
+                    self._busy = True
+                    self.say(f"  {name}: running (a = abort)")
+        except ControlError as exc:
+            if exc.code in ("unreachable", "timeout"):
+                raise
+            self.failures += 0 if self.interactive else 1
+            self.say(f"  error: {exc}")
+        self.options = self._triggers()
+        if not self._busy:
+            self.render()
+        else:
+            self.prompt()
