@@ -111,6 +111,10 @@ def _procedure_table() -> tuple[TransitionSpec, ...]:
 PROCEDURE_TRANSITIONS: tuple[TransitionSpec, ...] = _procedure_table()
 
 
+#: how much tissue damage (mm) one extra turn is worth when choosing a mid-course finish
+TURN_COST_MM = 3.0
+
+
 class StallError(MoveTimeout):
     """An axis made no progress towards its target for ``stall_s`` (it is stalled)."""
 
@@ -733,7 +737,8 @@ class Procedure:
             segs.append(_Segment("bevel", self._bevel_angle(bevel)))
         length = float(step.length_mm or 0.0)
         corr = self.p.correction
-        split = self.closed_loop and corr.enabled and length >= corr.lead_mm + corr.min_first_mm
+        split = self.closed_loop and corr.enabled and step.target is not None \
+            and length >= corr.lead_mm + corr.min_first_mm
         self._current_target = step.target
         if split:
             first = length - corr.lead_mm
@@ -743,7 +748,8 @@ class Procedure:
             segs.append(_Segment("depth", depth + length, step=Step("insert", length_mm=length, target=step.target)))
         if self.journal is not None:
             self.journal.step(len(self.executed), "insert", "started")
-        self._say(f"insert: {length:.2f} mm towards P{step.target}" + (f" (stopping {corr.lead_mm:g} mm before it to "
+        self._say(f"insert: {length:.2f} mm " + (f"towards P{step.target}" if step.target else "past the target, to turn")
+                  + (f" (stopping {corr.lead_mm:g} mm before it to "
                                                                         f"measure)" if split else ""))
         self._start(segs, "reached")
 
@@ -784,6 +790,7 @@ class Procedure:
         last = self.executed[-1] if self.executed and self.executed[-1].op == "insert" else None
         options = finish_options(pose, bevel, est.radius_mm, self.targets_mm[target - 1],
                                  max_back_mm=0.0 if last is None else max(0.0, (last.length_mm or 0.0) - 1.0))
+        options += [(0.0, steps) for _dh, steps in z_options(pose, bevel, est.radius_mm, self.targets_mm[target - 1])]
         if not options:
             raise PlanError(f"P{target} cannot be reached from the measured needle state")
         rest = {k: self.targets_mm[k - 1] for k in range(1, len(self.targets_mm) + 1)
@@ -792,14 +799,16 @@ class Procedure:
         best = None
         tol = self.p.correction.continue_tolerance_mm
         for miss, steps in options:
-            cost = 1000.0 * (0.0 if miss <= tol else miss) + sum(st.length_mm or 0.0 for st in steps if st.op == "insert")
+            cost = 1000.0 * (0.0 if miss <= tol else miss) + sum(st.length_mm or 0.0 for st in steps if st.op == "insert") \
+                + TURN_COST_MM * sum(1 for st in steps if st.op == "rotate")
             if rest:
                 try:
-                    rp = replan((est.entry_x_mm, 0.0), est.angle_deg, bevel0, self.executed + steps, est.radius_mm,
-                                rest, constraints=self._constraints())
-                    cost += rp.added_damage_mm
+                    _, added = replan_or_extend(((est.entry_x_mm, 0.0), est.angle_deg, bevel0, self.executed + steps,
+                                                 est.radius_mm), rest, self._constraints())
+                    cost += added
                 except (PlanError, ValueError):
                     cost += 1e6  # the rest would be unreachable from this body
+            _LOG.debug("finish option %s: miss %.3f cost %.2f", [_step_text(x) for x in steps], miss, cost)
             if best is None or cost < best[0]:
                 best = (cost, steps)
         assert best is not None
@@ -815,11 +824,17 @@ class Procedure:
         target = self._current_target
         if self.journal is not None:
             self.journal.step(len(self.executed) - 1, "insert", "done")
-        m, track = self._measure("target", target)
+        m, track = self._measure("target" if target is not None else "waypoint", target)
         if self.closed_loop:
             est = self._estimate_body(track, m.tip_mm)
             m = replace(m, fit=_fit_dict(est))
         self._record_measurement(m)
+        if target is None:  # an insertion past a target, to turn where the rest can be reached
+            self._say(f"measure: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm past the target")
+            if self.closed_loop:
+                self._replan_remaining()
+            self.machine.fire("measured")
+            return
         self.reached[target] = m
         t = self.targets_mm[target - 1]
         err = math.hypot(m.tip_mm[0] - t[0], m.tip_mm[1] - t[1])
@@ -1010,8 +1025,7 @@ class Procedure:
         bevel0 = self.executed_start_bevel or self.plan.initial_bevel
         args = ((est.entry_x_mm, 0.0), est.angle_deg, bevel0, list(self.executed), est.radius_mm)
         try:
-            rp = replan(*args, remaining, constraints=self._constraints())
-            steps = list(rp.steps)
+            steps, _ = replan_or_extend(args, remaining, self._constraints())
             corr = self.p.correction
             if corr.enabled and corr.margin_mm > 0 and len(steps) >= 3 and steps[0].op == "retract" \
                     and steps[1].op == "rotate" and steps[2].op == "insert":
@@ -1020,7 +1034,7 @@ class Procedure:
                     try:
                         rb = replan(*args, biased, constraints=self._constraints())
                         ins = next((st for st in rb.steps if st.op == "insert"), None)
-                        if rb.steps and rb.steps[0].op == "retract" and rb.order[:1] == rp.order[:1] \
+                        if rb.steps and rb.steps[0].op == "retract" and ins is not None and ins.target == steps[2].target \
                                 and ins is not None and (ins.length_mm or 0.0) >= corr.lead_mm + corr.min_first_mm:
                             steps = list(rb.steps)
                     except PlanError:
@@ -1039,6 +1053,33 @@ class Procedure:
 
 
 # ====================================================================== closed-loop geometry (pure)
+#: insertions past a reached target (mm) tried when the rest cannot be planned from the body as it is
+EXTENSIONS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0)
+
+
+def replan_or_extend(args: tuple, remaining: dict[int, tuple[float, float]], constraints: Constraints
+                     ) -> tuple[list[Step], float]:
+    """``planner.replan`` from the body of ``args`` = (entry, angle, bevel, executed, radius); if
+    no plan exists (a turning point would lie just beyond the tip), insert a little further
+    first (EXTENSIONS_MM) and plan from there. Returns (steps, added damage mm)."""
+    from needlerig.planner.replan import replan
+
+    entry, angle, bevel0, executed, r = args
+    try:
+        rp = replan(entry, angle, bevel0, list(executed), r, remaining, constraints=constraints)
+        return list(rp.steps), float(rp.added_damage_mm)
+    except PlanError as exc:
+        first = exc
+    for e in EXTENSIONS_MM:
+        ext = Step("insert", length_mm=e, target=None)
+        try:
+            rp = replan(entry, angle, bevel0, list(executed) + [ext], r, remaining, constraints=constraints)
+        except PlanError:
+            continue
+        return [ext, *rp.steps], e + float(rp.added_damage_mm)
+    raise first
+
+
 def _step_text(s: Step) -> str:
     if s.op == "insert":
         return f"insert {s.length_mm:.2f}" + (f" (P{s.target})" if s.target else "")
@@ -1201,6 +1242,56 @@ def finish_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, floa
             continue
         out.append((0.0, steps + [Step("insert", length_mm=s2)]))
     return out
+
+
+def z_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], *, samples: int = 40,
+              keep: int = 8) -> list[tuple[float, list[Step]]]:
+    """Two-flip finishes (insert s1, rotate, insert s2, rotate, insert s3) reaching ``target``:
+    a sideways shift of the path whose arrival heading depends on where the first flip is.
+    Returns up to ``keep`` of them as (heading change from the straight-on arc, rad; steps),
+    spread over the flip positions, the one closest to the straight-on heading first."""
+    T = np.asarray(target, dtype=float)
+    along = _signed_along(pose, bevel, r, T)
+    if along <= 1.0:
+        return []
+    h_ref = advance(pose, along, r, bevel).heading_rad
+    other = flip(bevel)
+    found: list[tuple[float, float, list[Step]]] = []
+    for s1 in np.linspace(0.0, along, samples):
+        f1 = advance(pose, float(s1), r, bevel)
+        c2 = _centre(f1, other, r)
+        d = float(np.hypot(*(T - c2)))
+        if not r < d <= 3 * r:
+            continue
+        u = (T - c2) / d
+        a = (3 * r * r + d * d) / (2 * d)
+        h2 = 4 * r * r - a * a
+        if h2 < 0:
+            continue
+        perp = np.array([-u[1], u[0]])
+        for sgn in (1.0, -1.0):
+            c3 = c2 + a * u + sgn * math.sqrt(h2) * perp
+            F2 = 0.5 * (c2 + c3)
+            s2 = _along(f1, other, r, F2)
+            if not 1e-3 < s2 < 0.25 * math.pi * r:
+                continue
+            f2 = advance(f1, s2, r, other)
+            s3 = _along(f2, bevel, r, T)
+            if not 1e-3 < s3 < 0.5 * math.pi * r:
+                continue
+            end = advance(f2, s3, r, bevel)
+            dh = (end.heading_rad - h_ref + math.pi) % (2 * math.pi) - math.pi
+            steps = ([Step("insert", length_mm=float(s1))] if s1 > 1e-6 else []) + [
+                Step("rotate", angle_deg=180.0), Step("insert", length_mm=s2), Step("rotate", angle_deg=180.0),
+                Step("insert", length_mm=s3)]
+            found.append((abs(dh), float(s1), steps))
+    if not found:
+        return []
+    found.sort(key=lambda f: f[1])
+    pick = {0, len(found) - 1, int(np.argmin([f[0] for f in found]))}
+    pick.update(int(i) for i in np.linspace(0, len(found) - 1, keep).round())
+    chosen = sorted((found[i] for i in pick), key=lambda f: f[0])[:keep + 1]
+    return [(f[0], f[2]) for f in chosen]
 
 
 def _biased_first_arc(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, r: float,
