@@ -80,14 +80,11 @@ def apply_disturbances(config: Any, d: Disturbances) -> Any:
     return config.with_sim(replace(sim, needle=needle, camera=camera))
 
 
-def run_on_emulator(config: Any, *, targets_mm: Any, transport: str = "pty", out_dir: str | Path | None = None,
-                    journal_path: str | Path | None = None, progress: Callable[[str], None] | None = None,
-                    setup_sim: Callable[[Any], None] | None = None, keep: bool = False):
-    """Start the emulator with a stepped clock, run the whole procedure, return (report, procedure, sim).
-
-    ``transport`` "pty" (the real serial path over a pseudo-terminal) or "inprocess" (tmclsim://).
-    ``setup_sim(sim)`` runs after the emulator started (fault injection in tests). With
-    ``keep`` the procedure and emulator stay open (the caller closes both)."""
+def start_on_emulator(config: Any, *, transport: str = "pty", out_dir: str | Path | None = None,
+                      journal_path: str | Path | None = None, progress: Callable[[str], None] | None = None):
+    """Start the emulator (``config.sim``) with a stepped clock and a Procedure on it; returns
+    (procedure, sim). ``transport`` "pty" (the real serial path over a pseudo-terminal) or
+    "inprocess" (tmclsim://). The caller closes both (``proc.close(); sim.stop()``)."""
     from needlerig.clock import FakeClock
     from needlerig.controller.journal import Journal
     from needlerig.controller.procedure import Procedure
@@ -95,24 +92,33 @@ def run_on_emulator(config: Any, *, targets_mm: Any, transport: str = "pty", out
 
     clock = FakeClock()
     sim = SimRig.start(config.sim, transport=transport, clock=clock)
-    proc = None
     try:
-        if setup_sim is not None:
-            setup_sim(sim)
+        journal = None
         if journal_path is not None:
             Path(journal_path).parent.mkdir(parents=True, exist_ok=True)
-        journal = Journal.open(journal_path) if journal_path is not None else None
+            journal = Journal.open(journal_path)
         proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal, out_dir=out_dir,
                          on_progress=progress)
         proc._own_journal = journal is not None  # the procedure closes it
+    except BaseException:
+        sim.stop()
+        raise
+    return proc, sim
+
+
+def run_on_emulator(config: Any, *, targets_mm: Any, transport: str = "pty", out_dir: str | Path | None = None,
+                    journal_path: str | Path | None = None, progress: Callable[[str], None] | None = None):
+    """Run the whole procedure on a fresh emulator (see :func:`start_on_emulator`); returns
+    (report, procedure, sim), both already closed."""
+    proc, sim = start_on_emulator(config, transport=transport, out_dir=out_dir, journal_path=journal_path,
+                                  progress=progress)
+    try:
         proc.targets_mm = tuple((float(x), float(y)) for x, y in targets_mm)
         report = proc.run_all()
         return report, proc, sim
     finally:
-        if not keep:
-            if proc is not None:
-                proc.close()
-            sim.stop()
+        proc.close()
+        sim.stop()
 
 
 def _targets(args: argparse.Namespace, config: Any) -> tuple[tuple[float, float], ...]:
