@@ -783,3 +783,369 @@ class ControlServer:
                 self._last_state = state
             if state in MOTION_STATE_NAMES or st.get("moving"):
                 self._broadcast(cp.event_line({"event": "status", "status": st}))
+
+
+# ====================================================================== start-up recovery
+#: rest states whose data (radius, targets, plan, vision reference) live in the procedure only;
+#: without Procedure.restore the daemon resumes them in ``ready`` (the needle is outside)
+_OUTSIDE_STATES = frozenset({"calibrated", "targeted", "planned", "aligned", "done"})
+
+
+@dataclass(frozen=True)
+class StartDecision:
+    """Where the daemon starts: ``state`` (a machine state name), why, and what the journal knew.
+
+    ``complete_move``: the recovered motion state's move completed while the daemon was down
+    (its completion trigger may be fired: that moves nothing). ``degraded``: the procedure
+    cannot restore its plan, so a state was replaced by a safe one (``ready`` or ``stopping``).
+    """
+
+    state: str
+    reason: str
+    position_lost: bool = False
+    complete_move: bool = False
+    degraded: bool = False
+    recovered_state: str | None = None
+    next_step: int | None = None
+    step_in_progress: int | None = None
+    plan_steps: int | None = None
+    positions_usteps: Mapping[str, int] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"state": self.state, "reason": self.reason, "position_lost": self.position_lost,
+                "complete_move": self.complete_move, "degraded": self.degraded,
+                "recovered_state": self.recovered_state, "next_step": self.next_step,
+                "step_in_progress": self.step_in_progress, "plan_steps": self.plan_steps,
+                "positions_usteps": dict(self.positions_usteps)}
+
+
+def recover_start(recovered: Any, rig: Any, *, config_digest: str | None = None, clock: Any = None,
+                  wait_timeout_s: float = 60.0, poll_s: float = 0.05, can_restore: bool = False,
+                  journal: Any = None) -> StartDecision:
+    """Decide the start state from the journal's :class:`RecoveredState` and the drives (``rig``).
+
+    Only reads the drives (positions, position-reached, boot markers) - except that axes still
+    moving after ``wait_timeout_s`` are stopped (MST), which is always safe. Never sends a move.
+    Confirmed positions the drives agree with are journaled (``journal.confirmed``), a fault
+    decision as a ``fault`` record.
+    """
+    from needlerig.controller.journal import check_against_drives
+    from needlerig.controller.machine import MOTION_STATES, State
+
+    from needlerig.clock import MonotonicClock
+
+    clock = clock or MonotonicClock()
+    state = recovered.state
+    plan_steps = len(recovered.plan.get("steps", [])) if isinstance(recovered.plan, Mapping) else None
+    info = dict(recovered_state=None if state is None else state.value, next_step=recovered.next_step,
+                step_in_progress=recovered.step_in_progress, plan_steps=plan_steps)
+    if state in (None, State.disconnected, State.idle):
+        return StartDecision("disconnected", "the journal holds no set-up axes: connect and set up", **info)
+    try:
+        deadline = clock.now() + wait_timeout_s
+        while True:
+            usteps = rig.read_usteps()
+            markers = rig.boot_markers_present()
+            moving = rig.moving()
+            decision = check_against_drives(recovered, usteps, markers, moving_by_axis=moving,
+                                            config_digest=config_digest)
+            if decision.action != "wait":
+                break
+            if clock.now() >= deadline:
+                problems = rig.stop_all()
+                reason = (f"axes still moving {wait_timeout_s:g} s after the restart: stopped"
+                          + (f" ({'; '.join(problems)})" if problems else "") + f"; {decision.reason}")
+                if journal is not None:
+                    journal.fault(reason)
+                return StartDecision("fault", reason, positions_usteps=usteps, **info)
+            _LOG.info("recovery: %s", decision.reason)
+            clock.sleep(poll_s)
+    except RigError as exc:
+        reason = f"position unknown: cannot read the drives at start ({exc})"
+        if journal is not None:
+            journal.fault(reason)
+        return StartDecision("fault", reason, position_lost=True, **info)
+    positions = dict(decision.positions_usteps)
+    if decision.action == "fault":
+        if journal is not None and recovered.state is not State.fault:
+            journal.fault(decision.reason, positions_usteps=positions)
+        return StartDecision("fault", decision.reason, position_lost=decision.position_lost,
+                             positions_usteps=positions, **info)
+    if journal is not None:
+        for name, value in decision.confirm_usteps.items():
+            unit = recovered.axes[name].unit if name in recovered.axes else ""
+            axis = rig.axis(name)
+            journal.confirmed(name, value, axis.units.from_usteps(value), unit or axis.units.name)
+    target = decision.state.value
+    reason = decision.reason
+    if can_restore or target in ("ready", "stopping", "fault"):
+        return StartDecision(target, reason, complete_move=decision.last_move_complete, positions_usteps=positions,
+                             **info)
+    if target in _OUTSIDE_STATES:
+        why = (f"{reason}; the procedure cannot restore its calibration and plan after a restart: "
+               "resumed in ready (calibrate again)")
+        return StartDecision("ready", why, degraded=True, positions_usteps=positions, **info)
+    what = "the move completed while the daemon was down" if decision.last_move_complete else reason
+    why = (f"restarted in {target} ({what}); the procedure cannot restore its plan after a restart: "
+           "resumed in stopping (withdraw, jog or release)")
+    return StartDecision("stopping", why, degraded=True, positions_usteps=positions, **info)
+
+
+# ====================================================================== the procedure as a service
+class ProcedureService:
+    """:class:`RigService` around a ``Procedure``: drive checks, the start decision, shutdown.
+
+    Before every trigger and every ``watchdog_s`` while the axes are set up, the boot markers
+    are read: a drive that rebooted (marker gone) puts the machine in fault "position lost"
+    and the axes are stopped; nothing moves until the operator's reset and a new setup.
+    """
+
+    def __init__(self, procedure: Any, *, bus: Any = None, start: StartDecision | None = None,
+                 watchdog_s: float = 1.0) -> None:
+        self.procedure = procedure
+        self.bus = bus
+        self.start = start
+        self.watchdog_s = watchdog_s
+        self._running: str | None = None
+        self._stop = threading.Event()
+        self._watchdog: threading.Thread | None = None
+        self._check_lock = threading.Lock()
+
+    # ---------------------------------------------------------------- RigService
+    def status(self) -> dict[str, Any]:
+        st = dict(self.procedure.status())
+        if st.get("bus") is None and self.bus is not None:
+            st["bus"] = dict(vars(self.bus.counters))
+        if self.start is not None:
+            st["recovery"] = self.start.to_dict()
+        return st
+
+    def triggers(self) -> list[str]:
+        return list(self.procedure.triggers())
+
+    def trigger(self, name: str, **kwargs: Any) -> Any:
+        self.check_drives()
+        self._running = name
+        try:
+            return self.procedure.trigger(name, **kwargs)
+        finally:
+            self._running = None
+
+    def set_targets(self, targets_mm: list[tuple[float, float]]) -> Any:
+        self._running = "set_targets"
+        try:
+            return self.procedure.set_targets(targets_mm)
+        finally:
+            self._running = None
+
+    def abort(self) -> Any:
+        return self.procedure.abort()
+
+    def add_listener(self, callback: Callable[[Any], None]) -> Any:
+        return self.procedure.add_listener(callback)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._watchdog is not None and self._watchdog is not threading.current_thread():
+            self._watchdog.join(max(1.0, 2 * self.watchdog_s))
+        self.procedure.close()
+
+    # ---------------------------------------------------------------- drive checks
+    def start_watchdog(self) -> None:
+        if self.watchdog_s > 0 and self._watchdog is None:
+            self._watchdog = threading.Thread(target=self._watch, name="drive-watchdog", daemon=True)
+            self._watchdog.start()
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.watchdog_s):
+            try:
+                self.check_drives()
+            except Exception:  # the watchdog must keep watching
+                _LOG.exception("drive check failed")
+
+    def check_drives(self) -> bool:
+        """False (and fault "position lost", axes stopped) if a set-up drive lost its boot marker."""
+        proc = self.procedure
+        rig = getattr(proc, "rig", None)
+        state = proc.machine.state.value
+        if rig is None or not rig.is_set_up or state in ("disconnected", "idle", "fault") \
+                or self._running == "setup":
+            return True
+        with self._check_lock:
+            try:
+                markers = rig.boot_markers_present()
+            except RigError as exc:
+                _LOG.warning("boot marker check failed: %s", exc)
+                return True  # a bus error is the procedure's to handle (it faults during motion)
+            lost = sorted(n for n, ok in markers.items() if not ok)
+            if not lost or proc.machine.state.value in ("fault", "idle", "disconnected"):
+                return True
+            if self._running == "setup":
+                return True
+            reason = f"position lost: {', '.join(lost)} drive rebooted (boot marker gone)"
+            _LOG.error("%s", reason)
+            try:
+                proc.machine.fire("fault", reason=reason)
+            except Exception as exc:  # e.g. the machine moved to fault meanwhile
+                _LOG.warning("could not enter fault: %s", exc)
+            proc.abort()  # ends a running motion wait; in fault it only stops the axes
+            return False
+
+
+# ====================================================================== run
+@dataclass(frozen=True)
+class DaemonOptions:
+    """``needlerig daemon`` options; ``socket_path``/``port`` override the config's."""
+
+    config_path: str
+    socket_path: str | None = None
+    port: str | None = None
+    out_dir: str | None = None
+    limits: ServerLimits = ServerLimits()
+    watchdog_s: float = 1.0
+    recovery_wait_s: float = 60.0
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    """Timestamped log lines on stderr (journald keeps them under systemd)."""
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+def build_service(options: DaemonOptions) -> tuple[ProcedureService, Any]:
+    """Load the config, open journal and bus, decide the start state, build the Procedure.
+
+    Returns the service and the effective RigConfig. Raises ConfigError / DaemonError / RigError.
+    """
+    from needlerig.controller.journal import Journal, config_digest, recover
+    from needlerig.controller.machine import State
+    from needlerig.controller.procedure import Procedure
+    from needlerig.controller.rig import Rig
+    from needlerig.controller.rig_config import load_rig_config
+    from needlerig.protocol.bus import TmclBus
+
+    config = load_rig_config(options.config_path)
+    if options.port:
+        config = config.with_port(options.port)
+    digest = config_digest(_digest_view(config))
+    journal = None
+    if config.journal.path:
+        Path(config.journal.path).parent.mkdir(parents=True, exist_ok=True)
+        journal = Journal.open(config.journal.path)
+    else:
+        _LOG.warning("no journal.path configured: a restarted daemon will not know where the needle is")
+    bus = None
+    try:
+        recovered = recover(journal.existing.records) if journal is not None else None
+        if journal is not None:
+            journal.session_start(digest)
+        b = config.bus
+        bus = TmclBus(b.port, baudrate=b.baud, echo=b.echo, timeout_s=b.timeout_s, retries=b.retries,
+                      host_address=b.host_address)
+        can_restore = hasattr(Procedure, "restore")
+        if recovered is None:
+            start = StartDecision("disconnected", "no journal")
+        else:
+            rig = Rig(bus, config.axes, journal=journal)
+            start = recover_start(recovered, rig, config_digest=digest, wait_timeout_s=options.recovery_wait_s,
+                                  can_restore=can_restore, journal=journal)
+        _LOG.info("start: %s (%s)", start.state, start.reason)
+        if journal is not None:
+            journal.note("daemon start decision", **start.to_dict())
+        proc = Procedure(config, bus=bus, journal=journal, out_dir=options.out_dir, initial=State(start.state),
+                         fault_reason=start.reason if start.state == "fault" else None)
+        if start.state != "disconnected":
+            if can_restore and start.state != "fault":
+                proc.restore(recovered, journal.existing.records if journal is not None else ())
+            if getattr(proc, "rig", None) is None:
+                # the drives are there: status reads them and abort can stop them; moves only
+                # once the counters are adopted (they agreed with the journal) or after a new setup
+                proc.rig = Rig(bus, config.axes, journal=journal)
+                if start.state != "fault":
+                    proc.rig.adopt_positions()
+        service = ProcedureService(proc, bus=bus, start=start, watchdog_s=options.watchdog_s)
+        if start.complete_move and start.state in ("inserting", "calibrating", "retracting", "rotating",
+                                                    "withdrawing"):
+            _LOG.info("the %s move completed while the daemon was down: firing its completion", start.state)
+            proc.machine.fire("reached")
+        return service, config
+    except BaseException:
+        if bus is not None:
+            bus.close()
+        if journal is not None:
+            journal.close()
+        raise
+
+
+def _digest_view(config: Any) -> Any:
+    """The parts of the config that must not change under a journal: bus port and socket may."""
+    from dataclasses import replace
+
+    return replace(config, bus=replace(config.bus, port="*"), control=replace(config.control, socket_path="*"))
+
+
+def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -> int:
+    """Run until SIGTERM/SIGINT (or ``stop``); 0 on a clean stop. Raises DaemonError and the like."""
+    stop = stop or threading.Event()
+    service, config = build_service(options)
+    ctl = config.control
+    socket_path = options.socket_path or ctl.socket_path
+    tcp = ("127.0.0.1", ctl.tcp_port) if ctl.tcp_port is not None else None
+    caught: list[int] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        caught.append(signum)
+        stop.set()
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    server = None
+    try:
+        server = ControlServer(service, socket_path, group=ctl.group if ctl.mode == 0o660 else None, tcp=tcp,
+                               token=ctl.token, limits=options.limits).start()
+        service.start_watchdog()
+        _LOG.info("serving on %s%s", socket_path, f" and 127.0.0.1:{server.tcp_address[1]}" if tcp else "")
+        sd_notify("READY=1")
+        stop.wait()
+        name = signal.Signals(caught[0]).name if caught else "request"
+        sd_notify("STOPPING=1")
+        shutdown(service, server, reason=f"daemon stopped by {name}")
+        return 0
+    finally:
+        if server is not None:
+            server.stop()
+        service.close()
+        bus = service.bus
+        if bus is not None:
+            bus.close()
+        journal = getattr(service.procedure, "journal", None)
+        if journal is not None:
+            journal.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def shutdown(service: ProcedureService, server: ControlServer | None, *, reason: str) -> None:
+    """Stop both axes if a motion runs (abort: journaled as the transition to stopping), journal why."""
+    proc = service.procedure
+    state = proc.machine.state.value
+    moving = state in MOTION_STATE_NAMES or bool(server is not None and server.trigger_running)
+    try:
+        rig = getattr(proc, "rig", None)
+        moving = moving or bool(rig is not None and rig.is_moving())
+    except RigError as exc:
+        _LOG.warning("cannot read whether the axes move: %s", exc)
+        moving = True  # unknown: stop to be safe
+    if moving:
+        _LOG.warning("%s during %s: stopping both axes", reason, state)
+        proc.abort()
+        if server is not None:
+            server.wait_trigger_done(5.0)
+    journal = getattr(proc, "journal", None)
+    if journal is not None:
+        journal.note(reason, state=proc.machine.state.value, stopped_motion=moving)
+    _LOG.info("%s in state %s", reason, proc.machine.state.value)

@@ -128,8 +128,7 @@ def _connect_as(uid: int, path: Path) -> str:
             s.settimeout(2.0)
             try:
                 s.connect(str(path))
-                s.sendall(b'{"cmd":"status"}\n')
-                reply = s.recv(65536)
+                reply = s.recv(65536)  # a refused peer is told why at once, before it sends anything
                 result = "reply:" + reply.decode(errors="replace")
             except PermissionError:
                 result = "permission-denied"
