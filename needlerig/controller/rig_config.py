@@ -198,7 +198,7 @@ class CameraSection:
     emulator's camera server), "folder" (``folder`` of images). ``place_url``: the emulator's
     placement endpoint (POST /place) when the emulator runs in another process."""
 
-    source: Literal["sim", "device", "url", "folder"] = "sim"
+    source: Literal["sim", "device", "url", "folder"] = "device"
     device: int = 0
     url: str | None = None
     folder: str | None = None

@@ -1,0 +1,64 @@
+# The real rig: two Trinamic single-axis drives on RS-485 (address 1 = linear insertion stage,
+# address 2 = needle rotation, 256 microsteps) and a USB camera above the phantom.
+# Load with needlerig.controller.rig_config.load_rig_config("examples/rig.yaml").
+bus:
+  port: /dev/ttyUSB0       # the USB-RS485 adapter
+  baud: 115200
+  echo: auto               # "on" if the adapter echoes every request, "off" if it never does
+  timeout_s: 0.2
+  retries: 2               # only idempotent requests (absolute moves, reads) are retried
+  host_address: 2
+axes:
+  insertion:
+    address: 1
+    motor: 0
+    lead_mm: 2.0           # 2 mm per revolution: 0.0000390625 mm per microstep
+    min_mm: 0.0            # the loaded position (tip at the port) is 0
+    max_mm: 150.0
+    max_speed_usteps_s: 51200     # 2 mm/s
+    max_accel_usteps_s2: 102400
+    run_current: 128       # 0..255
+    standby_current: 8
+    microsteps: 256
+  rotation:
+    address: 2
+    motor: 0
+    min_deg: -720.0
+    max_deg: 720.0
+    left_bevel_deg: 0.0    # set so that the calibration insertion curves left at this angle
+    max_speed_usteps_s: 25600     # 180 deg/s
+    max_accel_usteps_s2: 51200
+    run_current: 128
+    standby_current: 8
+    microsteps: 256
+  boot_marker_variable: 42 # user variable (GGP/SGP bank 2) written at setup; 0 after a drive reboot
+camera:
+  source: device           # V4L2 device index
+  device: 0
+  timeout_s: 2.0
+  calibration:             # a checkerboard photo on the phantom plane, or kind: file / points / scale
+    kind: file
+    file: /etc/needlerig/camera_calibration.yaml   # written by `needlerig vision calibrate`
+procedure:
+  closed_loop: true
+  nominal_radius_mm: 60.0
+  radius_tolerance_rel: 0.3
+  calibration_entry_x_mm: 40.0
+  calibration_angle_deg: 90.0
+  calibration_depth_mm: 45.0
+  entry_range_mm: [20.0, 230.0]
+  max_depth_mm: 140.0
+  min_turn_depth_mm: 2.0
+  targets_mm: []           # or typed in the menu / set with `needlerig ctl set-targets`
+  phantom: {xmin_mm: 0.0, xmax_mm: 250.0, depth_mm: 150.0}
+  tolerance_mm: 1.0
+  poll_s: 0.02             # motion poll period: abort is served within one
+  stall_s: 0.5
+  move_timeout_margin_s: 5.0
+  correction: {enabled: true, lead_mm: 22.0, margin_mm: 1.6}
+journal:
+  path: /var/lib/needlerig/journal.jsonl
+control:
+  socket_path: /run/needlerig/control.sock
+  mode: "0660"
+  group: needlerig
