@@ -234,6 +234,9 @@ class Procedure:
         self._moving_flag = False
         self._overlay_index = 0
         self._current_target: int | None = None
+        self._step_index = 0
+        self._active_step: int | None = None
+        self._journaled_steps: list[Step] = []
         self._closed = False
         self.machine = ProcedureMachine(self, initial=initial, fault_reason=fault_reason, table=PROCEDURE_TRANSITIONS)
         if self.journal is not None:
@@ -358,6 +361,72 @@ class Procedure:
             true_entry_mm=None if self.placement is None else self._placement_entry(),
             replans=self.replans)
 
+    def restore(self, recovered: Any, records: Any = None) -> None:
+        """After a controller restart: rebuild what the procedure knew from the journal's
+        :class:`~needlerig.controller.journal.RecoveredState` (the last plan record, its step
+        progress, measurements) and reopen the bus, adopting the drives' positions (boot markers
+        checked) when the axes had been set up. Build the Procedure with ``initial`` = the
+        recovered state first; this never moves anything. With the journal's ``records`` the
+        executed steps (mid-course ones included) are replayed exactly from ``executed`` notes."""
+        state = self.machine.state
+        if state is not State.disconnected:
+            self.on_enter_idle(Firing("connect", State.disconnected, State.idle))
+            if state not in (State.idle, State.fault) or recovered.plan is not None:
+                self.rig.adopt_positions()
+        for m in recovered.measurements:
+            if m.get("kind") == "calibration" and isinstance(m.get("values"), dict):
+                fit = m["values"].get("fit") or {}
+                if "radius_mm" in fit:
+                    self.radius_mm = float(fit["radius_mm"])
+        self.calibration = self._make_calibration() if self.radius_mm is not None or recovered.plan else None
+        d = recovered.plan
+        if d is None:
+            return
+        steps = [_step_from(x) for x in d["steps"]]
+        self.plan = Plan.from_dict({**d, "steps": d.get("original_steps", d["steps"])})
+        self.targets_mm = self.plan.targets_mm
+        self.radius_mm = float(d.get("calibrated_radius_mm") or self.radius_mm or self.plan.radius_mm)
+        self.executed = [_step_from(x) for x in d.get("executed_steps", [])]
+        self.executed_start_bevel = d.get("executed_start_bevel")
+        self.aim_angle_deg = d.get("aim_angle_deg") or self.plan.insertion_angle_deg
+        self.extra_turns = int(d.get("extra_turns", 0))
+        body = d.get("body")
+        self.body = None if not body else BodyEstimate(body["entry_x_mm"], body["angle_deg"], body["radius_mm"],
+                                                       body["rms_mm"], int(body["points"]))
+        self.reached = {}
+        for k, md in (d.get("reached") or {}).items():
+            self.reached[int(k)] = _measurement_from(md)
+        for m in recovered.measurements:
+            if m.get("kind") == "target" and m.get("target") is not None:
+                self.reached[int(m["target"])] = _measurement_from(m["values"])
+        done_upto = recovered.next_step or 0
+        running = recovered.step_in_progress
+        first_open = running if running is not None else done_upto
+        if records is not None:
+            recs = list(records)
+            last_plan = max((r.seq for r in recs if r.type == "plan"), default=0)
+            self.executed += [_step_from(r["step"]) for r in recs
+                              if r.seq > last_plan and r.type == "note" and r.get("text") == "executed"]
+        else:  # the plan's steps stand for what was executed
+            self.executed += [st for st in steps[:first_open]]
+            if running is not None:
+                self.executed.append(steps[running])
+        self._journaled_steps = steps
+        self.queue = steps[first_open + (1 if running is not None else 0):]
+        self._step_index = first_open + (1 if running is not None else 0)
+        self._active_step = running
+        if running is not None and steps[running].op == "insert":
+            self._current_target = steps[running].target
+        else:
+            last = next((st for st in reversed(steps[:first_open]) if st.op == "insert"), None)
+            self._current_target = None if last is None else last.target
+        self._port_mm = (self.plan.entry_mm[0], 0.0)
+        ref = self._reference_path()
+        if ref is not None and ref.exists():
+            from needlerig.vision.camera import read_image
+
+            self._reference = read_image(ref)
+
     def close(self) -> None:
         if self._closed:
             return
@@ -444,6 +513,8 @@ class Procedure:
         if step.op == "insert" and self.executed_start_bevel is None:
             self.executed_start_bevel = self._current_bevel()
         self.executed.append(step)
+        if self.journal is not None:
+            self.journal.note("executed", step=step.to_dict(), start_bevel=self.executed_start_bevel)
 
     def _wait(self, name: str, start_usteps: int, target_usteps: int) -> bool:
         """Poll until ``target_usteps`` is reached (True) or an abort (False); stall/timeout raise."""
@@ -496,6 +567,41 @@ class Procedure:
     def _note(self, text: str, **fields: Any) -> None:
         if self.journal is not None:
             self.journal.note(text, **fields)
+
+    def _pop_step(self) -> Step:
+        """Take the next plan step, journaling it as started (index into the last journaled plan)."""
+        step = self.queue.pop(0)
+        self._active_step = self._step_index
+        self._step_index += 1
+        if self.journal is not None:
+            self.journal.step(self._active_step, step.op, "started")
+        return step
+
+    def _finish_step(self) -> None:
+        if self._active_step is not None and self.journal is not None:
+            op = "insert"
+            steps = self._journaled_steps
+            if 0 <= self._active_step < len(steps):
+                op = steps[self._active_step].op
+            self.journal.step(self._active_step, op, "done")
+        self._active_step = None
+
+    def _plan_record(self, steps: Any) -> dict[str, Any]:
+        """A plan record for the journal: the plan with ``steps`` = what is to run from now on,
+        plus what a restarted controller needs (see :meth:`restore`)."""
+        assert self.plan is not None
+        self._journaled_steps = list(steps)
+        d = self.plan.to_dict()
+        d["steps"] = [s.to_dict() for s in steps]
+        d["original_steps"] = [s.to_dict() for s in self.plan.steps]
+        d["executed_steps"] = [s.to_dict() for s in self.executed]
+        d["executed_start_bevel"] = self.executed_start_bevel
+        d["aim_angle_deg"] = self.aim_angle_deg
+        d["calibrated_radius_mm"] = self.radius_mm
+        d["body"] = None if self.body is None else _fit_dict(self.body)
+        d["reached"] = {str(k): m.to_dict() for k, m in self.reached.items()}
+        d["extra_turns"] = self.extra_turns
+        return d
 
     def _current_bevel(self) -> Bevel:
         assert self.rig is not None
@@ -552,6 +658,20 @@ class Procedure:
         except Exception as exc:  # the truth is for the report only
             _LOG.warning("no true tip from the emulator: %s", exc)
             return None
+
+    def _reference_path(self) -> Path | None:
+        if self.journal is None:
+            return None
+        jp = Path(self.journal.path)
+        return jp.with_name(jp.stem + ".reference.png")
+
+    def _save_reference(self) -> None:
+        """Keep the needle-free reference frame next to the journal (a restart cannot retake it)."""
+        path = self._reference_path()
+        if path is not None and self._reference is not None:
+            import cv2
+
+            cv2.imwrite(str(path), self._reference)
 
     def _save(self, name: str, image) -> None:
         if self.out_dir is None:
@@ -691,7 +811,8 @@ class Procedure:
         self.executed, self.executed_start_bevel, self.reached = [], None, {}
         self.aim_angle_deg = self.plan.insertion_angle_deg
         if self.journal is not None:
-            self.journal.plan(self.plan, first_step=0)
+            self.journal.plan(self._plan_record(self.plan.steps), first_step=0)
+        self._step_index, self._active_step = 0, None
         pl = self.plan
         self._say(f"plan: port x {pl.entry_mm[0]:.2f} mm, angle {pl.insertion_angle_deg:.2f} deg, bevel "
                   f"{pl.initial_bevel}, order {'-'.join(f'P{k}' for k in pl.order)}, damage "
@@ -719,6 +840,7 @@ class Procedure:
             self.placement = self.sim.place(pl.entry_mm[0], angle)
         self._port_mm = (pl.entry_mm[0], 0.0)
         self._reference = self._frame()
+        self._save_reference()
         if self.out_dir is not None:
             from needlerig.vision.overlay import draw_plan
 
@@ -729,7 +851,7 @@ class Procedure:
                   + "; operator confirmed")
 
     def on_enter_inserting(self, firing: Firing) -> None:
-        step = self.queue.pop(0)
+        step = self._pop_step()
         depth = self._depth_now()
         bevel = self.plan.initial_bevel if not self.executed else self._current_bevel()
         segs: list[_Segment] = []
@@ -746,8 +868,6 @@ class Procedure:
             segs.append(_Segment("call", fn=lambda: self._midcourse(step.target)))
         else:
             segs.append(_Segment("depth", depth + length, step=Step("insert", length_mm=length, target=step.target)))
-        if self.journal is not None:
-            self.journal.step(len(self.executed), "insert", "started")
         self._say(f"insert: {length:.2f} mm " + (f"towards P{step.target}" if step.target else "past the target, to turn")
                   + (f" (stopping {corr.lead_mm:g} mm before it to "
                                                                         f"measure)" if split else ""))
@@ -822,8 +942,7 @@ class Procedure:
 
     def on_enter_measuring(self, firing: Firing) -> None:
         target = self._current_target
-        if self.journal is not None:
-            self.journal.step(len(self.executed) - 1, "insert", "done")
+        self._finish_step()
         m, track = self._measure("target" if target is not None else "waypoint", target)
         if self.closed_loop:
             est = self._estimate_body(track, m.tip_mm)
@@ -851,14 +970,15 @@ class Procedure:
         pass
 
     def on_enter_retracting(self, firing: Firing) -> None:
-        step = self.queue.pop(0)
+        step = self._pop_step()
         depth = self._depth_now() - float(step.length_mm or 0.0)
         self._say(f"retract: {step.length_mm:.2f} mm to depth {depth:.2f} mm")
         self._start([_Segment("depth", depth, step=step)], "reached")
 
     def on_enter_rotating(self, firing: Firing) -> None:
+        self._finish_step()
         if self.queue and self.queue[0].op == "rotate":
-            step = self.queue.pop(0)
+            step = self._pop_step()
             new = flip(self._current_bevel())
             self._say(f"rotate: 180 deg (bevel {new})")
             self._start([_Segment("bevel", self._bevel_angle(new), step=step)], "reached")
@@ -866,7 +986,7 @@ class Procedure:
             self._start([], "reached")
 
     def on_enter_aligned_for_next(self, firing: Firing) -> None:
-        pass
+        self._finish_step()
 
     def on_enter_withdrawing(self, firing: Firing) -> None:
         self._say("withdraw: back to the port")
@@ -1047,9 +1167,27 @@ class Procedure:
         if self.journal is not None:
             self.journal.note("re-plan", steps=[s.to_dict() for s in steps], entry_x_mm=est.entry_x_mm,
                               angle_deg=est.angle_deg, radius_mm=est.radius_mm)
+            self.journal.plan(self._plan_record(steps), first_step=0)
+        self._step_index, self._active_step = 0, None
         self.radius_mm = est.radius_mm
         self._say("  re-plan on the measured body (port x %.2f, angle %.2f deg, r %.2f mm): %s"
                   % (est.entry_x_mm, est.angle_deg, est.radius_mm, ", ".join(_step_text(s) for s in steps)))
+
+
+def _step_from(d: Any) -> Step:
+    """Step.from_dict that also accepts an insert without a target (past a target, to turn)."""
+    if d.get("op") == "insert" and d.get("target") is None:
+        return Step("insert", length_mm=float(d["length_mm"]), target=None)
+    return Step.from_dict(d)
+
+
+def _measurement_from(d: Any) -> Measurement:
+    tip = d.get("tip_mm")
+    true = d.get("true_tip_mm")
+    return Measurement(str(d.get("kind", "target")), d.get("target"), float(d.get("depth_mm", 0.0)),
+                       (float(tip[0]), float(tip[1])), int(d.get("track_points", 0)), float(d.get("confidence", 0.0)),
+                       None if true is None else (float(true[0]), float(true[1])), d.get("fit"),
+                       float(d.get("time_s", 0.0)))
 
 
 # ====================================================================== closed-loop geometry (pure)
