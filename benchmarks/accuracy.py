@@ -114,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     failed += [(c["seed"], "open: " + str(r["reason"])) for c, r in zip(cases, open_r) if not r["ok"]]
     for seed, reason in failed[:10]:
         print(f"  seed {seed}: {reason}")
+    worst = sorted(((max(r["errors"]), c["seed"]) for c, r in zip(cases, closed_r) if r["errors"]), reverse=True)[:3]
+    print("closed loop, worst procedures: " + ", ".join(f"seed {s} {e:.3f} mm" for e, s in worst))
     print(f"wall time {wall:.1f} s ({wall / len(jobs):.2f} s per procedure, {args.jobs} worker(s))")
     return 0
 

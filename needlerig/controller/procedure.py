@@ -73,7 +73,7 @@ import time
 import urllib.request
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -81,7 +81,7 @@ import numpy as np
 
 from needlerig.clock import Clock, MonotonicClock
 from needlerig.controller.journal import Journal
-from needlerig.controller.machine import (MOTION_STATES, TRANSITIONS, Firing, ProcedureMachine, State,
+from needlerig.controller.machine import (TRANSITIONS, Firing, ProcedureMachine, State,
                                           StateChange, TransitionSpec, TriggerError)
 from needlerig.controller.report import PhaseTime, ProcedureReport, TargetResult
 from needlerig.controller.rig import INSERTION, ROTATION, Rig
@@ -111,6 +111,8 @@ def _procedure_table() -> tuple[TransitionSpec, ...]:
 PROCEDURE_TRANSITIONS: tuple[TransitionSpec, ...] = _procedure_table()
 
 
+#: the shallowest turning point (tissue y, mm) a re-plan may use when the configured one is infeasible
+RELAXED_TURN_DEPTH_MM = 0.5
 #: how much tissue damage (mm) one extra turn is worth when choosing a mid-course finish
 TURN_COST_MM = 3.0
 
@@ -932,6 +934,10 @@ class Procedure:
             if best is None or cost < best[0]:
                 best = (cost, steps)
         assert best is not None
+        miss = next(m for m, st in options if st is best[1])
+        if miss > self.p.tolerance_mm:
+            raise PlanError(f"P{target} cannot be reached from the measured needle state (the best finish "
+                            f"misses it by {miss:.2f} mm)")
         return best[1]
 
     def _bevel_after(self, segs: list[_Segment], bevel: Bevel) -> Bevel:
@@ -1145,7 +1151,15 @@ class Procedure:
         bevel0 = self.executed_start_bevel or self.plan.initial_bevel
         args = ((est.entry_x_mm, 0.0), est.angle_deg, bevel0, list(self.executed), est.radius_mm)
         try:
-            steps, _ = replan_or_extend(args, remaining, self._constraints())
+            try:
+                steps, _ = replan_or_extend(args, remaining, self._constraints())
+            except PlanError:
+                # turning points may have moved towards the surface on the real body: allow them
+                # down to RELAXED_TURN_DEPTH_MM (still inside the tissue) before giving up
+                relaxed = replace(self._constraints(), min_turn_depth_mm=min(RELAXED_TURN_DEPTH_MM,
+                                                                            self.p.min_turn_depth_mm or 0.0))
+                steps, _ = replan_or_extend(args, remaining, relaxed)
+                self._say(f"  re-plan: turning point allowed down to y = {relaxed.min_turn_depth_mm:g} mm")
             corr = self.p.correction
             if corr.enabled and corr.margin_mm > 0 and len(steps) >= 3 and steps[0].op == "retract" \
                     and steps[1].op == "rotate" and steps[2].op == "insert":
@@ -1160,8 +1174,8 @@ class Procedure:
                     except PlanError:
                         pass
         except PlanError as exc:
-            self._say(f"  re-plan failed ({exc}); keeping the remaining planned steps")
-            return
+            _LOG.debug("re-plan failed from %r for %r", args, remaining)
+            raise PlanError(f"re-plan from the measured needle body failed: {exc}") from None
         self.queue = steps
         self.replans += 1
         if self.journal is not None:
