@@ -878,6 +878,11 @@ def recover_start(recovered: Any, rig: Any, *, config_digest: str | None = None,
             journal.confirmed(name, value, axis.units.from_usteps(value), unit or axis.units.name)
     target = decision.state.value
     reason = decision.reason
+    if decision.last_move_complete and target in MOTION_STATE_NAMES:
+        why_not = _completion_unsafe(recovered, target)
+        if why_not is not None:
+            return StartDecision("stopping", f"{reason}, but {why_not}: resumed in stopping (the operator "
+                                 "decides: withdraw, jog or release)", positions_usteps=positions, **info)
     if can_restore or target in ("ready", "stopping", "fault"):
         return StartDecision(target, reason, complete_move=decision.last_move_complete, positions_usteps=positions,
                              **info)
@@ -889,6 +894,36 @@ def recover_start(recovered: Any, rig: Any, *, config_digest: str | None = None,
     why = (f"restarted in {target} ({what}); the procedure cannot restore its plan after a restart: "
            "resumed in stopping (withdraw, jog or release)")
     return StartDecision("stopping", why, degraded=True, positions_usteps=positions, **info)
+
+
+def _completion_unsafe(recovered: Any, state: str, tolerance_mm: float = 0.01) -> str | None:
+    """Why firing ``reached`` for a motion that completed while the daemon was down is not safe
+    (None when it is): the completion must not start another move, and the completed move must
+    be the end of the step in progress, not a part of it (a mid-course stop)."""
+    if state == "retracting":
+        return "its completion would start the rotation on its own"
+    if state == "calibrating":
+        return "an interrupted calibration must be redone"
+    ins = recovered.axes.get("insertion")
+    if state == "withdrawing":
+        if ins is None or ins.commanded_units is None or abs(ins.commanded_units) > tolerance_mm:
+            return "the completed move did not end at the port"
+        return None
+    if state == "inserting":
+        plan, index = recovered.plan, recovered.step_in_progress
+        steps = plan.get("steps") if isinstance(plan, Mapping) else None
+        if not isinstance(steps, list) or index is None or not 0 <= index < len(steps):
+            return "the journal does not say which step was running"
+        step = steps[index]
+        if not isinstance(step, Mapping) or step.get("op") != "insert" or step.get("length_mm") is None:
+            return f"step {index} is not an insertion"
+        if ins is None or ins.commanded_units is None or ins.confirmed_units is None:
+            return "the insertion's start and target are not both in the journal"
+        end = ins.confirmed_units + float(step["length_mm"])
+        if abs(ins.commanded_units - end) > tolerance_mm:
+            return (f"the completed move to {ins.commanded_units:.3f} mm was only part of step {index} "
+                    f"(insert to {end:.3f} mm)")
+    return None
 
 
 # ====================================================================== the procedure as a service
@@ -939,7 +974,31 @@ class ProcedureService:
             self._running = None
 
     def abort(self) -> Any:
-        return self.procedure.abort()
+        """Stop both axes now; once they are at rest, journal where they stopped (in the background)."""
+        result = self.procedure.abort()
+        threading.Thread(target=self.confirm_at_rest, name="confirm-after-stop", daemon=True).start()
+        return result
+
+    def confirm_at_rest(self, timeout_s: float = 10.0, poll_s: float = 0.02) -> bool:
+        """Wait until both axes are at rest, then journal their positions as confirmed.
+
+        A stop decelerates: a position read at once is not where the axis ends, and a restart
+        would take the difference for a lost position. False if they did not come to rest.
+        """
+        rig = getattr(self.procedure, "rig", None)
+        if rig is None:
+            return False
+        deadline = time.monotonic() + timeout_s
+        try:
+            while rig.is_moving():
+                if time.monotonic() >= deadline or self._stop.is_set():
+                    return False
+                time.sleep(poll_s)
+            rig.confirm()
+        except RigError as exc:
+            _LOG.warning("cannot confirm the positions after a stop: %s", exc)
+            return False
+        return True
 
     def add_listener(self, callback: Callable[[Any], None]) -> Any:
         return self.procedure.add_listener(callback)
@@ -1145,6 +1204,7 @@ def shutdown(service: ProcedureService, server: ControlServer | None, *, reason:
         proc.abort()
         if server is not None:
             server.wait_trigger_done(5.0)
+        service.confirm_at_rest()
     journal = getattr(proc, "journal", None)
     if journal is not None:
         journal.note(reason, state=proc.machine.state.value, stopped_motion=moving)

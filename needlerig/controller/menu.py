@@ -156,6 +156,7 @@ class Menu:
         self._last_progress_text = ""
         self._prompt: tuple[str, str] | None = None  # (trigger, what) while asking for arguments
         self._busy = False  # pipe mode: a command is still in progress
+        self._rendered: tuple[Any, ...] | None = None
 
     # ---------------------------------------------------------------- output
     def say(self, text: str = "") -> None:
@@ -169,10 +170,16 @@ class Menu:
             self.out.write("choice> ")
         self.out.flush()
 
-    def render(self) -> None:
+    def render(self, *, if_changed: bool = False) -> None:
+        """Print the header and the numbered triggers (``if_changed``: only if state or options changed)."""
         from needlerig.commands.ctl import format_status
 
         st = self.status
+        key = (st.get("state"), tuple(self.options))
+        if if_changed and key == self._rendered:
+            self.prompt()
+            return
+        self._rendered = key
         client = st.get("client") or {}
         who = "you" if client.get("controller") else ("another client (read-only here)"
                                                       if client.get("controlled") else "free")
@@ -213,6 +220,7 @@ class Menu:
                 self.options = self._triggers()
                 if announced:
                     self.say("reconnected to the daemon")
+                self.drain_events()
                 return True
             except ControlError as exc:
                 self.client.close()
@@ -301,7 +309,12 @@ class Menu:
             self.refresh()  # a safety net in pipe mode: do not wait on a missed event
         return False
 
-    def on_event(self, msg: dict[str, Any]) -> None:
+    def drain_events(self) -> None:
+        """Print the events that arrived while waiting for a response (no redraw per event)."""
+        while (msg := self.client.pending_event()) is not None:
+            self.on_event(msg, redraw=False)
+
+    def on_event(self, msg: dict[str, Any], *, redraw: bool = True) -> None:
         kind = msg.get("event")
         if kind == "status" and isinstance(msg.get("status"), dict):
             self.status = {**self.status, **msg["status"]}
@@ -312,9 +325,10 @@ class Menu:
             else:
                 self.say(f"  {msg.get('from')} -> {msg.get('to')} ({msg.get('trigger')})"
                          + (f": {msg['reason']}" if msg.get("reason") else ""))
-            self.refresh()
-            if msg.get("to") not in _TRANSIENT:
-                self.render()
+            if redraw:
+                self.refresh()
+                if msg.get("to") not in _TRANSIENT:
+                    self.render()
         elif kind == "refusal":
             self.say(f"  refused: {msg.get('message')}")
         elif kind == "trigger_done":
@@ -323,8 +337,9 @@ class Menu:
                 err = msg.get("error") or {}
                 self.failures += 1
                 self.say(f"  {msg.get('trigger')} failed: {err.get('message')}")
-            self.refresh()
-            self.render()
+            if redraw:
+                self.refresh()
+                self.render(if_changed=bool(msg.get("succeeded")))
 
     def handle(self, line: str) -> bool:
         """Act on one input line; True to quit."""
@@ -383,7 +398,9 @@ class Menu:
             self.failures += 0 if self.interactive else 1
             self.say(f"  error: {exc}")
         self.options = self._triggers()
+        self.drain_events()
         if not self._busy:
+            self.refresh()
             self.render()
         else:
             self.prompt()

@@ -17,6 +17,11 @@ from needlerig.controller.machine import MOTION_STATES, ProcedureMachine, State
 from tests.unit.test_machine_fakes import FakePhases
 
 
+def _step_dict(step: tuple[str, float]) -> dict[str, Any]:
+    op, value = step
+    return {"op": op, "angle_deg": value} if op == "rotate" else {"op": op, "length_mm": value}
+
+
 class FakeRigService:
     def __init__(self, *, hold_motion: bool = False) -> None:
         self.phases = FakePhases(auto=False)
@@ -36,12 +41,11 @@ class FakeRigService:
         p = self.phases
         return {"state": self.machine.state.value, "fault_reason": self.machine.fault_reason,
                 "depth_mm": p.depth_mm, "bevel_deg": p.bevel_deg, "moving": p.moving,
-                "target": min(p.next_step, 2) if p.steps else None,
+                "target": min(p.next_step, 2) + 1 if p.steps else None,
                 "targets_mm": [list(t) for t in (p.targets_mm or ())],
-                "plan": {"steps": [list(s) for s in p.steps]} if p.steps else None,
-                "next_step": p.next_step if p.steps else None,
-                "measurements": [{"kind": "tip", "values": {"tip_mm": [1.0, d], "error_mm": 0.1}}
-                                 for d, _ in p.measurements],
+                "plan": {"steps": [_step_dict(s) for s in p.steps]} if p.steps else None,
+                "next_steps": [_step_dict(s) for s in p.steps[p.next_step:]],
+                "measurements": [{"kind": "target", "target": 1, "tip_mm": [5.0, d]} for d, _ in p.measurements],
                 "bus": {"transactions": self.transactions, "retries": 0}}
 
     def triggers(self) -> list[str]:
