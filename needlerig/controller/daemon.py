@@ -955,11 +955,20 @@ class ProcedureService:
             st["recovery"] = self.start.to_dict()
         return st
 
+    def position_lost(self) -> bool:
+        """In fault because a drive's position is no longer known (its counter cannot be trusted)."""
+        m = self.procedure.machine
+        return m.state.value == "fault" and "position lost" in (m.fault_reason or "")
+
     def triggers(self) -> list[str]:
-        return list(self.procedure.triggers())
+        names = list(self.procedure.triggers())
+        return [n for n in names if n != "jog"] if self.position_lost() else names
 
     def trigger(self, name: str, **kwargs: Any) -> Any:
         self.check_drives()
+        if name == "jog" and self.position_lost():
+            raise GuardError("position lost: jogging is refused (the soft limits would be measured from a "
+                             "restarted counter); take the needle out by hand, then reset and set up again")
         self._running = name
         try:
             return self.procedure.trigger(name, **kwargs)
@@ -1028,7 +1037,7 @@ class ProcedureService:
         rig = getattr(proc, "rig", None)
         state = proc.machine.state.value
         if rig is None or not rig.is_set_up or state in ("disconnected", "idle", "fault") \
-                or self._running == "setup":
+                or self._running in ("setup", "reset"):
             return True
         with self._check_lock:
             try:
