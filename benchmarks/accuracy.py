@@ -8,7 +8,7 @@ mid-course correction), through the real serial client code (tmclsim://) on a st
 Errors are distances from each target to the TRUE tip when the needle stopped there.
 
     .venv/bin/python benchmarks/accuracy.py            # 100 procedures x 2
-    .venv/bin/python benchmarks/accuracy.py --quick    # 3 procedures x 2, a few seconds
+    .venv/bin/python benchmarks/accuracy.py --quick    # 5 procedures x 2, a few seconds
 """
 from __future__ import annotations
 
@@ -84,16 +84,16 @@ def summarise(name: str, results: list[dict]) -> str:
             f"{statistics.median(errs):6.3f} mm  mean {statistics.fmean(errs):6.3f}  p95 "
             f"{float(np.percentile(errs, 95)):6.3f}  worst-per-procedure median {statistics.median(per_max):6.3f}  "
             f"turns {statistics.fmean([r['turns'] for r in results if r['ok']]):.2f} "
-            f"(+{extra / max(ok, 1):.2f} by correction)  extra damage {statistics.fmean(dmg) if dmg else 0:.2f} mm")
+            f"(+{extra / max(ok, 1):.2f} by correction)  extra damage {round(statistics.fmean(dmg), 2) + 0.0 if dmg else 0.0:.2f} mm")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="3 procedures (a few seconds)")
+    ap.add_argument("--quick", action="store_true", help="5 procedures (a few seconds)")
     ap.add_argument("-n", type=int, default=None, help="number of procedures (default 100)")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     args = ap.parse_args(argv)
-    n = args.n if args.n is not None else (3 if args.quick else 100)
+    n = args.n if args.n is not None else (5 if args.quick else 100)
     cases = [random_case(seed) for seed in range(n)]
     jobs = [(c, loop) for c in cases for loop in (False, True)]
     t0 = time.perf_counter()

@@ -38,6 +38,9 @@ Interface (for the daemon, ``needlerig ctl``/``menu`` and the demo) -- stable::
     proc.next_trigger() -> str | None             # what the plan does next (for run_all / a menu hint)
     proc.run_all(progress=None) -> ProcedureReport   # every phase automatically (demo, tests)
     proc.report() -> ProcedureReport               # needlerig.controller.report
+    proc.restore(recovered, records=None)          # after a restart (build with initial=recovered.state):
+                                                   # plan, progress, measurements from the journal;
+                                                   # reopens the bus and adopts the drives' positions
     proc.close()            # stop the axes if moving, close bus, camera and journal (idempotent)
 
 Journal: every transition (machine listener), every commanded absolute target (before it is
@@ -362,6 +365,19 @@ class Procedure:
             entry_mm=None if self.plan is None else self.plan.entry_mm,
             true_entry_mm=None if self.placement is None else self._placement_entry(),
             replans=self.replans)
+
+    def executed_plan(self) -> Plan:
+        """The executed steps as a Plan on the best estimate of the real port, angle and radius
+        (for drawing what the needle did; mid-course and extension steps included)."""
+        assert self.plan is not None
+        est = self.body
+        x = est.entry_x_mm if est else self.plan.entry_mm[0]
+        angle = est.angle_deg if est else (self.aim_angle_deg or self.plan.insertion_angle_deg)
+        r = est.radius_mm if est else (self.radius_mm or self.plan.radius_mm)
+        steps = tuple(self.executed)
+        order = tuple(s.target for s in steps if s.op == "insert" and s.target is not None)
+        return Plan(r, self.plan.targets_mm, order, (x, 0.0), angle, self.executed_start_bevel or self.plan.initial_bevel,
+                    (), steps, float(sum(s.length_mm or 0.0 for s in steps if s.op == "insert")))
 
     def restore(self, recovered: Any, records: Any = None) -> None:
         """After a controller restart: rebuild what the procedure knew from the journal's
@@ -1006,8 +1022,8 @@ class Procedure:
             from needlerig.plots import plot_plan
 
             tips = [self.reached[k].tip_mm for k in sorted(self.reached)]
-            plot_plan(self.plan, self.out_dir / "result.png", measured_mm=tips or None,
-                      title=f"{'closed' if self.closed_loop else 'open'} loop: measured tips")
+            plot_plan(self.executed_plan(), self.out_dir / "result.png", measured_mm=tips or None,
+                      title=f"{'closed' if self.closed_loop else 'open'} loop: executed steps (model) and measured tips")
 
     def on_enter_fault(self, firing: Firing) -> None:
         self._stop_quietly()
