@@ -333,7 +333,10 @@ class Procedure:
                 moving = self.rig.is_moving()
             except RigError as exc:
                 self.last_error = str(exc)
-        nxt = next((s.target for s in self.queue if s.op == "insert"), None)
+        if self.machine.state in (State.inserting, State.measuring, State.at_target) and self._current_target:
+            nxt = self._current_target
+        else:
+            nxt = next((s.target for s in self.queue if s.op == "insert" and s.target is not None), None)
         return {
             "state": self.machine.state.value, "fault_reason": self.machine.fault_reason,
             "depth_mm": depth, "bevel_deg": bevel, "moving": moving,
