@@ -95,3 +95,20 @@ def test_second_trigger_while_a_phase_runs_is_refused(proc_sim) -> None:
     assert proc.status()["moving"] is True
     worker.join(20.0)
     assert proc.state is State.calibrated
+
+
+def test_rig_refuses_moves_before_setup_and_detects_a_reboot(proc_sim, tmp_path: Path) -> None:
+    from needlerig.errors import RigError
+
+    proc, sim = proc_sim
+    proc.trigger("connect")
+    with pytest.raises(NotReadyError, match="run setup first"):
+        proc.rig.move_depth(5.0)
+    assert not [r for r in read_journal(tmp_path / "j.jsonl").records if r.type == "commanded"]
+    assert proc.rig.boot_markers_present() == {"insertion": False, "rotation": False}
+    proc.trigger("setup")
+    assert proc.rig.boot_markers_present() == {"insertion": True, "rotation": True}
+    sim.inject("reboot", address=2)
+    assert proc.rig.boot_markers_present() == {"insertion": True, "rotation": False}
+    with pytest.raises(RigError, match="position lost: rotation"):
+        proc.rig.adopt_positions()
