@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from typing import Any, TextIO
 
-from needlerig.controller.control_protocol import ControlClient, ControlError, check_targets
+from needlerig.controller.control_protocol import ControlClient, ControlError, ProtocolError, check_targets
 
 __all__ = ["Menu", "MOTION_STATES", "parse_choice"]
 
@@ -99,7 +99,7 @@ def _targets(words: list[str]) -> tuple[str, Any]:
         pairs.append(pair)
     try:
         return "targets", list(check_targets(pairs))
-    except ValueError as exc:
+    except ProtocolError as exc:
         return "error", str(exc)
 
 

@@ -150,7 +150,7 @@ def test_kill_9_mid_insertion_then_restart_knows_where_the_needle_is() -> None:
     # slow enough to catch the insertion while it moves; open loop: one move per insertion step
     # (a closed-loop insertion stops part way to measure: its restart resumes in stopping, see
     # test_daemon_recovery.py)
-    rig = Rigged(factor=5.0, closed_loop=False)
+    rig = Rigged(factor=10.0, closed_loop=False)
     try:
         rig.start_daemon()
         with rig.client(timeout_s=30) as op:
@@ -159,11 +159,12 @@ def test_kill_9_mid_insertion_then_restart_knows_where_the_needle_is() -> None:
             res = op.request("trigger", name="insert")
             assert res["running"] is True and res["state"] == "inserting"
             deadline = time.monotonic() + 20
-            while _insertion_depth_mm(rig.sim.axis(1)) < 5.0:
+            while _insertion_depth_mm(axis := rig.sim.axis(1)) < 5.0:
                 assert time.monotonic() < deadline, "the insertion never started"
                 time.sleep(0.01)
             assert rig.daemon is not None
             rig.daemon.kill9()
+            assert not axis["position_reached"]  # it was killed while the needle moved
         before = rig.journal.read_bytes()
         old = parse_journal(before)
         recovered = recover(old.records)

@@ -1,0 +1,115 @@
+"""What ctl and the menu make of their input and of the daemon's status (pure parts)."""
+from __future__ import annotations
+
+import configparser
+import io
+from pathlib import Path
+
+import pytest
+
+from needlerig.cli import CommandError
+from needlerig.commands.ctl import describe_step, format_status, parse_kv
+from needlerig.controller.menu import Menu, parse_choice
+
+OPTIONS = ["retract", "jog", "abort"]
+
+
+def test_parse_kv_types() -> None:
+    assert parse_kv(["axis=insertion", "step=-1.5", "fast=true", "n=3"]) == {
+        "axis": "insertion", "step": -1.5, "fast": True, "n": 3.0}
+    for bad in (["step"], ["1x=2"], ["step=nan"], ["step=inf"]):
+        with pytest.raises(CommandError):
+            parse_kv(bad)
+
+
+@pytest.mark.parametrize("text, want", [
+    ("1", ("trigger", ("retract", {}))),
+    (" 2 axis=rotation step=180 ", ("trigger", ("jog", {"axis": "rotation", "step": 180.0}))),
+    ("retract", ("trigger", ("retract", {}))),
+    ("withdraw", ("trigger", ("withdraw", {}))),  # a name not listed: the daemon decides
+    ("a", ("abort", None)), ("ABORT", ("abort", None)), ("q", ("quit", None)), ("", ("refresh", None)),
+    ("r", ("refresh", None)),
+    ("t 80,40 120.5,-60", ("targets", [(80.0, 40.0), (120.5, -60.0)])),
+    ("set_targets 80,40", ("targets", [(80.0, 40.0)])),
+])
+def test_menu_choices(text: str, want: tuple) -> None:
+    assert parse_choice(text, OPTIONS) == want
+
+
+@pytest.mark.parametrize("text, words", [
+    ("4", "no option 4: choose 1..3"), ("0", "no option 0"), ("t", "give targets"), ("t 80", "bad target '80'"),
+    ("t 1,2,3", "bad target"), ("t a,b", "bad target"), ("1 step", "bad argument 'step'"), ("?", "unknown choice"),
+    ("t nan,1", "finite"),
+])
+def test_menu_bad_choices_say_why(text: str, words: str) -> None:
+    action, message = parse_choice(text, OPTIONS)
+    assert action == "error" and words in message
+
+
+def test_no_option_when_nothing_is_allowed() -> None:
+    assert parse_choice("1", []) == ("error", "no trigger is allowed now")
+
+
+STATUS = {
+    "state": "at_target", "fault_reason": None, "depth_mm": 77.38, "bevel_deg": 180.0, "moving": False,
+    "target": 1, "next_trigger": "retract", "targets_mm": [[89.1, 68.2], [102.4, 64.0]],
+    "plan": {"steps": [{"op": "insert", "length_mm": 78.3, "target": 2}, {"op": "insert", "length_mm": 14.0,
+                                                                         "target": 1}]},
+    "next_steps": [{"op": "retract", "length_mm": 7.09}, {"op": "rotate", "angle_deg": 180.0},
+                   {"op": "insert", "length_mm": 20.5, "target": 1}],
+    "measurements": [{"kind": "calibration", "target": None, "tip_mm": [40.1, 44.9],
+                      "fit": {"radius_mm": 60.07}},
+                     {"kind": "target", "target": 2, "tip_mm": [102.46, 63.99]}],
+    "bus": {"transactions": 337, "retries": 1}, "last_error": None,
+    "recovery": {"recovered_state": "inserting", "reason": "the inserting move completed while the daemon was down"},
+}
+
+
+def test_format_status_shows_what_the_operator_needs() -> None:
+    text = format_status(STATUS)
+    assert "state: at_target" in text
+    assert "depth: 77.380 mm   bevel: 180.00 deg   moving: no" in text
+    assert "target: P1 at (89.1, 68.2) mm" in text
+    assert "plan: 2 steps, 3 to go, next: retract 7.09 mm" in text
+    assert "last measurement: target: tip (102.46, 63.99) mm, P2 error 0.06 mm (2 so far)" in text
+    assert "bus: transactions 337, retries 1" in text
+    assert "restart: the inserting move completed while the daemon was down" in text
+
+
+def test_format_status_of_a_bare_daemon() -> None:
+    text = format_status({"state": "fault", "fault_reason": "position lost: insertion drive rebooted",
+                          "depth_mm": None, "bevel_deg": None})
+    assert text.splitlines()[:3] == ["state: fault", "fault: position lost: insertion drive rebooted",
+                                     "depth: -   bevel: -   moving: no"]
+
+
+def test_describe_step() -> None:
+    assert describe_step({"op": "insert", "length_mm": 13.978, "target": 1}) == "insert 13.98 mm to P1"
+    assert describe_step({"op": "rotate", "angle_deg": 180.0}) == "rotate 180 deg"
+
+
+def test_menu_render_numbers_the_allowed_triggers() -> None:
+    out = io.StringIO()
+    menu = Menu("/nonexistent.sock", stdin_fd=0, out=out, interactive=True)
+    menu.status = {**STATUS, "client": {"controller": False, "controlled": True, "running": None}}
+    menu.options = ["retract", "jog", "abort"]
+    menu.render()
+    text = out.getvalue()
+    assert "control: another client (read-only here)" in text
+    assert "  1) retract\n  2) jog\n  3) abort\n" in text
+    assert text.endswith("choice> ")
+    menu.render(if_changed=True)  # nothing changed: only the prompt again
+    assert out.getvalue() == text + "choice> "
+
+
+def test_systemd_unit_runs_the_daemon_with_notify_and_sigterm() -> None:
+    unit = Path(__file__).resolve().parents[2] / "examples" / "needlerig.service"
+    cp = configparser.ConfigParser(strict=False, interpolation=None)
+    cp.optionxform = str  # keys are case-sensitive in systemd
+    cp.read(unit)
+    svc = cp["Service"]
+    assert svc["Type"] == "notify" and svc["KillSignal"] == "SIGTERM"
+    assert " daemon --config " in svc["ExecStart"]
+    assert svc["RuntimeDirectory"] == "needlerig" and svc["UMask"] == "0077"
+    assert cp["Install"]["WantedBy"] == "multi-user.target"
+    assert "StartLimitBurst" in cp["Unit"]
