@@ -129,9 +129,11 @@ def bind_unix_socket(path: str | os.PathLike[str], *, group: str | int | None = 
         probe.settimeout(1.0)
         try:
             probe.connect(os.fspath(path))
-        except OSError:
-            path.unlink()  # stale: nobody accepts on it (a killed daemon)
+        except (ConnectionRefusedError, FileNotFoundError):
+            path.unlink(missing_ok=True)  # stale: nobody accepts on it (a killed daemon)
             _LOG.info("removed stale socket %s", path)
+        except OSError as exc:
+            raise DaemonError(f"{path}: cannot tell whether the socket is in use ({exc.strerror or exc})") from None
         else:
             raise DaemonError(f"{path}: another daemon is serving on this socket")
         finally:
@@ -805,6 +807,7 @@ class StartDecision:
     position_lost: bool = False
     complete_move: bool = False
     degraded: bool = False
+    positions_trusted: bool = False  # the drives' counters agree with the journal: moves may start from them
     recovered_state: str | None = None
     next_step: int | None = None
     step_in_progress: int | None = None
@@ -814,6 +817,7 @@ class StartDecision:
     def to_dict(self) -> dict[str, Any]:
         return {"state": self.state, "reason": self.reason, "position_lost": self.position_lost,
                 "complete_move": self.complete_move, "degraded": self.degraded,
+                "positions_trusted": self.positions_trusted,
                 "recovered_state": self.recovered_state, "next_step": self.next_step,
                 "step_in_progress": self.step_in_progress, "plan_steps": self.plan_steps,
                 "positions_usteps": dict(self.positions_usteps)}
@@ -878,22 +882,22 @@ def recover_start(recovered: Any, rig: Any, *, config_digest: str | None = None,
             journal.confirmed(name, value, axis.units.from_usteps(value), unit or axis.units.name)
     target = decision.state.value
     reason = decision.reason
+    trusted = dict(positions_usteps=positions, positions_trusted=True, **info)
     if decision.last_move_complete and target in MOTION_STATE_NAMES:
         why_not = _completion_unsafe(recovered, target)
         if why_not is not None:
             return StartDecision("stopping", f"{reason}, but {why_not}: resumed in stopping (the operator "
-                                 "decides: withdraw, jog or release)", positions_usteps=positions, **info)
+                                 "decides: withdraw, jog or release)", **trusted)
     if can_restore or target in ("ready", "stopping", "fault"):
-        return StartDecision(target, reason, complete_move=decision.last_move_complete, positions_usteps=positions,
-                             **info)
+        return StartDecision(target, reason, complete_move=decision.last_move_complete, **trusted)
     if target in _OUTSIDE_STATES:
         why = (f"{reason}; the procedure cannot restore its calibration and plan after a restart: "
                "resumed in ready (calibrate again)")
-        return StartDecision("ready", why, degraded=True, positions_usteps=positions, **info)
+        return StartDecision("ready", why, degraded=True, **trusted)
     what = "the move completed while the daemon was down" if decision.last_move_complete else reason
     why = (f"restarted in {target} ({what}); the procedure cannot restore its plan after a restart: "
            "resumed in stopping (withdraw, jog or release)")
-    return StartDecision("stopping", why, degraded=True, positions_usteps=positions, **info)
+    return StartDecision("stopping", why, degraded=True, **trusted)
 
 
 def _completion_unsafe(recovered: Any, state: str, tolerance_mm: float = 0.01) -> str | None:
@@ -1126,14 +1130,14 @@ def build_service(options: DaemonOptions) -> tuple[ProcedureService, Any]:
         proc = Procedure(config, bus=bus, journal=journal, out_dir=options.out_dir, initial=State(start.state),
                          fault_reason=start.reason if start.state == "fault" else None)
         if start.state != "disconnected":
-            if can_restore and start.state != "fault":
+            if can_restore and start.positions_trusted:
                 proc.restore(recovered, journal.existing.records if journal is not None else ())
             if getattr(proc, "rig", None) is None:
                 # the drives are there: status reads them and abort can stop them; moves only
                 # once the counters are adopted (they agreed with the journal) or after a new setup
                 proc.rig = Rig(bus, config.axes, journal=journal)
-                if start.state != "fault":
-                    proc.rig.adopt_positions()
+            if start.positions_trusted and not proc.rig.is_set_up:
+                proc.rig.adopt_positions()  # e.g. an old fault whose positions agree: jog out is possible
         service = ProcedureService(proc, bus=bus, start=start, watchdog_s=options.watchdog_s)
         if start.complete_move and start.state in ("inserting", "calibrating", "retracting", "rotating",
                                                     "withdrawing"):
@@ -1148,11 +1152,11 @@ def build_service(options: DaemonOptions) -> tuple[ProcedureService, Any]:
         raise
 
 
-def _digest_view(config: Any) -> Any:
-    """The parts of the config that must not change under a journal: bus port and socket may."""
-    from dataclasses import replace
-
-    return replace(config, bus=replace(config.bus, port="*"), control=replace(config.control, socket_path="*"))
+def _digest_view(config: Any) -> dict[str, Any]:
+    """The parts of the config that give the journal's numbers their meaning: the axes (usteps ->
+    mm/deg, limits), the procedure and the camera calibration. Ports, URLs, the socket and the
+    emulator may change between runs."""
+    return {"axes": config.axes, "procedure": config.procedure, "calibration": config.camera.calibration}
 
 
 def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -> int:

@@ -308,3 +308,14 @@ def test_shutdown_at_rest_moves_nothing(tmp_path: Path) -> None:
     proc.journal.close()
     last = read_journal(tmp_path / "j.jsonl").records[-1]
     assert last["text"] == "daemon stopped by SIGINT" and last["stopped_motion"] is False
+
+
+def test_an_old_fault_with_agreeing_drives_stays_fault_with_trusted_positions(tmp_path: Path) -> None:
+    steps = AT_TARGET + [("to", ("retract", State.retracting)), ("cmd", ("insertion", 30.0)),
+                         ("conf", ("insertion", 33.0)), ("to", ("fault", State.fault))]  # e.g. a stall
+    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(33.0), "rotation": 0}), can_restore=True)
+    assert d.state == "fault" and d.positions_trusted and not d.position_lost  # the operator may jog out
+    other = tmp_path / "rebooted"
+    other.mkdir()
+    d, _ = decide(other, steps, ScriptedRig({"insertion": 0, "rotation": 0}, markers=False), can_restore=True)
+    assert d.state == "fault" and d.position_lost and not d.positions_trusted
