@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo plans test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,6 +13,9 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/python -m needlerig demo --out out/demo --json out/demo/report.json
+
+plans: $(STAMP)
 	mkdir -p out
 	for f in examples/targets/*.yaml; do \
 	  name=$$(basename $$f .yaml); echo "== $$name"; \

@@ -59,7 +59,7 @@ import logging
 import threading
 import types
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -613,3 +613,23 @@ def to_mermaid(table: Iterable[TransitionSpec] = TRANSITIONS, *, initial: State 
         for source in spec.sources:
             lines.append(f"    {source.value} --> {spec.dest_for(source).value} : {label}")
     return "\n".join(lines) + "\n"
+
+
+def _procedure_table() -> tuple[TransitionSpec, ...]:
+    """TRANSITIONS as a real procedure runs them: plans may reach a target on the way to the
+    next (``insert`` from ``at_target``), and the operator cannot skip a plan step (guard
+    ``follows_plan`` on every operator insert, retract and rotate)."""
+    rows = []
+    for spec in TRANSITIONS:
+        if spec.trigger in ("insert", "retract", "rotate") and spec.by == "operator":
+            spec = replace(spec, guards=spec.guards + ("follows_plan",))
+        rows.append(spec)
+    insert = next(s for s in TRANSITIONS if s.trigger == "insert")
+    if State.at_target not in insert.sources:
+        rows.append(TransitionSpec("insert", (State.at_target,), State.inserting,
+                                   ("at_rest", "depth_within_limits", "follows_plan")))
+    return tuple(rows)
+
+
+#: The table the procedure (controller.procedure) runs; ``needlerig states`` prints it.
+PROCEDURE_TRANSITIONS: tuple[TransitionSpec, ...] = _procedure_table()

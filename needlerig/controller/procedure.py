@@ -84,8 +84,8 @@ import numpy as np
 
 from needlerig.clock import Clock, MonotonicClock
 from needlerig.controller.journal import Journal
-from needlerig.controller.machine import (TRANSITIONS, Firing, ProcedureMachine, State,
-                                          StateChange, TransitionSpec, TriggerError)
+from needlerig.controller.machine import (PROCEDURE_TRANSITIONS, Firing, ProcedureMachine, State,
+                                          StateChange, TriggerError)
 from needlerig.controller.report import PhaseTime, ProcedureReport, TargetResult
 from needlerig.controller.rig import INSERTION, ROTATION, Rig
 from needlerig.controller.rig_config import RigConfig
@@ -97,21 +97,6 @@ from needlerig.planner.plan import Bevel, bevel_sign, flip
 _LOG = logging.getLogger(__name__)
 
 
-# ====================================================================== machine table
-def _procedure_table() -> tuple[TransitionSpec, ...]:
-    rows = []
-    for spec in TRANSITIONS:
-        if spec.trigger in ("insert", "retract", "rotate") and spec.by == "operator":
-            spec = replace(spec, guards=spec.guards + ("follows_plan",))
-        rows.append(spec)
-    insert = next(s for s in TRANSITIONS if s.trigger == "insert")
-    if State.at_target not in insert.sources:
-        rows.append(TransitionSpec("insert", (State.at_target,), State.inserting,
-                                   ("at_rest", "depth_within_limits", "follows_plan")))
-    return tuple(rows)
-
-
-PROCEDURE_TRANSITIONS: tuple[TransitionSpec, ...] = _procedure_table()
 
 
 #: the shallowest turning point (tissue y, mm) a re-plan may use when the configured one is infeasible
@@ -403,11 +388,11 @@ class Procedure:
         d = recovered.plan
         if d is None:
             return
-        steps = [_step_from(x) for x in d["steps"]]
+        steps = [Step.from_dict(x) for x in d["steps"]]
         self.plan = Plan.from_dict({**d, "steps": d.get("original_steps", d["steps"])})
         self.targets_mm = self.plan.targets_mm
         self.radius_mm = float(d.get("calibrated_radius_mm") or self.radius_mm or self.plan.radius_mm)
-        self.executed = [_step_from(x) for x in d.get("executed_steps", [])]
+        self.executed = [Step.from_dict(x) for x in d.get("executed_steps", [])]
         self.executed_start_bevel = d.get("executed_start_bevel")
         self.aim_angle_deg = d.get("aim_angle_deg") or self.plan.insertion_angle_deg
         self.extra_turns = int(d.get("extra_turns", 0))
@@ -426,7 +411,7 @@ class Procedure:
         if records is not None:
             recs = list(records)
             last_plan = max((r.seq for r in recs if r.type == "plan"), default=0)
-            self.executed += [_step_from(r["step"]) for r in recs
+            self.executed += [Step.from_dict(r["step"]) for r in recs
                               if r.seq > last_plan and r.type == "note" and r.get("text") == "executed"]
         else:  # the plan's steps stand for what was executed
             self.executed += [st for st in steps[:first_open]]
@@ -1207,11 +1192,6 @@ class Procedure:
                   % (est.entry_x_mm, est.angle_deg, est.radius_mm, ", ".join(_step_text(s) for s in steps)))
 
 
-def _step_from(d: Any) -> Step:
-    """Step.from_dict that also accepts an insert without a target (past a target, to turn)."""
-    if d.get("op") == "insert" and d.get("target") is None:
-        return Step("insert", length_mm=float(d["length_mm"]), target=None)
-    return Step.from_dict(d)
 
 
 def _measurement_from(d: Any) -> Measurement:

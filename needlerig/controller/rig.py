@@ -110,8 +110,7 @@ class Rig:
         if missing:
             raise RigError(f"position lost: {', '.join(missing)} drive rebooted (boot marker gone)")
         for name in AXIS_NAMES:
-            # Axis offers zero() only; its "position defined" flag is what setup sets.
-            self.axis(name)._zeroed = True  # noqa: SLF001 (see the report: Axis needs adopt())
+            self.axis(name).adopt_counter()
         return self.position()
 
     @property

@@ -31,7 +31,8 @@ def flip(bevel: Bevel) -> Bevel:
 
 @dataclass(frozen=True)
 class Step:
-    """One plan step: ``insert`` (reaches ``target``), ``retract`` or ``rotate`` (180 deg)."""
+    """One plan step: ``insert`` (reaches ``target``, or None for a correction that reaches
+    no target), ``retract`` or ``rotate`` (180 deg)."""
 
     op: Literal["insert", "retract", "rotate"]
     length_mm: float | None = None
@@ -50,8 +51,9 @@ class Step:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Step":
         op = d.get("op")
-        if op == "insert":
-            return cls("insert", length_mm=float(d["length_mm"]), target=int(d["target"]))
+        if op == "insert":  # target None: an insertion that reaches no target (a correction)
+            target = d.get("target")
+            return cls("insert", length_mm=float(d["length_mm"]), target=None if target is None else int(target))
         if op == "retract":
             return cls("retract", length_mm=float(d["length_mm"]))
         if op == "rotate":
@@ -134,8 +136,9 @@ class Plan:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Step":
         op = d.get("op")
-        if op == "insert":
-            return cls("insert", length_mm=float(d["length_mm"]), target=int(d["target"]))
+        if op == "insert":  # target None: an insertion that reaches no target (a correction)
+            target = d.get("target")
+            return cls("insert", length_mm=float(d["length_mm"]), target=None if target is None else int(target))
         if op == "retract":
             return cls("retract", length_mm=float(d["length_mm"]))
         if op == "rotate":

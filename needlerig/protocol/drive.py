@@ -168,6 +168,16 @@ class Axis:
             raise ConfigError(f"{self.name}: actual position read back {got} after setting {at_usteps}")
         self._zeroed = True
 
+    def adopt_counter(self) -> int:
+        """Accept the drive's present position counter as defined, without re-zeroing.
+
+        For a controller restart whose recovery found the counter in agreement with the
+        journal (the caller's check); returns the counter in usteps and allows moves.
+        """
+        got = self.position_usteps()
+        self._zeroed = True
+        return got
+
     @property
     def is_zeroed(self) -> bool:
         return self._zeroed

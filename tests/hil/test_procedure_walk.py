@@ -13,7 +13,7 @@ import pytest
 from needlerig.commands.demo import Disturbances, apply_disturbances, start_on_emulator
 from needlerig.controller.journal import read_journal
 from needlerig.controller.rig_config import load_rig_config
-from needlerig.controller.procedure import _step_from
+from needlerig.planner import Step
 
 pytestmark = pytest.mark.hil
 
@@ -47,7 +47,7 @@ def replay_walk(records) -> int:
     transitions = [(r["trigger"], r["to"]) for r in records if r.type == "transition"]
     assert transitions[: len(PROLOGUE)] == PROLOGUE
     plan = next(r for r in records if r.type == "plan")
-    queue = [_step_from(s) for s in plan["plan"]["steps"]]
+    queue = [Step.from_dict(s) for s in plan["plan"]["steps"]]
     events = [r for r in records if r.seq > plan.seq and (r.type == "transition" or
                                                            (r.type == "note" and r["text"] == "re-plan"))]
     events = [e for e in events if not (e.type == "transition" and e["trigger"] == "align")]
@@ -55,7 +55,7 @@ def replay_walk(records) -> int:
     while i < len(events):
         e = events[i]
         if e.type == "note":
-            queue = [_step_from(s) for s in e["steps"]]
+            queue = [Step.from_dict(s) for s in e["steps"]]
             i += 1
             continue
         trig = e["trigger"]
@@ -79,7 +79,7 @@ def replay_walk(records) -> int:
             if events[j].type == "transition":
                 got.append((events[j]["trigger"], events[j]["to"]))
             elif got and got[-1] == ("reached", "measuring"):
-                queue = [_step_from(s) for s in events[j]["steps"]]  # re-plan after this measurement
+                queue = [Step.from_dict(s) for s in events[j]["steps"]]  # re-plan after this measurement
             j += 1
         assert got == expected, f"at seq {e.seq}: {got} != {expected}"
         i = j

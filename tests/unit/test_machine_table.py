@@ -132,9 +132,12 @@ def test_mermaid_lists_every_edge_of_the_table() -> None:
 
 
 def test_states_command_prints_the_diagram(capsys) -> None:
+    from needlerig.controller.machine import PROCEDURE_TRANSITIONS
+
     assert main(["states"]) == 0
     out = capsys.readouterr().out
-    assert out == to_mermaid()
+    assert out == to_mermaid(PROCEDURE_TRANSITIONS)
+    assert "at_target --> inserting : insert" in out
     assert main(["states", "--markdown", "--no-guards"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("```mermaid\nstateDiagram-v2\n") and out.endswith("```\n") and "[" not in out.replace("[*]", "")
