@@ -7,6 +7,7 @@
     needlerig ctl --socket PATH trigger NAME [KEY=VALUE ...] [--wait]
     needlerig ctl --socket PATH abort
     needlerig ctl --socket PATH set-targets X,Y X,Y ...      (tissue frame, mm)
+    needlerig ctl --tcp PORT --token-file FILE ...           (the optional loopback TCP listener)
 
 Exit codes: 0 ok; 1 the daemon answered with an error (its message is printed); 2 bad
 input; 3 the daemon cannot be reached or did not answer in time.
@@ -28,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"the daemon's control socket (default {DEFAULT_SOCKET})")
     p.add_argument("--timeout", type=float, default=10.0, metavar="S",
                    help="seconds to wait for the daemon's answer (default 10)")
+    add_tcp_arguments(p)
     sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
     st = sub.add_parser("status", help="state, depth, bevel, target, plan, measurements")
     st.add_argument("--json", action="store_true", help="print the whole status as JSON")
@@ -40,6 +42,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub.add_parser("abort", help="stop both axes now (allowed to every client)")
     ts = sub.add_parser("set-targets", help="set the targets (tissue mm)")
     ts.add_argument("targets", nargs="+", metavar="X,Y")
+
+
+def add_tcp_arguments(p: argparse.ArgumentParser) -> None:
+    """``--tcp PORT --token-file FILE``: the daemon's optional loopback TCP listener instead of the socket."""
+    p.add_argument("--tcp", type=int, metavar="PORT", help="connect to 127.0.0.1:PORT instead of --socket")
+    p.add_argument("--token-file", metavar="FILE", help="file holding the TCP token (needed with --tcp)")
+
+
+def address_of(args: argparse.Namespace) -> tuple[Any, str | None]:
+    """(address, token) from --socket or --tcp/--token-file; CommandError (exit 2) for bad values."""
+    if args.tcp is None:
+        if args.token_file:
+            raise CommandError("--token-file is for --tcp only")
+        return args.socket, None
+    if not 1 <= args.tcp <= 65535:
+        raise CommandError(f"bad --tcp {args.tcp!r}: a port 1..65535")
+    if not args.token_file:
+        raise CommandError("--tcp needs --token-file")
+    try:
+        with open(args.token_file, encoding="utf-8") as f:
+            token = f.read().strip()
+    except OSError as exc:
+        raise CommandError(f"bad --token-file {args.token_file!r}: {exc.strerror or exc}") from None
+    if not token:
+        raise CommandError(f"bad --token-file {args.token_file!r}: empty")
+    return ("127.0.0.1", args.tcp), token
 
 
 def parse_kv(items: list[str]) -> dict[str, Any]:
@@ -172,7 +200,8 @@ def run(args: argparse.Namespace) -> int:
         pairs = [parse_numbers(t, count=2, name="target") for t in args.targets]
         request = {"cmd": "set_targets", "targets_mm": targets_arg(pairs)}
 
-    client = ControlClient(args.socket, timeout_s=args.timeout)
+    address, token = address_of(args)
+    client = ControlClient(address, timeout_s=args.timeout, token=token)
     try:
         client.connect()
         if args.action == "trigger" and args.wait:

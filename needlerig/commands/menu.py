@@ -21,13 +21,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds between reconnection attempts when the daemon is gone (default 0.5)")
     p.add_argument("--give-up", type=float, default=None, metavar="S",
                    help="stop reconnecting after S seconds (default: never on a terminal, 30 from a pipe)")
+    from needlerig.commands.ctl import add_tcp_arguments
+
+    add_tcp_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
+    from needlerig.commands.ctl import address_of
     from needlerig.controller.menu import Menu
 
     if not args.reconnect > 0:
         raise CommandError(f"bad --reconnect {args.reconnect!r}: must be > 0")
     if args.give_up is not None and not args.give_up > 0:
         raise CommandError(f"bad --give-up {args.give_up!r}: must be > 0")
-    return Menu(args.socket, reconnect_s=args.reconnect, give_up_s=args.give_up).run()
+    address, token = address_of(args)
+    return Menu(address, token=token, reconnect_s=args.reconnect, give_up_s=args.give_up).run()

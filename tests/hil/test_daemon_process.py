@@ -29,7 +29,8 @@ TARGETS_MM = ((89.1, 68.2), (102.4, 64.0))  # the paper's Example 1
 
 
 def rig_yaml(directory: Path, *, factor: float, camera: str | None = None, name: str = "rig.yaml",
-             socket_path: Path | None = None, journal: Path | None = None, closed_loop: bool = True) -> Path:
+             socket_path: Path | None = None, journal: Path | None = None, closed_loop: bool = True,
+             tcp_token: str | None = None) -> Path:
     """examples/sim.yaml with a scaled emulator clock, the camera over HTTP, a journal and a socket."""
     data = yaml.safe_load((REPO / "examples" / "sim.yaml").read_text())
     data["sim"]["clock"] = {"kind": "scaled", "factor": float(factor)}
@@ -43,6 +44,8 @@ def rig_yaml(directory: Path, *, factor: float, camera: str | None = None, name:
                           "calibration": data["camera"]["calibration"]}
     data["journal"] = {"path": str(journal or directory / "journal.jsonl")}
     data["control"] = {"socket_path": str(socket_path or directory / "ctl.sock")}
+    if tcp_token is not None:
+        data["control"].update(tcp_port=0, token=tcp_token)  # port 0: any free port, logged at start
     data["procedure"]["poll_s"] = 0.01
     data["procedure"]["closed_loop"] = closed_loop
     path = directory / name
@@ -127,12 +130,13 @@ class DaemonProcess:
 class Rigged:
     """An emulator process and a daemon process in a short temporary directory."""
 
-    def __init__(self, factor: float = 20.0, *, closed_loop: bool = True) -> None:
+    def __init__(self, factor: float = 20.0, *, closed_loop: bool = True, tcp_token: str | None = None) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="nrd", dir="/tmp"))  # AF_UNIX path length limit
         self.socket_path = self.dir / "ctl.sock"
         self.journal = self.dir / "journal.jsonl"
         self.sim = SimProcess(rig_yaml(self.dir, factor=factor, name="sim.yaml"))
-        self.config = rig_yaml(self.dir, factor=factor, camera=self.sim.camera, closed_loop=closed_loop)
+        self.config = rig_yaml(self.dir, factor=factor, camera=self.sim.camera, closed_loop=closed_loop,
+                               tcp_token=tcp_token)
         self.daemon: DaemonProcess | None = None
         self.starts = 0
 
@@ -250,3 +254,51 @@ def test_ctl_reports_the_daemons_errors(rigged: Rigged) -> None:
     assert r.returncode == 0 and "state: stopping" in r.stdout
     r = run_cli("ctl", "--socket", str(rigged.dir / "nope.sock"), "status")
     assert r.returncode == 3 and "cannot connect" in r.stderr
+
+
+def listening_tcp_ports(pid: int) -> set[tuple[str, int]]:
+    """(hex local address, port) of the TCP sockets on which process ``pid`` listens (Linux /proc)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[len("socket:["):-1])
+    ports = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if f[3] == "0A" and f[9] in inodes:  # 0A = LISTEN
+                address, port = f[1].rsplit(":", 1)
+                ports.add((address, int(port, 16)))
+    return ports
+
+
+def test_no_tcp_listener_unless_configured_then_loopback_with_a_token(rigged: Rigged, tmp_path: Path) -> None:
+    rigged.start_daemon()
+    assert rigged.daemon is not None
+    assert listening_tcp_ports(rigged.daemon.proc.pid) == set()
+    assert rigged.daemon.terminate() == 0
+    token = "tok-" + "5" * 28
+    rigged.config = rig_yaml(rigged.dir, factor=20.0, camera=rigged.sim.camera, tcp_token=token)
+    rigged.start_daemon()
+    ports = listening_tcp_ports(rigged.daemon.proc.pid)
+    assert len(ports) == 1
+    address, port = ports.pop()
+    assert address == "0100007F"  # 127.0.0.1, loopback only
+    assert f"127.0.0.1:{port}" in rigged.daemon.log.read_text()
+    good, bad = tmp_path / "token", tmp_path / "wrong"
+    good.write_text(token + "\n")
+    bad.write_text("not-the-token-at-all\n")
+    r = run_cli("ctl", "--tcp", str(port), "--token-file", str(good), "status")
+    assert r.returncode == 0 and "state: disconnected" in r.stdout, r.stderr
+    r = run_cli("ctl", "--tcp", str(port), "--token-file", str(bad), "trigger", "connect")
+    assert r.returncode == 1 and "unauthorized" in r.stderr
+    with ControlClient(rigged.socket_path) as c:
+        assert c.request("status")["state"] == "disconnected"  # the bad token triggered nothing
