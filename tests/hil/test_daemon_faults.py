@@ -193,3 +193,35 @@ def test_permissions_second_client_and_a_fuzzer_on_the_real_daemon(rigged: Rigge
         assert [r.type for r in records_after[len(records_before):]] == []
         st = fire(op, "calibrate")  # and the operator goes on
         assert st["state"] == "calibrated"
+
+
+def test_abort_from_a_second_client_during_motion_stops_both_axes() -> None:
+    rig = Rigged(factor=5.0)
+    try:
+        rig.start_daemon()
+        with rig.client(timeout_s=30) as op:
+            op.request("subscribe")
+            walk(op, until="ready")
+            assert op.request("trigger", name="calibrate")["running"] is True
+            while rig.sim.axis(1)["counter_usteps"] < 2.0 * 25600:  # 2 mm into the calibration insertion
+                time.sleep(0.01)
+            r = subprocess.run([PY, "-m", "needlerig", "ctl", "--socket", str(rig.socket_path), "abort"], cwd=REPO,
+                               capture_output=True, text=True, timeout=30)
+            assert r.returncode == 0 and "state: stopping" in r.stdout, r.stderr
+            msg = op.read_message(10.0)
+            while msg is not None and msg.get("event") != "trigger_done":
+                msg = op.read_message(10.0)
+            assert msg is not None and msg["trigger"] == "calibrate" and msg["state"] == "stopping"
+            deadline = time.monotonic() + 5
+            while any(a["speed_usteps_s"] != 0 for a in rig.sim.truth()["axes"]):
+                assert time.monotonic() < deadline, "the axes did not stop"
+                time.sleep(0.01)
+            stopped = _physical(rig.sim.truth())
+            assert 2.0 * 25600 <= stopped[0][1] < 45.0 * 25600  # short of the calibration depth
+            time.sleep(0.3)
+            assert _physical(rig.sim.truth()) == stopped
+            st = op.request("status")
+            assert st["state"] == "stopping" and st["depth_mm"] == pytest.approx(stopped[0][1] / 25600)
+            assert set(op.request("triggers")["triggers"]) >= {"withdraw", "release"}
+    finally:
+        rig.close()
