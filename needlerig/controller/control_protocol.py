@@ -14,6 +14,11 @@ Requests (unknown keys are errors, like typos in a config)::
     {"cmd": "subscribe"}                      -> result: status; then event lines follow
     {"cmd": "auth", "token": ".."}            -> only on the loopback TCP listener, first line
 
+``trigger`` and ``set_targets`` need control of the rig: the first client to send one holds it
+until it disconnects; the others get ``not_controller``. A trigger that starts a motion is
+answered as soon as the motion state is entered, with ``"running": true``; its end comes as a
+``{"event": "trigger_done", "trigger": .., "succeeded": .., "state": .., "error": ..}`` line.
+
 Every request may carry ``"id"`` (an int or a short string), echoed in its response.
 Responses: ``{"ok": true, "id": .., "result": ..}`` or
 ``{"ok": false, "id": .., "error": {"code": .., "message": ..}}``. Event lines (after

@@ -20,8 +20,15 @@ pieces, each usable on its own (tests drive :class:`ControlServer` with a fake s
   ``trigger_done`` event.
 * :func:`recover_start` - at start the journal and the drives' counters and boot markers
   decide where to start (resume, or fault "position lost"); nothing is sent to the drives
-  but reads, and no step is re-sent.
-* SIGTERM/SIGINT: stop both axes if a motion runs (abort), journal it, exit 0.
+  but reads, and no step is re-sent. A move that completed while the daemon was down has
+  its completion fired only when it ended its step and the next state starts no move
+  (inserting -> measuring, rotating, withdrawing); otherwise the daemon resumes in
+  ``stopping`` and the operator decides. :func:`build_service` then builds the Procedure in
+  that state and calls ``Procedure.restore`` (plan, steps, measurements, vision reference).
+* :class:`ProcedureService` - the Procedure as a RigService, plus a boot-marker watchdog: a
+  drive that reboots while the daemon runs puts it in fault "position lost" (no jog then).
+* SIGTERM/SIGINT: stop both axes if a motion runs (abort), journal where they came to rest
+  and why the daemon stopped, exit 0.
 """
 from __future__ import annotations
 
