@@ -216,6 +216,7 @@ class Menu:
         while True:
             try:
                 self.client.connect()
+                self._busy = False  # a trigger of the old connection: its end is in the new status
                 self.status = self.client.request("subscribe")
                 self.options = self._triggers()
                 if announced:
