@@ -608,6 +608,8 @@ class ControlServer:
     def _serve(self, conn: _Connection, request: cp.Request) -> None:
         self.counters["requests"] += 1
         rid = request.id
+        if request.cmd == "trigger" and request.args["name"] == "abort" and not request.args.get("args"):
+            request = cp.Request("abort", {}, rid)  # a stop is served like the abort command: always
         try:
             if request.cmd in cp.CONTROL_COMMANDS:
                 self._claim(conn)

@@ -214,7 +214,7 @@ def test_abort_from_a_read_only_client_during_motion(served) -> None:
     with pytest.raises(ControlError) as info:  # one trigger at a time
         controller.request("trigger", name="retract")
     assert info.value.code == ErrorCode.NOT_ALLOWED
-    st = observer.request("abort")
+    st = observer.request("trigger", name="abort")  # as a trigger too: served to anyone, during a trigger
     assert st["state"] == "stopping"
     assert service.aborts == 1 and service.phases.stops == 1
     assert server.wait_trigger_done(5.0)
