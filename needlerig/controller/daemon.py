@@ -842,10 +842,9 @@ def recover_start(recovered: Any, rig: Any, *, config_digest: str | None = None,
     Confirmed positions the drives agree with are journaled (``journal.confirmed``), a fault
     decision as a ``fault`` record.
     """
-    from needlerig.controller.journal import check_against_drives
-    from needlerig.controller.machine import MOTION_STATES, State
-
     from needlerig.clock import MonotonicClock
+    from needlerig.controller.journal import check_against_drives
+    from needlerig.controller.machine import State
 
     clock = clock or MonotonicClock()
     state = recovered.state

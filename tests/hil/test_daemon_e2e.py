@@ -21,6 +21,8 @@ import pytest
 from needlerig.controller.journal import parse_journal, read_journal, recover
 from tests.hil.test_daemon_process import PY, REPO, TARGETS_MM, Rigged, fire, rigged, walk  # noqa: F401
 
+pytestmark = pytest.mark.hil
+
 USTEPS_PER_MM = 200 * 256 / 2.0  # 2 mm lead
 USTEPS_PER_DEG = 200 * 256 / 360.0
 

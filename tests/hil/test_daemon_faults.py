@@ -29,6 +29,8 @@ from needlerig.sim_firmware import SimRig
 from tests.hil.test_daemon_process import PY, REPO, DaemonProcess, Rigged, fire, rig_yaml, rigged, walk  # noqa: F401
 from tests.hil.test_daemon_socket import _connect_as
 
+pytestmark = pytest.mark.hil
+
 
 def _physical(sim_truth: dict) -> list[tuple[float, int]]:
     return [(a["physical_usteps"], a["counter_usteps"]) for a in sim_truth["axes"]]

@@ -23,6 +23,8 @@ import yaml
 
 from needlerig.controller.control_protocol import ControlClient, ControlError
 
+pytestmark = pytest.mark.hil
+
 REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
 TARGETS_MM = ((89.1, 68.2), (102.4, 64.0))  # the paper's Example 1
