@@ -237,3 +237,30 @@ def test_sigterm_during_motion_stops_both_axes_and_exits_0() -> None:
         assert st["depth_mm"] == pytest.approx(depth, abs=1e-6)
     finally:
         rig.close()
+
+
+def test_menu_shows_progress_and_aborts_a_motion_it_does_not_control() -> None:
+    rig = Rigged(factor=5.0)
+    menu = None
+    try:
+        rig.start_daemon()
+        with rig.client(timeout_s=30) as op:
+            op.request("subscribe")
+            walk(op, until="ready")
+            menu = PtyMenu(str(rig.socket_path))
+            state, options = menu.screen(0, "ready")
+            assert "control: another client (read-only here)" in menu.text
+            mark = len(menu.text)
+            assert op.request("trigger", name="calibrate")["running"] is True
+            menu.read_until(r"\.\.\. calibrating: depth \d+\.\d+ mm", 20.0, mark)
+            mark = menu.type("a")
+            menu.read_until("abort sent: both axes stopped", 10.0, mark)
+            state, options = menu.screen(mark, "stopping")
+            assert {"withdraw", "release"} <= set(options)
+            assert op.request("status")["state"] == "stopping"
+            mark = menu.type(str(options["withdraw"]))  # read-only: the daemon says who controls
+            menu.read_until(r"error: read-only: client .* controls the rig", 10.0, mark)
+    finally:
+        if menu is not None:
+            menu.close()
+        rig.close()
