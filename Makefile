@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	MPLBACKEND=Agg $(BIN)/python -m needlerig demo --out out/demo --json out/demo/report.json
+	MPLBACKEND=Agg $(BIN)/python -m needlerig demo --true-radius 157 --nominal-radius 150 --out out/demo --json out/demo/report.json
 
 plans: $(STAMP)
 	mkdir -p out
