@@ -1,4 +1,6 @@
 """The paper's Table I examples in the paper's configuration, and the issue's JSON numbers."""
+import math
+
 import pytest
 
 from needlerig.planner import Constraints, plan
@@ -112,3 +114,16 @@ def test_arc_longer_than_half_a_turn_when_constraints_demand_it():
     assert p.steps[0].length_mm > math.pi * 50.0
     assert p.insertion_angle_deg <= 30.0 + 1e-9
     assert_plan_hits(p.to_dict())
+
+
+def test_plan_arcs_end_at_their_targets():
+    targets = [(60.0, 40.0), (95.0, 70.0), (130.0, 55.0)]
+    p = plan(targets, 150.0, entry_range_mm=(0, 200))
+    inserts = [s for s in p.steps if s.op == "insert"]
+    arcs = p.arcs()
+    assert len(arcs) == len(inserts)
+    for arc, step in zip(arcs, inserts):
+        assert arc.length_mm == step.length_mm
+        x, y = targets[step.target - 1]
+        assert math.dist(arc.end_mm, (x, y)) < 1e-6
+        assert abs(math.dist(arc.start_mm, arc.center_mm) - 150.0) < 1e-9
