@@ -301,6 +301,10 @@ class JournalSection:
     path: str | None = None
 
 
+#: the shortest control.token accepted (the TCP listener's shared secret)
+MIN_TOKEN_CHARS = 16
+
+
 @dataclass(frozen=True)
 class ControlSection:
     """The daemon's control socket (see issue 7): a Unix socket created with ``mode``
@@ -385,6 +389,10 @@ def _cross_check(config: RigConfig) -> None:
             raise ConfigError(f"procedure.targets_mm[{i}]: ({x:g}, {y:g}) mm is outside the phantom")
     if config.camera.source == "sim" and config.sim is None:
         raise ConfigError("camera.source: 'sim' needs a sim: section (the emulated rig)")
+    token = config.control.token
+    if token is not None and len(token) < MIN_TOKEN_CHARS:
+        raise ConfigError(f"control.token: must be at least {MIN_TOKEN_CHARS} characters, got {len(token)} "
+                          "(the value is not shown)")
 
 
 def load_rig_config(path: str | Path) -> RigConfig:
@@ -398,6 +406,6 @@ def load_rig_config(path: str | Path) -> RigConfig:
 
 __all__ = [
     "AxesSection", "BusSection", "CalibrationSection", "CameraSection", "ControlSection", "CorrectionSection",
-    "InsertionAxisConfig", "JournalSection", "PhantomSection", "ProcedureSection", "RigConfig",
+    "InsertionAxisConfig", "JournalSection", "MIN_TOKEN_CHARS", "PhantomSection", "ProcedureSection", "RigConfig",
     "RotationAxisConfig", "load_rig_config", "rig_config_from_mapping",
 ]

@@ -72,3 +72,26 @@ def test_file_errors_name_the_file(tmp_path: Path) -> None:
         load_rig_config(p)
     with pytest.raises(ConfigError, match="cannot read"):
         load_rig_config(tmp_path / "missing.yaml")
+
+
+@pytest.mark.parametrize("control", [
+    {"token": "short"},                                # a token alone is checked too
+    {"tcp_port": 5000, "token": "x" * 15},             # one character short
+])
+def test_a_short_control_token_is_refused_at_load(control: dict, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as info:
+        rig_config_from_mapping({"camera": {"source": "device"}, "control": control})
+    text = str(info.value)
+    assert text.startswith("control.token: ") and "at least 16 characters" in text
+    assert control["token"] not in text  # the secret is not echoed
+    data = load_yaml(EXAMPLES / "sim.yaml")
+    data["control"].update(control)
+    p = tmp_path / "rig.yaml"
+    p.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"rig.yaml: control.token: must be at least 16"):
+        load_rig_config(p)
+
+
+def test_a_16_character_token_loads() -> None:
+    c = rig_config_from_mapping({"camera": {"source": "device"}, "control": {"tcp_port": 0, "token": "k" * 16}})
+    assert c.control.token == "k" * 16 and c.control.tcp_port == 0
