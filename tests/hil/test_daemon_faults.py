@@ -1,7 +1,7 @@
 """The real daemon (separate process) against the emulator on a pty: faults and hostile clients.
 
-* an emulated module reboots mid-procedure: the daemon reports "position lost" and refuses to
-  move, also after a restart;
+* an emulated module reboots mid-procedure (``POST /fault`` to the emulator's own process):
+  the daemon reports "position lost" and refuses to move, also after a restart;
 * another user cannot connect (mode 0600; checked as root with a forked child of another uid);
   a second client cannot trigger; 1,000 malformed requests from a seeded fuzzer leave the
   daemon serving and the needle still.
@@ -11,22 +11,19 @@ from __future__ import annotations
 import json
 import os
 import random
-import shutil
 import socket
 import stat
 import subprocess
-import tempfile
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import pytest
 
-from needlerig.clock import ScaledClock
 from needlerig.controller.control_protocol import MAX_LINE_BYTES, ControlError, ErrorCode
 from needlerig.controller.journal import read_journal
-from needlerig.controller.rig_config import load_rig_config
-from needlerig.sim_firmware import SimRig
-from tests.hil.test_daemon_process import PY, REPO, DaemonProcess, Rigged, fire, rig_yaml, rigged, walk  # noqa: F401
+from tests.hil.test_daemon_process import PY, REPO, Rigged, fire, rigged, walk  # noqa: F401
 from tests.hil.test_daemon_socket import _connect_as
 
 pytestmark = pytest.mark.hil
@@ -36,32 +33,32 @@ def _physical(sim_truth: dict) -> list[tuple[float, int]]:
     return [(a["physical_usteps"], a["counter_usteps"]) for a in sim_truth["axes"]]
 
 
-def test_module_reboot_mid_procedure_is_position_lost_and_nothing_moves() -> None:
-    directory = Path(tempfile.mkdtemp(prefix="nrr", dir="/tmp"))
-    sim = None
-    daemon = None
-    try:
-        config_path = rig_yaml(directory, factor=20.0, name="sim.yaml")
-        sim_config = load_rig_config(config_path).sim
-        # the emulator in this process (so that the test can reboot a module), still on a pty
-        sim = SimRig.start(sim_config, transport="pty", clock=ScaledClock(20.0))
-        camera = sim.serve_camera("127.0.0.1", 0)
-        config = rig_yaml(directory, factor=20.0, camera=camera)
-        socket_path = directory / "ctl.sock"
-        daemon = DaemonProcess(config, sim.url, socket_path, directory / "daemon1.log", watchdog_s=0.1)
-        daemon.wait_ready()
-        from needlerig.controller.control_protocol import ControlClient
+def inject_fault(camera_url: str, kind: str, **params: object) -> dict:
+    """``POST /fault`` to an emulator running in another process (``needlerig sim-firmware --camera-http``)."""
+    body = json.dumps({"kind": kind, **params}).encode()
+    req = urllib.request.Request(f"{camera_url}/fault", body, {"Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=5.0) as r:
+        return json.loads(r.read())
 
-        with ControlClient(socket_path, timeout_s=30) as op:
+
+def test_module_reboot_mid_procedure_is_position_lost_and_nothing_moves() -> None:
+    # the emulator is its own process (needlerig sim-firmware --pty --camera-http), as the real
+    # drives are: the test reboots a module through the emulator's POST /fault
+    rig = Rigged(factor=20.0)
+    try:
+        rig.start_daemon(watchdog_s=0.1)
+        with rig.client(timeout_s=30) as op:
             op.request("subscribe")
             walk(op, until="at_target")
-            sim.inject("reboot", address=1)
+            assert rig.sim.axis(1)["reboots"] == 0
+            assert inject_fault(rig.sim.camera, "reboot", address=1) == {"injected": "reboot"}
             deadline = time.monotonic() + 10
             while (st := op.request("status"))["state"] != "fault":
                 assert time.monotonic() < deadline, "the reboot was not noticed"
                 time.sleep(0.05)
             assert "position lost" in st["fault_reason"] and "insertion" in st["fault_reason"]
-            before = _physical(sim.truth().to_dict())
+            assert rig.sim.axis(1)["reboots"] == 1 and rig.sim.axis(2)["reboots"] == 0
+            before = _physical(rig.sim.truth())
             assert set(op.request("triggers")["triggers"]) <= {"reset", "abort"}
             for name, args in (("retract", {}), ("insert", {}), ("withdraw", {}),
                                ("jog", {"axis": "insertion", "step": -1.0})):
@@ -70,28 +67,31 @@ def test_module_reboot_mid_procedure_is_position_lost_and_nothing_moves() -> Non
                 assert info.value.code in (ErrorCode.NOT_ALLOWED, ErrorCode.REFUSED), (name, info.value)
             op.request("abort")  # allowed, and only stops
             time.sleep(0.2)
-            assert _physical(sim.truth().to_dict()) == before
-        daemon.kill9()
-        records = read_journal(directory / "journal.jsonl").records
+            assert _physical(rig.sim.truth()) == before
+        assert rig.daemon is not None
+        rig.daemon.kill9()
+        records = read_journal(rig.journal).records
         commanded = sum(1 for r in records if r.type == "commanded")
         # a restarted daemon reads the lost boot marker and starts in fault too
-        daemon = DaemonProcess(config, sim.url, socket_path, directory / "daemon2.log", watchdog_s=0.1)
-        st = daemon.wait_ready()
+        st = rig.start_daemon(watchdog_s=0.1)
         assert st["state"] == "fault" and "position lost" in st["fault_reason"]
-        assert st["recovery"]["position_lost"] is True or "position lost" in st["recovery"]["reason"]
-        with ControlClient(socket_path, timeout_s=30) as op:
+        assert st["recovery"]["position_lost"] is True and "insertion drive rebooted" in st["recovery"]["reason"]
+        with rig.client(timeout_s=30) as op:
             with pytest.raises(ControlError):
                 op.request("trigger", name="retract")
-        after = read_journal(directory / "journal.jsonl").records
+        after = read_journal(rig.journal).records
         assert sum(1 for r in after if r.type == "commanded") == commanded
-        assert _physical(sim.truth().to_dict()) == before
-        assert daemon.terminate() == 0
+        assert _physical(rig.sim.truth()) == before
+        assert rig.daemon.terminate() == 0
     finally:
-        if daemon is not None:
-            daemon.stop()
-        if sim is not None:
-            sim.stop()
-        shutil.rmtree(directory, ignore_errors=True)
+        rig.close()
+
+
+def test_the_emulator_process_refuses_a_bad_fault_request(rigged: Rigged) -> None:
+    with pytest.raises(urllib.error.HTTPError) as info:
+        inject_fault(rigged.sim.camera, "reboot", adress=1)
+    assert info.value.code == 400 and "adress" in info.value.read().decode()
+    assert all(a["reboots"] == 0 for a in rigged.sim.truth()["axes"])
 
 
 # ------------------------------------------------------------------ hostile clients
