@@ -20,15 +20,18 @@ pieces, each usable on its own (tests drive :class:`ControlServer` with a fake s
   ``trigger_done`` event.
 * :func:`recover_start` - at start the journal and the drives' counters and boot markers
   decide where to start (resume, or fault "position lost"); nothing is sent to the drives
-  but reads, and no step is re-sent. A move that completed while the daemon was down has
-  its completion fired only when it ended its step and the next state starts no move
-  (inserting -> measuring, rotating, withdrawing); otherwise the daemon resumes in
-  ``stopping`` and the operator decides. :func:`build_service` then builds the Procedure in
+  but reads, and no step is re-sent. An insertion step that the daemon's death interrupted
+  (the drives at rest at the journal's confirmed or commanded positions) resumes at rest in
+  ``aligned_for_next`` (``aligned`` with the needle at the port) with that step next: the
+  operator's ``insert`` continues it with its journaled absolute targets (mid-course
+  measurement and finish included). Another move that completed while the daemon was down
+  has its completion fired only when it ended its step and the next state starts no move
+  (rotating, withdrawing); otherwise the daemon resumes in ``stopping`` and the operator decides. :func:`build_service` then builds the Procedure in
   that state and calls ``Procedure.restore`` (plan, steps, measurements, vision reference).
 * :class:`ProcedureService` - the Procedure as a RigService, plus a boot-marker watchdog: a
   drive that reboots while the daemon runs puts it in fault "position lost" (no jog then).
-* SIGTERM/SIGINT: stop both axes if a motion runs (abort), journal where they came to rest
-  and why the daemon stopped, exit 0.
+* SIGTERM/SIGINT: stop both axes if a motion runs (abort; the procedure journals where they
+  came to rest), journal why the daemon stopped, exit 0.
 """
 from __future__ import annotations
 
@@ -822,9 +825,11 @@ class StartDecision:
     step_in_progress: int | None = None
     plan_steps: int | None = None
     positions_usteps: Mapping[str, int] = field(default_factory=dict)
+    resume_step: int | None = None  # the interrupted insertion step the operator's insert continues
 
     def to_dict(self) -> dict[str, Any]:
         return {"state": self.state, "reason": self.reason, "position_lost": self.position_lost,
+                "resume_step": self.resume_step,
                 "complete_move": self.complete_move, "degraded": self.degraded,
                 "positions_trusted": self.positions_trusted,
                 "recovered_state": self.recovered_state, "next_step": self.next_step,
@@ -891,6 +896,10 @@ def recover_start(recovered: Any, rig: Any, *, config_digest: str | None = None,
     target = decision.state.value
     reason = decision.reason
     trusted = dict(positions_usteps=positions, positions_trusted=True, **info)
+    if can_restore:
+        resumed = _resume_at_rest(recovered, rig, positions)
+        if resumed is not None:
+            return StartDecision(resumed[0], resumed[1], resume_step=resumed[2], **trusted)
     if decision.last_move_complete and target in MOTION_STATE_NAMES:
         why_not = _completion_unsafe(recovered, target)
         if why_not is not None:
@@ -906,6 +915,44 @@ def recover_start(recovered: Any, rig: Any, *, config_digest: str | None = None,
     why = (f"restarted in {target} ({what}); the procedure cannot restore its plan after a restart: "
            "resumed in stopping (withdraw, jog or release)")
     return StartDecision("stopping", why, degraded=True, **trusted)
+
+
+def _resume_at_rest(recovered: Any, rig: Any, positions: Mapping[str, int]) -> tuple[str, str, int | None] | None:
+    """(state, reason, step) to resume an insertion the daemon's death interrupted at rest,
+    or None. Only when every axis is where the journal put it (its confirmed position or its
+    last commanded target, i.e. at rest and not stopped half way): then the machine starts in
+    ``aligned_for_next`` (``aligned`` if the needle is still at the port) with the interrupted
+    step next, and the operator's ``insert`` continues it (``Procedure.restore``). Nothing
+    moves here. A measurement interrupted after a re-plan was journaled resumes at the target."""
+    from needlerig.controller.machine import State
+    from needlerig.controller.procedure import interrupted_insert
+
+    if recovered.state not in (State.inserting, State.measuring):
+        return None
+    for name, axis in recovered.axes.items():
+        actual, tol = positions.get(name), 1
+        if actual is None:
+            return None
+        if axis.pending_usteps and not (abs(actual - axis.pending_usteps[-1]) <= tol or
+                                        (axis.confirmed_usteps is not None and abs(actual - axis.confirmed_usteps) <= tol)):
+            return None  # stopped between the confirmed position and the target: the operator decides
+    index = interrupted_insert(recovered)
+    if index is None:
+        if recovered.state is State.measuring and recovered.step_in_progress is None and recovered.next_step == 0 \
+                and recovered.plan is not None:
+            return ("at_target", "the daemon stopped after the measurement at the target and its re-plan: "
+                    "resumed in at_target", None)
+        return None
+    step = recovered.plan["steps"][index]
+    ins = positions.get("insertion", 0)
+    depth_mm = rig.axis("insertion").units.from_usteps(ins) if "insertion" in positions else 0.0
+    outside = abs(ins) <= 1 and recovered.previous_state is State.aligned
+    state = "aligned" if outside else "aligned_for_next"
+    towards = f" towards P{step['target']}" if step.get("target") else ""
+    what = "measuring" if recovered.state is State.measuring else "inserting"
+    return (state, f"the daemon stopped while {what} (step {index}: insert{towards}); the drives are at rest "
+            f"where the journal says (depth {depth_mm:.3f} mm): resumed in {state}, the operator's insert "
+            f"continues step {index} with its journaled absolute targets", index)
 
 
 def _completion_unsafe(recovered: Any, state: str, tolerance_mm: float = 0.01) -> str | None:
@@ -995,31 +1042,8 @@ class ProcedureService:
             self._running = None
 
     def abort(self) -> Any:
-        """Stop both axes now; once they are at rest, journal where they stopped (in the background)."""
-        result = self.procedure.abort()
-        threading.Thread(target=self.confirm_at_rest, name="confirm-after-stop", daemon=True).start()
-        return result
-
-    def confirm_at_rest(self, timeout_s: float = 10.0, poll_s: float = 0.02) -> bool:
-        """Wait until both axes are at rest, then journal their positions as confirmed.
-
-        A stop decelerates: a position read at once is not where the axis ends, and a restart
-        would take the difference for a lost position. False if they did not come to rest.
-        """
-        rig = getattr(self.procedure, "rig", None)
-        if rig is None:
-            return False
-        deadline = time.monotonic() + timeout_s
-        try:
-            while rig.is_moving():
-                if time.monotonic() >= deadline or self._stop.is_set():
-                    return False
-                time.sleep(poll_s)
-            rig.confirm()
-        except RigError as exc:
-            _LOG.warning("cannot confirm the positions after a stop: %s", exc)
-            return False
-        return True
+        """Stop both axes now (the procedure journals where they come to rest)."""
+        return self.procedure.abort()
 
     def add_listener(self, callback: Callable[[Any], None]) -> Any:
         return self.procedure.add_listener(callback)
@@ -1222,10 +1246,9 @@ def shutdown(service: ProcedureService, server: ControlServer | None, *, reason:
         moving = True  # unknown: stop to be safe
     if moving:
         _LOG.warning("%s during %s: stopping both axes", reason, state)
-        proc.abort()
+        proc.abort()  # stops both axes and journals their positions once at rest
         if server is not None:
             server.wait_trigger_done(5.0)
-        service.confirm_at_rest()
     journal = getattr(proc, "journal", None)
     if journal is not None:
         journal.note(reason, state=proc.machine.state.value, stopped_motion=moving)

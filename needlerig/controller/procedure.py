@@ -103,6 +103,10 @@ _LOG = logging.getLogger(__name__)
 RELAXED_TURN_DEPTH_MM = 0.5
 #: how much tissue damage (mm) one extra turn is worth when choosing a mid-course finish
 TURN_COST_MM = 3.0
+#: journal notes (before any move) with the absolute targets of an insertion step and of its
+#: mid-course finish: a restarted controller finishes an interrupted step from them
+INSERT_NOTE = "insert segments"
+FINISH_NOTE = "mid-course finish"
 
 
 class StallError(MoveTimeout):
@@ -138,6 +142,31 @@ class _Segment:
     fn: Callable[[], None] | None = None
     step: Step | None = None  # the executed step this segment makes (insert/retract/rotate)
     label: str = ""
+    start_mm: float | None = None  # depth where the step began (a continued step: its length counts from there)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A journal-able form of a depth/bevel segment (absolute target ``value``, mm or deg)."""
+        return {"kind": self.kind, "value": self.value, "start_mm": self.start_mm,
+                "step": None if self.step is None else self.step.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "_Segment":
+        step = d.get("step")
+        start = d.get("start_mm")
+        return cls(str(d["kind"]), float(d["value"]), step=None if step is None else Step.from_dict(step),
+                   start_mm=None if start is None else float(start))
+
+
+@dataclass
+class _Resume:
+    """The rest of plan step ``index`` that a controller restart interrupted (see Procedure.restore):
+    the operator's ``insert`` runs ``segments`` (absolute targets) instead of a fresh step."""
+
+    index: int
+    step: Step
+    segments: list[_Segment]
+    end_depth_mm: float
+    what: str
 
 
 @dataclass(frozen=True)
@@ -227,6 +256,7 @@ class Procedure:
         self._step_index = 0
         self._active_step: int | None = None
         self._journaled_steps: list[Step] = []
+        self._resume: _Resume | None = None
         self._closed = False
         self.machine = ProcedureMachine(self, initial=initial, fault_reason=fault_reason, table=PROCEDURE_TRANSITIONS)
         if self.journal is not None:
@@ -372,8 +402,16 @@ class Procedure:
         :class:`~needlerig.controller.journal.RecoveredState` (the last plan record, its step
         progress, measurements) and reopen the bus, adopting the drives' positions (boot markers
         checked) when the axes had been set up. Build the Procedure with ``initial`` = the
-        recovered state first; this never moves anything. With the journal's ``records`` the
-        executed steps (mid-course ones included) are replayed exactly from ``executed`` notes."""
+        recovered state first; this never moves anything.
+
+        With the journal's ``records``: the executed steps (mid-course ones included) are
+        replayed from ``executed`` notes, the latest body fit from the measurements, and an
+        insertion step the restart interrupted (:func:`interrupted_insert`) is rebuilt from its
+        journaled absolute targets (``insert segments`` / ``mid-course finish`` notes): when the
+        machine starts at rest (aligned, aligned_for_next, at_target) that step stays at the
+        head of the queue and the operator's ``insert`` runs only what is left of it -- the same
+        absolute targets (a move already made is a move to where the axis is), the mid-course
+        measurement if it had not been taken, the rest of the finish -- then measures."""
         state = self.machine.state
         if state is not State.disconnected:
             self.on_enter_idle(Firing("connect", State.disconnected, State.idle))
@@ -384,6 +422,12 @@ class Procedure:
                 fit = m["values"].get("fit") or {}
                 if "radius_mm" in fit:
                     self.radius_mm = float(fit["radius_mm"])
+        self.measurements = []
+        for m in recovered.measurements:
+            try:
+                self.measurements.append(_measurement_from(m["values"]))
+            except (KeyError, TypeError, ValueError, IndexError):
+                _LOG.warning("journal measurement %r not restored", m.get("kind"))
         self.calibration = self._make_calibration() if self.radius_mm is not None or recovered.plan else None
         d = recovered.plan
         if d is None:
@@ -397,8 +441,7 @@ class Procedure:
         self.aim_angle_deg = d.get("aim_angle_deg") or self.plan.insertion_angle_deg
         self.extra_turns = int(d.get("extra_turns", 0))
         body = d.get("body")
-        self.body = None if not body else BodyEstimate(body["entry_x_mm"], body["angle_deg"], body["radius_mm"],
-                                                       body["rms_mm"], int(body["points"]))
+        self.body = None if not body else _body_from(body)
         self.reached = {}
         for k, md in (d.get("reached") or {}).items():
             self.reached[int(k)] = _measurement_from(md)
@@ -408,30 +451,94 @@ class Procedure:
         done_upto = recovered.next_step or 0
         running = recovered.step_in_progress
         first_open = running if running is not None else done_upto
+        after: list[Any] | None = None
         if records is not None:
             recs = list(records)
             last_plan = max((r.seq for r in recs if r.type == "plan"), default=0)
-            self.executed += [Step.from_dict(r["step"]) for r in recs
-                              if r.seq > last_plan and r.type == "note" and r.get("text") == "executed"]
+            after = [r for r in recs if r.seq > last_plan]
+            for r in after:
+                if r.type == "note" and r.get("text") == "executed":
+                    self.executed.append(Step.from_dict(r["step"]))
+                    if self.executed_start_bevel is None:
+                        self.executed_start_bevel = r.get("start_bevel")
+                elif r.type == "note" and r.get("text") == FINISH_NOTE:
+                    self.extra_turns += int(r.get("flips", 0))
+                elif r.type == "measurement" and isinstance(r["values"].get("fit"), dict) \
+                        and "entry_x_mm" in r["values"]["fit"]:
+                    self.body = _body_from(r["values"]["fit"])  # the latest fit of the needle body
         else:  # the plan's steps stand for what was executed
             self.executed += [st for st in steps[:first_open]]
             if running is not None:
                 self.executed.append(steps[running])
         self._journaled_steps = steps
-        self.queue = steps[first_open + (1 if running is not None else 0):]
-        self._step_index = first_open + (1 if running is not None else 0)
-        self._active_step = running
-        if running is not None and steps[running].op == "insert":
-            self._current_target = steps[running].target
+        k = interrupted_insert(recovered)
+        self._resume = None
+        if k is not None and after is not None and state in (State.aligned, State.aligned_for_next, State.at_target):
+            self.queue = steps[k:]
+            self._step_index, self._active_step = k, None
+            self._resume = self._resume_from(k, steps[k], after, measured_only=recovered.state is State.measuring)
+            self._current_target = steps[k].target
         else:
-            last = next((st for st in reversed(steps[:first_open]) if st.op == "insert"), None)
-            self._current_target = None if last is None else last.target
+            self.queue = steps[first_open + (1 if running is not None else 0):]
+            self._step_index = first_open + (1 if running is not None else 0)
+            self._active_step = running
+            if running is not None and steps[running].op == "insert":
+                self._current_target = steps[running].target
+            else:
+                last = next((st for st in reversed(steps[:first_open]) if st.op == "insert"), None)
+                self._current_target = None if last is None else last.target
         self._port_mm = (self.plan.entry_mm[0], 0.0)
         ref = self._reference_path()
         if ref is not None and ref.exists():
             from needlerig.vision.camera import read_image
 
             self._reference = read_image(ref)
+
+    def _resume_from(self, index: int, step: Step, after: list[Any], *, measured_only: bool) -> _Resume | None:
+        """What is left of insertion step ``index`` after a restart, from the journal records
+        ``after`` the last plan record (None: nothing of it moved, it runs as a fresh step)."""
+        started = next((r for r in after if r.type == "step" and r["index"] == index and r["status"] == "started"),
+                       None)
+        if started is None:
+            return None
+        recs = [r for r in after if r.seq > started.seq]
+        seg = next((r for r in recs if r.type == "note" and r.get("text") == INSERT_NOTE
+                    and r.get("index") == index), None)
+        if seg is None:
+            return None
+        depth = self._depth_now()
+        done = measured_only or any(r.type == "step" and r["index"] == index and r["status"] == "done" for r in recs)
+        if done:
+            return _Resume(index, step, [], depth, "its moves were complete: measure at the target")
+        executed = [r for r in recs if r.type == "note" and r.get("text") == "executed"]
+        start_mm, target = float(seg["start_depth_mm"]), seg.get("target")
+        end_mm, split = float(seg["end_depth_mm"]), bool(seg.get("split"))
+        segs: list[_Segment] = []
+        parts: list[str] = []
+        if not executed:
+            if seg.get("bevel_deg") is not None:
+                segs.append(_Segment("bevel", float(seg["bevel_deg"])))
+            to = float(seg["first_depth_mm"]) if split else end_mm
+            segs.append(_Segment("depth", to, step=Step("insert", length_mm=to - start_mm,
+                                                        target=None if split else target), start_mm=start_mm))
+            parts.append(f"to depth {to:.3f} mm" + (" (the first part)" if split else ""))
+        if split:
+            finish = next((r for r in recs if r.type == "note" and r.get("text") == FINISH_NOTE
+                           and r.get("index") == index), None)
+            if finish is None:
+                segs.append(_Segment("call", fn=lambda: self._midcourse(target)))
+                parts.append(f"the mid-course measurement and finish towards P{target}")
+            else:
+                done_notes = [r for r in executed if r.seq > finish.seq]
+                n_done = len(done_notes)
+                rest = [_Segment.from_dict(x) for x in finish["segments"][n_done:]]
+                if rest and rest[0].kind == "depth":  # it may have moved: its length counts from its start
+                    rest[0].start_mm = _start_of_move(recs, done_notes[-1].seq if done_notes else finish.seq)
+                segs += rest
+                parts.append(f"{len(rest)} of {len(finish['segments'])} finishing moves")
+        ends = [sg.value for sg in segs if sg.kind == "depth"]
+        return _Resume(index, step, segs, max([end_mm if split else depth, *ends]),
+                       ", then ".join(parts) or "measure at the target")
 
     def close(self) -> None:
         if self._closed:
@@ -504,18 +611,44 @@ class Procedure:
             self._moving_flag = True
             target = self.rig.move_depth(seg.value) if name == INSERTION else self.rig.move_bevel(seg.value)
             ok = self._wait(name, start, target)
-            pos = self.rig.confirm(name)
-            if not ok:
+            if not ok:  # aborted: the stop decelerates; journal where the axes come to rest
+                self._confirm_at_rest()
                 return False
+            pos = self.rig.confirm(name)
             if seg.step is not None:
-                self._record_step(seg.step, pos.depth_mm if name == INSERTION else None, start, name)
+                self._record_step(seg.step, pos.depth_mm if name == INSERTION else None, start, name,
+                                  start_mm=seg.start_mm)
         return True
 
-    def _record_step(self, step: Step, depth_after_mm: float | None, start_usteps: int, name: str) -> None:
+    def _confirm_at_rest(self, name: str | None = None) -> bool:
+        """Wait (polling through the clock, at most ``procedure.stop_timeout_s``) until both axes
+        are at rest, then journal their positions as confirmed. A stopped axis decelerates: a
+        position read at once is not where it ends (a restart would call that a lost position).
+        False, with ``last_error`` set and nothing journaled, if they do not come to rest."""
+        if self.rig is None:
+            return False
+        deadline = self.clock.now() + self.p.stop_timeout_s
+        try:
+            while self.rig.is_moving():
+                if self.clock.now() >= deadline:
+                    self.last_error = (f"axes still moving {self.p.stop_timeout_s:g} s after the stop: "
+                                       "positions not confirmed")
+                    _LOG.error("%s", self.last_error)
+                    return False
+                self.clock.sleep(self.p.poll_s)
+            self.rig.confirm(name)
+        except RigError as exc:
+            self.last_error = f"cannot confirm the positions after a stop: {exc}"
+            _LOG.warning("%s", self.last_error)
+            return False
+        return True
+
+    def _record_step(self, step: Step, depth_after_mm: float | None, start_usteps: int, name: str, *,
+                     start_mm: float | None = None) -> None:
         if step.op in ("insert", "retract") and depth_after_mm is not None:
             assert self.rig is not None
-            moved = abs(depth_after_mm - self.rig.insertion.units.from_usteps(start_usteps))
-            step = replace(step, length_mm=moved)
+            start = self.rig.insertion.units.from_usteps(start_usteps) if start_mm is None else start_mm
+            step = replace(step, length_mm=abs(depth_after_mm - start))
         if step.op == "insert" and self.executed_start_bevel is None:
             self.executed_start_bevel = self._current_bevel()
         self.executed.append(step)
@@ -804,7 +937,7 @@ class Procedure:
     def on_enter_targeted(self, firing: Firing) -> None:
         targets = firing.kwargs.get("targets_mm")
         self.targets_mm = tuple((float(x), float(y)) for x, y in (targets if targets is not None else self.p.targets_mm))
-        self.plan, self.queue = None, []
+        self.plan, self.queue, self._resume = None, [], None
         self._say("targets: " + ", ".join(f"P{i} ({x:g}, {y:g})" for i, (x, y) in enumerate(self.targets_mm, 1)))
 
     def on_enter_planned(self, firing: Firing) -> None:
@@ -814,6 +947,7 @@ class Procedure:
         self.plan = make_plan(list(self.targets_mm), self.radius_mm, entry_range_mm=tuple(self.p.entry_range_mm),
                               constraints=self._constraints())
         self.queue = list(self.plan.steps)
+        self._resume = None
         self.executed, self.executed_start_bevel, self.reached = [], None, {}
         self.aim_angle_deg = self.plan.insertion_angle_deg
         if self.journal is not None:
@@ -842,6 +976,10 @@ class Procedure:
                                                  pl.targets_mm[self.queue[0].target - 1], self.p.correction.margin_mm)
             self.queue[0] = replace(self.queue[0], length_mm=first_len)
         self.aim_angle_deg = angle
+        self._resume = None
+        if self.journal is not None:  # what is to run now: the aimed angle and first length included
+            self.journal.plan(self._plan_record(self.queue), first_step=0)
+        self._step_index, self._active_step = 0, None
         if self.sim is not None and hasattr(self.sim, "place"):
             self.placement = self.sim.place(pl.entry_mm[0], angle)
         self._port_mm = (pl.entry_mm[0], 0.0)
@@ -857,23 +995,39 @@ class Procedure:
                   + "; operator confirmed")
 
     def on_enter_inserting(self, firing: Firing) -> None:
+        resume = self._resume
+        self._resume = None
+        if resume is not None and resume.index == self._step_index and self.queue and self.queue[0] == resume.step:
+            step = self._pop_step()
+            self._current_target = step.target
+            self._say(f"insert: continuing step {resume.index} ({resume.what})")
+            self._start(resume.segments, "reached")
+            return
         step = self._pop_step()
         depth = self._depth_now()
         bevel = self.plan.initial_bevel if not self.executed else self._current_bevel()
         segs: list[_Segment] = []
+        bevel_deg = None
         if not self.executed:  # outside the tissue: set the initial bevel first
-            segs.append(_Segment("bevel", self._bevel_angle(bevel)))
+            bevel_deg = self._bevel_angle(bevel)
+            segs.append(_Segment("bevel", bevel_deg))
         length = float(step.length_mm or 0.0)
         corr = self.p.correction
         split = self.closed_loop and corr.enabled and step.target is not None \
             and length >= corr.lead_mm + corr.min_first_mm
         self._current_target = step.target
+        first_depth = None
         if split:
             first = length - corr.lead_mm
-            segs.append(_Segment("depth", depth + first, step=Step("insert", length_mm=first, target=None)))
+            first_depth = depth + first
+            segs.append(_Segment("depth", first_depth, step=Step("insert", length_mm=first, target=None)))
             segs.append(_Segment("call", fn=lambda: self._midcourse(step.target)))
         else:
             segs.append(_Segment("depth", depth + length, step=Step("insert", length_mm=length, target=step.target)))
+        # before any move: the absolute targets of this step, so that a restarted controller
+        # can finish it (Procedure.restore) with the same absolute moves
+        self._note(INSERT_NOTE, index=self._active_step, target=step.target, start_depth_mm=depth,
+                   bevel_deg=bevel_deg, first_depth_mm=first_depth, end_depth_mm=depth + length, split=split)
         self._say(f"insert: {length:.2f} mm " + (f"towards P{step.target}" if step.target else "past the target, to turn")
                   + (f" (stopping {corr.lead_mm:g} mm before it to "
                                                                         f"measure)" if split else ""))
@@ -887,6 +1041,8 @@ class Procedure:
         self._record_measurement(m)
         pose, bevel = self._model_tip(est)
         finish = self._choose_finish(est, pose, bevel, target)
+        last = max(i for i, st in enumerate(finish) if st.op == "insert")
+        finish[last] = replace(finish[last], target=target)  # the finish ends at the target
         depth = self._depth_now()
         segs: list[_Segment] = []
         for st in finish:
@@ -898,15 +1054,14 @@ class Procedure:
                 segs.append(_Segment("bevel", ang, step=Step("rotate", angle_deg=180.0)))
         flips = sum(1 for s in finish if s.op == "rotate")
         self.extra_turns += flips
+        self._note(FINISH_NOTE, index=self._active_step, target=target, flips=flips,
+                   segments=[sg.to_dict() for sg in segs])
         self._say(f"  mid-course: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, fit port x {est.entry_x_mm:.2f} "
                   f"angle {est.angle_deg:.2f} r {est.radius_mm:.2f} (rms {est.rms_mm:.3f} mm); finish "
                   + ", ".join(_step_text(s) for s in finish) + (f" (+{flips} turn)" if flips else ""))
         assert self._segments is None
         # run the finishing segments now, within this phase
-        pending = deque(segs)
-        if not self._run_segments(pending):
-            return
-        self.executed[-1] = replace(self.executed[-1], target=target)
+        self._run_segments(deque(segs))
 
     def _choose_finish(self, est: BodyEstimate, pose: Pose, bevel: Bevel, target: int) -> list[Step]:
         """The finishing steps that pay: the smallest miss first, then the least damage for this and
@@ -999,6 +1154,7 @@ class Procedure:
         self._finish_step()
 
     def on_enter_withdrawing(self, firing: Firing) -> None:
+        self._resume = None
         self._say("withdraw: back to the port")
         depth = self._depth_now()
         self._start([_Segment("depth", 0.0, step=Step("retract", length_mm=depth) if depth > 0 else None)], "reached")
@@ -1023,15 +1179,13 @@ class Procedure:
         self._say("abort: both axes stopped")
 
     def _stop_quietly(self) -> None:
+        """Stop both axes, wait until they are at rest (bounded) and journal where they stopped."""
         self._segments = None
         if self.rig is not None:
             problems = self.rig.stop_all()
             if problems:
                 self.last_error = "; ".join(problems)
-            try:
-                self.rig.confirm()
-            except RigError as exc:
-                self.last_error = str(exc)
+            self._confirm_at_rest()
 
     # ------------------------------------------------------------------ actions
     def jog(self, firing: Firing) -> None:
@@ -1089,8 +1243,12 @@ class Procedure:
             return False
         if self.rig is None:
             return False
+        r = self._resume
         try:
-            depth = self._depth_now() + float(self.queue[0].length_mm or 0.0)
+            if r is not None and r.index == self._step_index and self.queue[0] == r.step:
+                depth = r.end_depth_mm  # the rest of an interrupted step: its absolute targets
+            else:
+                depth = self._depth_now() + float(self.queue[0].length_mm or 0.0)
         except RigError:
             return False
         return 0.0 <= depth <= min(self.p.max_depth_mm, self.config.axes.insertion.max_mm)
@@ -1192,6 +1350,39 @@ class Procedure:
                   % (est.entry_x_mm, est.angle_deg, est.radius_mm, ", ".join(_step_text(s) for s in steps)))
 
 
+
+
+def _body_from(d: Any) -> BodyEstimate:
+    return BodyEstimate(float(d["entry_x_mm"]), float(d["angle_deg"]), float(d["radius_mm"]),
+                        float(d.get("rms_mm", 0.0)), int(d.get("points", 0)))
+
+
+def _start_of_move(records: list[Any], after_seq: int) -> float | None:
+    """Where the insertion axis was (mm, its last confirmed position) when the first insertion
+    move commanded after record ``after_seq`` was sent; None if none was commanded."""
+    cmd = next((r for r in records if r.seq > after_seq and r.type == "commanded" and r["axis"] == INSERTION), None)
+    if cmd is None:
+        return None
+    conf = [r for r in records if r.seq < cmd.seq and r.type == "confirmed" and r["axis"] == INSERTION]
+    return float(conf[-1]["position_units"]) if conf else None
+
+
+def interrupted_insert(recovered: Any) -> int | None:
+    """The insertion step (index into ``recovered.plan["steps"]``) that a controller restart
+    interrupted: started and not done while ``inserting``, or done and not yet measured
+    (``measuring``). None when there is none (nothing started, or another kind of step)."""
+    state = recovered.state
+    plan = recovered.plan
+    steps = plan.get("steps") if hasattr(plan, "get") else None
+    if state not in (State.inserting, State.measuring) or not isinstance(steps, list):
+        return None
+    index = recovered.step_in_progress
+    if index is None and state is State.measuring and recovered.next_step:
+        index = recovered.next_step - 1
+    if index is None or not 0 <= index < len(steps):
+        return None
+    step = steps[index]
+    return index if hasattr(step, "get") and step.get("op") == "insert" else None
 
 
 def _measurement_from(d: Any) -> Measurement:
@@ -1502,5 +1693,5 @@ def _bias_targets(args: tuple, steps: list[Step], remaining: dict[int, tuple[flo
     return out
 
 
-__all__ = ["BodyEstimate", "HttpSimLink", "Measurement", "PROCEDURE_TRANSITIONS", "Procedure", "StallError",
-           "body_points", "fit_body"]
+__all__ = ["BodyEstimate", "FINISH_NOTE", "HttpSimLink", "INSERT_NOTE", "Measurement", "PROCEDURE_TRANSITIONS",
+           "Procedure", "StallError", "body_points", "fit_body", "interrupted_insert"]

@@ -259,6 +259,8 @@ class ProcedureSection:
     ``max_depth_mm``: the deepest planned insertion (needle length in the tissue).
     ``tolerance_mm``: a target counts as reached within this distance (report, tests).
     ``poll_s``: motion poll period; ``stall_s``: no progress for this long = a stall.
+    ``stop_timeout_s``: after a stop (abort, fault), how long to wait for the axes to come to
+    rest before their positions are journaled.
     """
 
     closed_loop: bool = True
@@ -276,12 +278,13 @@ class ProcedureSection:
     poll_s: float = 0.02
     stall_s: float = 0.5
     move_timeout_margin_s: float = 5.0
+    stop_timeout_s: float = 5.0
     settle_s: float = 0.0
     correction: CorrectionSection = field(default_factory=CorrectionSection)
 
     def __post_init__(self) -> None:
         for name in ("nominal_radius_mm", "calibration_depth_mm", "max_depth_mm", "tolerance_mm", "poll_s",
-                     "stall_s", "move_timeout_margin_s"):
+                     "stall_s", "move_timeout_margin_s", "stop_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")

@@ -136,21 +136,41 @@ def test_needle_outside_without_restore_resumes_ready(tmp_path: Path) -> None:
     assert d.state == "ready" and d.degraded
 
 
-def test_insertion_that_completed_while_down_fires_its_completion(tmp_path: Path) -> None:
+def test_an_insertion_that_completed_while_down_resumes_at_rest_with_its_step_next(tmp_path: Path) -> None:
     rig = ScriptedRig({"insertion": mm(40.0), "rotation": 0})
     d, records = decide(tmp_path, INSERTING, rig, can_restore=True)
-    assert d.state == "inserting" and d.complete_move and d.step_in_progress == 0
+    assert (d.state, d.resume_step, d.step_in_progress, d.complete_move) == ("aligned_for_next", 0, 0, False)
+    assert "operator's insert continues step 0" in d.reason and "depth 40.000 mm" in d.reason
+    assert d.to_dict()["resume_step"] == 0
     last = records[-1]
     assert last.type == "confirmed" and last["axis"] == "insertion" and last["position_usteps"] == mm(40.0)
     assert sum(r.type == "commanded" for r in records) == 1  # only the one sent before the crash
 
 
-def test_a_completed_part_of_a_step_is_not_completed(tmp_path: Path) -> None:
+def test_a_completed_part_of_a_step_is_continued_by_the_operator(tmp_path: Path) -> None:
     steps = TO_ALIGNED + [("to", ("insert", State.inserting)), ("step", (0, "insert", "started")),
                           ("cmd", ("insertion", 18.0))]  # a mid-course stop short of the step's 40 mm
-    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(18.0), "rotation": 0}), can_restore=True)
-    assert d.state == "stopping" and not d.complete_move
-    assert "only part of step 0" in d.reason
+    rig = ScriptedRig({"insertion": mm(18.0), "rotation": 0})
+    d, _ = decide(tmp_path, steps, rig, can_restore=True)
+    assert (d.state, d.resume_step, d.complete_move) == ("aligned_for_next", 0, False)
+    other = tmp_path / "without-restore"
+    other.mkdir()
+    d, _ = decide(other, steps, rig, can_restore=False)  # nobody could continue it: the operator decides
+    assert d.state == "stopping" and d.resume_step is None and "only part of step 0" in d.reason
+
+
+MEASURING = AT_TARGET[:-1]  # killed in measuring: the step done, 'measured' not yet fired
+
+
+def test_a_measurement_interrupted_resumes_with_the_step_to_measure(tmp_path: Path) -> None:
+    d, _ = decide(tmp_path, MEASURING, ScriptedRig({"insertion": mm(40.0), "rotation": 0}), can_restore=True)
+    assert (d.state, d.resume_step, d.next_step) == ("aligned_for_next", 0, 1)
+    assert "while measuring" in d.reason
+    other = tmp_path / "replanned"
+    other.mkdir()  # the re-plan after the measurement was journaled: only the 'measured' event is missing
+    d, _ = decide(other, MEASURING + [("plan", None)], ScriptedRig({"insertion": mm(40.0), "rotation": 0}),
+                  can_restore=True)
+    assert (d.state, d.resume_step, d.next_step) == ("at_target", None, 0)
 
 
 def test_a_completed_retraction_does_not_start_the_rotation(tmp_path: Path) -> None:
@@ -174,7 +194,7 @@ def test_moving_axes_are_waited_for_then_decided(tmp_path: Path) -> None:
     rig = ScriptedRig({"insertion": mm(20.0), "rotation": 0}, moving_reads=3,
                       final={"insertion": mm(40.0), "rotation": 0})
     d, _ = decide(tmp_path, INSERTING, rig, can_restore=True)
-    assert d.state == "inserting" and d.complete_move and rig.reads == 4 and rig.stops == 0
+    assert d.state == "aligned_for_next" and d.resume_step == 0 and rig.reads == 4 and rig.stops == 0
 
 
 def test_axes_moving_too_long_are_stopped_and_fault(tmp_path: Path) -> None:
@@ -209,18 +229,12 @@ class MarkerRig:
 
     def __init__(self) -> None:
         self.markers = {"insertion": True, "rotation": True}
-        self.moving_reads = 0
-        self.confirms = 0
 
     def boot_markers_present(self) -> dict[str, bool]:
         return dict(self.markers)
 
     def is_moving(self) -> bool:
-        self.moving_reads -= 1
-        return self.moving_reads >= 0
-
-    def confirm(self) -> None:
-        self.confirms += 1
+        return False
 
 
 class FakeProcedure:
@@ -278,7 +292,7 @@ def test_a_rebooted_drive_faults_before_the_next_trigger_and_jog_is_refused() ->
     assert proc.phases.jogs == []
 
 
-def test_shutdown_stops_a_motion_confirms_at_rest_and_journals(tmp_path: Path) -> None:
+def test_shutdown_stops_a_motion_and_journals(tmp_path: Path) -> None:
     proc = FakeProcedure()
     proc.phases.auto = False
     proc.journal = Journal.open(tmp_path / "j.jsonl")
@@ -287,10 +301,9 @@ def test_shutdown_stops_a_motion_confirms_at_rest_and_journals(tmp_path: Path) -
         proc.machine.fire(name)
     proc.machine.fire("calibrate")
     assert proc.machine.state is State.calibrating
-    proc.rig.moving_reads = 3  # decelerating for three more reads
     shutdown(service, None, reason="daemon stopped by SIGTERM")
+    # the abort stops both axes; the Procedure journals them at rest (test_procedure_faults.py)
     assert proc.aborts == 1 and proc.machine.state is State.stopping
-    assert proc.rig.confirms == 1
     proc.journal.close()
     last = read_journal(tmp_path / "j.jsonl").records[-1]
     assert (last.type, last["text"], last["stopped_motion"], last["state"]) == (
@@ -304,7 +317,7 @@ def test_shutdown_at_rest_moves_nothing(tmp_path: Path) -> None:
     proc.machine.fire("connect")
     proc.machine.fire("setup")
     shutdown(service, None, reason="daemon stopped by SIGINT")
-    assert proc.aborts == 0 and proc.machine.state is State.ready and proc.rig.confirms == 0
+    assert proc.aborts == 0 and proc.machine.state is State.ready
     proc.journal.close()
     last = read_journal(tmp_path / "j.jsonl").records[-1]
     assert last["text"] == "daemon stopped by SIGINT" and last["stopped_motion"] is False

@@ -86,11 +86,22 @@ def test_stalled_insertion_axis_faults_with_both_axes_stopped(emulated, tmp_path
         proc.trigger("insert")
 
 
-def test_abort_during_insertion_stops_both_axes_within_one_poll(emulated) -> None:
+def test_abort_during_insertion_stops_both_axes_within_one_poll(emulated, tmp_path: Path) -> None:
     proc, sim = emulated()
     to_aligned(proc)
     poll_s = proc.p.poll_s
     errors: list[BaseException] = []
+    stops: list[float] = []
+    depths: list[float] = []
+    stop_all = proc.rig.stop_all
+
+    def timed_stop_all() -> list[str]:
+        problems = stop_all()
+        stops.append(sim.clock.now())  # both MSTs have been sent
+        depths.append(sim.truth().needle.depth_mm)
+        return problems
+
+    proc.rig.stop_all = timed_stop_all
 
     def run() -> None:
         try:
@@ -106,18 +117,25 @@ def test_abort_during_insertion_stops_both_axes_within_one_poll(emulated) -> Non
         time.sleep(0.001)
     t_abort = sim.clock.now()
     proc.abort()
-    t_stopped = sim.clock.now()
     worker.join(10.0)
     assert not worker.is_alive() and not errors
     assert proc.state is State.stopping
-    assert t_stopped - t_abort <= poll_s + 1e-9  # both MSTs were sent within one poll period
-    assert all(m.mode() is Mode.VELOCITY for m in sim.modules)
+    assert stops and stops[0] - t_abort <= poll_s + 1e-9  # both MSTs were sent within one poll period
+    # abort returns once the axes are at rest, with where they stopped journaled as confirmed
+    assert axes_stopped(sim)
+    truth = sim.truth()
+    confirmed = {}
+    for r in read_journal(tmp_path / "j.jsonl").records:
+        if r.type == "confirmed":
+            confirmed[r["axis"]] = r["position_usteps"]
+    assert confirmed == {"insertion": truth.axes[0].counter_usteps, "rotation": truth.axes[1].counter_usteps}
     depth_at_stop = sim.truth().needle.depth_mm
     sim.clock.advance(2.0)
-    assert axes_stopped(sim)
+    assert sim.truth().needle.depth_mm == depth_at_stop  # and it stays there
     v = proc.config.axes.insertion.speed_mm_s
     a = proc.config.axes.insertion.max_accel_usteps_s2 * proc.rig.insertion.units.units_per_ustep
-    assert sim.truth().needle.depth_mm - depth_at_stop <= v * v / (2 * a) + 1e-3  # only the braking ramp
+    assert depth_at_stop - depths[0] <= v * v / (2 * a) + 1e-3  # only the braking ramp after the stop
+    assert depth_at_stop > depths[0] + 0.5  # it braked a while: a position read at the stop is not the rest
     assert sim.truth().needle.depth_mm < proc.plan.steps[0].length_mm - 5.0
     # from stopping the operator may withdraw the needle
     assert "withdraw" in proc.triggers()

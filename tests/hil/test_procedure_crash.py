@@ -1,0 +1,214 @@
+"""A controller that dies in the middle of a closed-loop insertion (mid-course split), at
+several points, on the emulator over a pty with a stepped clock: the drives finish the move
+they were given; the restart (the daemon's recover_start + Procedure.restore) resumes at rest
+with the interrupted step next, sends nothing on its own, and the operator's ``insert``
+finishes that step with the journaled absolute targets; the procedure then completes with
+every target within the closed-loop tolerance on the true tip."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any, Callable
+
+import pytest
+
+from needlerig.clock import FakeClock
+from needlerig.controller.daemon import recover_start
+from needlerig.controller.journal import Journal, read_journal, recover
+from needlerig.controller.machine import State
+from needlerig.controller.procedure import FINISH_NOTE, INSERT_NOTE, Procedure
+from needlerig.controller.rig import Rig
+from needlerig.protocol.bus import TmclBus
+from needlerig.sim_firmware import SimRig
+from tests.hil.test_procedure_walk import CLOSED_TOLERANCE_MM, TARGET_SETS, sim_config
+
+pytestmark = pytest.mark.hil
+
+
+class Crash(BaseException):
+    """The controller process dies (kill -9): nothing after it runs, nothing more is journaled."""
+
+
+class CrashingClock:
+    """The sim's FakeClock as the controller sees it: ``sleep`` (the motion poll) raises Crash
+    once ``when()`` holds."""
+
+    def __init__(self, clock: Any, when: Callable[[], bool]) -> None:
+        self.clock, self.when = clock, when
+
+    def now(self) -> float:
+        return self.clock.now()
+
+    def sleep(self, seconds: float) -> None:
+        if self.when():
+            raise Crash()
+        self.clock.sleep(seconds)
+
+
+class CrashingJournal:
+    """A Journal that dies right after writing the record ``when(record)`` picks."""
+
+    def __init__(self, journal: Journal, when: Callable[[Any], bool]) -> None:
+        self._j, self.when = journal, when
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._j, name)
+
+    def append(self, record_type: str, /, **fields: Any):
+        record = self._j.append(record_type, **fields)
+        if self.when(record):
+            raise Crash()
+        return record
+
+
+
+def _through_wrapper(name: str) -> Callable[..., Any]:
+    """Journal.<name> run on the wrapper, so that its ``self.append`` is the crashing one."""
+    return lambda self, *args, **kw: getattr(Journal, name)(self, *args, **kw)
+
+
+for _name in ("transition", "commanded", "confirmed", "measurement", "plan", "step", "note", "record_event"):
+    setattr(CrashingJournal, _name, _through_wrapper(_name))
+
+
+def _records_of(path: Path) -> list:
+    return list(read_journal(path).records)
+
+
+def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[..., bool]]]:
+    """name -> ("clock" | "journal", predicate)."""
+
+    def in_step(records: list, index_of_insert: int, after_text: str | None, executed: int = 0) -> bool:
+        """While the insertion axis moves in the n-th insertion step (after its ``after_text``
+        note and ``executed`` steps since)."""
+        starts = [r for r in records if r.type == "note" and r.get("text") == INSERT_NOTE]
+        if len(starts) <= index_of_insert:
+            return False
+        start = starts[index_of_insert].seq
+        rest = [r for r in records if r.seq > start]
+        if after_text is not None:
+            marks = [r for r in rest if r.type == "note" and r.get("text") == after_text]
+            if not marks:
+                return False
+            rest = [r for r in rest if r.seq > marks[0].seq]
+        done = [r for r in rest if r.type == "note" and r.get("text") == "executed"]
+        if len(done) < executed:
+            return False
+        if executed:
+            rest = [r for r in rest if r.seq > done[executed - 1].seq]
+        return any(r.type == "commanded" and r["axis"] == "insertion" for r in rest) and \
+            not any(r.type == "confirmed" and r["axis"] == "insertion" for r in rest)
+
+    return {
+        # while the first part of the first (split) insertion moves
+        "first-part": ("clock", lambda: in_step(_records_of(path), 0, None) and sim.truth().needle.depth_mm > 10.0),
+        # while a finishing move after the mid-course measurement runs
+        "finish": ("clock", lambda: in_step(_records_of(path), 0, FINISH_NOTE)),
+        # while the last finishing move runs (the earlier ones journaled as executed)
+        "finish-late": ("clock", lambda: in_step(_records_of(path), 0, FINISH_NOTE, executed=2)),
+        # right after the target's measurement was journaled (state measuring, step done)
+        "measuring": ("journal", lambda r: r.type == "measurement" and r["kind"] == "target"),
+        # while the first part of the second target's insertion moves
+        "second-target": ("clock", lambda: in_step(_records_of(path), 1, None)),
+    }
+
+
+#: what the restored procedure has left to do of the interrupted step, per crash point
+LEFT = {"first-part": r"^to depth [\d.]+ mm \(the first part\), then the mid-course measurement and finish towards P\d$",
+        "finish": r"^3 of 3 finishing moves$", "finish-late": r"^1 of 3 finishing moves$",
+        "measuring": r"^its moves were complete: measure at the target$", "second-target": r"^to depth [\d.]+ mm$"}
+
+
+@pytest.mark.parametrize("point", list(LEFT))
+def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path: Path) -> None:
+    config = sim_config(closed_loop=True)
+    assert config.procedure.correction.enabled  # the insertions are split for a mid-course measurement
+    path = tmp_path / "journal.jsonl"
+    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
+    try:
+        kind, when = _crash_points(path, sim)[point]
+        journal: Any = Journal.open(path)
+        clock: Any = sim.clock
+        armed = {"on": False}
+        if kind == "clock":
+            clock = CrashingClock(sim.clock, lambda: armed["on"] and when())
+        else:
+            journal = CrashingJournal(journal, lambda r: armed["on"] and when(r))
+        proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal)
+        for name in ("connect", "setup", "calibrate"):
+            proc.trigger(name)
+        proc.set_targets(TARGET_SETS[2])
+        proc.trigger("plan")
+        proc.trigger("align")
+        armed["on"] = True
+        with pytest.raises(Crash):
+            while True:
+                proc.trigger(proc.next_trigger())
+        # the controller is gone; the drives finish the move they were given
+        proc._bus.close()
+        (journal._j if isinstance(journal, CrashingJournal) else journal).close()
+        sim.clock.advance(30.0)
+        assert all(a.position_reached for a in sim.truth().axes)
+        before = path.read_bytes()
+        old = read_journal(path)
+        recovered = recover(old.records)
+        assert recovered.state in (State.inserting, State.measuring)
+        k = recovered.step_in_progress if recovered.step_in_progress is not None else recovered.next_step - 1
+
+        # --- the restart, as the daemon does it (build_service)
+        journal = Journal.open(path)
+        journal.session_start("sha256:test")
+        bus = TmclBus(sim.url, clock=sim.clock)
+        d = recover_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, can_restore=True,
+                          journal=journal)
+        assert d.resume_step == k and d.positions_trusted and not d.position_lost, d.reason
+        assert d.state == "aligned_for_next"
+        restarted = Procedure(config.with_port(sim.url), bus=bus, clock=sim.clock, sim=sim, journal=journal,
+                              initial=State(d.state))
+        restarted.restore(recovered, journal.existing.records)
+        assert restarted._resume is not None and re.search(LEFT[point], restarted._resume.what), \
+            restarted._resume.what
+        truth = sim.truth()
+        st = restarted.status()
+        ins, rot = truth.axes
+        assert st["depth_mm"] == pytest.approx(ins.counter_usteps * config.axes.insertion.units().units_per_ustep,
+                                               abs=1e-9)
+        assert st["bevel_deg"] == pytest.approx(rot.counter_usteps * 0.00703125, abs=1e-9)
+        assert st["depth_mm"] == pytest.approx(truth.needle.depth_mm, abs=1e-6)
+        assert st["next_trigger"] == "insert" and set(restarted.triggers()) == {"insert", "jog", "abort"}
+        assert st["next_steps"] == recovered.plan["steps"][k:]  # the next steps are the journal's
+        assert st["target"] == next(s["target"] for s in st["next_steps"] if s.get("target"))
+        # the restart journaled the session and the drives' positions, and sent no move
+        assert {r.type for r in read_journal(path).records[len(old.records):]} <= {"session", "confirmed"}
+        assert sim.truth().needle.depth_mm == truth.needle.depth_mm  # nothing moved on its own
+
+        # --- the operator's insert finishes the step, then the rest of the procedure
+        restarted.trigger("insert")
+        assert restarted.state is State.at_target, restarted.machine.fault_reason
+        new = read_journal(path).records[len(old.records):]
+        steps = [r for r in new if r.type == "step"]
+        assert (steps[0]["index"], steps[0]["status"]) == (k, "started")
+        assert not any(r.type == "note" and r.get("text") == INSERT_NOTE for r in new)  # no fresh step
+        sent = [r for r in new if r.type == "commanded"]
+        if point == "measuring":
+            assert not sent  # the moves were complete: the insert only measured
+        else:  # the interrupted move again, with the same absolute target (never a relative one)
+            first = next(r for r in sent if r["axis"] == "insertion")
+            assert first["target_usteps"] == recovered.axes["insertion"].commanded_usteps
+            assert all(r["target_usteps"] == recovered.axes["rotation"].commanded_usteps
+                       for r in sent[: sent.index(first)])
+        report = restarted.run_all()
+        restarted.close()
+        bus.close()
+        after = path.read_bytes()
+    finally:
+        sim.stop()
+    assert after.startswith(before)  # nothing lost: the old journal is a prefix of the new one
+    assert report.state == "done" and report.complete, report.table()
+    for t in report.targets:
+        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
+    records = read_journal(path).records
+    executed = [r for r in records if r.type == "note" and r.get("text") == "executed"]
+    inserts = [r["step"] for r in executed if r["step"]["op"] == "insert"]
+    assert {s["target"] for s in inserts if s["target"]} == {1, 2}  # each finish ends at its target
+    assert sum(1 for r in records if r.type == "measurement" and r["kind"] == "target") == 2 + (point == "measuring")
