@@ -89,13 +89,36 @@ axes:
     standby_current: 8
   boot_marker_variable: 42
 camera:
-  source: sim              # the emulator's camera in this process; for another process:
-                           # source: url, url: http://127.0.0.1:PORT/snapshot.png, place_url: http://127.0.0.1:PORT
+  # `source: sim` reads the emulator's camera object directly: it works only when the emulator
+  # runs in the controller's own process (needlerig demo, the procedure tests). It CANNOT work
+  # for `needlerig daemon`, which runs in its own process (so that the emulated drives and
+  # camera outlive a daemon crash, as real ones do): use the block below instead.
+  source: sim
   timeout_s: 2.0
   calibration:             # matches sim.camera (0.4265 mm/px, tissue origin at px (20, 40))
     kind: scale
     mm_per_px: 0.4265
     origin_px: [20.0, 40.0]
+# ---- camera for a daemon in its own process (begin) ----
+# Start the emulator first, as its own process:
+#     needlerig sim-firmware --config examples/sim.yaml --pty --camera-http 127.0.0.1:PORT
+# It prints `pty: /dev/pts/N` (give it to the daemon: --port /dev/pts/N) and
+# `camera: http://127.0.0.1:PORT/snapshot.png`. Replace the camera: section above with the
+# one below (PORT as given to --camera-http), set journal.path (a restarted daemon needs it)
+# and run `needlerig daemon --config THIS_FILE --port /dev/pts/N`. `url` is the frame source
+# (OpenCV reads the PNG snapshot over HTTP); `place_url` is where the align step places the
+# emulated needle (POST /place) and the report reads the true tip (GET /truth).
+# The daemon tests (tests/hil/test_daemon_process.py, rig_yaml) use exactly this block.
+# camera:
+#   source: url
+#   url: http://127.0.0.1:PORT/snapshot.png
+#   place_url: http://127.0.0.1:PORT
+#   timeout_s: 2.0
+#   calibration:
+#     kind: scale
+#     mm_per_px: 0.4265
+#     origin_px: [20.0, 40.0]
+# ---- camera for a daemon in its own process (end) ----
 procedure:
   closed_loop: true
   nominal_radius_mm: 64.0  # believed before the calibration insertion
@@ -114,7 +137,7 @@ procedure:
     lead_mm: 22.0
     margin_mm: 1.6
 journal:
-  path: null               # needlerig demo --out DIR writes DIR/journal.jsonl
+  path: null               # needlerig demo --out DIR writes DIR/journal.jsonl; set it for a daemon
 control:
   socket_path: /tmp/needlerig-sim.sock
   mode: "0600"

@@ -1,8 +1,10 @@
 """Daemon + emulator (separate processes, real serial code over a pty) + menu, end to end.
 
 * the operator's menu, driven through a pty, runs the whole procedure;
-* kill -9 of the daemon in the middle of an insertion, then a restart: it knows depth, bevel
-  and the next step from the journal and the drives, nothing is lost, the procedure finishes;
+* kill -9 of the daemon in the middle of a closed-loop insertion (the first part of a
+  mid-course split), then a restart: it knows depth, bevel and the next step from the journal
+  and the drives, nothing is lost, the operator's insert continues the step with the same
+  absolute target and the procedure finishes with every target within tolerance;
 * SIGTERM during a motion stops both axes, is journaled, and exits 0.
 """
 from __future__ import annotations
@@ -25,6 +27,7 @@ pytestmark = pytest.mark.hil
 
 USTEPS_PER_MM = 200 * 256 / 2.0  # 2 mm lead
 USTEPS_PER_DEG = 200 * 256 / 360.0
+CLOSED_TOLERANCE_MM = 0.5  # the closed loop's aim on the true tip (tests/hil/test_procedure_walk.py)
 
 
 class PtyMenu:
@@ -149,15 +152,15 @@ def _insertion_depth_mm(sim_axis: dict[str, Any]) -> float:
 
 
 def test_kill_9_mid_insertion_then_restart_knows_where_the_needle_is() -> None:
-    # slow enough to catch the insertion while it moves; open loop: one move per insertion step
-    # (a closed-loop insertion stops part way to measure: its restart resumes in stopping, see
-    # test_daemon_recovery.py)
-    rig = Rigged(factor=10.0, closed_loop=False)
+    # closed loop (the default): the first insertion is split for a mid-course measurement; the
+    # daemon dies while its first part moves. Slow enough (factor 10) to catch it moving.
+    rig = Rigged(factor=10.0)
     try:
         rig.start_daemon()
         with rig.client(timeout_s=30) as op:
             op.request("subscribe")
             st = walk(op, until="aligned")
+            assert st["closed_loop"] is True
             res = op.request("trigger", name="insert")
             assert res["running"] is True and res["state"] == "inserting"
             deadline = time.monotonic() + 20
@@ -171,6 +174,11 @@ def test_kill_9_mid_insertion_then_restart_knows_where_the_needle_is() -> None:
         old = parse_journal(before)
         recovered = recover(old.records)
         assert recovered.state is not None and recovered.state.value == "inserting"
+        assert recovered.step_in_progress == 0
+        split = [r for r in old.records if r.type == "note" and r.get("text") == "insert segments"]
+        assert len(split) == 1 and split[0]["split"] is True  # the first part of a mid-course split
+        first_part_usteps = recovered.axes["insertion"].commanded_usteps
+        assert first_part_usteps == round(split[0]["first_depth_mm"] * USTEPS_PER_MM)
         # the emulated drive finishes the move it was given (real drives do too); wait until it rests
         deadline = time.monotonic() + 20
         while not all(a["position_reached"] for a in rig.sim.truth()["axes"]):
@@ -183,25 +191,43 @@ def test_kill_9_mid_insertion_then_restart_knows_where_the_needle_is() -> None:
         ins, rot = (next(a for a in truth["axes"] if a["address"] == k) for k in (1, 2))
         assert st["depth_mm"] == pytest.approx(ins["counter_usteps"] / USTEPS_PER_MM, abs=1e-9)
         assert st["bevel_deg"] == pytest.approx(rot["counter_usteps"] / USTEPS_PER_DEG, abs=1e-9)
+        assert st["depth_mm"] == pytest.approx(truth["needle"]["depth_mm"], abs=1e-6)
         assert st["depth_mm"] == pytest.approx(recovered.axes["insertion"].commanded_units, abs=1e-6)
         rec = st["recovery"]
-        assert rec["recovered_state"] == "inserting" and rec["position_lost"] is False
+        assert rec["recovered_state"] == "inserting" and rec["position_lost"] is False and not rec["degraded"]
         assert rec["next_step"] == recovered.next_step and rec["plan_steps"] == len(recovered.plan["steps"])
-        assert rec["step_in_progress"] == recovered.step_in_progress == 0
+        assert rec["step_in_progress"] == recovered.step_in_progress == rec["resume_step"] == 0
+        # at rest, the interrupted step next: the journal's plan from that step on
+        assert st["state"] == "aligned_for_next" and st["next_trigger"] == "insert", rec["reason"]
+        assert st["next_steps"] == recovered.plan["steps"][0:]
+        assert st["target"] == recovered.plan["steps"][0]["target"]
         new = read_journal(rig.journal).records[len(old.records):]
         assert [r.type for r in new][:1] == ["session"]
         assert not any(r.type == "commanded" for r in new)  # nothing was sent on its own
+        time.sleep(0.2)
+        assert rig.sim.axis(1)["counter_usteps"] == ins["counter_usteps"]  # and nothing moves
         with rig.client(timeout_s=30) as op:
             op.request("subscribe")
-            if rec["degraded"]:
-                # the procedure cannot restore its plan: the daemon resumed in stopping; the operator
-                # withdraws and the needle comes out
-                assert st["state"] == "stopping" and "withdraw" in op.request("triggers")["triggers"]
-                st = fire(op, "withdraw")
-            else:
-                st = walk(op, until="done")
+            st = fire(op, "insert")  # continues step 0: the same absolute target, then mid-course
+            assert st["state"] == "at_target", st.get("fault_reason")
+            st = walk(op, until="done")
         assert st["state"] == "done"
         assert abs(rig.sim.axis(1)["counter_usteps"]) <= 1
+        records = read_journal(rig.journal).records
+        assert rig.journal.read_bytes().startswith(before[:old.good_length])
+        resumed = [r for r in records[len(old.records):] if r.type == "commanded"]
+        first = next(r for r in resumed if r["axis"] == "insertion")  # the interrupted move, absolute, again
+        assert first["target_usteps"] == first_part_usteps
+        assert all(r["target_usteps"] == recovered.axes["rotation"].commanded_usteps  # (the same bevel)
+                   for r in resumed[: resumed.index(first)])
+        assert not any(r.type == "note" and r.get("text") == "insert segments" and r["index"] == 0
+                       for r in records[len(old.records):])  # continued, not started again
+        # every target reached within the closed-loop tolerance, on the emulator's true tip
+        reached = {m["target"]: m for m in st["measurements"] if m["kind"] == "target"}
+        assert sorted(reached) == [1, 2]
+        for k, (x, y) in enumerate(TARGETS_MM, start=1):
+            tx, ty = reached[k]["true_tip_mm"]
+            assert ((tx - x) ** 2 + (ty - y) ** 2) ** 0.5 <= CLOSED_TOLERANCE_MM, (k, reached[k])
     finally:
         rig.close()
 

@@ -30,20 +30,35 @@ PY = sys.executable
 TARGETS_MM = ((89.1, 68.2), (102.4, 64.0))  # the paper's Example 1
 
 
+BLOCK_BEGIN = "# ---- camera for a daemon in its own process (begin) ----"
+BLOCK_END = "# ---- camera for a daemon in its own process (end) ----"
+
+
+def daemon_camera_section(camera_base_url: str) -> dict[str, Any]:
+    """The commented ``camera:`` block of examples/sim.yaml for a daemon in its own process,
+    with PORT filled in from the emulator's printed camera URL (http://127.0.0.1:PORT)."""
+    text = (REPO / "examples" / "sim.yaml").read_text()
+    block = text[text.index(BLOCK_BEGIN) + len(BLOCK_BEGIN):text.index(BLOCK_END)]
+    block = block[block.index("# camera:"):]  # the YAML after the explanation, each line as "# ..."
+    lines = [ln[2:] for ln in block.splitlines()]
+    assert lines[0] == "camera:" and all(ln.startswith("  ") for ln in lines[1:]), lines
+    host, port = camera_base_url.rsplit(":", 1)
+    assert host == "http://127.0.0.1", camera_base_url
+    return yaml.safe_load("\n".join(lines).replace("PORT", port))["camera"]
+
+
 def rig_yaml(directory: Path, *, factor: float, camera: str | None = None, name: str = "rig.yaml",
              socket_path: Path | None = None, journal: Path | None = None, closed_loop: bool = True,
              tcp_token: str | None = None) -> Path:
-    """examples/sim.yaml with a scaled emulator clock, the camera over HTTP, a journal and a socket."""
+    """examples/sim.yaml with a scaled emulator clock, the camera over HTTP (the file's commented
+    block for a daemon in its own process), a journal and a socket."""
     data = yaml.safe_load((REPO / "examples" / "sim.yaml").read_text())
     data["sim"]["clock"] = {"kind": "scaled", "factor": float(factor)}
     data["sim"]["camera"]["show_targets"] = False
     data["sim"]["camera"]["targets_mm"] = []
-    if camera is not None:
-        data["camera"] = {"source": "url", "url": f"{camera}/snapshot.png", "place_url": camera, "timeout_s": 2.0,
-                          "calibration": data["camera"]["calibration"]}
-    else:
-        data["camera"] = {"source": "url", "url": "http://127.0.0.1:9/snapshot.png", "timeout_s": 2.0,
-                          "calibration": data["camera"]["calibration"]}
+    # the daemon's camera: examples/sim.yaml's block for a daemon in its own process (the
+    # emulator's own config, camera None, never opens it: sim-firmware reads only sim:)
+    data["camera"] = daemon_camera_section(camera or "http://127.0.0.1:9")
     data["journal"] = {"path": str(journal or directory / "journal.jsonl")}
     data["control"] = {"socket_path": str(socket_path or directory / "ctl.sock")}
     if tcp_token is not None:
@@ -208,6 +223,19 @@ def rigged():
 def run_cli(*args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run([PY, "-m", "needlerig", *args], cwd=REPO, capture_output=True, text=True,
                           timeout=timeout_s)
+
+
+def test_the_documented_daemon_camera_block_loads_and_is_used(tmp_path: Path) -> None:
+    from needlerig.controller.rig_config import load_rig_config
+
+    cam = daemon_camera_section("http://127.0.0.1:8765")
+    assert cam["source"] == "url" and cam["url"] == "http://127.0.0.1:8765/snapshot.png"
+    assert cam["place_url"] == "http://127.0.0.1:8765"
+    example = yaml.safe_load((REPO / "examples" / "sim.yaml").read_text())
+    assert example["camera"]["source"] == "sim" and cam["calibration"] == example["camera"]["calibration"]
+    config = load_rig_config(rig_yaml(tmp_path, factor=1.0, camera="http://127.0.0.1:8765"))
+    assert (config.camera.source, config.camera.url, config.camera.place_url) == (
+        "url", "http://127.0.0.1:8765/snapshot.png", "http://127.0.0.1:8765")
 
 
 def test_daemon_bad_config_is_one_line_and_exit_2(tmp_path: Path) -> None:
