@@ -611,8 +611,7 @@ class Procedure:
             self._moving_flag = True
             target = self.rig.move_depth(seg.value) if name == INSERTION else self.rig.move_bevel(seg.value)
             ok = self._wait(name, start, target)
-            if not ok:  # aborted: the stop decelerates; journal where the axes come to rest
-                self._confirm_at_rest()
+            if not ok:  # aborted: the stopping phase (or the stop_all action) journals where the axes rest
                 return False
             pos = self.rig.confirm(name)
             if seg.step is not None:
@@ -1196,8 +1195,12 @@ class Procedure:
         self._start([_Segment("depth" if axis == INSERTION else "bevel", now + step)], None)
 
     def stop_all(self, firing: Firing) -> None:
+        """``abort`` where the state stays (fault, disconnected): stop, journal the rest positions."""
         if self.rig is not None:
-            self.rig.stop_all()
+            problems = self.rig.stop_all()
+            if problems:
+                self.last_error = "; ".join(problems)
+            self._confirm_at_rest()
 
     # ------------------------------------------------------------------ guards
     def at_rest(self, firing: Firing) -> bool:
