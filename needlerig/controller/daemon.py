@@ -918,16 +918,18 @@ def recover_start(recovered: Any, rig: Any, *, config_digest: str | None = None,
 
 
 def _resume_at_rest(recovered: Any, rig: Any, positions: Mapping[str, int]) -> tuple[str, str, int | None] | None:
-    """(state, reason, step) to resume an insertion the daemon's death interrupted at rest,
-    or None. Only when every axis is where the journal put it (its confirmed position or its
-    last commanded target, i.e. at rest and not stopped half way): then the machine starts in
-    ``aligned_for_next`` (``aligned`` if the needle is still at the port) with the interrupted
-    step next, and the operator's ``insert`` continues it (``Procedure.restore``). Nothing
-    moves here. A measurement interrupted after a re-plan was journaled resumes at the target."""
+    """(state, reason, step) to resume at rest a step the daemon's death interrupted, or None.
+    Only when every axis is where the journal put it (its confirmed position or its last
+    commanded target, i.e. at rest and not stopped half way). An insertion: the machine starts
+    in ``aligned_for_next`` (``aligned`` if the needle is still at the port) with that step
+    next, and the operator's ``insert`` continues it (``Procedure.restore``); a retraction (or
+    a rotation not yet commanded): ``at_target``, the operator's ``retract``/``rotate``
+    continues it. Nothing moves here. A measurement interrupted after its re-plan was
+    journaled resumes at the target."""
     from needlerig.controller.machine import State
-    from needlerig.controller.procedure import interrupted_insert
+    from needlerig.controller.procedure import interrupted_step
 
-    if recovered.state not in (State.inserting, State.measuring):
+    if recovered.state not in (State.inserting, State.measuring, State.retracting, State.rotating):
         return None
     for name, axis in recovered.axes.items():
         actual, tol = positions.get(name), 1
@@ -936,7 +938,14 @@ def _resume_at_rest(recovered: Any, rig: Any, positions: Mapping[str, int]) -> t
         if axis.pending_usteps and not (abs(actual - axis.pending_usteps[-1]) <= tol or
                                         (axis.confirmed_usteps is not None and abs(actual - axis.confirmed_usteps) <= tol)):
             return None  # stopped between the confirmed position and the target: the operator decides
-    index = interrupted_insert(recovered)
+    found = interrupted_step(recovered)
+    if found is not None and found[1] != "insert":
+        index, op = found
+        return ("at_target", f"the daemon stopped while {recovered.state.value} (step {index}: {op}); the drives "
+                "are at rest where the journal says: resumed in at_target, the operator's "
+                f"{op} continues step {index}" + (" with its journaled absolute target" if op == "retract" else ""),
+                index)
+    index = None if found is None else found[0]
     if index is None:
         if recovered.state is State.measuring and recovered.step_in_progress is None and recovered.next_step == 0 \
                 and recovered.plan is not None:

@@ -471,13 +471,21 @@ class Procedure:
             if running is not None:
                 self.executed.append(steps[running])
         self._journaled_steps = steps
-        k = interrupted_insert(recovered)
+        interrupted = interrupted_step(recovered)
         self._resume = None
-        if k is not None and after is not None and state in (State.aligned, State.aligned_for_next, State.at_target):
+        if interrupted is not None and after is not None and \
+                state in (State.aligned, State.aligned_for_next, State.at_target):
+            k, op = interrupted
             self.queue = steps[k:]
             self._step_index, self._active_step = k, None
-            self._resume = self._resume_from(k, steps[k], after, measured_only=recovered.state is State.measuring)
-            self._current_target = steps[k].target
+            if op == "insert":
+                self._resume = self._resume_from(k, steps[k], after, measured_only=recovered.state is State.measuring)
+                self._current_target = steps[k].target
+            else:
+                if op == "retract":
+                    self._resume = self._resume_retract(k, steps[k], after)
+                last = next((st for st in reversed(steps[:k]) if st.op == "insert"), None)
+                self._current_target = None if last is None else last.target
         else:
             self.queue = steps[first_open + (1 if running is not None else 0):]
             self._step_index = first_open + (1 if running is not None else 0)
@@ -493,6 +501,21 @@ class Procedure:
             from needlerig.vision.camera import read_image
 
             self._reference = read_image(ref)
+
+    def _resume_retract(self, index: int, step: Step, after: list[Any]) -> _Resume | None:
+        """What is left of retraction step ``index``: the move to its journaled absolute target
+        (None if it had not been commanded: it runs as a fresh step)."""
+        started = next((r for r in after if r.type == "step" and r["index"] == index and r["status"] == "started"),
+                       None)
+        if started is None:
+            return None
+        recs = [r for r in after if r.seq > started.seq]
+        cmd = next((r for r in recs if r.type == "commanded" and r["axis"] == INSERTION), None)
+        if cmd is None:
+            return None
+        to = float(cmd["target_units"])
+        seg = _Segment("depth", to, step=step, start_mm=_start_of_move(recs, started.seq))
+        return _Resume(index, step, [seg], to, f"to depth {to:.3f} mm")
 
     def _resume_from(self, index: int, step: Step, after: list[Any], *, measured_only: bool) -> _Resume | None:
         """What is left of insertion step ``index`` after a restart, from the journal records
@@ -993,10 +1016,16 @@ class Procedure:
                   + (f" (aimed {angle - pl.insertion_angle_deg:+.2f} deg for the correction)" if angle != pl.insertion_angle_deg else "")
                   + "; operator confirmed")
 
-    def on_enter_inserting(self, firing: Firing) -> None:
-        resume = self._resume
-        self._resume = None
+    def _take_resume(self) -> _Resume | None:
+        """The rest of an interrupted step if it is the queue's next step (it is used up)."""
+        resume, self._resume = self._resume, None
         if resume is not None and resume.index == self._step_index and self.queue and self.queue[0] == resume.step:
+            return resume
+        return None
+
+    def on_enter_inserting(self, firing: Firing) -> None:
+        resume = self._take_resume()
+        if resume is not None:
             step = self._pop_step()
             self._current_target = step.target
             self._say(f"insert: continuing step {resume.index} ({resume.what})")
@@ -1134,7 +1163,12 @@ class Procedure:
         pass
 
     def on_enter_retracting(self, firing: Firing) -> None:
+        resume = self._take_resume()
         step = self._pop_step()
+        if resume is not None:
+            self._say(f"retract: continuing step {resume.index} ({resume.what})")
+            self._start(resume.segments, "reached")
+            return
         depth = self._depth_now() - float(step.length_mm or 0.0)
         self._say(f"retract: {step.length_mm:.2f} mm to depth {depth:.2f} mm")
         self._start([_Segment("depth", depth, step=step)], "reached")
@@ -1259,7 +1293,10 @@ class Procedure:
     def retract_not_past_port(self, firing: Firing) -> bool:
         if not self.queue or self.queue[0].op != "retract" or self.rig is None:
             return False
+        r = self._resume
         try:
+            if r is not None and r.index == self._step_index and self.queue[0] == r.step:
+                return r.end_depth_mm > 1e-6  # the rest of an interrupted retraction: its absolute target
             return self._depth_now() - float(self.queue[0].length_mm or 0.0) > 1e-6
         except RigError:
             return False
@@ -1370,22 +1407,38 @@ def _start_of_move(records: list[Any], after_seq: int) -> float | None:
     return float(conf[-1]["position_units"]) if conf else None
 
 
-def interrupted_insert(recovered: Any) -> int | None:
-    """The insertion step (index into ``recovered.plan["steps"]``) that a controller restart
-    interrupted: started and not done while ``inserting``, or done and not yet measured
-    (``measuring``). None when there is none (nothing started, or another kind of step)."""
+def interrupted_step(recovered: Any) -> tuple[int, str] | None:
+    """(index into ``recovered.plan["steps"]``, op) of the plan step that a controller restart
+    interrupted and the operator may continue: an insertion started and not done while
+    ``inserting``, or done and not yet measured (``measuring``); a retraction started while
+    ``retracting``; a rotation started and not yet commanded while ``rotating`` (a commanded
+    one completes on its own: its completion moves nothing). None otherwise."""
     state = recovered.state
     plan = recovered.plan
     steps = plan.get("steps") if hasattr(plan, "get") else None
-    if state not in (State.inserting, State.measuring) or not isinstance(steps, list):
+    if not isinstance(steps, list):
         return None
     index = recovered.step_in_progress
-    if index is None and state is State.measuring and recovered.next_step:
-        index = recovered.next_step - 1
+    if state in (State.inserting, State.measuring):
+        op = "insert"
+        if index is None and state is State.measuring and recovered.next_step:
+            index = recovered.next_step - 1
+    elif state is State.retracting:
+        op = "retract"
+    elif state is State.rotating and "rotation" not in recovered.axes_moved_in_state:
+        op = "rotate"
+    else:
+        return None
     if index is None or not 0 <= index < len(steps):
         return None
     step = steps[index]
-    return index if hasattr(step, "get") and step.get("op") == "insert" else None
+    return (index, op) if hasattr(step, "get") and step.get("op") == op else None
+
+
+def interrupted_insert(recovered: Any) -> int | None:
+    """The insertion step that a controller restart interrupted (see :func:`interrupted_step`)."""
+    found = interrupted_step(recovered)
+    return found[0] if found is not None and found[1] == "insert" else None
 
 
 def _measurement_from(d: Any) -> Measurement:
@@ -1697,4 +1750,4 @@ def _bias_targets(args: tuple, steps: list[Step], remaining: dict[int, tuple[flo
 
 
 __all__ = ["BodyEstimate", "FINISH_NOTE", "HttpSimLink", "INSERT_NOTE", "Measurement", "PROCEDURE_TRANSITIONS",
-           "Procedure", "StallError", "body_points", "fit_body", "interrupted_insert"]
+           "Procedure", "StallError", "body_points", "fit_body", "interrupted_insert", "interrupted_step"]

@@ -176,8 +176,38 @@ def test_a_measurement_interrupted_resumes_with_the_step_to_measure(tmp_path: Pa
 def test_a_completed_retraction_does_not_start_the_rotation(tmp_path: Path) -> None:
     steps = AT_TARGET + [("to", ("retract", State.retracting)), ("step", (1, "retract", "started")),
                          ("cmd", ("insertion", 30.0))]
-    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(30.0), "rotation": 0}), can_restore=True)
+    rig = ScriptedRig({"insertion": mm(30.0), "rotation": 0})
+    d, records = decide(tmp_path, steps, rig, can_restore=True)
+    # at rest at the target, the retraction next: the operator's retract ends it and starts the rotation
+    assert (d.state, d.resume_step, d.complete_move) == ("at_target", 1, False)
+    assert "operator's retract continues step 1" in d.reason
+    assert not any(r.type == "transition" and r["to"] == "rotating" for r in records)
+    other = tmp_path / "without-restore"
+    other.mkdir()
+    d, _ = decide(other, steps, rig, can_restore=False)
     assert d.state == "stopping" and "rotation on its own" in d.reason
+
+
+def test_a_retraction_stopped_half_way_is_the_operators_decision(tmp_path: Path) -> None:
+    steps = AT_TARGET + [("to", ("retract", State.retracting)), ("step", (1, "retract", "started")),
+                         ("cmd", ("insertion", 30.0))]
+    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(35.0), "rotation": 0}), can_restore=True)
+    assert d.state == "stopping" and d.resume_step is None and "interrupted" in d.reason
+
+
+def test_a_rotation_not_yet_commanded_is_the_next_step_at_the_target(tmp_path: Path) -> None:
+    steps = AT_TARGET + [("to", ("retract", State.retracting)), ("step", (1, "retract", "started")),
+                         ("cmd", ("insertion", 30.0)), ("conf", ("insertion", 30.0)),
+                         ("to", ("reached", State.rotating)), ("step", (1, "retract", "done")),
+                         ("step", (2, "rotate", "started"))]
+    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(30.0), "rotation": 0}), can_restore=True)
+    assert (d.state, d.resume_step) == ("at_target", 2) and "operator's rotate continues step 2" in d.reason
+    commanded = steps + [("cmd", ("rotation", 180.0))]  # commanded and completed: its completion moves nothing
+    other = tmp_path / "commanded"
+    other.mkdir()
+    d, _ = decide(other, commanded, ScriptedRig({"insertion": mm(30.0), "rotation": ROT.to_usteps(180.0)}),
+                  can_restore=True)
+    assert (d.state, d.complete_move, d.resume_step) == ("rotating", True, None)
 
 
 def test_a_step_that_had_not_started_goes_back_to_rest(tmp_path: Path) -> None:

@@ -99,6 +99,17 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
         return any(r.type == "commanded" and r["axis"] == "insertion" for r in rest) and \
             not any(r.type == "confirmed" and r["axis"] == "insertion" for r in rest)
 
+    def moving_in(records: list, op: str) -> bool:
+        """While the insertion axis moves in the first ``op`` step of the last plan."""
+        last_plan = max((r.seq for r in records if r.type == "plan"), default=0)
+        started = [r for r in records if r.seq > last_plan and r.type == "step" and r["op"] == op
+                   and r["status"] == "started"]
+        if not started:
+            return False
+        rest = [r for r in records if r.seq > started[0].seq]
+        return any(r.type == "commanded" and r["axis"] == "insertion" for r in rest) and \
+            not any(r.type == "confirmed" and r["axis"] == "insertion" for r in rest)
+
     return {
         # while the first part of the first (split) insertion moves
         "first-part": ("clock", lambda: in_step(_records_of(path), 0, None) and sim.truth().needle.depth_mm > 10.0),
@@ -110,16 +121,28 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
         "measuring": ("journal", lambda r: r.type == "measurement" and r["kind"] == "target"),
         # while the first part of the second target's insertion moves
         "second-target": ("clock", lambda: in_step(_records_of(path), 1, None)),
+        # while the retraction to the turning point moves
+        "retract": ("clock", lambda: moving_in(_records_of(path), "retract")),
+        # right after the rotation step was journaled as started, before its move was commanded
+        "rotate": ("journal", lambda r: r.type == "step" and r["op"] == "rotate" and r["status"] == "started"),
     }
 
 
-#: what the restored procedure has left to do of the interrupted step, per crash point
-LEFT = {"first-part": r"^to depth [\d.]+ mm \(the first part\), then the mid-course measurement and finish towards P\d$",
-        "finish": r"^3 of 3 finishing moves$", "finish-late": r"^1 of 3 finishing moves$",
-        "measuring": r"^its moves were complete: measure at the target$", "second-target": r"^to depth [\d.]+ mm$"}
+#: per crash point: the state the restart resumes in, the operator trigger that continues the
+#: interrupted step, and what the restored procedure has left to do of it (None: a fresh step)
+EXPECT = {
+    "first-part": ("aligned_for_next", "insert",
+                   r"^to depth [\d.]+ mm \(the first part\), then the mid-course measurement and finish towards P\d$"),
+    "finish": ("aligned_for_next", "insert", r"^3 of 3 finishing moves$"),
+    "finish-late": ("aligned_for_next", "insert", r"^1 of 3 finishing moves$"),
+    "measuring": ("aligned_for_next", "insert", r"^its moves were complete: measure at the target$"),
+    "second-target": ("aligned_for_next", "insert", r"^to depth [\d.]+ mm$"),
+    "retract": ("at_target", "retract", r"^to depth [\d.]+ mm$"),
+    "rotate": ("at_target", "rotate", None),
+}
 
 
-@pytest.mark.parametrize("point", list(LEFT))
+@pytest.mark.parametrize("point", list(EXPECT))
 def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path: Path) -> None:
     config = sim_config(closed_loop=True)
     assert config.procedure.correction.enabled  # the insertions are split for a mid-course measurement
@@ -152,8 +175,10 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         before = path.read_bytes()
         old = read_journal(path)
         recovered = recover(old.records)
-        assert recovered.state in (State.inserting, State.measuring)
+        resume_state, trigger, left = EXPECT[point]
+        assert recovered.state in (State.inserting, State.measuring, State.retracting, State.rotating)
         k = recovered.step_in_progress if recovered.step_in_progress is not None else recovered.next_step - 1
+        assert recovered.plan["steps"][k]["op"] == trigger
 
         # --- the restart, as the daemon does it (build_service)
         journal = Journal.open(path)
@@ -162,12 +187,14 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         d = recover_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, can_restore=True,
                           journal=journal)
         assert d.resume_step == k and d.positions_trusted and not d.position_lost, d.reason
-        assert d.state == "aligned_for_next"
+        assert d.state == resume_state
         restarted = Procedure(config.with_port(sim.url), bus=bus, clock=sim.clock, sim=sim, journal=journal,
                               initial=State(d.state))
         restarted.restore(recovered, journal.existing.records)
-        assert restarted._resume is not None and re.search(LEFT[point], restarted._resume.what), \
-            restarted._resume.what
+        if left is None:
+            assert restarted._resume is None
+        else:
+            assert restarted._resume is not None and re.search(left, restarted._resume.what), restarted._resume.what
         truth = sim.truth()
         st = restarted.status()
         ins, rot = truth.axes
@@ -175,16 +202,17 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
                                                abs=1e-9)
         assert st["bevel_deg"] == pytest.approx(rot.counter_usteps * 0.00703125, abs=1e-9)
         assert st["depth_mm"] == pytest.approx(truth.needle.depth_mm, abs=1e-6)
-        assert st["next_trigger"] == "insert" and set(restarted.triggers()) == {"insert", "jog", "abort"}
+        assert st["next_trigger"] == trigger and set(restarted.triggers()) == {trigger, "jog", "abort"}
         assert st["next_steps"] == recovered.plan["steps"][k:]  # the next steps are the journal's
         assert st["target"] == next(s["target"] for s in st["next_steps"] if s.get("target"))
         # the restart journaled the session and the drives' positions, and sent no move
         assert {r.type for r in read_journal(path).records[len(old.records):]} <= {"session", "confirmed"}
         assert sim.truth().needle.depth_mm == truth.needle.depth_mm  # nothing moved on its own
 
-        # --- the operator's insert finishes the step, then the rest of the procedure
-        restarted.trigger("insert")
-        assert restarted.state is State.at_target, restarted.machine.fault_reason
+        # --- the operator's trigger finishes the step, then the rest of the procedure
+        restarted.trigger(trigger)
+        assert restarted.state is (State.at_target if trigger == "insert" else State.aligned_for_next), \
+            restarted.machine.fault_reason
         new = read_journal(path).records[len(old.records):]
         steps = [r for r in new if r.type == "step"]
         assert (steps[0]["index"], steps[0]["status"]) == (k, "started")
@@ -192,6 +220,9 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         sent = [r for r in new if r.type == "commanded"]
         if point == "measuring":
             assert not sent  # the moves were complete: the insert only measured
+        elif point == "rotate":  # a fresh rotation by 180 deg
+            assert sent[0]["axis"] == "rotation"
+            assert abs(sent[0]["target_units"] - st["bevel_deg"]) == pytest.approx(180.0)
         else:  # the interrupted move again, with the same absolute target (never a relative one)
             first = next(r for r in sent if r["axis"] == "insertion")
             assert first["target_usteps"] == recovered.axes["insertion"].commanded_usteps
