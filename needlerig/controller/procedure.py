@@ -38,14 +38,22 @@ Interface (for the daemon, ``needlerig ctl``/``menu`` and the demo) -- stable::
     proc.next_trigger() -> str | None             # what the plan does next (for run_all / a menu hint)
     proc.run_all(progress=None) -> ProcedureReport   # every phase automatically (demo, tests)
     proc.report() -> ProcedureReport               # needlerig.controller.report
-    proc.restore(recovered, records=None)          # after a restart (build with initial=recovered.state):
-                                                   # plan, progress, measurements from the journal;
-                                                   # reopens the bus and adopts the drives' positions
+    proc.restore(recovered, records=None)          # after a restart (build with initial = the start
+                                                   # state): plan, progress, measurements, body fit
+                                                   # from the journal; reopens the bus and adopts
+                                                   # the drives' positions; an interrupted step
+                                                   # (interrupted_step(recovered) -> (index, op))
+                                                   # stays next and its trigger runs what is left
     proc.close()            # stop the axes if moving, close bus, camera and journal (idempotent)
 
 Journal: every transition (machine listener), every commanded absolute target (before it is
-sent, by :class:`~needlerig.controller.rig.Rig`), every confirmed position, measurements,
-plans and step progress.
+sent, by :class:`~needlerig.controller.rig.Rig`), every confirmed position (after a stop: once
+the axes are at rest, waited for through the clock up to ``procedure.stop_timeout_s``),
+measurements, plans (also at align: the aimed first insertion) and step progress, and before
+any move of an insertion step its absolute targets (``insert segments`` note) and of its
+mid-course finish (``mid-course finish`` note): after a crash :meth:`Procedure.restore`
+rebuilds the rest of an interrupted step from them, so the operator's next trigger repeats
+the interrupted move with the same absolute target, never a relative one.
 
 Motion: a phase that moves the needle queues *segments* (absolute depth or bevel targets, and
 measurements between them) and returns; :meth:`Procedure.trigger` then runs them outside the

@@ -243,3 +243,74 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
     inserts = [r["step"] for r in executed if r["step"]["op"] == "insert"]
     assert {s["target"] for s in inserts if s["target"]} == {1, 2}  # each finish ends at its target
     assert sum(1 for r in records if r.type == "measurement" and r["kind"] == "target") == 2 + (point == "measuring")
+
+
+def _restart(config: Any, sim: SimRig, path: Path, clock: Any = None) -> tuple[Procedure, Any, Any, Any]:
+    """What the daemon does at start (build_service): (procedure, bus, decision, recovered)."""
+    recovered = recover(read_journal(path).records)
+    journal = Journal.open(path)
+    journal.session_start("sha256:test")
+    bus = TmclBus(sim.url, clock=sim.clock)
+    d = recover_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, can_restore=True,
+                      journal=journal)
+    proc = Procedure(config.with_port(sim.url), bus=bus, clock=clock or sim.clock, sim=sim, journal=journal,
+                     initial=State(d.state))
+    proc._own_journal = True
+    proc.restore(recovered, journal.existing.records)
+    return proc, bus, d, recovered
+
+
+def _die(proc: Procedure, bus: Any, sim: SimRig) -> None:
+    """The controller process is gone (bus and journal closed); the drives finish their moves."""
+    bus.close()
+    proc.journal.close()
+    sim.clock.advance(30.0)
+    assert all(a.position_reached for a in sim.truth().axes)
+
+
+def test_a_second_crash_while_the_step_is_continued_is_continued_too(tmp_path: Path) -> None:
+    config = sim_config(closed_loop=True)
+    path = tmp_path / "journal.jsonl"
+    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
+    try:
+        points = _crash_points(path, sim)
+        armed = {"on": False}
+        proc = Procedure(config.with_port(sim.url), sim=sim, journal=Journal.open(path),
+                         clock=CrashingClock(sim.clock, lambda: armed["on"] and points["first-part"][1]()))
+        for name in ("connect", "setup", "calibrate"):
+            proc.trigger(name)
+        proc.set_targets(TARGET_SETS[2])
+        proc.trigger("plan")
+        proc.trigger("align")
+        armed["on"] = True
+        with pytest.raises(Crash):
+            proc.trigger("insert")
+        _die(proc, proc._bus, sim)
+        # first restart: the operator's insert continues the step ... and the controller dies again
+        # while the finish after the mid-course measurement moves
+        proc, bus, d, _ = _restart(config, sim, path, CrashingClock(sim.clock, points["finish"][1]))
+        assert (d.state, d.resume_step) == ("aligned_for_next", 0)
+        assert proc._resume is not None and "(the first part)" in proc._resume.what
+        with pytest.raises(Crash):
+            proc.trigger("insert")
+        _die(proc, bus, sim)
+        before = path.read_bytes()
+        proc, bus, d, recovered = _restart(config, sim, path)
+        assert (d.state, d.resume_step, recovered.step_in_progress) == ("aligned_for_next", 0, 0)
+        assert proc._resume is not None and re.search(r"^\d of \d finishing moves$", proc._resume.what)
+        assert not any(r.type == "commanded" for r in read_journal(path).records if r.seq > recovered.last_seq)
+        proc.trigger("insert")
+        assert proc.state is State.at_target, proc.machine.fault_reason
+        report = proc.run_all()
+        proc.close()
+        bus.close()
+        assert path.read_bytes().startswith(before)
+    finally:
+        sim.stop()
+    assert report.state == "done" and report.complete, report.table()
+    for t in report.targets:
+        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
+    records = read_journal(path).records
+    finishes = [r for r in records if r.type == "note" and r.get("text") == FINISH_NOTE and r["target"] == 2]
+    assert len(finishes) == 1  # the finish chosen before the second crash was carried out, not re-chosen
+    assert sum(1 for r in records if r.type == "note" and r.get("text") == INSERT_NOTE) == 2  # P2, then P1
