@@ -3,8 +3,9 @@
 For 2, 3, 5 and 7 random targets (free order, any bevel, 400 mm entry range) prints the
 median time per plan, the precision of the port reached (final bracket), and the grid
 search's time and damage on the same inputs in the same run. The grid search is vectorised
-over the grid (0.01 mm) and enumerates every order; for 5 and 7 targets it is run on a
-subset of inputs/orders as stated in the output, since it would take hours otherwise.
+over the grid (0.01 mm) and enumerates every order and branch (about 10 minutes in all for
+the full run); with --quick it uses a 0.1 mm grid and, for 7 targets, a sample of the orders
+(stated in the output).
 
     .venv/bin/python benchmarks/planner.py [--quick] [--seed N]
 """
@@ -77,7 +78,7 @@ def main() -> int:
                 damage = math.inf
             times.append(time.perf_counter() - t0)
             all_orders = list(itertools.permutations(range(n)))
-            if n <= 5:
+            if n <= 5 or not args.quick:
                 orders = all_orders
                 orders_used = "all"
             else:
