@@ -25,7 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from needlerig.controller.daemon import DaemonError, DaemonOptions, run_daemon, setup_logging
+    from needlerig.controller.control_server import DaemonError
+    from needlerig.controller.daemon import DaemonOptions, run_daemon, setup_logging
     from needlerig.errors import ConfigError, RigError
 
     if args.watchdog < 0 or args.watchdog != args.watchdog:

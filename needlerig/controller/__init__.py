@@ -2,7 +2,8 @@
 
 ``machine`` declares the procedure as data and runs it around a Phases object;
 ``journal`` records every step durably and derives where the needle is after a crash.
-(``procedure``, ``rig``, ``daemon`` and ``menu`` build on these.)
+(``procedure`` with ``closed_loop``/``restore``/``sim_link``, ``rig``, ``daemon`` with
+``control_server``/``recovery``, and ``menu`` build on these.)
 """
 from needlerig.controller.journal import (AxisState, Journal, JournalContents, JournalCorrupt, JournalError,
                                           RecoveredState, RecoveryDecision, Record, check_against_drives,

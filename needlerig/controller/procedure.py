@@ -42,7 +42,8 @@ Interface (for the daemon, ``needlerig ctl``/``menu`` and the demo) -- stable::
                                                    # state): plan, progress, measurements, body fit
                                                    # from the journal; reopens the bus and adopts
                                                    # the drives' positions; an interrupted step
-                                                   # (interrupted_step(recovered) -> (index, op))
+                                                   # (controller.restore.interrupted_step(recovered)
+                                                   #  -> (index, op))
                                                    # stays next and its trigger runs what is left
     proc.close()            # stop the axes if moving, close bus, camera and journal (idempotent)
 
@@ -68,7 +69,13 @@ body (``planner.replan``). With ``procedure.correction.enabled`` every insertion
 stops ``lead_mm`` before its target, measures, and finishes on the measured state: straight on
 if the target lies on the continuation, else with one flip (an S-curve: the flip can only
 turn outwards, so insertions aim ``margin_mm`` to the inner side of their target). The extra
-turns are counted in the report.
+turns are counted in the report. The geometry (body fit, finishes, biased aims, re-plan with
+extension) is pure and lives in :mod:`needlerig.controller.closed_loop`; this module decides
+when to use it.
+
+Elsewhere: :mod:`~needlerig.controller.restore` reads which step a restart interrupted from the
+journal; :mod:`~needlerig.controller.sim_link` reaches an emulator in another process
+(``camera.place_url``).
 
 The machine table is :data:`PROCEDURE_TRANSITIONS`: machine.TRANSITIONS plus ``insert`` from
 ``at_target`` (a plan may reach a target on the way to the next one: insert, insert) and the
@@ -76,12 +83,10 @@ guard ``follows_plan`` on insert/retract/rotate (the operator cannot skip a plan
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import threading
 import time
-import urllib.request
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -91,16 +96,20 @@ from typing import Any
 import numpy as np
 
 from needlerig.clock import Clock, MonotonicClock
+from needlerig.controller.closed_loop import (BodyEstimate, bias_targets, biased_first_arc, finish_options, fit_body,
+                                              replan_or_extend, z_options)
 from needlerig.controller.journal import Journal
 from needlerig.controller.machine import (PROCEDURE_TRANSITIONS, Firing, ProcedureMachine, State,
                                           StateChange, TriggerError)
 from needlerig.controller.report import PhaseTime, ProcedureReport, TargetResult
 from needlerig.controller.rig import INSERTION, ROTATION, Rig
+from needlerig.controller.restore import interrupted_step, start_of_move
 from needlerig.controller.rig_config import RigConfig
+from needlerig.controller.sim_link import HttpSimLink
 from needlerig.errors import MoveTimeout, NotReadyError, PlanError, RigError, VisionError
 from needlerig.planner import Constraints, Plan, Step
-from needlerig.planner.geometry import Pose, advance
-from needlerig.planner.plan import Bevel, bevel_sign, flip
+from needlerig.planner.geometry import Pose
+from needlerig.planner.plan import Bevel, flip
 
 _LOG = logging.getLogger(__name__)
 
@@ -142,6 +151,16 @@ class Measurement:
                 "true_tip_mm": None if self.true_tip_mm is None else list(self.true_tip_mm),
                 "fit": self.fit, "time_s": self.time_s}
 
+    @classmethod
+    def from_dict(cls, d: Any) -> "Measurement":
+        """Inverse of :meth:`to_dict` (a journaled measurement's values; missing fields default)."""
+        tip = d.get("tip_mm")
+        true = d.get("true_tip_mm")
+        return cls(str(d.get("kind", "target")), d.get("target"), float(d.get("depth_mm", 0.0)),
+                   (float(tip[0]), float(tip[1])), int(d.get("track_points", 0)), float(d.get("confidence", 0.0)),
+                   None if true is None else (float(true[0]), float(true[1])), d.get("fit"),
+                   float(d.get("time_s", 0.0)))
+
 
 @dataclass
 class _Segment:
@@ -175,39 +194,6 @@ class _Resume:
     segments: list[_Segment]
     end_depth_mm: float
     what: str
-
-
-@dataclass(frozen=True)
-class BodyEstimate:
-    """Port x, insertion angle and radius that best explain the observed track (mm, deg)."""
-
-    entry_x_mm: float
-    angle_deg: float
-    radius_mm: float
-    rms_mm: float
-    points: int
-
-
-# ====================================================================== sim link
-class HttpSimLink:
-    """The emulator's placement/truth endpoints when it runs in another process (POST /place, GET /truth)."""
-
-    def __init__(self, base_url: str, timeout_s: float = 2.0) -> None:
-        self.base = base_url.rstrip("/")
-        if self.base.endswith("/place"):
-            self.base = self.base[: -len("/place")]
-        self.timeout_s = timeout_s
-
-    def place(self, entry_x_mm: float, angle_deg: float) -> Any:
-        body = json.dumps({"entry_x_mm": entry_x_mm, "angle_deg": angle_deg}).encode()
-        req = urllib.request.Request(self.base + "/place", body, {"Content-Type": "application/json"})
-        with urllib.request.urlopen(req, timeout=self.timeout_s) as r:
-            return json.loads(r.read())
-
-    def true_tip_mm(self) -> tuple[float, float]:
-        with urllib.request.urlopen(self.base + "/truth", timeout=self.timeout_s) as r:
-            tip = json.loads(r.read())["needle"]["tip_mm"]
-        return float(tip[0]), float(tip[1])
 
 
 # ====================================================================== the procedure
@@ -414,9 +400,9 @@ class Procedure:
 
         With the journal's ``records``: the executed steps (mid-course ones included) are
         replayed from ``executed`` notes, the latest body fit from the measurements, and an
-        insertion step the restart interrupted (:func:`interrupted_insert`) is rebuilt from its
-        journaled absolute targets (``insert segments`` / ``mid-course finish`` notes): when the
-        machine starts at rest (aligned, aligned_for_next, at_target) that step stays at the
+        insertion step the restart interrupted (:func:`~needlerig.controller.restore.interrupted_insert`)
+        is rebuilt from its journaled absolute targets (``insert segments`` / ``mid-course finish``
+        notes): when the machine starts at rest (aligned, aligned_for_next, at_target) that step stays at the
         head of the queue and the operator's ``insert`` runs only what is left of it -- the same
         absolute targets (a move already made is a move to where the axis is), the mid-course
         measurement if it had not been taken, the rest of the finish -- then measures."""
@@ -433,7 +419,7 @@ class Procedure:
         self.measurements = []
         for m in recovered.measurements:
             try:
-                self.measurements.append(_measurement_from(m["values"]))
+                self.measurements.append(Measurement.from_dict(m["values"]))
             except (KeyError, TypeError, ValueError, IndexError):
                 _LOG.warning("journal measurement %r not restored", m.get("kind"))
         self.calibration = self._make_calibration() if self.radius_mm is not None or recovered.plan else None
@@ -449,13 +435,13 @@ class Procedure:
         self.aim_angle_deg = d.get("aim_angle_deg") or self.plan.insertion_angle_deg
         self.extra_turns = int(d.get("extra_turns", 0))
         body = d.get("body")
-        self.body = None if not body else _body_from(body)
+        self.body = None if not body else BodyEstimate.from_dict(body)
         self.reached = {}
         for k, md in (d.get("reached") or {}).items():
-            self.reached[int(k)] = _measurement_from(md)
+            self.reached[int(k)] = Measurement.from_dict(md)
         for m in recovered.measurements:
             if m.get("kind") == "target" and m.get("target") is not None:
-                self.reached[int(m["target"])] = _measurement_from(m["values"])
+                self.reached[int(m["target"])] = Measurement.from_dict(m["values"])
         done_upto = recovered.next_step or 0
         running = recovered.step_in_progress
         first_open = running if running is not None else done_upto
@@ -473,7 +459,7 @@ class Procedure:
                     self.extra_turns += int(r.get("flips", 0))
                 elif r.type == "measurement" and isinstance(r["values"].get("fit"), dict) \
                         and "entry_x_mm" in r["values"]["fit"]:
-                    self.body = _body_from(r["values"]["fit"])  # the latest fit of the needle body
+                    self.body = BodyEstimate.from_dict(r["values"]["fit"])  # the latest fit of the needle body
         else:  # the plan's steps stand for what was executed
             self.executed += [st for st in steps[:first_open]]
             if running is not None:
@@ -522,7 +508,7 @@ class Procedure:
         if cmd is None:
             return None
         to = float(cmd["target_units"])
-        seg = _Segment("depth", to, step=step, start_mm=_start_of_move(recs, started.seq))
+        seg = _Segment("depth", to, step=step, start_mm=start_of_move(recs, started.seq))
         return _Resume(index, step, [seg], to, f"to depth {to:.3f} mm")
 
     def _resume_from(self, index: int, step: Step, after: list[Any], *, measured_only: bool) -> _Resume | None:
@@ -564,7 +550,7 @@ class Procedure:
                 n_done = len(done_notes)
                 rest = [_Segment.from_dict(x) for x in finish["segments"][n_done:]]
                 if rest and rest[0].kind == "depth":  # it may have moved: its length counts from its start
-                    rest[0].start_mm = _start_of_move(recs, done_notes[-1].seq if done_notes else finish.seq)
+                    rest[0].start_mm = start_of_move(recs, done_notes[-1].seq if done_notes else finish.seq)
                 segs += rest
                 parts.append(f"{len(rest)} of {len(finish['segments'])} finishing moves")
         ends = [sg.value for sg in segs if sg.kind == "depth"]
@@ -767,7 +753,7 @@ class Procedure:
         d["executed_start_bevel"] = self.executed_start_bevel
         d["aim_angle_deg"] = self.aim_angle_deg
         d["calibrated_radius_mm"] = self.radius_mm
-        d["body"] = None if self.body is None else _fit_dict(self.body)
+        d["body"] = None if self.body is None else self.body.to_dict()
         d["reached"] = {str(k): m.to_dict() for k, m in self.reached.items()}
         d["extra_turns"] = self.extra_turns
         return d
@@ -1002,7 +988,7 @@ class Procedure:
         corr = self.p.correction
         if self.closed_loop and corr.enabled and self.queue and self.queue[0].op == "insert" \
                 and (self.queue[0].length_mm or 0.0) >= corr.lead_mm + corr.min_first_mm + 5.0:
-            angle, first_len = _biased_first_arc(pl.entry_mm, angle, pl.initial_bevel, self.radius_mm,
+            angle, first_len = biased_first_arc(pl.entry_mm, angle, pl.initial_bevel, self.radius_mm,
                                                  pl.targets_mm[self.queue[0].target - 1], self.p.correction.margin_mm)
             self.queue[0] = replace(self.queue[0], length_mm=first_len)
         self.aim_angle_deg = angle
@@ -1073,7 +1059,7 @@ class Procedure:
         """Measure part way, re-estimate the body, and finish the insertion on the real state."""
         m, track = self._measure("midcourse", target)
         est = self._estimate_body(track, m.tip_mm)
-        m = replace(m, fit=_fit_dict(est))
+        m = replace(m, fit=est.to_dict())
         self._record_measurement(m)
         pose, bevel = self._model_tip(est)
         finish = self._choose_finish(est, pose, bevel, target)
@@ -1147,7 +1133,7 @@ class Procedure:
         m, track = self._measure("target" if target is not None else "waypoint", target)
         if self.closed_loop:
             est = self._estimate_body(track, m.tip_mm)
-            m = replace(m, fit=_fit_dict(est))
+            m = replace(m, fit=est.to_dict())
         self._record_measurement(m)
         if target is None:  # an insertion past a target, to turn where the rest can be reached
             self._say(f"measure: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm past the target")
@@ -1373,7 +1359,7 @@ class Procedure:
             corr = self.p.correction
             if corr.enabled and corr.margin_mm > 0 and len(steps) >= 3 and steps[0].op == "retract" \
                     and steps[1].op == "rotate" and steps[2].op == "insert":
-                biased = _bias_targets(args, steps, remaining, corr.margin_mm)
+                biased = bias_targets(args, steps, remaining, corr.margin_mm)
                 if biased is not None:
                     try:
                         rb = replan(*args, biased, constraints=self._constraints())
@@ -1398,94 +1384,6 @@ class Procedure:
                   % (est.entry_x_mm, est.angle_deg, est.radius_mm, ", ".join(_step_text(s) for s in steps)))
 
 
-
-
-def _body_from(d: Any) -> BodyEstimate:
-    return BodyEstimate(float(d["entry_x_mm"]), float(d["angle_deg"]), float(d["radius_mm"]),
-                        float(d.get("rms_mm", 0.0)), int(d.get("points", 0)))
-
-
-def _start_of_move(records: list[Any], after_seq: int) -> float | None:
-    """Where the insertion axis was (mm, its last confirmed position) when the first insertion
-    move commanded after record ``after_seq`` was sent; None if none was commanded."""
-    cmd = next((r for r in records if r.seq > after_seq and r.type == "commanded" and r["axis"] == INSERTION), None)
-    if cmd is None:
-        return None
-    conf = [r for r in records if r.seq < cmd.seq and r.type == "confirmed" and r["axis"] == INSERTION]
-    return float(conf[-1]["position_units"]) if conf else None
-
-
-def interrupted_step(recovered: Any) -> tuple[int, str] | None:
-    """(index into ``recovered.plan["steps"]``, op) of the plan step that a controller restart
-    interrupted and the operator may continue: an insertion started and not done while
-    ``inserting``, or done and not yet measured (``measuring``); a retraction started while
-    ``retracting``; a rotation started and not yet commanded while ``rotating`` (a commanded
-    one completes on its own: its completion moves nothing). None otherwise."""
-    state = recovered.state
-    plan = recovered.plan
-    steps = plan.get("steps") if hasattr(plan, "get") else None
-    if not isinstance(steps, list):
-        return None
-    index = recovered.step_in_progress
-    if state in (State.inserting, State.measuring):
-        op = "insert"
-        if index is None and state is State.measuring and recovered.next_step:
-            index = recovered.next_step - 1
-    elif state is State.retracting:
-        op = "retract"
-    elif state is State.rotating and "rotation" not in recovered.axes_moved_in_state:
-        op = "rotate"
-    else:
-        return None
-    if index is None or not 0 <= index < len(steps):
-        return None
-    step = steps[index]
-    return (index, op) if hasattr(step, "get") and step.get("op") == op else None
-
-
-def interrupted_insert(recovered: Any) -> int | None:
-    """The insertion step that a controller restart interrupted (see :func:`interrupted_step`)."""
-    found = interrupted_step(recovered)
-    return found[0] if found is not None and found[1] == "insert" else None
-
-
-def _measurement_from(d: Any) -> Measurement:
-    tip = d.get("tip_mm")
-    true = d.get("true_tip_mm")
-    return Measurement(str(d.get("kind", "target")), d.get("target"), float(d.get("depth_mm", 0.0)),
-                       (float(tip[0]), float(tip[1])), int(d.get("track_points", 0)), float(d.get("confidence", 0.0)),
-                       None if true is None else (float(true[0]), float(true[1])), d.get("fit"),
-                       float(d.get("time_s", 0.0)))
-
-
-# ====================================================================== closed-loop geometry (pure)
-#: insertions past a reached target (mm) tried when the rest cannot be planned from the body as it is
-EXTENSIONS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0)
-
-
-def replan_or_extend(args: tuple, remaining: dict[int, tuple[float, float]], constraints: Constraints
-                     ) -> tuple[list[Step], float]:
-    """``planner.replan`` from the body of ``args`` = (entry, angle, bevel, executed, radius); if
-    no plan exists (a turning point would lie just beyond the tip), insert a little further
-    first (EXTENSIONS_MM) and plan from there. Returns (steps, added damage mm)."""
-    from needlerig.planner.replan import replan
-
-    entry, angle, bevel0, executed, r = args
-    try:
-        rp = replan(entry, angle, bevel0, list(executed), r, remaining, constraints=constraints)
-        return list(rp.steps), float(rp.added_damage_mm)
-    except PlanError as exc:
-        first = exc
-    for e in EXTENSIONS_MM:
-        ext = Step("insert", length_mm=e, target=None)
-        try:
-            rp = replan(entry, angle, bevel0, list(executed) + [ext], r, remaining, constraints=constraints)
-        except PlanError:
-            continue
-        return [ext, *rp.steps], e + float(rp.added_damage_mm)
-    raise first
-
-
 def _step_text(s: Step) -> str:
     if s.op == "insert":
         return f"insert {s.length_mm:.2f}" + (f" (P{s.target})" if s.target else "")
@@ -1494,268 +1392,4 @@ def _step_text(s: Step) -> str:
     return "rotate 180"
 
 
-def _fit_dict(est: BodyEstimate) -> dict[str, float]:
-    return {"entry_x_mm": est.entry_x_mm, "angle_deg": est.angle_deg, "radius_mm": est.radius_mm,
-            "rms_mm": est.rms_mm, "points": est.points}
-
-
-def _centre(pose: Pose, bevel: Bevel, r: float) -> np.ndarray:
-    s = bevel_sign(bevel)
-    return np.array([pose.x - s * r * math.sin(pose.heading_rad), pose.y + s * r * math.cos(pose.heading_rad)])
-
-
-def _along(pose: Pose, bevel: Bevel, r: float, point: np.ndarray) -> float:
-    """Arc length from ``pose`` (moving with ``bevel``) to the angular position of ``point`` (0..2 pi r)."""
-    c = _centre(pose, bevel, r)
-    s = bevel_sign(bevel)
-    phi0 = math.atan2(pose.y - c[1], pose.x - c[0])
-    phi = math.atan2(point[1] - c[1], point[0] - c[0])
-    return r * ((s * (phi - phi0)) % (2 * math.pi))
-
-
-def body_points(entry_x_mm: float, angle_deg: float, bevel: Bevel, steps: list[Step], radius_mm: float,
-                spacing_mm: float = 0.5) -> np.ndarray:
-    """The modelled needle body (N, 2) mm from the port to the tip after ``steps``."""
-    from needlerig.planner.replan import body_after
-
-    body, _ = body_after((entry_x_mm, 0.0), angle_deg, bevel, steps, radius_mm)
-    pts = [np.array([[entry_x_mm, 0.0]])]
-    for start, b, length in body:
-        n = max(int(math.ceil(length / spacing_mm)), 1)
-        s = np.linspace(0.0, length, n + 1)[1:]
-        k = bevel_sign(b) / radius_mm
-        h = start.heading_rad
-        pts.append(np.column_stack([start.x + (np.sin(h + k * s) - math.sin(h)) / k,
-                                    start.y - (np.cos(h + k * s) - math.cos(h)) / k]))
-    return np.vstack(pts)
-
-
-def _polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray:
-    """Distance (mm) of each point to a polyline."""
-    a, b = line[:-1], line[1:]
-    ab = b - a
-    L2 = np.maximum((ab * ab).sum(axis=1), 1e-12)
-    ap = points[:, None, :] - a[None, :, :]
-    t = np.clip((ap * ab[None]).sum(axis=2) / L2[None], 0.0, 1.0)
-    proj = a[None] + t[..., None] * ab[None]
-    d = np.hypot(points[:, None, 0] - proj[..., 0], points[:, None, 1] - proj[..., 1])
-    return d.min(axis=1)
-
-
-def fit_body(track_mm: np.ndarray, tip_mm: tuple[float, float], steps: list[Step], bevel: Bevel,
-             prior: BodyEstimate, *, radius_prior_mm: float, tip_weight: float = 4.0,
-             prior_sigma: tuple[float, float, float] = (3.0, 3.0, 0.15), iterations: int = 30) -> BodyEstimate:
-    """Least-squares port x, angle and radius of the arc chain ``steps`` through the observed
-    track (distances of track points to the model body) and tip (model tip vs measured),
-    with weak priors (sigma: mm, deg, relative radius). Levenberg-Marquardt, numeric Jacobian."""
-    from needlerig.planner.steps import simulate
-
-    pts = np.asarray(track_mm, dtype=float)
-    pts = pts[pts[:, 1] > 1.5]  # the sheath region at the port is unreliable
-    if len(pts) > 160:
-        pts = pts[np.linspace(0, len(pts) - 1, 160).astype(int)]
-    tip = np.asarray(tip_mm, dtype=float)
-    p0 = np.array([prior.entry_x_mm, prior.angle_deg, prior.radius_mm])
-    sig = np.array([prior_sigma[0], prior_sigma[1], prior_sigma[2] * radius_prior_mm])
-    anchor = np.array([prior.entry_x_mm, prior.angle_deg, radius_prior_mm])
-
-    def residuals(p: np.ndarray) -> np.ndarray:
-        x, a, r = float(p[0]), float(p[1]), float(p[2])
-        line = body_points(x, a, bevel, steps, r)
-        d = _polyline_distance(pts, line) if len(pts) else np.zeros(0)
-        pose, _ = simulate((x, 0.0), a, bevel, steps, r)[-1]
-        return np.concatenate([d, tip_weight * (np.array([pose.x, pose.y]) - tip), (p - anchor) / sig])
-
-    p = p0.copy()
-    f = residuals(p)
-    cost = float(f @ f)
-    lam = 1e-3
-    steps_h = np.array([1e-4, 1e-4, 1e-3])
-    for _ in range(iterations):
-        J = np.empty((len(f), 3))
-        for j in range(3):
-            q = p.copy()
-            q[j] += steps_h[j]
-            J[:, j] = (residuals(q) - f) / steps_h[j]
-        A, g = J.T @ J, J.T @ f
-        improved = False
-        for _ in range(8):
-            try:
-                delta = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
-            except np.linalg.LinAlgError:
-                break
-            q = p + delta
-            if q[2] <= 1.0:
-                lam *= 10
-                continue
-            fq = residuals(q)
-            cq = float(fq @ fq)
-            if cq < cost:
-                p, f, cost, lam, improved = q, fq, cq, max(lam / 10, 1e-9), True
-                break
-            lam *= 10
-        if not improved or np.all(np.abs(delta) < np.array([1e-5, 1e-5, 1e-4])):
-            break
-    d = f[: len(pts)]
-    rms = float(math.sqrt(float(d @ d) / max(len(d), 1)))
-    return BodyEstimate(float(p[0]), float(p[1]), float(p[2]), rms, int(len(pts)))
-
-
-def _signed_along(pose: Pose, bevel: Bevel, r: float, point: np.ndarray) -> float:
-    """Arc length from ``pose`` to the angular position of ``point``, in (-pi r, pi r] (negative: behind)."""
-    a = _along(pose, bevel, r, point)
-    return a - 2 * math.pi * r if a > math.pi * r else a
-
-
-def finish_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], *,
-                   max_back_mm: float = 0.0) -> list[tuple[float, list[Step]]]:
-    """Ways to finish an insertion from ``pose`` at ``target``: (miss_mm, steps) pairs.
-
-    Always "straight on" to the target's angular position on the present circle (missing by
-    its distance from that circle). When the target lies outside the present circle, also
-    each short S-curve: one flip on a circle of radius r tangent to the present one through
-    the target -- the flip point ahead (insert s1, rotate, insert s2) or up to
-    ``max_back_mm`` behind the tip on the track (retract, rotate, insert s2)."""
-    T = np.asarray(target, dtype=float)
-    c1 = _centre(pose, bevel, r)
-    d1 = float(np.hypot(*(T - c1)))
-    out: list[tuple[float, list[Step]]] = []
-    along = _signed_along(pose, bevel, r, T)
-    if along > 0:
-        out.append((abs(d1 - r), [Step("insert", length_mm=along)]))
-    if not r < d1 <= 3 * r:
-        return out
-    # circle C2 (radius r, other side) through T, tangent to C1: |c2 - c1| = 2r, |c2 - T| = r
-    u = (T - c1) / d1
-    a = (3 * r * r + d1 * d1) / (2 * d1)
-    h2 = 4 * r * r - a * a
-    if h2 < 0:
-        return out
-    perp = np.array([-u[1], u[0]])
-    for sgn in (1.0, -1.0):
-        c2 = c1 + a * u + sgn * math.sqrt(h2) * perp
-        F = 0.5 * (c1 + c2)
-        s1 = _signed_along(pose, bevel, r, F)
-        pf = advance(pose, s1, r, bevel)
-        s2 = _along(pf, flip(bevel), r, T)
-        if not 1e-6 < s2 < 0.5 * math.pi * r:
-            continue
-        if s1 >= 0:
-            steps = ([Step("insert", length_mm=s1)] if s1 > 1e-6 else []) + [Step("rotate", angle_deg=180.0)]
-        elif -s1 <= max_back_mm:
-            steps = [Step("retract", length_mm=-s1), Step("rotate", angle_deg=180.0)]
-        else:
-            continue
-        out.append((0.0, steps + [Step("insert", length_mm=s2)]))
-    return out
-
-
-def z_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], *, samples: int = 40,
-              keep: int = 8) -> list[tuple[float, list[Step]]]:
-    """Two-flip finishes (insert s1, rotate, insert s2, rotate, insert s3) reaching ``target``:
-    a sideways shift of the path whose arrival heading depends on where the first flip is.
-    Returns up to ``keep`` of them as (heading change from the straight-on arc, rad; steps),
-    spread over the flip positions, the one closest to the straight-on heading first."""
-    T = np.asarray(target, dtype=float)
-    along = _signed_along(pose, bevel, r, T)
-    if along <= 1.0:
-        return []
-    h_ref = advance(pose, along, r, bevel).heading_rad
-    other = flip(bevel)
-    found: list[tuple[float, float, list[Step]]] = []
-    for s1 in np.linspace(0.0, along, samples):
-        f1 = advance(pose, float(s1), r, bevel)
-        c2 = _centre(f1, other, r)
-        d = float(np.hypot(*(T - c2)))
-        if not r < d <= 3 * r:
-            continue
-        u = (T - c2) / d
-        a = (3 * r * r + d * d) / (2 * d)
-        h2 = 4 * r * r - a * a
-        if h2 < 0:
-            continue
-        perp = np.array([-u[1], u[0]])
-        for sgn in (1.0, -1.0):
-            c3 = c2 + a * u + sgn * math.sqrt(h2) * perp
-            F2 = 0.5 * (c2 + c3)
-            s2 = _along(f1, other, r, F2)
-            if not 1e-3 < s2 < 0.25 * math.pi * r:
-                continue
-            f2 = advance(f1, s2, r, other)
-            s3 = _along(f2, bevel, r, T)
-            if not 1e-3 < s3 < 0.5 * math.pi * r:
-                continue
-            end = advance(f2, s3, r, bevel)
-            dh = (end.heading_rad - h_ref + math.pi) % (2 * math.pi) - math.pi
-            steps = ([Step("insert", length_mm=float(s1))] if s1 > 1e-6 else []) + [
-                Step("rotate", angle_deg=180.0), Step("insert", length_mm=s2), Step("rotate", angle_deg=180.0),
-                Step("insert", length_mm=s3)]
-            found.append((abs(dh), float(s1), steps))
-    if not found:
-        return []
-    found.sort(key=lambda f: f[1])
-    pick = {0, len(found) - 1, int(np.argmin([f[0] for f in found]))}
-    pick.update(int(i) for i in np.linspace(0, len(found) - 1, keep).round())
-    chosen = sorted((found[i] for i in pick), key=lambda f: f[0])[:keep + 1]
-    return [(f[0], f[2]) for f in chosen]
-
-
-def _biased_first_arc(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, r: float,
-                      target: tuple[float, float], margin_mm: float) -> tuple[float, float]:
-    """Insertion angle whose arc from the port passes ``margin_mm`` inside ``target`` (so that
-    the target lies outside it, correctable by a flip), and the arc length to the target's
-    angular position on it. Falls back to the planned angle if no such angle is near."""
-    T = np.asarray(target, dtype=float)
-
-    def gap(a: float) -> float:
-        pose = Pose(entry_mm[0], entry_mm[1], math.radians(a))
-        return float(np.hypot(*(T - _centre(pose, bevel, r)))) - r - margin_mm
-
-    lo, hi = angle_deg - 10.0, angle_deg + 10.0
-    grid = np.linspace(lo, hi, 81)
-    vals = np.array([gap(a) for a in grid])
-    best = None
-    for i in range(len(grid) - 1):
-        if vals[i] == 0 or vals[i] * vals[i + 1] < 0:
-            a0, a1, f0 = grid[i], grid[i + 1], vals[i]
-            for _ in range(50):
-                m = 0.5 * (a0 + a1)
-                fm = gap(m)
-                if f0 * fm <= 0:
-                    a1 = m
-                else:
-                    a0, f0 = m, fm
-            cand = 0.5 * (a0 + a1)
-            if best is None or abs(cand - angle_deg) < abs(best - angle_deg):
-                best = cand
-    if best is None or not 0.0 < best < 180.0:
-        best = angle_deg
-    pose = Pose(entry_mm[0], entry_mm[1], math.radians(best))
-    return float(best), _along(pose, bevel, r, T)
-
-
-def _bias_targets(args: tuple, steps: list[Step], remaining: dict[int, tuple[float, float]],
-                  margin_mm: float) -> dict[int, tuple[float, float]] | None:
-    """Remaining targets with the next one moved ``margin_mm`` towards the centre of the arc
-    that reaches it after the planned retract and flip (aim inside: the flip corrects outwards)."""
-    from needlerig.planner.steps import simulate
-
-    entry, angle, bevel0, executed, r = args
-    poses = simulate(entry, angle, bevel0, executed + steps[:2], r)
-    pose, bevel = poses[-1]
-    k = steps[2].target
-    if k not in remaining:
-        return None
-    T = np.asarray(remaining[k], dtype=float)
-    c = _centre(pose, bevel, r)
-    d = c - T
-    n = float(np.hypot(*d))
-    if n < 1e-9:
-        return None
-    out = dict(remaining)
-    out[k] = tuple((T + margin_mm * d / n).tolist())
-    return out
-
-
-__all__ = ["BodyEstimate", "FINISH_NOTE", "HttpSimLink", "INSERT_NOTE", "Measurement", "PROCEDURE_TRANSITIONS",
-           "Procedure", "StallError", "body_points", "fit_body", "interrupted_insert", "interrupted_step"]
+__all__ = ["FINISH_NOTE", "INSERT_NOTE", "Measurement", "PROCEDURE_TRANSITIONS", "Procedure", "StallError"]

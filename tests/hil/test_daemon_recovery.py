@@ -8,9 +8,10 @@ from typing import Any
 import pytest
 
 from needlerig.clock import FakeClock
-from needlerig.controller.daemon import ProcedureService, recover_start, shutdown
+from needlerig.controller.daemon import ProcedureService, shutdown
 from needlerig.controller.journal import Journal, read_journal, recover
 from needlerig.controller.machine import ProcedureMachine, State
+from needlerig.controller.recovery import recover_start
 from needlerig.errors import GuardError, TmclTimeout
 from needlerig.protocol.drive import AxisUnits
 from tests.unit.test_machine_fakes import FakePhases

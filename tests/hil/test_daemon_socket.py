@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from needlerig.controller.control_protocol import MAX_LINE_BYTES, ControlClient, ControlError, ErrorCode
-from needlerig.controller.daemon import ControlServer, DaemonError, ServerLimits, bind_unix_socket
+from needlerig.controller.control_server import ControlServer, DaemonError, ServerLimits, bind_unix_socket
 from needlerig.controller.machine import State
 from tests.hil.test_daemon_fakes import FakeRigService, walk_to_aligned
 

@@ -13,7 +13,7 @@ from typing import Any, Callable
 import pytest
 
 from needlerig.clock import FakeClock
-from needlerig.controller.daemon import recover_start
+from needlerig.controller.recovery import recover_start
 from needlerig.controller.journal import Journal, read_journal, recover
 from needlerig.controller.machine import State
 from needlerig.controller.procedure import FINISH_NOTE, INSERT_NOTE, Procedure

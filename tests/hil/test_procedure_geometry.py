@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from needlerig.controller.procedure import (BodyEstimate, _biased_first_arc, _centre, body_points, finish_options,
-                                            fit_body, replan_or_extend, z_options)
+from needlerig.controller.closed_loop import (BodyEstimate, arc_centre, biased_first_arc, body_points,
+                                              finish_options, fit_body, replan_or_extend, z_options)
 from needlerig.errors import PlanError
 from needlerig.planner import Constraints, Step
 from needlerig.planner.geometry import Pose, advance
@@ -32,7 +32,7 @@ def _end(pose: Pose, bevel: str, steps: list[Step]) -> Pose:
 def test_finish_options_reach_the_target(h: float, left: bool, ahead: float, out: float) -> None:
     bevel = "left" if left else "right"
     pose = Pose(5.0, 7.0, h)
-    c = _centre(pose, bevel, R)
+    c = arc_centre(pose, bevel, R)
     q = advance(pose, ahead, R, bevel)
     v = np.array([q.x, q.y]) - c
     target = tuple(c + v / np.linalg.norm(v) * (R + out))
@@ -53,7 +53,7 @@ def test_finish_options_reach_the_target(h: float, left: bool, ahead: float, out
 def test_z_option_keeps_the_heading_for_a_small_shift() -> None:
     pose = Pose(0.0, 0.0, math.radians(80.0))
     q = advance(pose, 25.0, R, "left")
-    c = _centre(pose, "left", R)
+    c = arc_centre(pose, "left", R)
     v = np.array([q.x, q.y]) - c
     target = tuple(c + v / np.linalg.norm(v) * (R + 0.5))
     dh, _ = z_options(pose, "left", R, target)[0]
@@ -82,9 +82,9 @@ def test_first_arc_aims_inside_the_target() -> None:
     from needlerig.planner import plan
 
     p = plan([target], R, entry_range_mm=(136.9, 137.1))
-    angle, length = _biased_first_arc(p.entry_mm, p.insertion_angle_deg, p.initial_bevel, R, target, margin)
+    angle, length = biased_first_arc(p.entry_mm, p.insertion_angle_deg, p.initial_bevel, R, target, margin)
     pose = Pose(p.entry_mm[0], 0.0, math.radians(angle))
-    c = _centre(pose, p.initial_bevel, R)
+    c = arc_centre(pose, p.initial_bevel, R)
     assert math.hypot(target[0] - c[0], target[1] - c[1]) - R == pytest.approx(margin, abs=1e-6)
     assert abs(angle - p.insertion_angle_deg) < 5.0 and 0 < length < 1.2 * p.steps[0].length_mm
 

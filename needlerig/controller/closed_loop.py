@@ -1,0 +1,343 @@
+"""Closed-loop geometry (pure): the needle body fitted to an observed track, and the ways to finish.
+
+Frames and units: the tissue frame in mm (DESIGN.md) -- x along the tissue surface, y into the
+tissue (depth, y > 0 inside), a port at (entry_x_mm, 0); headings and insertion angles
+counter-clockwise from +x (``Pose.heading_rad`` in rad, ``angle_deg`` in deg); ``r`` /
+``radius_mm`` the needle's arc radius (mm); arc and step lengths in mm. A ``Bevel`` is the side
+the path curves to ("left" = counter-clockwise, planner.plan). Every
+function here is a pure function of its arguments (numpy and the planner only: no I/O, no rig).
+
+* :class:`BodyEstimate` and :func:`fit_body` - port x, insertion angle and radius that explain
+  the observed track (Levenberg-Marquardt over the arc chain of the executed steps);
+  :func:`body_points` - the modelled body as a polyline.
+* :func:`replan_or_extend` - ``planner.replan`` from a body, inserting a little further first
+  when no plan exists from where the tip is.
+* :func:`finish_options` / :func:`z_options` - mid-course finishes (straight on, one flip,
+  two flips) reaching a target from a pose.
+* :func:`biased_first_arc` / :func:`bias_targets` - aim ``margin_mm`` to the inner side of a
+  target so that a flip can correct outwards.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from needlerig.errors import PlanError
+from needlerig.planner import Constraints, Step
+from needlerig.planner.geometry import Pose, advance
+from needlerig.planner.plan import Bevel, bevel_sign, flip
+
+
+@dataclass(frozen=True)
+class BodyEstimate:
+    """Port x, insertion angle and radius that best explain the observed track (mm, deg)."""
+
+    entry_x_mm: float
+    angle_deg: float
+    radius_mm: float
+    rms_mm: float
+    points: int
+
+    def to_dict(self) -> dict[str, float]:
+        """The journal/measurement ``fit`` form."""
+        return {"entry_x_mm": self.entry_x_mm, "angle_deg": self.angle_deg, "radius_mm": self.radius_mm,
+                "rms_mm": self.rms_mm, "points": self.points}
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "BodyEstimate":
+        """Inverse of :meth:`to_dict` (``rms_mm`` and ``points`` default to 0)."""
+        return cls(float(d["entry_x_mm"]), float(d["angle_deg"]), float(d["radius_mm"]),
+                   float(d.get("rms_mm", 0.0)), int(d.get("points", 0)))
+
+
+#: insertions past a reached target (mm) tried when the rest cannot be planned from the body as it is
+EXTENSIONS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0)
+
+
+def replan_or_extend(args: tuple, remaining: dict[int, tuple[float, float]], constraints: Constraints
+                     ) -> tuple[list[Step], float]:
+    """``planner.replan`` from the body of ``args`` = (entry, angle, bevel, executed, radius); if
+    no plan exists (a turning point would lie just beyond the tip), insert a little further
+    first (EXTENSIONS_MM) and plan from there. Returns (steps, added damage mm)."""
+    from needlerig.planner.replan import replan
+
+    entry, angle, bevel0, executed, r = args
+    try:
+        rp = replan(entry, angle, bevel0, list(executed), r, remaining, constraints=constraints)
+        return list(rp.steps), float(rp.added_damage_mm)
+    except PlanError as exc:
+        first = exc
+    for e in EXTENSIONS_MM:
+        ext = Step("insert", length_mm=e, target=None)
+        try:
+            rp = replan(entry, angle, bevel0, list(executed) + [ext], r, remaining, constraints=constraints)
+        except PlanError:
+            continue
+        return [ext, *rp.steps], e + float(rp.added_damage_mm)
+    raise first
+
+
+def arc_centre(pose: Pose, bevel: Bevel, r: float) -> np.ndarray:
+    """Centre (tissue mm) of the circle of radius ``r`` the needle follows from ``pose`` with ``bevel``."""
+    s = bevel_sign(bevel)
+    return np.array([pose.x - s * r * math.sin(pose.heading_rad), pose.y + s * r * math.cos(pose.heading_rad)])
+
+
+def _along(pose: Pose, bevel: Bevel, r: float, point: np.ndarray) -> float:
+    """Arc length from ``pose`` (moving with ``bevel``) to the angular position of ``point`` (0..2 pi r)."""
+    c = arc_centre(pose, bevel, r)
+    s = bevel_sign(bevel)
+    phi0 = math.atan2(pose.y - c[1], pose.x - c[0])
+    phi = math.atan2(point[1] - c[1], point[0] - c[0])
+    return r * ((s * (phi - phi0)) % (2 * math.pi))
+
+
+def body_points(entry_x_mm: float, angle_deg: float, bevel: Bevel, steps: list[Step], radius_mm: float,
+                spacing_mm: float = 0.5) -> np.ndarray:
+    """The modelled needle body (N, 2) mm from the port to the tip after ``steps``."""
+    from needlerig.planner.replan import body_after
+
+    body, _ = body_after((entry_x_mm, 0.0), angle_deg, bevel, steps, radius_mm)
+    pts = [np.array([[entry_x_mm, 0.0]])]
+    for start, b, length in body:
+        n = max(int(math.ceil(length / spacing_mm)), 1)
+        s = np.linspace(0.0, length, n + 1)[1:]
+        k = bevel_sign(b) / radius_mm
+        h = start.heading_rad
+        pts.append(np.column_stack([start.x + (np.sin(h + k * s) - math.sin(h)) / k,
+                                    start.y - (np.cos(h + k * s) - math.cos(h)) / k]))
+    return np.vstack(pts)
+
+
+def _polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Distance (mm) of each point to a polyline."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    L2 = np.maximum((ab * ab).sum(axis=1), 1e-12)
+    ap = points[:, None, :] - a[None, :, :]
+    t = np.clip((ap * ab[None]).sum(axis=2) / L2[None], 0.0, 1.0)
+    proj = a[None] + t[..., None] * ab[None]
+    d = np.hypot(points[:, None, 0] - proj[..., 0], points[:, None, 1] - proj[..., 1])
+    return d.min(axis=1)
+
+
+def fit_body(track_mm: np.ndarray, tip_mm: tuple[float, float], steps: list[Step], bevel: Bevel,
+             prior: BodyEstimate, *, radius_prior_mm: float, tip_weight: float = 4.0,
+             prior_sigma: tuple[float, float, float] = (3.0, 3.0, 0.15), iterations: int = 30) -> BodyEstimate:
+    """Least-squares port x, angle and radius of the arc chain ``steps`` through the observed
+    track (distances of track points to the model body) and tip (model tip vs measured),
+    with weak priors (sigma: mm, deg, relative radius). Levenberg-Marquardt, numeric Jacobian."""
+    from needlerig.planner.steps import simulate
+
+    pts = np.asarray(track_mm, dtype=float)
+    pts = pts[pts[:, 1] > 1.5]  # the sheath region at the port is unreliable
+    if len(pts) > 160:
+        pts = pts[np.linspace(0, len(pts) - 1, 160).astype(int)]
+    tip = np.asarray(tip_mm, dtype=float)
+    p0 = np.array([prior.entry_x_mm, prior.angle_deg, prior.radius_mm])
+    sig = np.array([prior_sigma[0], prior_sigma[1], prior_sigma[2] * radius_prior_mm])
+    anchor = np.array([prior.entry_x_mm, prior.angle_deg, radius_prior_mm])
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        x, a, r = float(p[0]), float(p[1]), float(p[2])
+        line = body_points(x, a, bevel, steps, r)
+        d = _polyline_distance(pts, line) if len(pts) else np.zeros(0)
+        pose, _ = simulate((x, 0.0), a, bevel, steps, r)[-1]
+        return np.concatenate([d, tip_weight * (np.array([pose.x, pose.y]) - tip), (p - anchor) / sig])
+
+    p = p0.copy()
+    f = residuals(p)
+    cost = float(f @ f)
+    lam = 1e-3
+    steps_h = np.array([1e-4, 1e-4, 1e-3])
+    for _ in range(iterations):
+        J = np.empty((len(f), 3))
+        for j in range(3):
+            q = p.copy()
+            q[j] += steps_h[j]
+            J[:, j] = (residuals(q) - f) / steps_h[j]
+        A, g = J.T @ J, J.T @ f
+        improved = False
+        for _ in range(8):
+            try:
+                delta = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+            except np.linalg.LinAlgError:
+                break
+            q = p + delta
+            if q[2] <= 1.0:
+                lam *= 10
+                continue
+            fq = residuals(q)
+            cq = float(fq @ fq)
+            if cq < cost:
+                p, f, cost, lam, improved = q, fq, cq, max(lam / 10, 1e-9), True
+                break
+            lam *= 10
+        if not improved or np.all(np.abs(delta) < np.array([1e-5, 1e-5, 1e-4])):
+            break
+    d = f[: len(pts)]
+    rms = float(math.sqrt(float(d @ d) / max(len(d), 1)))
+    return BodyEstimate(float(p[0]), float(p[1]), float(p[2]), rms, int(len(pts)))
+
+
+def _signed_along(pose: Pose, bevel: Bevel, r: float, point: np.ndarray) -> float:
+    """Arc length from ``pose`` to the angular position of ``point``, in (-pi r, pi r] (negative: behind)."""
+    a = _along(pose, bevel, r, point)
+    return a - 2 * math.pi * r if a > math.pi * r else a
+
+
+def finish_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], *,
+                   max_back_mm: float = 0.0) -> list[tuple[float, list[Step]]]:
+    """Ways to finish an insertion from ``pose`` at ``target``: (miss_mm, steps) pairs.
+
+    Always "straight on" to the target's angular position on the present circle (missing by
+    its distance from that circle). When the target lies outside the present circle, also
+    each short S-curve: one flip on a circle of radius r tangent to the present one through
+    the target -- the flip point ahead (insert s1, rotate, insert s2) or up to
+    ``max_back_mm`` behind the tip on the track (retract, rotate, insert s2)."""
+    T = np.asarray(target, dtype=float)
+    c1 = arc_centre(pose, bevel, r)
+    d1 = float(np.hypot(*(T - c1)))
+    out: list[tuple[float, list[Step]]] = []
+    along = _signed_along(pose, bevel, r, T)
+    if along > 0:
+        out.append((abs(d1 - r), [Step("insert", length_mm=along)]))
+    if not r < d1 <= 3 * r:
+        return out
+    # circle C2 (radius r, other side) through T, tangent to C1: |c2 - c1| = 2r, |c2 - T| = r
+    u = (T - c1) / d1
+    a = (3 * r * r + d1 * d1) / (2 * d1)
+    h2 = 4 * r * r - a * a
+    if h2 < 0:
+        return out
+    perp = np.array([-u[1], u[0]])
+    for sgn in (1.0, -1.0):
+        c2 = c1 + a * u + sgn * math.sqrt(h2) * perp
+        F = 0.5 * (c1 + c2)
+        s1 = _signed_along(pose, bevel, r, F)
+        pf = advance(pose, s1, r, bevel)
+        s2 = _along(pf, flip(bevel), r, T)
+        if not 1e-6 < s2 < 0.5 * math.pi * r:
+            continue
+        if s1 >= 0:
+            steps = ([Step("insert", length_mm=s1)] if s1 > 1e-6 else []) + [Step("rotate", angle_deg=180.0)]
+        elif -s1 <= max_back_mm:
+            steps = [Step("retract", length_mm=-s1), Step("rotate", angle_deg=180.0)]
+        else:
+            continue
+        out.append((0.0, steps + [Step("insert", length_mm=s2)]))
+    return out
+
+
+def z_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], *, samples: int = 40,
+              keep: int = 8) -> list[tuple[float, list[Step]]]:
+    """Two-flip finishes (insert s1, rotate, insert s2, rotate, insert s3) reaching ``target``:
+    a sideways shift of the path whose arrival heading depends on where the first flip is.
+    Returns up to ``keep`` of them as (heading change from the straight-on arc, rad; steps),
+    spread over the flip positions, the one closest to the straight-on heading first."""
+    T = np.asarray(target, dtype=float)
+    along = _signed_along(pose, bevel, r, T)
+    if along <= 1.0:
+        return []
+    h_ref = advance(pose, along, r, bevel).heading_rad
+    other = flip(bevel)
+    found: list[tuple[float, float, list[Step]]] = []
+    for s1 in np.linspace(0.0, along, samples):
+        f1 = advance(pose, float(s1), r, bevel)
+        c2 = arc_centre(f1, other, r)
+        d = float(np.hypot(*(T - c2)))
+        if not r < d <= 3 * r:
+            continue
+        u = (T - c2) / d
+        a = (3 * r * r + d * d) / (2 * d)
+        h2 = 4 * r * r - a * a
+        if h2 < 0:
+            continue
+        perp = np.array([-u[1], u[0]])
+        for sgn in (1.0, -1.0):
+            c3 = c2 + a * u + sgn * math.sqrt(h2) * perp
+            F2 = 0.5 * (c2 + c3)
+            s2 = _along(f1, other, r, F2)
+            if not 1e-3 < s2 < 0.25 * math.pi * r:
+                continue
+            f2 = advance(f1, s2, r, other)
+            s3 = _along(f2, bevel, r, T)
+            if not 1e-3 < s3 < 0.5 * math.pi * r:
+                continue
+            end = advance(f2, s3, r, bevel)
+            dh = (end.heading_rad - h_ref + math.pi) % (2 * math.pi) - math.pi
+            steps = ([Step("insert", length_mm=float(s1))] if s1 > 1e-6 else []) + [
+                Step("rotate", angle_deg=180.0), Step("insert", length_mm=s2), Step("rotate", angle_deg=180.0),
+                Step("insert", length_mm=s3)]
+            found.append((abs(dh), float(s1), steps))
+    if not found:
+        return []
+    found.sort(key=lambda f: f[1])
+    pick = {0, len(found) - 1, int(np.argmin([f[0] for f in found]))}
+    pick.update(int(i) for i in np.linspace(0, len(found) - 1, keep).round())
+    chosen = sorted((found[i] for i in pick), key=lambda f: f[0])[:keep + 1]
+    return [(f[0], f[2]) for f in chosen]
+
+
+def biased_first_arc(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, r: float,
+                      target: tuple[float, float], margin_mm: float) -> tuple[float, float]:
+    """Insertion angle whose arc from the port passes ``margin_mm`` inside ``target`` (so that
+    the target lies outside it, correctable by a flip), and the arc length to the target's
+    angular position on it. Falls back to the planned angle if no such angle is near."""
+    T = np.asarray(target, dtype=float)
+
+    def gap(a: float) -> float:
+        pose = Pose(entry_mm[0], entry_mm[1], math.radians(a))
+        return float(np.hypot(*(T - arc_centre(pose, bevel, r)))) - r - margin_mm
+
+    lo, hi = angle_deg - 10.0, angle_deg + 10.0
+    grid = np.linspace(lo, hi, 81)
+    vals = np.array([gap(a) for a in grid])
+    best = None
+    for i in range(len(grid) - 1):
+        if vals[i] == 0 or vals[i] * vals[i + 1] < 0:
+            a0, a1, f0 = grid[i], grid[i + 1], vals[i]
+            for _ in range(50):
+                m = 0.5 * (a0 + a1)
+                fm = gap(m)
+                if f0 * fm <= 0:
+                    a1 = m
+                else:
+                    a0, f0 = m, fm
+            cand = 0.5 * (a0 + a1)
+            if best is None or abs(cand - angle_deg) < abs(best - angle_deg):
+                best = cand
+    if best is None or not 0.0 < best < 180.0:
+        best = angle_deg
+    pose = Pose(entry_mm[0], entry_mm[1], math.radians(best))
+    return float(best), _along(pose, bevel, r, T)
+
+
+def bias_targets(args: tuple, steps: list[Step], remaining: dict[int, tuple[float, float]],
+                  margin_mm: float) -> dict[int, tuple[float, float]] | None:
+    """Remaining targets with the next one moved ``margin_mm`` towards the centre of the arc
+    that reaches it after the planned retract and flip (aim inside: the flip corrects outwards)."""
+    from needlerig.planner.steps import simulate
+
+    entry, angle, bevel0, executed, r = args
+    poses = simulate(entry, angle, bevel0, executed + steps[:2], r)
+    pose, bevel = poses[-1]
+    k = steps[2].target
+    if k not in remaining:
+        return None
+    T = np.asarray(remaining[k], dtype=float)
+    c = arc_centre(pose, bevel, r)
+    d = c - T
+    n = float(np.hypot(*d))
+    if n < 1e-9:
+        return None
+    out = dict(remaining)
+    out[k] = tuple((T + margin_mm * d / n).tolist())
+    return out
+
+
+__all__ = ["EXTENSIONS_MM", "BodyEstimate", "arc_centre", "bias_targets", "biased_first_arc", "body_points",
+           "finish_options", "fit_body", "replan_or_extend", "z_options"]

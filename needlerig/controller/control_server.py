@@ -1,0 +1,769 @@
+"""The daemon's control socket: serves a :class:`~needlerig.controller.daemon.RigService` to clients.
+
+* :class:`ControlServer` - the Unix control socket (mode 0600, or 0660 with a group), JSON
+  lines per :mod:`needlerig.controller.control_protocol`, one thread pair per client.
+  The first client to send ``trigger``/``set_targets`` becomes the *controlling* client until
+  it disconnects; every other client is read-only (``status``, ``triggers``, ``subscribe``).
+  ``abort`` is served to every client at any time, also while a trigger's motion runs (a
+  stop is never refused). Malformed, unknown, wrongly typed requests get an error response;
+  a line over 64 KiB, a partial line left hanging longer than ``line_timeout_s`` and a
+  client that does not read its responses/events are dropped; the others are served on.
+  A loopback TCP listener exists only if configured, and then every connection must send
+  ``auth`` with the token first.
+* Triggers run one at a time on a worker thread (``Procedure.trigger`` blocks until the
+  phase's motion completes): the response comes when the trigger returns, or as soon as the
+  machine enters a motion state (``"running": true``); its end is then published as a
+  ``trigger_done`` event.
+* :class:`ServerLimits` (real seconds, bytes), the socket helpers :func:`bind_unix_socket`,
+  :func:`peer_credentials` (SO_PEERCRED) and :func:`sd_notify` (systemd), and
+  :class:`DaemonError` (the daemon cannot start: socket in use, bad permissions, bad options).
+
+It imports neither the machine nor the procedure: the service is anything with the
+``RigService`` methods (tests drive it with a fake service).
+"""
+from __future__ import annotations
+
+import errno
+import grp
+import hmac
+import logging
+import os
+import queue
+import select
+import socket
+import stat
+import struct
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from needlerig.controller import control_protocol as cp
+from needlerig.controller.control_protocol import ErrorCode, ProtocolError
+from needlerig.errors import GuardError, RigError
+
+if TYPE_CHECKING:
+    from needlerig.controller.daemon import RigService
+
+__all__ = ["ControlServer", "DaemonError", "MOTION_STATE_NAMES", "ServerLimits", "bind_unix_socket",
+           "peer_credentials", "sd_notify"]
+
+_LOG = logging.getLogger("needlerig.daemon")  # the daemon's log (one name for all its parts)
+
+#: the machine's motion states by name (kept here so the server does not import the machine)
+MOTION_STATE_NAMES: frozenset[str] = frozenset({"calibrating", "inserting", "retracting", "rotating", "withdrawing"})
+
+
+class DaemonError(RigError):
+    """The daemon cannot start (socket in use, bad permissions, bad options)."""
+
+
+@dataclass(frozen=True)
+class ServerLimits:
+    """Socket limits, all in real seconds (a client's timing does not follow the rig's clock).
+
+    ``line_timeout_s``: a started line must be complete within this; ``send_timeout_s``: a
+    client must take each response within this; ``queue_lines``: responses/events buffered
+    per client before it counts as too slow; ``respond_within_s``: a trigger still running
+    after this is answered ``running`` (even if no motion state was entered);
+    ``progress_period_s``: status events to subscribers while a motion state lasts.
+    """
+
+    max_clients: int = 16
+    line_timeout_s: float = 5.0
+    send_timeout_s: float = 2.0
+    queue_lines: int = 512
+    respond_within_s: float = 5.0
+    progress_period_s: float = 0.25
+    max_line_bytes: int = cp.MAX_LINE_BYTES
+
+
+# ====================================================================== socket helpers
+def bind_unix_socket(path: str | os.PathLike[str], *, group: str | int | None = None,
+                     backlog: int = 16) -> socket.socket:
+    """Create, bind and listen on a Unix socket with mode 0600 (0660 and ``group`` if given).
+
+    The mode is set by the umask at bind time, so the socket is never reachable with wider
+    permissions. A stale socket left by a killed daemon is replaced; a live one (something
+    accepts connections) or a non-socket file at ``path`` is a :class:`DaemonError`.
+    """
+    path = Path(path)
+    gid = None
+    if group is not None:
+        try:
+            gid = group if isinstance(group, int) else grp.getgrnam(group).gr_gid
+        except KeyError:
+            raise DaemonError(f"socket group {group!r} does not exist") from None
+    if not path.parent.is_dir():
+        raise DaemonError(f"{path}: directory {path.parent} does not exist")
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        st = None
+    if st is not None:
+        if not stat.S_ISSOCK(st.st_mode):
+            raise DaemonError(f"{path} exists and is not a socket: refusing to replace it")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        probe.settimeout(1.0)
+        try:
+            probe.connect(os.fspath(path))
+        except (ConnectionRefusedError, FileNotFoundError):
+            path.unlink(missing_ok=True)  # stale: nobody accepts on it (a killed daemon)
+            _LOG.info("removed stale socket %s", path)
+        except OSError as exc:
+            raise DaemonError(f"{path}: cannot tell whether the socket is in use ({exc.strerror or exc})") from None
+        else:
+            raise DaemonError(f"{path}: another daemon is serving on this socket")
+        finally:
+            probe.close()
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    mode = 0o600 if gid is None else 0o660
+    old_umask = os.umask(0o777 & ~mode)
+    try:
+        sock.bind(os.fspath(path))
+    except OSError as exc:
+        sock.close()
+        raise DaemonError(f"{path}: cannot bind the control socket: {exc.strerror or exc}") from None
+    finally:
+        os.umask(old_umask)
+    try:
+        if gid is not None:
+            os.chown(path, -1, gid)
+        os.chmod(path, mode)
+        sock.listen(backlog)
+    except OSError as exc:
+        sock.close()
+        path.unlink(missing_ok=True)
+        raise DaemonError(f"{path}: cannot set up the control socket: {exc.strerror or exc}") from None
+    return sock
+
+
+def peer_credentials(sock: socket.socket) -> tuple[int, int, int] | None:
+    """(pid, uid, gid) of a Unix socket peer (Linux SO_PEERCRED), None where unsupported."""
+    opt = getattr(socket, "SO_PEERCRED", None)
+    if opt is None or sock.family != socket.AF_UNIX:
+        return None
+    try:
+        data = sock.getsockopt(socket.SOL_SOCKET, opt, struct.calcsize("3i"))
+    except OSError:
+        return None
+    pid, uid, gid = struct.unpack("3i", data)
+    return pid, uid, gid
+
+
+def sd_notify(message: str) -> bool:
+    """Tell systemd (``Type=notify``) e.g. ``READY=1``; False when not run by systemd."""
+    address = os.environ.get("NOTIFY_SOCKET")
+    if not address:
+        return False
+    if address.startswith("@"):
+        address = "\0" + address[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.connect(address)
+            s.sendall(message.encode())
+        return True
+    except OSError:
+        return False
+
+
+# ====================================================================== per-client connection
+_CLOSE = object()
+
+
+@dataclass(frozen=True)
+class _Drain:
+    """Queued after the last line to send: the writer closes the connection when it gets here."""
+
+    reason: str
+
+
+class _Connection:
+    """One client: a reader thread (requests) and a writer thread (responses and events)."""
+
+    def __init__(self, server: "ControlServer", sock: socket.socket, peer: str, *, needs_auth: bool,
+                 creds: tuple[int, int, int] | None) -> None:
+        self.server = server
+        self.sock = sock
+        self.peer = peer
+        self.creds = creds
+        self.needs_auth = needs_auth
+        self.subscribed = False
+        self.closed = threading.Event()
+        self._out: queue.Queue[Any] = queue.Queue(maxsize=server.limits.queue_lines)
+        self._close_lock = threading.Lock()
+        sock.settimeout(server.limits.send_timeout_s)
+        self._reader = threading.Thread(target=self._read_loop, name=f"ctl-read {peer}", daemon=True)
+        self._writer = threading.Thread(target=self._write_loop, name=f"ctl-write {peer}", daemon=True)
+
+    def start(self) -> None:
+        self._writer.start()
+        self._reader.start()
+
+    def __repr__(self) -> str:
+        return f"<client {self.peer}>"
+
+    # ---------------------------------------------------------------- output
+    def push(self, line: bytes) -> bool:
+        """Queue a line; a client whose queue is full is too slow and is dropped."""
+        if self.closed.is_set():
+            return False
+        try:
+            self._out.put_nowait(line)
+            return True
+        except queue.Full:
+            self.close(f"too slow: {self._out.maxsize} lines not read")
+            return False
+
+    def _write_loop(self) -> None:
+        while True:
+            item = self._out.get()
+            if item is _CLOSE:
+                break
+            if isinstance(item, _Drain):
+                self.close(item.reason)
+                break
+            try:
+                self.sock.sendall(item)
+            except (socket.timeout, TimeoutError):
+                self.close(f"too slow: a line not taken within {self.server.limits.send_timeout_s:g} s")
+                break
+            except OSError as exc:
+                self.close(f"send failed: {exc.strerror or exc}")
+                break
+
+    def finish(self, line: bytes | None, reason: str) -> None:
+        """Send ``line`` (an error response) and whatever is queued before it, then close."""
+        if line is not None and not self.push(line):
+            return
+        try:
+            self._out.put_nowait(_Drain(reason))
+        except queue.Full:
+            self.close(reason)
+
+    def close(self, reason: str) -> None:
+        with self._close_lock:
+            if self.closed.is_set():
+                return
+            self.closed.set()
+        _LOG.info("client %s closed: %s", self.peer, reason)
+        try:
+            self.sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        try:
+            self._out.put_nowait(_CLOSE)
+        except queue.Full:
+            pass
+        self.server._forget(self)
+
+    def join(self, timeout_s: float) -> None:
+        for t in (self._reader, self._writer):
+            if t.is_alive() and t is not threading.current_thread():
+                t.join(timeout_s)
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+    # ---------------------------------------------------------------- input
+    def _read_loop(self) -> None:
+        limits = self.server.limits
+        buffer = bytearray()
+        partial_since: float | None = None
+        try:
+            while not self.closed.is_set():
+                timeout = None
+                if buffer:
+                    assert partial_since is not None
+                    timeout = max(0.0, partial_since + limits.line_timeout_s - time.monotonic())
+                try:
+                    readable, _, _ = select.select([self.sock], [], [], timeout)
+                except (OSError, ValueError):
+                    break
+                if not readable:
+                    self.finish(cp.error_response(ErrorCode.SLOW, f"incomplete request line for more than "
+                                                  f"{limits.line_timeout_s:g} s: closing"), "slow sender")
+                    return
+                try:
+                    chunk = self.sock.recv(65536)
+                except (BlockingIOError, socket.timeout):
+                    continue
+                except OSError:
+                    break
+                if not chunk:
+                    break
+                if not buffer:
+                    partial_since = time.monotonic()
+                buffer += chunk
+                while True:
+                    nl = buffer.find(b"\n")
+                    if nl < 0:
+                        break
+                    line = bytes(buffer[:nl + 1])
+                    del buffer[:nl + 1]
+                    partial_since = time.monotonic() if buffer else None
+                    if len(line) > limits.max_line_bytes:
+                        self._too_long(len(line))
+                        return
+                    if not self._handle_line(line):
+                        return
+                if len(buffer) > limits.max_line_bytes:
+                    self._too_long(len(buffer))
+                    return
+        except BaseException:
+            self.close("reader failed")
+            raise
+        self.finish(None, "disconnected")  # answer what was asked before the client hung up
+
+    def _too_long(self, n: int) -> None:
+        self.finish(cp.error_response(ErrorCode.TOO_LONG, f"request line of {n}+ bytes exceeds "
+                                      f"{self.server.limits.max_line_bytes}: closing"), "line too long")
+
+    def _handle_line(self, line: bytes) -> bool:
+        """Answer one line; False when the connection must end."""
+        stripped = line.strip()
+        if not stripped:
+            return True  # blank lines are ignored (e.g. a human typing with socat)
+        try:
+            request = cp.parse_request(stripped)
+        except ProtocolError as exc:
+            self.server.counters["bad_requests"] += 1
+            if self.needs_auth:
+                self.finish(cp.error_response(ErrorCode.UNAUTHORIZED, "send auth with the token first"),
+                            "unauthenticated")
+                return False
+            self.push(cp.error_response(exc.code, str(exc), exc.request_id))
+            return True
+        if self.needs_auth:
+            if request.cmd != "auth" or not self.server._token_ok(request.args.get("token", "")):
+                self.finish(cp.error_response(ErrorCode.UNAUTHORIZED, "bad or missing token", request.id),
+                            "bad token")
+                return False
+            self.needs_auth = False
+            self.push(cp.ok_response({"authenticated": True}, request.id))
+            return True
+        self.server._serve(self, request)
+        return True
+
+
+# ====================================================================== the server
+class _TriggerRunner:
+    """Runs one trigger at a time on a worker thread (see module doc)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.busy: str | None = None
+        self.wake = threading.Event()
+        self.thread: threading.Thread | None = None
+
+
+class ControlServer:
+    """Serve ``service`` on a Unix socket (and optionally a loopback TCP port with a token).
+
+    ``start()`` binds and starts the threads; ``stop()`` closes every connection and removes
+    the socket file. ``allowed_uids``: peers (SO_PEERCRED) allowed besides root and the
+    daemon's own user (the socket mode is the first line of defence, this the second);
+    with ``group`` the group's members are allowed too.
+    """
+
+    def __init__(self, service: RigService, socket_path: str | os.PathLike[str] | None, *,
+                 group: str | int | None = None, tcp: tuple[str, int] | None = None,
+                 token: str | None = None, limits: ServerLimits = ServerLimits(),
+                 allowed_uids: Sequence[int] = ()) -> None:
+        if socket_path is None and tcp is None:
+            raise DaemonError("no control socket configured")
+        if tcp is not None:
+            host = tcp[0]
+            if host not in ("127.0.0.1", "::1", "localhost"):
+                raise DaemonError(f"TCP control listener must be on loopback, not {host!r}")
+            if not token or len(token) < 16:
+                raise DaemonError("a TCP control listener needs a token of at least 16 characters")
+        self.service = service
+        self.socket_path = Path(socket_path) if socket_path is not None else None
+        self.group = group
+        self.tcp = tcp
+        self._token = token
+        self.limits = limits
+        self._allowed_uids = {os.geteuid(), 0, *allowed_uids}
+        self._gid = None
+        if group is not None:
+            try:
+                self._gid = group if isinstance(group, int) else grp.getgrnam(group).gr_gid
+            except KeyError:
+                raise DaemonError(f"socket group {group!r} does not exist") from None
+        self._listeners: list[socket.socket] = []
+        self._socket_ino: int | None = None
+        self._conns: list[_Connection] = []
+        self._lock = threading.Lock()
+        self._controller: _Connection | None = None
+        self._stop = threading.Event()
+        self._wake_r, self._wake_w = os.pipe()
+        self._threads: list[threading.Thread] = []
+        self._runner = _TriggerRunner()
+        self._unsubscribe: Any = None
+        self.counters: dict[str, int] = {"connections": 0, "requests": 0, "bad_requests": 0, "refused_peers": 0,
+                                         "dropped": 0}
+        self.tcp_address: tuple[str, int] | None = None
+
+    # ---------------------------------------------------------------- lifetime
+    def start(self) -> "ControlServer":
+        if self.socket_path is not None:
+            sock = bind_unix_socket(self.socket_path, group=self.group)
+            self._socket_ino = self.socket_path.lstat().st_ino
+            self._listeners.append(sock)
+        if self.tcp is not None:
+            family = socket.AF_INET6 if ":" in self.tcp[0] else socket.AF_INET
+            t = socket.socket(family, socket.SOCK_STREAM)
+            t.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                t.bind(self.tcp)
+                t.listen(16)
+            except OSError as exc:
+                t.close()
+                self._close_listeners()
+                raise DaemonError(f"cannot listen on {self.tcp[0]}:{self.tcp[1]}: {exc.strerror or exc}") from None
+            self.tcp_address = t.getsockname()[:2]
+            self._listeners.append(t)
+        self._unsubscribe = self.service.add_listener(self._on_service_event)
+        try:
+            state = self.service.status().get("state")
+            self._last_state = state if isinstance(state, str) else None
+        except Exception as exc:  # a status that cannot be read yet is not fatal for serving
+            _LOG.warning("initial status failed: %s", exc)
+        for target, name in ((self._accept_loop, "ctl-accept"), (self._progress_loop, "ctl-progress")):
+            th = threading.Thread(target=target, name=name, daemon=True)
+            th.start()
+            self._threads.append(th)
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Close every connection and the listeners; remove the socket file if it is still ours."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        os.write(self._wake_w, b"x")
+        for th in self._threads:
+            th.join(timeout_s)
+        with self._lock:
+            conns = list(self._conns)
+        for c in conns:
+            c.close("daemon stopping")
+        for c in conns:
+            c.join(timeout_s)
+        runner = self._runner.thread
+        if runner is not None and runner.is_alive():
+            runner.join(timeout_s)
+        if callable(self._unsubscribe):
+            try:
+                self._unsubscribe()
+            except Exception:  # pragma: no cover - a service's unsubscribe failing is not ours to fix
+                _LOG.exception("unsubscribe failed")
+        self._close_listeners()
+        os.close(self._wake_r)
+        os.close(self._wake_w)
+
+    def _close_listeners(self) -> None:
+        for s in self._listeners:
+            s.close()
+        self._listeners.clear()
+        if self.socket_path is not None and self._socket_ino is not None:
+            try:
+                if self.socket_path.lstat().st_ino == self._socket_ino:
+                    self.socket_path.unlink()
+            except FileNotFoundError:
+                pass
+            self._socket_ino = None
+
+    def __enter__(self) -> "ControlServer":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def client_count(self) -> int:
+        with self._lock:
+            return len(self._conns)
+
+    @property
+    def trigger_running(self) -> str | None:
+        """The trigger whose phase is running on the worker thread, if any."""
+        return self._runner.busy
+
+    def wait_trigger_done(self, timeout_s: float) -> bool:
+        """Wait until no trigger runs (tests, shutdown); True if none runs."""
+        th = self._runner.thread
+        if th is not None:
+            th.join(timeout_s)
+        return self._runner.busy is None
+
+    # ---------------------------------------------------------------- accepting
+    def _accept_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                readable, _, _ = select.select([*self._listeners, self._wake_r], [], [])
+            except (OSError, ValueError):
+                return
+            for lsock in readable:
+                if lsock == self._wake_r or self._stop.is_set():
+                    continue
+                try:
+                    conn_sock, addr = lsock.accept()
+                except OSError as exc:
+                    if exc.errno not in (errno.EAGAIN, errno.ECONNABORTED, errno.EINTR):
+                        _LOG.warning("accept failed: %s", exc)
+                    continue
+                self._admit(conn_sock, addr, tcp=lsock.family != socket.AF_UNIX)
+
+    def _admit(self, sock: socket.socket, addr: Any, *, tcp: bool) -> None:
+        creds = None if tcp else peer_credentials(sock)
+        peer = f"tcp {addr[0]}:{addr[1]}" if tcp else (f"pid {creds[0]} uid {creds[1]}" if creds else "unix")
+        if creds is not None and not self._peer_allowed(creds):
+            self.counters["refused_peers"] += 1
+            _LOG.warning("refused client %s: not the daemon's user, root or group", peer)
+            self._reject(sock, ErrorCode.UNAUTHORIZED, "permission denied")
+            return
+        with self._lock:
+            if len(self._conns) >= self.limits.max_clients:
+                full = True
+            else:
+                full = False
+                conn = _Connection(self, sock, peer, needs_auth=tcp, creds=creds)
+                self._conns.append(conn)
+                self.counters["connections"] += 1
+        if full:
+            _LOG.warning("refused client %s: %d clients connected", peer, self.limits.max_clients)
+            self._reject(sock, ErrorCode.BUSY, f"too many clients ({self.limits.max_clients})")
+            return
+        _LOG.info("client %s connected", peer)
+        conn.start()
+
+    def _peer_allowed(self, creds: tuple[int, int, int]) -> bool:
+        _, uid, gid = creds
+        if uid in self._allowed_uids:
+            return True
+        if self._gid is not None:
+            if gid == self._gid:
+                return True
+            try:
+                import pwd
+                name = pwd.getpwuid(uid).pw_name
+                return name in grp.getgrgid(self._gid).gr_mem
+            except KeyError:
+                return False
+        return False
+
+    @staticmethod
+    def _reject(sock: socket.socket, code: str, message: str) -> None:
+        try:
+            sock.settimeout(0.5)
+            sock.sendall(cp.error_response(code, message))
+        except OSError:
+            pass
+        finally:
+            sock.close()
+
+    def _forget(self, conn: _Connection) -> None:
+        with self._lock:
+            if conn in self._conns:
+                self._conns.remove(conn)
+            if self._controller is conn:
+                self._controller = None
+                _LOG.info("client %s released control", conn.peer)
+
+    def _token_ok(self, token: str) -> bool:
+        return self._token is not None and hmac.compare_digest(token.encode(), self._token.encode())
+
+    # ---------------------------------------------------------------- requests
+    def _serve(self, conn: _Connection, request: cp.Request) -> None:
+        self.counters["requests"] += 1
+        rid = request.id
+        if request.cmd == "trigger" and request.args["name"] == "abort" and not request.args.get("args"):
+            request = cp.Request("abort", {}, rid)  # a stop is served like the abort command: always
+        try:
+            if request.cmd in cp.CONTROL_COMMANDS:
+                self._claim(conn)
+            if request.cmd == "status":
+                conn.push(cp.ok_response(self._status(conn), rid))
+            elif request.cmd == "triggers":
+                st = self.service.status()
+                conn.push(cp.ok_response({"state": st.get("state"), "triggers": list(self.service.triggers()),
+                                          "running": self._runner.busy}, rid))
+            elif request.cmd == "subscribe":
+                conn.subscribed = True
+                conn.push(cp.ok_response(self._status(conn), rid))
+            elif request.cmd == "abort":
+                _LOG.warning("abort from client %s", conn.peer)
+                self.service.abort()
+                conn.push(cp.ok_response(self._status(conn), rid))
+            elif request.cmd == "trigger":
+                name = request.args["name"]
+                kwargs = dict(request.args.get("args", {}))
+                self._run_trigger(conn, rid, name, lambda: self.service.trigger(name, **kwargs))
+            elif request.cmd == "set_targets":
+                targets = [tuple(t) for t in request.args["targets_mm"]]
+                self._run_trigger(conn, rid, "set_targets", lambda: self.service.set_targets(targets))
+            elif request.cmd == "auth":
+                conn.push(cp.ok_response({"authenticated": True}, rid))  # Unix sockets need none
+            else:  # pragma: no cover - parse_request knows the same commands
+                raise ProtocolError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {request.cmd!r}")
+        except ProtocolError as exc:
+            conn.push(cp.error_response(exc.code, str(exc), rid))
+        except Exception as exc:
+            code, message = self._classify(exc)
+            conn.push(cp.error_response(code, message, rid))
+
+    @staticmethod
+    def _classify(exc: BaseException) -> tuple[str, str]:
+        """An exception from the service -> (error code, message)."""
+        name = type(exc).__name__
+        if isinstance(exc, ProtocolError):
+            return exc.code, str(exc)
+        if isinstance(exc, GuardError):
+            return ErrorCode.REFUSED, str(exc)
+        if name == "TriggerError":
+            return ErrorCode.NOT_ALLOWED, str(exc)
+        if isinstance(exc, (RigError, ValueError)):
+            return ErrorCode.RIG, f"{name}: {exc}" if not isinstance(exc, RigError) else str(exc)
+        _LOG.error("internal error serving a request", exc_info=exc)
+        return ErrorCode.INTERNAL, f"{name}: {exc}"
+
+    def _claim(self, conn: _Connection) -> None:
+        with self._lock:
+            holder = self._controller
+            if holder is None or holder.closed.is_set():
+                self._controller = conn
+                _LOG.info("client %s controls the rig", conn.peer)
+                return
+            if holder is conn:
+                return
+        raise ProtocolError(ErrorCode.NOT_CONTROLLER, f"read-only: client {holder.peer} controls the rig "
+                            "(abort, status, triggers and subscribe are allowed)")
+
+    def _status(self, conn: _Connection) -> dict[str, Any]:
+        st = dict(self.service.status())
+        with self._lock:
+            holder = self._controller
+            n = len(self._conns)
+        st["client"] = {"controller": holder is conn, "controlled": holder is not None, "clients": n,
+                        "running": self._runner.busy}
+        return st
+
+    def _run_trigger(self, conn: _Connection, rid: Any, name: str, call: Callable[[], Any]) -> None:
+        runner = self._runner
+        with runner.lock:
+            if runner.busy is not None:
+                raise ProtocolError(ErrorCode.NOT_ALLOWED, f"{runner.busy!r} is still running: wait for it "
+                                    "or abort")
+            runner.busy = name
+            runner.wake.clear()
+        outcome: dict[str, Any] = {}
+        answered = threading.Event()
+        answer_lock = threading.Lock()
+
+        def work() -> None:
+            try:
+                outcome["result"] = call()
+            except BaseException as exc:  # reported to the client, never kills the daemon
+                outcome["error"] = exc
+            finally:
+                with runner.lock:
+                    runner.busy = None
+                runner.wake.set()
+                with answer_lock:
+                    late = answered.is_set()
+                    answered.set()
+                if late:
+                    self._publish_done(name, outcome)
+                else:
+                    self._answer(conn, rid, outcome)
+
+        th = threading.Thread(target=work, name=f"trigger {name}", daemon=True)
+        runner.thread = th
+        _LOG.info("trigger %s from client %s", name, conn.peer)
+        th.start()
+        deadline = time.monotonic() + self.limits.respond_within_s
+        while True:
+            runner.wake.wait(max(0.0, deadline - time.monotonic()))
+            runner.wake.clear()  # before checking: a later wake-up is never lost
+            with answer_lock:
+                if answered.is_set():
+                    return  # the worker answered: the trigger is done
+                if self._moving_now() or time.monotonic() >= deadline:
+                    answered.set()
+                    break
+        st = self._status(conn)
+        conn.push(cp.ok_response({**st, "running": True, "trigger": name}, rid))
+
+    def _moving_now(self) -> bool:
+        return self._last_state in MOTION_STATE_NAMES
+
+    _last_state: str | None = None
+
+    def _answer(self, conn: _Connection, rid: Any, outcome: Mapping[str, Any]) -> None:
+        if "error" in outcome:
+            code, message = self._classify(outcome["error"])
+            conn.push(cp.error_response(code, message, rid))
+            return
+        try:
+            conn.push(cp.ok_response({**self._status(conn), "running": False}, rid))
+        except Exception as exc:
+            code, message = self._classify(exc)
+            conn.push(cp.error_response(code, message, rid))
+
+    def _publish_done(self, name: str, outcome: Mapping[str, Any]) -> None:
+        event: dict[str, Any] = {"event": "trigger_done", "trigger": name, "succeeded": "error" not in outcome}
+        if "error" in outcome:
+            code, message = self._classify(outcome["error"])
+            event["error"] = {"code": code, "message": message}
+            _LOG.warning("trigger %s ended with %s: %s", name, code, message)
+        try:
+            event["state"] = self.service.status().get("state")
+        except Exception as exc:  # the status read itself failing is reported in the event
+            event["status_error"] = str(exc)
+        self._broadcast(cp.event_line(event))
+
+    # ---------------------------------------------------------------- events
+    def _on_service_event(self, event: Any) -> None:
+        """Service listener: runs in the firing thread under the machine's lock; only queues."""
+        data = event.to_dict() if hasattr(event, "to_dict") else event
+        if isinstance(data, Mapping):
+            dest = data.get("to")
+            if isinstance(dest, str):
+                self._last_state = dest
+                if dest in MOTION_STATE_NAMES:
+                    self._runner.wake.set()
+        try:
+            line = cp.event_line(event)
+        except Exception:
+            _LOG.exception("cannot encode event %r", event)
+            return
+        self._broadcast(line)
+
+    def _broadcast(self, line: bytes) -> None:
+        with self._lock:
+            targets = [c for c in self._conns if c.subscribed]
+        for c in targets:
+            if not c.push(line):
+                self.counters["dropped"] += 1
+
+    def _progress_loop(self) -> None:
+        period = self.limits.progress_period_s
+        while not self._stop.wait(period):
+            with self._lock:
+                any_subscriber = any(c.subscribed for c in self._conns)
+            if not any_subscriber:
+                continue
+            try:
+                st = self.service.status()
+            except Exception as exc:
+                _LOG.debug("status for progress failed: %s", exc)
+                continue
+            state = st.get("state")
+            if isinstance(state, str):
+                self._last_state = state
+            if state in MOTION_STATE_NAMES or st.get("moving"):
+                self._broadcast(cp.event_line({"event": "status", "status": st}))
