@@ -14,6 +14,8 @@ emulator's SimCamera). :func:`open_source` picks one from a text spec.
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
@@ -93,7 +95,7 @@ def read_image(path: str | Path) -> np.ndarray:
         raise VisionError(f"cannot read image {str(p)!r}: not a decodable image") from None
 
 
-class _PollingSource:
+class _PollingSource(ABC):
     """Shared loop: call ``_try_read`` until it gives an image or the timeout passes."""
 
     name = "camera"
@@ -109,8 +111,9 @@ class _PollingSource:
         self._last_problem = "no frame"
         self._deadline = 0.0
 
+    @abstractmethod
     def _try_read(self) -> tuple[np.ndarray, float | None] | None:
-        raise NotImplementedError
+        """One attempt: (image, timestamp_s or None) or None when no frame is there yet."""
 
     def read(self, timeout_s: float | None = None) -> Frame:
         if self._closed:
