@@ -4,13 +4,12 @@
    grid of port positions, depth first with branch and bound: a lane is dropped as soon as
    its partial damage exceeds the best complete plan found so far (plus a margin that covers
    what the grid may miss between two points).
-2. Every grid minimum of every surviving branch is refined: interior minima by golden-section
-   search, minima at the edge of a branch's domain (where a solution ceases to exist, or a
+2. Every grid minimum of every surviving branch is refined: interior minima by vectorised
+   zooming and a parabola through the flat bottom, minima at the edge of a branch's domain (where a solution ceases to exist, or a
    constraint becomes active) by bisection onto the edge, to ``X_TOL_MM``.
 """
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -20,7 +19,6 @@ from needlerig.errors import InfeasiblePlanError, PlanError
 from needlerig.planner.chains import REASONS, Chain, Limits, Rejections, first_arcs, follow, next_arcs
 
 X_TOL_MM = 1e-7
-GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 @dataclass(frozen=True)
@@ -77,7 +75,7 @@ class BranchFunction:
         return float(self(x)[0])
 
 
-def grid_for(lo: float, hi: float, radius_mm: float) -> np.ndarray:
+def grid_for(lo: float, hi: float) -> np.ndarray:
     """Dense grid over the entry range: at most 0.2 mm apart, 512 to 16384 points."""
     n = int(min(16384, max(512, math.ceil((hi - lo) / 0.2) + 1)))
     return np.linspace(lo, hi, n)
@@ -152,24 +150,6 @@ def branch_and_bound(
             dfs(pruned, bevel)
     kept = [(b, l_, d) for b, l_, d in leaves if float(d.min()) <= state["best"] + margin_mm]
     return SearchResult(None, grid_x, rej or Rejections(), state["deepest"], kept, state["nodes"])
-
-
-def _golden(f, a: float, b: float, tol: float) -> tuple[float, float, float]:
-    """Minimise ``f`` on [a, b]; returns (x, f(x), final bracket width)."""
-    c = b - GOLDEN * (b - a)
-    d = a + GOLDEN * (b - a)
-    fc, fd = f(c), f(d)
-    while b - a > tol:
-        if fc <= fd:
-            b, d, fd = d, c, fc
-            c = b - GOLDEN * (b - a)
-            fc = f(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + GOLDEN * (b - a)
-            fd = f(d)
-    best = min(((fc, c), (fd, d), (f(a), a), (f(b), b)))
-    return best[1], best[0], b - a
 
 
 ZOOM_POINTS = 17
@@ -289,7 +269,7 @@ def refine(
     return Optimum(fun.branch, best[0], best[1], best[2])
 
 
-def explain_infeasible(result: SearchResult, n_targets: int, radius_mm: float, fixed_order: bool) -> str:
+def explain_infeasible(result: SearchResult, radius_mm: float) -> str:
     """A one-line reason why no plan exists, naming the target that fails."""
     counts = result.rejections.counts
     if not result.deepest:
@@ -310,10 +290,6 @@ def explain_infeasible(result: SearchResult, n_targets: int, radius_mm: float, f
         after = ", ".join(f"P{t + 1}" for t in result.deepest)
         return f"target P{target + 1} cannot be reached after {after}: {text}"
     return f"target P{target + 1} cannot be reached first: {text}"
-
-
-def all_orders(n: int) -> list[tuple[int, ...]]:
-    return list(itertools.permutations(range(n)))
 
 
 def _validate(targets_mm, radius_mm) -> tuple[np.ndarray, float]:
@@ -395,6 +371,11 @@ class Problem:
     orders: list[tuple[int, ...]] | None
     bevels: tuple[int, ...]
 
+    def grid(self) -> np.ndarray:
+        """The dense grid of candidate ports over the entry range."""
+        lo, hi = self.entry_range_mm
+        return grid_for(lo, hi) if hi > lo else np.array([lo])
+
 
 def make_problem(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any", constraints=None) -> Problem:
     targets, r = _validate(targets_mm, radius_mm)
@@ -409,7 +390,7 @@ def make_problem(targets_mm, radius_mm, *, entry_range_mm=None, order="best", be
 def solve(problem: Problem, *, margin_mm: float | None = None) -> tuple[SearchResult, Optimum | None]:
     """Branch and bound on the grid, then refinement of every candidate minimum."""
     lo, hi = problem.entry_range_mm
-    grid = grid_for(lo, hi, problem.radius_mm) if hi > lo else np.array([lo])
+    grid = problem.grid()
     spacing = (hi - lo) / max(grid.size - 1, 1)
     if margin_mm is None:
         margin_mm = max(0.5, 20.0 * spacing)
@@ -441,10 +422,8 @@ def plan(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any
     problem = make_problem(targets_mm, radius_mm, entry_range_mm=entry_range_mm, order=order, bevel=bevel, constraints=constraints)
     result, best = solve(problem)
     if best is None:
-        lo, hi = problem.entry_range_mm
-        grid = grid_for(lo, hi, problem.radius_mm) if hi > lo else np.array([lo])
-        why = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders, problem.bevels, math.inf, explain=True)
-        raise InfeasiblePlanError(explain_infeasible(why, len(problem.targets), problem.radius_mm, problem.orders is not None))
+        why = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, problem.grid(), problem.orders, problem.bevels, math.inf, explain=True)
+        raise InfeasiblePlanError(explain_infeasible(why, problem.radius_mm))
     b = best.branch
     built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel, b.choices, best.x_mm, reorder=problem.orders is None)
     built.extras.update({"x_precision_mm": float(best.x_bracket_mm), "grid_points": int(result.grid_x.size), "nodes": result.evaluated_nodes})
@@ -457,8 +436,7 @@ def cost_curves(problem: Problem, max_orders: int = 24) -> tuple[np.ndarray, dic
     Orders are 1-based in the keys. With more than ``max_orders`` orders only the best ones
     (by their grid minimum) are returned. Costs are inf where no branch exists.
     """
-    lo, hi = problem.entry_range_mm
-    grid = grid_for(lo, hi, problem.radius_mm) if hi > lo else np.array([lo])
+    grid = problem.grid()
     result = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders, problem.bevels, math.inf)
     curves: dict[tuple[tuple[int, ...], int], np.ndarray] = {}
     for branch, lanes, damage in result.leaves:
