@@ -29,7 +29,7 @@ NOMINAL_RADIUS_MM = 60.0
 PAPER_OPEN_LOOP_MM = (0.43, 2.73)
 
 
-def random_case(seed: int) -> dict:
+def random_case(seed: int, nominal_mm: float = NOMINAL_RADIUS_MM) -> dict:
     """Targets and disturbances of procedure ``seed`` (deterministic)."""
     from needlerig.errors import PlanError
     from needlerig.planner import Constraints, plan
@@ -41,11 +41,11 @@ def random_case(seed: int) -> dict:
         if min(math.dist(a, b) for i, a in enumerate(targets) for b in targets[i + 1:]) < 8.0:
             continue
         try:
-            plan(targets, NOMINAL_RADIUS_MM * (1 + off), entry_range_mm=(20.0, 230.0),
+            plan(targets, nominal_mm * (1 + off), entry_range_mm=(20.0, 230.0),
                  constraints=Constraints(entry_range_mm=(20.0, 230.0), max_depth_mm=140.0, min_turn_depth_mm=2.0))
         except PlanError:
             continue
-        return {"targets": targets, "true_radius_mm": NOMINAL_RADIUS_MM * (1 + off), "seed": seed}
+        return {"targets": targets, "true_radius_mm": nominal_mm * (1 + off), "nominal_radius_mm": nominal_mm, "seed": seed}
 
 
 def run_case(case: dict, closed_loop: bool) -> dict:
@@ -55,7 +55,7 @@ def run_case(case: dict, closed_loop: bool) -> dict:
     config = load_rig_config(Path(__file__).resolve().parents[1] / "examples" / "sim.yaml")
     config = apply_disturbances(config, Disturbances(true_radius_mm=case["true_radius_mm"], placement_sigma_mm=0.5,
                                                      angle_sigma_deg=0.33, curvature_noise=0.01, seed=case["seed"]))
-    config = config.with_procedure(closed_loop=closed_loop, nominal_radius_mm=NOMINAL_RADIUS_MM)
+    config = config.with_procedure(closed_loop=closed_loop, nominal_radius_mm=case["nominal_radius_mm"])
     config = config.with_sim(replace(config.sim, faults=replace(config.sim.faults, seed=case["seed"])))
     t0 = time.perf_counter()
     try:
@@ -92,9 +92,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="5 procedures (a few seconds)")
     ap.add_argument("-n", type=int, default=None, help="number of procedures (default 100)")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    ap.add_argument("--nominal-radius", type=float, default=NOMINAL_RADIUS_MM,
+                    help=f"the needle's nominal radius in mm (default {NOMINAL_RADIUS_MM:g}; the paper's needles: 125-157)")
     args = ap.parse_args(argv)
     n = args.n if args.n is not None else (5 if args.quick else 100)
-    cases = [random_case(seed) for seed in range(n)]
+    cases = [random_case(seed, args.nominal_radius) for seed in range(n)]
     jobs = [(c, loop) for c in cases for loop in (False, True)]
     t0 = time.perf_counter()
     if args.jobs > 1:
@@ -104,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         results = [_job(j) for j in jobs]
     wall = time.perf_counter() - t0
     open_r, closed_r = results[0::2], results[1::2]
-    print(f"accuracy on the emulated rig: {n} procedures x 3 targets, true radius 5-10% off {NOMINAL_RADIUS_MM:g} mm, "
+    print(f"accuracy on the emulated rig: {n} procedures x 3 targets, true radius 5-10% off {args.nominal_radius:g} mm, "
           f"placement sigma 0.5 mm / 0.33 deg, curvature noise 0.01 (errors: target to true tip)")
     print(summarise("open loop", open_r))
     print(summarise("closed loop", closed_r))
