@@ -24,12 +24,14 @@ from typing import Any, Callable
 from needlerig.cli import CommandError, parse_numbers
 
 EXAMPLE_1_TARGETS_MM: tuple[tuple[float, float], ...] = ((89.1, 68.2), (102.4, 64.0))
-_DEFAULT_CONFIG = "examples/sim.yaml"
+#: the embedded default: the emulated rig's config shipped inside the package
+#: (examples/sim.yaml in the repository is a link to it)
+_DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "data" / "sim.yaml"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=_DEFAULT_CONFIG, metavar="YAML",
-                   help="rig config with a sim: section (default: examples/sim.yaml)")
+    p.add_argument("--config", default=str(_DEFAULT_CONFIG), metavar="YAML",
+                   help="rig config with a sim: section (default: the embedded emulated rig, examples/sim.yaml)")
     p.add_argument("--target", action="append", nargs="+", metavar="X,Y",
                    help="target in tissue mm (repeatable; default: the paper's Example 1)")
     p.add_argument("--open-loop", action="store_true", help="the paper's open loop (no re-planning)")
@@ -133,8 +135,6 @@ def run(args: argparse.Namespace) -> int:
     from needlerig.errors import ConfigError, RigError
 
     path = Path(args.config)
-    if not path.exists() and args.config == _DEFAULT_CONFIG:
-        path = Path(__file__).resolve().parents[2] / "examples" / "sim.yaml"
     try:
         config = load_rig_config(path)
     except ConfigError as exc:

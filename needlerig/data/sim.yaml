@@ -1,0 +1,143 @@
+# The emulated rig. Other sections of a rig config (bus:, axes:, camera:, procedure:) sit
+# next to `sim:` at the top level; `needlerig sim-firmware` reads only `sim:`.
+sim:
+  clock:
+    kind: real            # real | scaled (factor x real time) | fake (tests only)
+    factor: 1.0
+  bus:
+    baud: 115200
+    turnaround_s: 0.0005
+    wire_timing: false     # true: 10 bits per byte at `baud`
+    echo: false            # true: every byte written is read back first
+    frame_gap_s: 0.05
+    modules:
+      - address: 1         # linear insertion stage
+        firmware: "1161V130"
+        max_speed_usteps_s: 51200        # axis parameter 4, usteps/s (2 mm/s at 2 mm lead)
+        max_accel_usteps_s2: 102400      # axis parameter 5, usteps/s^2
+        max_current: 128
+        standby_current: 8
+      - address: 2         # needle rotation (25600 usteps = 180 deg)
+        firmware: "1161V130"
+        max_speed_usteps_s: 25600
+        max_accel_usteps_s2: 51200
+  faults:                  # all off; see needlerig/sim_firmware/bus.py
+    seed: 1
+    drop_probability: 0.0
+    corrupt_probability: 0.0
+    delay_probability: 0.0
+    delay_s: 1.0
+    noise_probability: 0.0
+    stall_addresses: []
+  phantom:                 # tissue frame mm: 0 <= y <= depth_mm, xmin_mm <= x <= xmax_mm
+    xmin_mm: 0.0
+    xmax_mm: 250.0
+    depth_mm: 150.0
+  needle:
+    true_radius_mm: 60.0
+    bevel_at_zero: left
+    insertion_address: 1
+    rotation_address: 2
+    insertion_mm_per_ustep: 0.0000390625   # 2 mm lead / (200 * 256)
+    insertion_sign: 1
+    rotation_deg_per_ustep: 0.00703125
+    placement_sigma_x_mm: 0.2
+    placement_sigma_angle_deg: 0.5
+    curvature_noise_rel: 0.01
+    noise_bin_mm: 1.0
+    initial_entry_x_mm: 100.0
+    initial_angle_deg: 90.0
+    seed: 7
+  camera:
+    width_px: 640
+    height_px: 480
+    mm_per_px: 0.4265
+    origin_px: [20.0, 40.0]
+    rotation_deg: 0.0
+    needle_width_mm: 0.71
+    noise_sigma: 2.0
+    show_targets: true
+    targets_mm: [[80.0, 40.0], [120.0, 60.0]]
+    seed: 3
+
+# ---- the rig sections (controller): the same rig as examples/rig.yaml, on the emulator ----
+bus:
+  port: /dev/null          # replaced by the emulator's pty (needlerig demo) or --port
+  baud: 115200
+  echo: auto
+  timeout_s: 0.05          # per attempt; a dropped reply costs one timeout, then a retry
+  retries: 2
+axes:
+  insertion:               # module 1: linear stage, 2 mm lead -> 0.0000390625 mm/ustep
+    address: 1
+    lead_mm: 2.0
+    min_mm: 0.0
+    max_mm: 150.0
+    max_speed_usteps_s: 204800      # 8 mm/s (simulated time; the emulator is stepped)
+    max_accel_usteps_s2: 409600
+    run_current: 128
+    standby_current: 8
+    microsteps: 256
+  rotation:                # module 2: 25600 usteps = 180 deg
+    address: 2
+    min_deg: -720.0
+    max_deg: 720.0
+    left_bevel_deg: 0.0    # the emulated needle curves left at 0 deg (sim.needle.bevel_at_zero)
+    max_speed_usteps_s: 102400
+    max_accel_usteps_s2: 204800
+    run_current: 128
+    standby_current: 8
+  boot_marker_variable: 42
+camera:
+  # `source: sim` reads the emulator's camera object directly: it works only when the emulator
+  # runs in the controller's own process (needlerig demo, the procedure tests). It CANNOT work
+  # for `needlerig daemon`, which runs in its own process (so that the emulated drives and
+  # camera outlive a daemon crash, as real ones do): use the block below instead.
+  source: sim
+  timeout_s: 2.0
+  calibration:             # matches sim.camera (0.4265 mm/px, tissue origin at px (20, 40))
+    kind: scale
+    mm_per_px: 0.4265
+    origin_px: [20.0, 40.0]
+# ---- camera for a daemon in its own process (begin) ----
+# Start the emulator first, as its own process:
+#     needlerig sim-firmware --config examples/sim.yaml --pty --camera-http 127.0.0.1:PORT
+# It prints `pty: /dev/pts/N` (give it to the daemon: --port /dev/pts/N) and
+# `camera: http://127.0.0.1:PORT/snapshot.png`. Replace the camera: section above with the
+# one below (PORT as given to --camera-http), set journal.path (a restarted daemon needs it)
+# and run `needlerig daemon --config THIS_FILE --port /dev/pts/N`. `url` is the frame source
+# (OpenCV reads the PNG snapshot over HTTP); `place_url` is where the align step places the
+# emulated needle (POST /place) and the report reads the true tip (GET /truth).
+# The daemon tests (tests/hil/test_daemon_process.py, rig_yaml) use exactly this block.
+# camera:
+#   source: url
+#   url: http://127.0.0.1:PORT/snapshot.png
+#   place_url: http://127.0.0.1:PORT
+#   timeout_s: 2.0
+#   calibration:
+#     kind: scale
+#     mm_per_px: 0.4265
+#     origin_px: [20.0, 40.0]
+# ---- camera for a daemon in its own process (end) ----
+procedure:
+  closed_loop: true
+  nominal_radius_mm: 64.0  # believed before the calibration insertion
+  calibration_entry_x_mm: 40.0
+  calibration_angle_deg: 90.0
+  calibration_depth_mm: 45.0
+  entry_range_mm: [20.0, 230.0]
+  max_depth_mm: 140.0
+  min_turn_depth_mm: 2.0
+  targets_mm: [[89.1, 68.2], [102.4, 64.0]]   # the paper's Example 1
+  tolerance_mm: 1.0
+  poll_s: 0.05
+  stall_s: 0.5
+  correction:
+    enabled: true
+    lead_mm: 22.0
+    margin_mm: 1.6
+journal:
+  path: null               # needlerig demo --out DIR writes DIR/journal.jsonl; set it for a daemon
+control:
+  socket_path: /tmp/needlerig-sim.sock
+  mode: "0600"
