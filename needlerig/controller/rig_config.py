@@ -27,7 +27,7 @@ from typing import Any, Literal
 from needlerig.config import from_mapping, load_yaml
 from needlerig.errors import ConfigError
 from needlerig.protocol.drive import AxisMotion, AxisUnits
-from needlerig.sim_firmware.config import SimConfig, sim_config_from_mapping
+from needlerig.sim_firmware.config import PhantomConfig, SimConfig, sim_config_from_mapping
 
 Point = tuple[float, float]
 
@@ -237,19 +237,6 @@ class CorrectionSection:
 
 
 @dataclass(frozen=True)
-class PhantomSection:
-    """Where targets may lie (tissue mm): xmin_mm <= x <= xmax_mm, 0 < y <= depth_mm."""
-
-    xmin_mm: float = 0.0
-    xmax_mm: float = 250.0
-    depth_mm: float = 150.0
-
-    def __post_init__(self) -> None:
-        if not self.xmax_mm > self.xmin_mm or not self.depth_mm > 0:
-            raise ValueError("phantom needs xmax_mm > xmin_mm and depth_mm > 0")
-
-
-@dataclass(frozen=True)
 class ProcedureSection:
     """The procedure's parameters (tissue mm, deg, s).
 
@@ -273,7 +260,7 @@ class ProcedureSection:
     max_depth_mm: float = 140.0
     min_turn_depth_mm: float | None = 2.0
     targets_mm: tuple[Point, ...] = ()
-    phantom: PhantomSection = field(default_factory=PhantomSection)
+    phantom: PhantomConfig = field(default_factory=PhantomConfig)  # where targets may lie
     tolerance_mm: float = 1.0
     poll_s: float = 0.02
     stall_s: float = 0.5
@@ -409,6 +396,6 @@ def load_rig_config(path: str | Path) -> RigConfig:
 
 __all__ = [
     "AxesSection", "BusSection", "CalibrationSection", "CameraSection", "ControlSection", "CorrectionSection",
-    "InsertionAxisConfig", "JournalSection", "MIN_TOKEN_CHARS", "PhantomSection", "ProcedureSection", "RigConfig",
+    "InsertionAxisConfig", "JournalSection", "MIN_TOKEN_CHARS", "ProcedureSection", "RigConfig",
     "RotationAxisConfig", "load_rig_config", "rig_config_from_mapping",
 ]
