@@ -65,7 +65,8 @@ completion trigger. :meth:`Procedure.abort` can therefore always get in.
 Closed loop (``procedure.closed_loop``): after every measurement the port, insertion angle and
 radius are re-estimated from the observed track (a least-squares fit of the arc chain the
 executed steps make, seeded by a circle fit), and the remaining steps are re-planned on that
-body (``planner.replan``). With ``procedure.correction.enabled`` every insertion long enough
+body (``planner.replan``); the initial plan keeps its turning points PLAN_TURN_MARGIN_MM deeper
+than ``min_turn_depth_mm`` so that the real body's turning points stay within it. With ``procedure.correction.enabled`` every insertion long enough
 stops ``lead_mm`` before its target, measures, and finishes on the measured state: straight on
 if the target lies on the continuation, else with one flip (an S-curve: the flip can only
 turn outwards, so insertions aim ``margin_mm`` to the inner side of their target). The extra
@@ -118,6 +119,9 @@ _LOG = logging.getLogger(__name__)
 
 #: the shallowest turning point (tissue y, mm) a re-plan may use when the configured one is infeasible
 RELAXED_TURN_DEPTH_MM = 0.5
+#: closed loop: how much deeper (mm) than ``min_turn_depth_mm`` the initial plan keeps its turning
+#: points, so that a re-plan on the real body still finds them inside the allowed depth
+PLAN_TURN_MARGIN_MM = 3.0
 #: how much tissue damage (mm) one extra turn is worth when choosing a mid-course finish
 TURN_COST_MM = 3.0
 #: journal notes (before any move) with the absolute targets of an insertion step and of its
@@ -960,8 +964,7 @@ class Procedure:
         from needlerig.planner import plan as make_plan
 
         assert self.targets_mm and self.radius_mm
-        self.plan = make_plan(list(self.targets_mm), self.radius_mm, entry_range_mm=tuple(self.p.entry_range_mm),
-                              constraints=self._constraints())
+        self.plan = self._robust_plan(make_plan)
         self.queue = list(self.plan.steps)
         self._resume = None
         self.executed, self.executed_start_bevel, self.reached = [], None, {}
@@ -980,6 +983,22 @@ class Procedure:
 
             plot_plan(pl, self.out_dir / "plan.png")
             self._save("plan", draw_plan(self._frame(), pl, self.calibration))
+
+    def _robust_plan(self, make_plan: Callable[..., Plan]) -> Plan:
+        """The plan to execute. In closed loop, turning points are first kept PLAN_TURN_MARGIN_MM
+        deeper than the configured ``min_turn_depth_mm``: an optimal plan often turns exactly at
+        that limit near the port, and the real body (aimed inside for the correction, placed with
+        an error) then needs its turning point shallower than any re-plan may use. Falls back to
+        the configured constraints when the stricter ones leave no plan."""
+        cons = self._constraints()
+        kwargs = dict(entry_range_mm=tuple(self.p.entry_range_mm))
+        if self.closed_loop and cons.min_turn_depth_mm is not None and PLAN_TURN_MARGIN_MM > 0:
+            strict = replace(cons, min_turn_depth_mm=cons.min_turn_depth_mm + PLAN_TURN_MARGIN_MM)
+            try:
+                return make_plan(list(self.targets_mm), self.radius_mm, constraints=strict, **kwargs)
+            except PlanError:
+                pass
+        return make_plan(list(self.targets_mm), self.radius_mm, constraints=cons, **kwargs)
 
     def on_enter_aligned(self, firing: Firing) -> None:
         assert self.plan is not None
