@@ -124,6 +124,10 @@ RELAXED_TURN_DEPTH_MM = 0.5
 PLAN_TURN_MARGIN_MM = 3.0
 #: how much tissue damage (mm) one extra turn is worth when choosing a mid-course finish
 TURN_COST_MM = 3.0
+#: closed loop: a mid-course finish that would miss by more than this (mm; the target lies inside
+#: the present arc, where no flip can turn) is replaced by retracting to a branch point on the
+#: track and re-inserting, if that pays (it costs the re-inserted length in damage)
+REBRANCH_MISS_MM = 0.3
 #: journal notes (before any move) with the absolute targets of an insertion step and of its
 #: mid-course finish: a restarted controller finishes an interrupted step from them
 INSERT_NOTE = "insert segments"
@@ -1113,13 +1117,15 @@ class Procedure:
         options = finish_options(pose, bevel, est.radius_mm, self.targets_mm[target - 1],
                                  max_back_mm=0.0 if last is None else max(0.0, (last.length_mm or 0.0) - 1.0))
         options += [(0.0, steps) for _dh, steps in z_options(pose, bevel, est.radius_mm, self.targets_mm[target - 1])]
+        tol = self.p.correction.continue_tolerance_mm
+        if not options or min(m for m, _ in options) > REBRANCH_MISS_MM:
+            options += self._rebranch_options(est, target, tol)
         if not options:
             raise PlanError(f"P{target} cannot be reached from the measured needle state")
         rest = {k: self.targets_mm[k - 1] for k in range(1, len(self.targets_mm) + 1)
                 if k not in self.reached and k != target}
         bevel0 = self.executed_start_bevel or self.plan.initial_bevel
         best = None
-        tol = self.p.correction.continue_tolerance_mm
         for miss, steps in options:
             cost = 1000.0 * (0.0 if miss <= tol else miss) + sum(st.length_mm or 0.0 for st in steps if st.op == "insert") \
                 + TURN_COST_MM * sum(1 for st in steps if st.op == "rotate")
@@ -1139,6 +1145,24 @@ class Procedure:
             raise PlanError(f"P{target} cannot be reached from the measured needle state (the best finish "
                             f"misses it by {miss:.2f} mm)")
         return best[1]
+
+    def _rebranch_options(self, est: BodyEstimate, target: int, tol_mm: float) -> list[tuple[float, list[Step]]]:
+        """When no finish from the tip reaches ``target`` (it lies inside the present arc, where
+        no flip can turn), the re-planned way there on the fitted body: retract along the track
+        to a branch point, [rotate,] insert to the target. (miss 0, steps) or nothing."""
+        from needlerig.planner.replan import replan
+
+        bevel0 = self.executed_start_bevel or self.plan.initial_bevel
+        try:
+            rp = replan((est.entry_x_mm, 0.0), est.angle_deg, bevel0, list(self.executed), est.radius_mm,
+                        {target: self.targets_mm[target - 1]}, constraints=self._constraints(), approach_tol_mm=tol_mm)
+        except (PlanError, ValueError):
+            return []
+        steps = list(rp.steps)
+        end = next((i for i, st in enumerate(steps) if st.op == "insert" and st.target == target), None)
+        if end is None or not steps or steps[0].op != "retract":
+            return []
+        return [(0.0, steps[:end + 1])]
 
     def _bevel_after(self, segs: list[_Segment], bevel: Bevel) -> Bevel:
         for s in segs:
