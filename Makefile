@@ -24,6 +24,7 @@ plans: $(STAMP)
 	@echo "plots written to out/"
 
 test: $(STAMP)
+	$(BIN)/ruff check needlerig tests benchmarks
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q -p no:cacheprovider tests
 
 bench: $(STAMP)

@@ -69,7 +69,8 @@ def measure(call: Callable[[], int], count: int, rounds: int = 5) -> dict[str, f
                 raise SystemExit(f"wrong value {value} (expected {POSITION_USTEPS})")
         rates.append(per_round / (time.perf_counter() - start))
     times.sort()
-    return {"tps": max(rates), "tps_all": len(times) / sum(times), "median_ms": statistics.median(times) * 1e3,
+    return {"tps": max(rates), "tps_all": len(times) / sum(times),
+            "median_ms": statistics.median(times) * 1e3,
             "p99_ms": times[int(0.99 * (len(times) - 1))] * 1e3}
 
 
@@ -82,7 +83,8 @@ def pytrinamic(path: str) -> tuple[Callable[[], int], Callable[[], None]]:
     from pytrinamic.connections.serial_tmcl_interface import SerialTmclInterface
 
     iface = SerialTmclInterface(path, timeout_s=0.2)
-    return (lambda: iface.get_axis_parameter(AxisParameter.ACTUAL_POSITION, 0, module_id=1, signed=True)), iface.close
+    return (lambda: iface.get_axis_parameter(AxisParameter.ACTUAL_POSITION, 0, module_id=1,
+                                             signed=True)), iface.close
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,8 +100,8 @@ def main(argv: list[str] | None = None) -> int:
           f"(separate process, pty)")
     print("tx/s: best of 5 rounds; all: whole run (includes disturbances from other load)")
     print(f"{'':34s} {'tx/s':>8s} {'% wire':>7s} {'all tx/s':>9s} {'median ms':>10s} {'p99 ms':>8s}")
-    print(f"{'wire limit (18 bytes * 10 bits)':34s} {limit:8.1f} {100.0:6.1f}% {limit:9.1f} {wire_s * 1e3:10.3f} "
-          f"{wire_s * 1e3:8.3f}")
+    print(f"{'wire limit (18 bytes * 10 bits)':34s} {limit:8.1f} {100.0:6.1f}% {limit:9.1f} "
+          f"{wire_s * 1e3:10.3f} {wire_s * 1e3:8.3f}")
     rows = [
         ("needlerig TmclBus (echo auto)", False, lambda p: ours(p, "auto")),
         ("needlerig TmclBus (echo off)", False, lambda p: ours(p, "off")),
@@ -115,16 +117,16 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 close()
         results[name] = r
-        print(f"{name:34s} {r['tps']:8.1f} {100 * r['tps'] / limit:6.1f}% {r['tps_all']:9.1f} {r['median_ms']:10.3f} "
-              f"{r['p99_ms']:8.3f}")
+        print(f"{name:34s} {r['tps']:8.1f} {100 * r['tps'] / limit:6.1f}% {r['tps_all']:9.1f} "
+              f"{r['median_ms']:10.3f} {r['p99_ms']:8.3f}")
     with PeerProcess(None) as peer:
         call, close = ours(peer.path, "auto")
         try:
             r = measure(call, count)
         finally:
             close()
-    print(f"{'needlerig TmclBus, no wire delay':34s} {r['tps']:8.1f} {'':7s} {r['tps_all']:9.1f} {r['median_ms']:10.3f} "
-          f"{r['p99_ms']:8.3f}"
+    print(f"{'needlerig TmclBus, no wire delay':34s} {r['tps']:8.1f} {'':7s} {r['tps_all']:9.1f} "
+          f"{r['median_ms']:10.3f} {r['p99_ms']:8.3f}"
           "   (code path + pty overhead)")
     best = results["needlerig TmclBus (echo auto)"]["tps"] / limit
     print(f"needlerig at {100 * best:.1f}% of the wire limit (aim >= 90%)")

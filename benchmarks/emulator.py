@@ -108,7 +108,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer iterations (a few seconds)")
     args = ap.parse_args()
     n = 500 if args.quick else 5000
-    print(f"pty raw pyserial GAP round trips : {raw_pty_rate(n):9.0f} requests/s  (wire timing off, turnaround 0)")
+    print(f"pty raw pyserial GAP round trips : {raw_pty_rate(n):9.0f} requests/s  "
+          f"(wire timing off, turnaround 0)")
     print(f"pty via TmclBus                  : {tmclbus_rate('pty', n):9.0f} requests/s")
     print(f"tmclsim:// via TmclBus           : {tmclbus_rate('inprocess', n):9.0f} requests/s")
     print(f"bus model alone (feed)           : {feed_rate(n * 4):9.0f} requests/s")

@@ -63,8 +63,10 @@ def main() -> int:
     cases = {2: 10, 3: 10, 5: 5, 7: 3} if not args.quick else {2: 3, 3: 3, 5: 2, 7: 1}
     grid_step = 0.01 if not args.quick else 0.1
     aims = {3: 0.020, 5: 0.5, 7: 10.0}
-    print(f"radius {RADIUS_MM} mm, entry range {RANGE_MM} mm, free order, any bevel; grid search step {grid_step} mm")
-    print(f"{'n':>2} {'plans':>5} {'median s':>9} {'max s':>7} {'aim s':>6} {'x bracket mm':>12} {'grid s':>8} {'grid orders':>11} {'worse than grid':>15}")
+    print(f"radius {RADIUS_MM} mm, entry range {RANGE_MM} mm, free order, any bevel; "
+          f"grid search step {grid_step} mm")
+    print(f"{'n':>2} {'plans':>5} {'median s':>9} {'max s':>7} {'aim s':>6} {'x bracket mm':>12} "
+          f"{'grid s':>8} {'grid orders':>11} {'worse than grid':>15}")
     for n, count in cases.items():
         times, brackets, grid_times, worse, orders_used = [], [], [], 0, ""
         for _ in range(count):
@@ -95,7 +97,8 @@ def main() -> int:
                 worse += 1
         med = statistics.median(times)
         bracket = max(brackets) if brackets else float("nan")
-        print(f"{n:>2} {count:>5} {med:>9.4f} {max(times):>7.3f} {aims.get(n, float('nan')):>6} {bracket:>12.1e} {statistics.median(grid_times):>8.2f} {orders_used:>11} {worse:>15}")
+        print(f"{n:>2} {count:>5} {med:>9.4f} {max(times):>7.3f} {aims.get(n, float('nan')):>6} "
+              f"{bracket:>12.1e} {statistics.median(grid_times):>8.2f} {orders_used:>11} {worse:>15}")
     return 0
 
 

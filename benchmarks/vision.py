@@ -42,12 +42,14 @@ def random_scene(rng: np.random.Generator, seed: int) -> NeedleScene:
         angle = float(rng.uniform(30, 150))
         scene = NeedleScene(radius_mm=r, length_mm=length, insertion_angle_deg=angle,
                             bevel=str(rng.choice(["left", "right"])), port_x_mm=float(rng.uniform(20, 240)),
-                            noise_sigma=float(rng.uniform(1, 5)), illumination_change=float(rng.uniform(-0.1, 0.1)),
+                            noise_sigma=float(rng.uniform(1, 5)),
+                            illumination_change=float(rng.uniform(-0.1, 0.1)),
                             bubbles=int(rng.integers(0, 6)), seed=seed)
         from tests.support.vision_render import arc_point_mm, to_px
 
         pts = to_px(scene, arc_point_mm(scene, np.linspace(0, length, 50)))
-        if pts[:, 0].min() > 5 and pts[:, 0].max() < 634 and pts[:, 1].max() < 474 and pts[:, 1].min() >= 39.9:
+        if (pts[:, 0].min() > 5 and pts[:, 0].max() < 634
+                and pts[:, 1].max() < 474 and pts[:, 1].min() >= 39.9):
             return scene
 
 
@@ -68,7 +70,8 @@ def tip_errors(n: int, seed: int) -> tuple[np.ndarray, int]:
 def radius_errors(radius_mm: float, length_mm: float, n: int, noise: float, seed: int) -> np.ndarray:
     errs = []
     for i in range(n):
-        scene = NeedleScene(radius_mm=radius_mm, length_mm=length_mm, insertion_angle_deg=45.0 + 90.0 * (i % 7) / 6,
+        scene = NeedleScene(radius_mm=radius_mm, length_mm=length_mm,
+                            insertion_angle_deg=45.0 + 90.0 * (i % 7) / 6,
                             bevel="left" if i % 2 else "right", port_x_mm=60.0 + 20.0 * (i % 8),
                             noise_sigma=noise, illumination_change=0.05 * ((i % 3) - 1), bubbles=2,
                             seed=seed * 1000 + i)
@@ -135,7 +138,8 @@ def frames_per_second(duration_s: float) -> tuple[float, float]:
     detector = NeedleDetector(pair.reference, pair.port_px)
     detector.detect(pair.frame)
     rates = []
-    for fn in (lambda: detector.detect(pair.frame), lambda: detect_needle(pair.frame, pair.reference, pair.port_px)):
+    for fn in (lambda: detector.detect(pair.frame),
+               lambda: detect_needle(pair.frame, pair.reference, pair.port_px)):
         count, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < duration_s:
             fn()
@@ -156,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
           f"cv2 threads {cv2.getNumThreads()}")
 
     errs, failures = tip_errors(n_tip, args.seed)
-    print(f"tip error (renderer, {len(errs)} random arcs, {failures} not found): median {np.median(errs):.3f} px, "
+    print(f"tip error (renderer, {len(errs)} random arcs, {failures} not found): "
+          f"median {np.median(errs):.3f} px, "
           f"p95 {np.percentile(errs, 95):.3f} px, max {errs.max():.3f} px   [aim p95 <= 0.5]")
 
     sim = sim_camera_errors(5 if args.quick else 60)
@@ -182,8 +187,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {length:9g} " + "".join(f"{c:>16}" for c in cells))
     for noise in (1.0, 3.0, 5.0):
         e = radius_errors(150.0, 70.0, 3 * n_rad, noise, args.seed + 7)
-        print(f"70 mm arc of radius 150 mm, noise sigma {noise:g}: mean {e.mean():+.3f} %, std {e.std():.3f} %, "
-              f"p95 |err| {np.percentile(np.abs(e), 95):.3f} %   [aim <= 0.5]")
+        print(f"70 mm arc of radius 150 mm, noise sigma {noise:g}: mean {e.mean():+.3f} %, "
+              f"std {e.std():.3f} %, p95 |err| {np.percentile(np.abs(e), 95):.3f} %   [aim <= 0.5]")
 
     fps_prepared, fps_each = frames_per_second(1.0 if args.quick else 4.0)
     print(f"frames per second, one core: {fps_prepared:.0f} (NeedleDetector.detect, reference prepared), "

@@ -1,6 +1,6 @@
 # The real rig: two Trinamic single-axis drives on RS-485 (address 1 = linear insertion stage,
 # address 2 = needle rotation, 256 microsteps) and a USB camera above the phantom.
-# Load with needlerig.controller.rig_config.load_rig_config("examples/rig.yaml").
+# Load with needlerig.rig_config.load_rig_config("examples/rig.yaml").
 bus:
   port: /dev/ttyUSB0       # the USB-RS485 adapter
   baud: 115200

@@ -1,9 +1,8 @@
-"""needlerig: plan and run steerable flexible-needle insertions to several targets from one port."""
-import serial as _serial
+"""needlerig: plan and run steerable flexible-needle insertions to several targets from one port.
 
+Packages, each with one job: ``planner`` (pure geometry), ``protocol`` (TMCL on RS-485),
+``vision`` (camera, calibration, needle detection), ``procedure`` (the state machine and its
+phases, in-process), ``service`` (the daemon that owns the bus), ``clients`` (ctl and the menu),
+``sim_firmware`` (the emulated rig) and ``commands`` (one module per ``needlerig`` subcommand).
+"""
 __version__ = "0.1.0"
-
-# pyserial finds URL handlers by package: `tmclsim://` -> needlerig.sim_firmware.protocol_tmclsim,
-# imported only when such a URL is opened (the protocol code never knows which port it has).
-if "needlerig.sim_firmware" not in _serial.protocol_handler_packages:
-    _serial.protocol_handler_packages.append("needlerig.sim_firmware")

@@ -1,8 +1,9 @@
 """The ``needlerig`` command: one subcommand per job.
 
 Each subcommand lives in ``needlerig/commands/<name>.py`` and provides
-``add_arguments(parser)`` and ``run(args) -> int``. This module only dispatches, so a
-subcommand's dependencies are imported when it runs, not at start-up.
+``add_arguments(parser)`` and ``run(args) -> int``. This module dispatches (a subcommand's
+dependencies are imported when it runs, not at start-up) and holds the parsing helpers the
+subcommands share (numbers, the daemon's address).
 
 Exit codes shared by every subcommand: 0 ok, 2 bad input (argparse's own code too),
 other codes as each subcommand documents. Errors are one line on stderr, never a traceback.
@@ -16,8 +17,12 @@ import os
 import re
 import sys
 from collections.abc import Sequence
+from typing import Any
 
-from needlerig.errors import RigError
+from needlerig.errors import CommandError
+
+#: the highest TCP port number
+MAX_TCP_PORT = 65535
 
 #: subcommand -> (module under needlerig.commands, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -31,14 +36,6 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "ctl": ("ctl", "send one request to the rig service"),
     "menu": ("menu", "terminal menu for the rig service"),
 }
-
-
-class CommandError(RigError):
-    """Raised by a subcommand to exit with ``exit_code`` and a one-line message."""
-
-    def __init__(self, message: str, exit_code: int = 2) -> None:
-        self.exit_code = exit_code
-        super().__init__(message)
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -62,6 +59,32 @@ def parse_numbers(text: str, count: int | None = None, name: str = "value") -> l
         if v != v or v in (float("inf"), float("-inf")):
             raise CommandError(f"bad {name} {text!r}: values must be finite")
     return values
+
+
+def add_tcp_arguments(p: argparse.ArgumentParser) -> None:
+    """``--tcp PORT --token-file FILE``: the daemon's optional loopback TCP listener instead of the socket."""
+    p.add_argument("--tcp", type=int, metavar="PORT", help="connect to 127.0.0.1:PORT instead of --socket")
+    p.add_argument("--token-file", metavar="FILE", help="file holding the TCP token (needed with --tcp)")
+
+
+def address_of(args: argparse.Namespace) -> tuple[Any, str | None]:
+    """(address, token) from --socket or --tcp/--token-file; CommandError (exit 2) for bad values."""
+    if args.tcp is None:
+        if args.token_file:
+            raise CommandError("--token-file is for --tcp only")
+        return args.socket, None
+    if not 1 <= args.tcp <= MAX_TCP_PORT:
+        raise CommandError(f"bad --tcp {args.tcp!r}: a port 1..MAX_TCP_PORT")
+    if not args.token_file:
+        raise CommandError("--tcp needs --token-file")
+    try:
+        with open(args.token_file, encoding="utf-8") as f:
+            token = f.read().strip()
+    except OSError as exc:
+        raise CommandError(f"bad --token-file {args.token_file!r}: {exc.strerror or exc}") from None
+    if not token:
+        raise CommandError(f"bad --token-file {args.token_file!r}: empty")
+    return ("127.0.0.1", args.tcp), token
 
 
 def _available() -> dict[str, tuple[str, str]]:

@@ -5,6 +5,8 @@ built-in base where one fits, so callers may catch either.
 """
 from __future__ import annotations
 
+from typing import Any
+
 
 class RigError(Exception):
     """Root of every needlerig error."""
@@ -82,3 +84,80 @@ class GuardError(RigError):
 
 class InfeasiblePlanError(PlanError):
     """The input is valid but no plan reaches every target under the constraints."""
+
+
+class StallError(MoveTimeout):
+    """An axis made no progress towards its target for the stall time (it is stalled)."""
+
+
+class PositionLost(RigError):
+    """A drive's position can no longer be trusted (it rebooted, or its counter disagrees with the journal)."""
+
+
+# ---------------------------------------------------------------------- the procedure's state machine
+class TriggerError(RigError):
+    """A trigger is unknown, or not allowed in the current state (nothing happened).
+
+    ``state`` is the machine's state (a ``needlerig.procedure.states.State``), ``allowed`` the
+    triggers allowed in it.
+    """
+
+    def __init__(self, message: str, trigger: str, state: Any, allowed: tuple[str, ...]) -> None:
+        self.trigger = trigger
+        self.state = state
+        self.allowed = allowed
+        super().__init__(message)
+
+
+class GuardRefused(GuardError):
+    """A guard refused a trigger; ``.guard`` names it and ``.refusal`` is the machine's event (nothing happened)."""
+
+    def __init__(self, refusal: Any) -> None:
+        self.refusal = refusal
+        self.trigger = refusal.trigger
+        self.state = refusal.state
+        self.guard = refusal.guard
+        super().__init__(refusal.message)
+
+
+# ---------------------------------------------------------------------- the journal
+class JournalError(RigError):
+    """The journal cannot be opened, written or interpreted."""
+
+
+class JournalCorrupt(JournalError):
+    """A line before the last one is damaged; ``.line`` is its 1-based number."""
+
+    def __init__(self, message: str, line: int) -> None:
+        self.line = line
+        super().__init__(message)
+
+
+# ---------------------------------------------------------------------- the daemon and its clients
+class ProtocolError(RigError):
+    """A control request is invalid; ``code`` is a ``needlerig.service.protocol.ErrorCode`` string."""
+
+    def __init__(self, code: str, message: str, request_id: Any = None) -> None:
+        self.code = code
+        self.request_id = request_id
+        super().__init__(message)
+
+
+class ControlError(RigError):
+    """The daemon answered with an error, or could not be reached (``code`` "unreachable" or "timeout")."""
+
+    def __init__(self, code: str, message: str) -> None:
+        self.code = code
+        super().__init__(message)
+
+
+class DaemonError(RigError):
+    """The daemon cannot start (socket in use, bad permissions, bad options)."""
+
+
+class CommandError(RigError):
+    """Raised by a ``needlerig`` subcommand to exit with ``exit_code`` and a one-line message."""
+
+    def __init__(self, message: str, exit_code: int = 2) -> None:
+        self.exit_code = exit_code
+        super().__init__(message)

@@ -31,11 +31,13 @@ def plot_costs(grid_x: np.ndarray, curves: dict, plan: Plan | None, path: str | 
         if not np.any(np.isfinite(cost)):
             continue
         label = "-".join(f"P{t}" for t in order) + (" left" if bevel > 0 else " right")
-        (line,) = ax.plot(grid_x, np.where(np.isfinite(cost), cost, np.nan), styles[i % 4], lw=1.2, label=label)
+        (line,) = ax.plot(grid_x, np.where(np.isfinite(cost), cost, np.nan), styles[i % 4], lw=1.2,
+                          label=label)
         k = int(np.argmin(cost))
         ax.plot(grid_x[k], cost[k], "o", color=line.get_color(), ms=4)
     if plan is not None:
-        ax.plot(plan.entry_mm[0], plan.tissue_damage_mm, "k*", ms=11, label=f"optimum {plan.tissue_damage_mm:.2f} mm")
+        ax.plot(plan.entry_mm[0], plan.tissue_damage_mm, "k*", ms=11,
+                label=f"optimum {plan.tissue_damage_mm:.2f} mm")
     ax.set_xlabel("port x (mm)")
     ax.set_ylabel("tissue damage (mm)")
     ax.set_title("Tissue damage against port position")
@@ -46,7 +48,8 @@ def plot_costs(grid_x: np.ndarray, curves: dict, plan: Plan | None, path: str | 
     plt.close(fig)
 
 
-def plot_plan(plan: Plan, path: str | Path, *, measured_mm: list | None = None, title: str | None = None) -> None:
+def plot_plan(plan: Plan, path: str | Path, *, measured_mm: list | None = None,
+              title: str | None = None) -> None:
     """The plan in the tissue frame: port, insertion arcs (solid), retractions (dashed),
     turning points, targets and a 10 mm scale bar; y grows downwards as in the camera view."""
     plt = _pyplot()
@@ -66,10 +69,14 @@ def plot_plan(plan: Plan, path: str | Path, *, measured_mm: list | None = None, 
             continue
         pts = []
         for b in np.linspace(0.0, step.length_mm, 60):
-            pose, _ = simulate(plan.entry_mm, plan.insertion_angle_deg, plan.initial_bevel, steps[:i] + [Step("retract", length_mm=float(b))], plan.radius_mm)[-1]
+            pose, _ = simulate(plan.entry_mm, plan.insertion_angle_deg, plan.initial_bevel,
+                               steps[:i] + [Step("retract", length_mm=float(b))], plan.radius_mm)[-1]
             pts.append((pose.x, pose.y))
         pts = np.array(pts)
-        ax.plot(pts[:, 0], pts[:, 1], "--", color="C1", lw=2.2, label="retraction" if i == steps.index(step) and not any(s.op == "retract" for s in steps[:i]) else None)
+        ax.plot(pts[:, 0], pts[:, 1], "--", color="C1", lw=2.2,
+                label=("retraction"
+                       if i == steps.index(step) and not any(s.op == "retract" for s in steps[:i])
+                       else None))
     xs = [p[0] for p in plan.targets_mm]
     ys = [p[1] for p in plan.targets_mm]
     ax.plot(xs, ys, "rx", ms=9, mew=2, label="targets")
@@ -80,13 +87,15 @@ def plot_plan(plan: Plan, path: str | Path, *, measured_mm: list | None = None, 
         ax.plot(t[:, 0], t[:, 1], "o", mfc="none", mec="C2", ms=8, mew=1.5, label="turning points")
     ax.plot(*plan.entry_mm, "k^", ms=10, label="port")
     h = math.radians(plan.insertion_angle_deg)
-    ax.plot([plan.entry_mm[0] - 15 * math.cos(h), plan.entry_mm[0]], [-15 * math.sin(h), 0], "k-", lw=4, alpha=0.5)
+    ax.plot([plan.entry_mm[0] - 15 * math.cos(h), plan.entry_mm[0]], [-15 * math.sin(h), 0], "k-", lw=4,
+            alpha=0.5)
     if measured_mm:
         m = np.array(measured_mm, dtype=float)
         ax.plot(m[:, 0], m[:, 1], "+", color="m", ms=10, mew=1.5, label="measured tips")
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_aspect("equal")
-    pts_all = np.array([p for a in arcs for p in (a.start_mm, a.end_mm)] + list(plan.targets_mm) + [(plan.entry_mm[0], -15.0)])
+    pts_all = np.array([p for a in arcs for p in (a.start_mm, a.end_mm)] + list(plan.targets_mm)
+                       + [(plan.entry_mm[0], -15.0)])
     (x_lo, y_lo), (x_hi, y_hi) = pts_all.min(axis=0), pts_all.max(axis=0)
     span = max(x_hi - x_lo, y_hi - y_lo) * 1.15 + 10.0
     cx, cy = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)

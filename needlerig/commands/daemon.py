@@ -11,29 +11,29 @@ from __future__ import annotations
 import argparse
 import logging
 
-from needlerig.cli import CommandError
+from needlerig.errors import CommandError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", required=True, metavar="YAML", help="the rig config (bus, axes, journal, control)")
+    p.add_argument("--config", required=True, metavar="YAML",
+                   help="the rig config (bus, axes, journal, control)")
     p.add_argument("--socket", metavar="PATH", help="control socket path (default: control.socket_path)")
     p.add_argument("--port", metavar="URL", help="serial port or URL of the bus (default: bus.port)")
     p.add_argument("--out", metavar="DIR", help="save overlays and plots of each phase here")
-    p.add_argument("--watchdog", type=float, default=1.0, metavar="S",
+    p.add_argument("--watchdog", type=float, default=1.0, metavar="S",  # = service.rig_service.WATCHDOG_S
                    help="seconds between boot-marker checks of the drives (0: off; default 1)")
     p.add_argument("--verbose", action="store_true", help="debug logging")
 
 
 def run(args: argparse.Namespace) -> int:
-    from needlerig.controller.control_server import DaemonError
-    from needlerig.controller.daemon import DaemonOptions, run_daemon, setup_logging
-    from needlerig.errors import ConfigError, RigError
+    from needlerig.errors import ConfigError, DaemonError, RigError
+    from needlerig.service.daemon import DaemonOptions, run_daemon, setup_logging
 
     if args.watchdog < 0 or args.watchdog != args.watchdog:
         raise CommandError(f"bad --watchdog {args.watchdog!r}: must be >= 0")
     setup_logging(logging.DEBUG if args.verbose else logging.INFO)
-    options = DaemonOptions(config_path=args.config, socket_path=args.socket, port=args.port, out_dir=args.out,
-                            watchdog_s=args.watchdog)
+    options = DaemonOptions(config_path=args.config, socket_path=args.socket, port=args.port,
+                            out_dir=args.out, watchdog_s=args.watchdog)
     try:
         return run_daemon(options)
     except ConfigError as exc:

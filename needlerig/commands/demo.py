@@ -17,11 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from needlerig.cli import CommandError, parse_numbers
+from needlerig.cli import parse_numbers
+from needlerig.errors import CommandError
 
 EXAMPLE_1_TARGETS_MM: tuple[tuple[float, float], ...] = ((89.1, 68.2), (102.4, 64.0))
 #: the embedded default: the emulated rig's config shipped inside the package
@@ -31,7 +31,8 @@ _DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "data" / "sim.yaml"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=str(_DEFAULT_CONFIG), metavar="YAML",
-                   help="rig config with a sim: section (default: the embedded emulated rig, examples/sim.yaml)")
+                   help="rig config with a sim: section (default: the embedded emulated rig, "
+                        "examples/sim.yaml)")
     p.add_argument("--target", action="append", nargs="+", metavar="X,Y",
                    help="target in tissue mm (repeatable; default: the paper's Example 1)")
     p.add_argument("--open-loop", action="store_true", help="the paper's open loop (no re-planning)")
@@ -39,88 +40,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
     p.add_argument("--out", metavar="DIR", help="write overlays, plots and the journal here")
     p.add_argument("--true-radius", type=float, metavar="MM", help="the needle's real radius of curvature")
-    p.add_argument("--nominal-radius", type=float, metavar="MM", help="the radius the rig believes before calibration")
-    p.add_argument("--placement-sigma", type=float, metavar="MM", help="port placement error (standard deviation)")
-    p.add_argument("--angle-sigma", type=float, metavar="DEG", help="insertion angle error (standard deviation)")
+    p.add_argument("--nominal-radius", type=float, metavar="MM",
+                   help="the radius the rig believes before calibration")
+    p.add_argument("--placement-sigma", type=float, metavar="MM",
+                   help="port placement error (standard deviation)")
+    p.add_argument("--angle-sigma", type=float, metavar="DEG",
+                   help="insertion angle error (standard deviation)")
     p.add_argument("--curvature-noise", type=float, metavar="SIGMA", help="relative curvature noise")
     p.add_argument("--quiet", action="store_true", help="print only the report table")
-
-
-@dataclass(frozen=True)
-class Disturbances:
-    """Overrides of the emulated needle (None: keep the config's value)."""
-
-    true_radius_mm: float | None = None
-    placement_sigma_mm: float | None = None
-    angle_sigma_deg: float | None = None
-    curvature_noise: float | None = None
-    seed: int | None = None
-
-
-def apply_disturbances(config: Any, d: Disturbances) -> Any:
-    """The RigConfig with the sim's needle (and seeds) overridden; the camera shows no target markers
-    (a marker under the tip would bias the detection)."""
-    sim = config.sim
-    needle = sim.needle
-    changes: dict[str, Any] = {}
-    if d.true_radius_mm is not None:
-        changes["true_radius_mm"] = d.true_radius_mm
-    if d.placement_sigma_mm is not None:
-        changes["placement_sigma_x_mm"] = d.placement_sigma_mm
-    if d.angle_sigma_deg is not None:
-        changes["placement_sigma_angle_deg"] = d.angle_sigma_deg
-    if d.curvature_noise is not None:
-        changes["curvature_noise_rel"] = d.curvature_noise
-    camera = replace(sim.camera, show_targets=False, targets_mm=())
-    if d.seed is not None:
-        changes["seed"] = d.seed
-        camera = replace(camera, seed=d.seed + 11)
-    try:
-        needle = replace(needle, **changes)
-    except ValueError as exc:
-        raise CommandError(f"bad disturbance: {exc}", 2) from None
-    return config.with_sim(replace(sim, needle=needle, camera=camera))
-
-
-def start_on_emulator(config: Any, *, transport: str = "pty", out_dir: str | Path | None = None,
-                      journal_path: str | Path | None = None, progress: Callable[[str], None] | None = None):
-    """Start the emulator (``config.sim``) with a stepped clock and a Procedure on it; returns
-    (procedure, sim). ``transport`` "pty" (the real serial path over a pseudo-terminal) or
-    "inprocess" (tmclsim://). The caller closes both (``proc.close(); sim.stop()``)."""
-    from needlerig.clock import FakeClock
-    from needlerig.controller.journal import Journal
-    from needlerig.controller.procedure import Procedure
-    from needlerig.sim_firmware import SimRig
-
-    clock = FakeClock()
-    sim = SimRig.start(config.sim, transport=transport, clock=clock)
-    try:
-        journal = None
-        if journal_path is not None:
-            Path(journal_path).parent.mkdir(parents=True, exist_ok=True)
-            journal = Journal.open(journal_path)
-        proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal, out_dir=out_dir,
-                         on_progress=progress)
-        proc._own_journal = journal is not None  # the procedure closes it
-    except BaseException:
-        sim.stop()
-        raise
-    return proc, sim
-
-
-def run_on_emulator(config: Any, *, targets_mm: Any, transport: str = "pty", out_dir: str | Path | None = None,
-                    journal_path: str | Path | None = None, progress: Callable[[str], None] | None = None):
-    """Run the whole procedure on a fresh emulator (see :func:`start_on_emulator`); returns
-    (report, procedure, sim), both already closed."""
-    proc, sim = start_on_emulator(config, transport=transport, out_dir=out_dir, journal_path=journal_path,
-                                  progress=progress)
-    try:
-        proc.targets_mm = tuple((float(x), float(y)) for x, y in targets_mm)
-        report = proc.run_all()
-        return report, proc, sim
-    finally:
-        proc.close()
-        sim.stop()
 
 
 def _targets(args: argparse.Namespace, config: Any) -> tuple[tuple[float, float], ...]:
@@ -131,8 +58,9 @@ def _targets(args: argparse.Namespace, config: Any) -> tuple[tuple[float, float]
 
 
 def run(args: argparse.Namespace) -> int:
-    from needlerig.controller.rig_config import load_rig_config
     from needlerig.errors import ConfigError, RigError
+    from needlerig.procedure.emulated import Disturbances, apply_disturbances, run_on_emulator
+    from needlerig.rig_config import load_rig_config
 
     path = Path(args.config)
     try:
@@ -147,8 +75,11 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"bad --{name.replace('_', '-')} {v!r}: must be a number > 0"
                                + ("" if name.endswith("radius") else " or 0"), 2)
     targets = _targets(args, config)
-    config = apply_disturbances(config, Disturbances(args.true_radius, args.placement_sigma, args.angle_sigma,
-                                                     args.curvature_noise, args.seed))
+    try:
+        config = apply_disturbances(config, Disturbances(args.true_radius, args.placement_sigma,
+                                                         args.angle_sigma, args.curvature_noise, args.seed))
+    except ValueError as exc:
+        raise CommandError(f"bad disturbance: {exc}", 2) from None
     changes: dict[str, Any] = {"closed_loop": not args.open_loop}
     if args.nominal_radius is not None:
         changes["nominal_radius_mm"] = args.nominal_radius
@@ -160,12 +91,15 @@ def run(args: argparse.Namespace) -> int:
     say = (lambda text: None) if args.quiet else (lambda text: print(text, flush=True))
     if not args.quiet:
         n = config.sim.needle
-        print(f"emulated rig: true radius {n.true_radius_mm:g} mm, nominal {config.procedure.nominal_radius_mm:g} mm, "
-              f"placement sigma {n.placement_sigma_x_mm:g} mm / {n.placement_sigma_angle_deg:g} deg, curvature noise "
-              f"{n.curvature_noise_rel:g}; {'closed' if config.procedure.closed_loop else 'open'} loop", flush=True)
+        print(f"emulated rig: true radius {n.true_radius_mm:g} mm, "
+              f"nominal {config.procedure.nominal_radius_mm:g} mm, "
+              f"placement sigma {n.placement_sigma_x_mm:g} mm / {n.placement_sigma_angle_deg:g} deg, "
+              f"curvature noise {n.curvature_noise_rel:g}; "
+              f"{'closed' if config.procedure.closed_loop else 'open'} loop", flush=True)
     try:
         report, _, _ = run_on_emulator(config, targets_mm=targets, out_dir=out,
-                                       journal_path=None if out is None else out / "journal.jsonl", progress=say)
+                                       journal_path=None if out is None else out / "journal.jsonl",
+                                       progress=say)
     except (RigError, OSError) as exc:
         raise CommandError(f"demo failed: {exc}", 1) from None
     print(report.table())
@@ -180,10 +114,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _target_problem(config: Any, targets: Any) -> str | None:
-    from needlerig.controller.procedure import Procedure
+    """The procedure's own target check (needlerig.tissue), with the radius believed before calibration."""
+    from needlerig.tissue import target_problem
 
-    class _Probe:  # the procedure's own validation, without a rig
-        p = config.procedure
-        radius_mm = None
-
-    return Procedure.target_problem(_Probe(), targets)  # type: ignore[arg-type]
+    p = config.procedure
+    return target_problem(targets, p.phantom, entry_range_mm=tuple(p.entry_range_mm),
+                          radius_mm=p.nominal_radius_mm)

@@ -9,26 +9,23 @@ from __future__ import annotations
 
 import argparse
 
-from needlerig.cli import CommandError
-
-DEFAULT_SOCKET = "/run/needlerig/control.sock"
+from needlerig.cli import add_tcp_arguments, address_of
+from needlerig.errors import CommandError
+from needlerig.service.protocol import DEFAULT_SOCKET_PATH
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--socket", default=DEFAULT_SOCKET, metavar="PATH",
-                   help=f"the daemon's control socket (default {DEFAULT_SOCKET})")
+    p.add_argument("--socket", default=DEFAULT_SOCKET_PATH, metavar="PATH",
+                   help=f"the daemon's control socket (default {DEFAULT_SOCKET_PATH})")
     p.add_argument("--reconnect", type=float, default=0.5, metavar="S",
                    help="seconds between reconnection attempts when the daemon is gone (default 0.5)")
     p.add_argument("--give-up", type=float, default=None, metavar="S",
                    help="stop reconnecting after S seconds (default: never on a terminal, 30 from a pipe)")
-    from needlerig.commands.ctl import add_tcp_arguments
-
     add_tcp_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
-    from needlerig.commands.ctl import address_of
-    from needlerig.controller.menu import Menu
+    from needlerig.clients.menu import Menu
 
     if not args.reconnect > 0:
         raise CommandError(f"bad --reconnect {args.reconnect!r}: must be > 0")

@@ -9,19 +9,22 @@ import json
 import sys
 from dataclasses import dataclass
 
-from needlerig.cli import CommandError, parse_numbers
+from needlerig.cli import parse_numbers
+from needlerig.errors import CommandError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--radius", type=float, metavar="MM", help="needle radius of curvature (mm)")
     p.add_argument("--target", action="append", metavar="X,Y", help="target in mm (repeat; numbered from 1)")
-    p.add_argument("--targets-file", metavar="YAML", help="targets_mm (and optionally radius_mm, entry_range_mm) from a file")
+    p.add_argument("--targets-file", metavar="YAML",
+                   help="targets_mm (and optionally radius_mm, entry_range_mm) from a file")
     p.add_argument("--entry-range", metavar="MIN,MAX", help="allowed port x range (mm)")
     p.add_argument("--order", default="best", help="'best' or a visiting order such as 2,1")
     p.add_argument("--bevel", default="any", choices=["any", "left", "right"], help="initial curving side")
     p.add_argument("--angle-range", metavar="MIN,MAX", help="allowed insertion angle (deg, CCW from +x)")
     p.add_argument("--max-depth", type=float, metavar="MM", help="maximum needle length in the tissue (mm)")
-    p.add_argument("--min-turn-depth", type=float, metavar="MM", help="minimum depth y of turning points (mm)")
+    p.add_argument("--min-turn-depth", type=float, metavar="MM",
+                   help="minimum depth y of turning points (mm)")
     p.add_argument("--json", action="store_true", help="print the plan as JSON")
     p.add_argument("--plot", metavar="PNG", help="write the cost against port position")
     p.add_argument("--overlay", metavar="PNG", help="write the plan drawn in the tissue frame")

@@ -12,7 +12,7 @@ import signal
 import sys
 import threading
 
-from needlerig.cli import CommandError
+from needlerig.errors import CommandError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

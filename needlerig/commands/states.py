@@ -13,7 +13,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from needlerig.controller.machine import PROCEDURE_TRANSITIONS as TRANSITIONS, to_mermaid
+    from needlerig.procedure.states import PROCEDURE_TRANSITIONS as TRANSITIONS
+    from needlerig.procedure.states import to_mermaid
 
     table = tuple(replace(spec, guards=()) for spec in TRANSITIONS) if args.no_guards else TRANSITIONS
     text = to_mermaid(table)

@@ -25,20 +25,22 @@ _COMMAND_ALIASES = {"firmware_version": 136, "version": 136, "get_firmware_versi
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--port", required=True, help="serial port or pyserial URL (/dev/ttyUSB0, socket://h:p, tmclsim://)")
+    parser.add_argument("--port", required=True,
+                        help="serial port or pyserial URL (/dev/ttyUSB0, socket://h:p, tmclsim://)")
     parser.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
     parser.add_argument("--echo", choices=("auto", "on", "off"), default="auto",
                         help="adapter echo handling (default auto)")
     parser.add_argument("--timeout", type=float, default=0.2, help="reply timeout in seconds (default 0.2)")
     parser.add_argument("--retries", type=int, default=2,
                         help="extra attempts for idempotent requests (default 2)")
-    parser.add_argument("--max-address", type=int, default=16, help="scan: highest module address (default 16)")
+    parser.add_argument("--max-address", type=int, default=16,
+                        help="scan: highest module address (default 16)")
     parser.add_argument("words", nargs="*", metavar="ADDRESS COMMAND TYPE MOTOR VALUE | scan",
                         help="one request, or 'scan'")
 
 
 def _int(text: str, what: str) -> int:
-    from needlerig.cli import CommandError
+    from needlerig.errors import CommandError
 
     try:
         return int(text, 0)
@@ -46,8 +48,9 @@ def _int(text: str, what: str) -> int:
         raise CommandError(f"bad {what} {text!r}: expected an integer") from None
 
 
-def _by_name(text: str, what: str, enums: tuple[type[enum.IntEnum], ...], aliases: dict[str, int] | None = None) -> int:
-    from needlerig.cli import CommandError
+def _by_name(text: str, what: str, enums: tuple[type[enum.IntEnum], ...],
+             aliases: dict[str, int] | None = None) -> int:
+    from needlerig.errors import CommandError
 
     if text.lstrip("+-").isdigit() or text.lower().startswith(("0x", "-0x")):
         return _int(text, what)
@@ -66,12 +69,19 @@ def _by_name(text: str, what: str, enums: tuple[type[enum.IntEnum], ...], aliase
 
 def parse_request(words: list[str]) -> Any:
     """``[ADDRESS, COMMAND, TYPE, MOTOR, VALUE]`` (numbers or names) -> Request."""
-    from needlerig.cli import CommandError
-    from needlerig.errors import LimitError
-    from needlerig.protocol.tmcl import AxisParameter, Command, FirmwareVersionType, GlobalBank, MoveType, Request
+    from needlerig.errors import CommandError, LimitError
+    from needlerig.protocol.tmcl import (
+        AxisParameter,
+        Command,
+        FirmwareVersionType,
+        GlobalBank,
+        MoveType,
+        Request,
+    )
 
     if len(words) != 5:
-        raise CommandError(f"expected ADDRESS COMMAND TYPE MOTOR VALUE or 'scan', got {' '.join(words) or 'nothing'!r}")
+        raise CommandError(f"expected ADDRESS COMMAND TYPE MOTOR VALUE or 'scan', "
+                           f"got {' '.join(words) or 'nothing'!r}")
     address = _int(words[0], "ADDRESS")
     command = _by_name(words[1], "COMMAND", (Command,), _COMMAND_ALIASES)
     type_enums: dict[int, tuple[type[enum.IntEnum], ...]] = {
@@ -90,14 +100,15 @@ def parse_request(words: list[str]) -> Any:
 
 
 def _open_bus(args: argparse.Namespace, **overrides: Any) -> Any:
-    from needlerig.cli import CommandError
+    from needlerig.errors import CommandError
     from needlerig.protocol.bus import PortError, TmclBus
 
     if not args.timeout > 0:
         raise CommandError(f"bad --timeout {args.timeout!r}: must be > 0")
     if args.retries < 0:
         raise CommandError(f"bad --retries {args.retries!r}: must be >= 0")
-    kwargs: dict[str, Any] = dict(baudrate=args.baud, echo=args.echo, timeout_s=args.timeout, retries=args.retries)
+    kwargs: dict[str, Any] = dict(baudrate=args.baud, echo=args.echo, timeout_s=args.timeout,
+                                  retries=args.retries)
     kwargs.update(overrides)
     try:
         return TmclBus(args.port, **kwargs)
@@ -119,8 +130,7 @@ def _reply_json(reply: Any) -> str:
 
 
 def _send(args: argparse.Namespace) -> int:
-    from needlerig.cli import CommandError
-    from needlerig.errors import FrameError, TmclTimeout
+    from needlerig.errors import CommandError, FrameError, TmclTimeout
     from needlerig.protocol.bus import PortError
     from needlerig.protocol.tmcl import Reply, Status
 
@@ -141,8 +151,7 @@ def _send(args: argparse.Namespace) -> int:
 
 
 def _scan(args: argparse.Namespace) -> int:
-    from needlerig.cli import CommandError
-    from needlerig.errors import FrameError, TmclStatusError, TmclTimeout
+    from needlerig.errors import CommandError, FrameError, TmclStatusError, TmclTimeout
     from needlerig.protocol.tmcl import Command, FirmwareVersionType, Request, VersionReply
 
     if len(args.words) != 1:
@@ -163,14 +172,16 @@ def _scan(args: argparse.Namespace) -> int:
                 continue
             firmware: str | None
             try:
-                reply = bus.transact(Request(address, Command.GET_FIRMWARE_VERSION, FirmwareVersionType.ASCII, 0, 0))
+                reply = bus.transact(Request(address, Command.GET_FIRMWARE_VERSION,
+                                             FirmwareVersionType.ASCII, 0, 0))
                 firmware = reply.version if isinstance(reply, VersionReply) else None
             except (TmclTimeout, FrameError, TmclStatusError):
                 firmware = None
             print(json.dumps({"address": address, "firmware": firmware}), flush=True)
             found += 1
     if not found:
-        raise CommandError(f"no module answered at addresses 1..{args.max_address} on {args.port}", EXIT_NO_REPLY)
+        raise CommandError(f"no module answered at addresses 1..{args.max_address} on {args.port}",
+                           EXIT_NO_REPLY)
     return 0
 
 

@@ -14,7 +14,8 @@ import json
 import re
 from typing import Any
 
-from needlerig.cli import CommandError, parse_numbers
+from needlerig.cli import parse_numbers
+from needlerig.errors import CommandError
 
 EXIT_BAD_INPUT = 2
 EXIT_NOT_FOUND = 3
@@ -36,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     needle_args(tip)
     radius = sub.add_parser("radius", help="radius of curvature of the inserted needle")
     needle_args(radius)
-    radius.add_argument("--mm-per-px", required=True, type=str, help="image scale S: radius_mm = radius_px * S")
+    radius.add_argument("--mm-per-px", required=True, type=str,
+                        help="image scale S: radius_mm = radius_px * S")
     radius.add_argument("--ransac", action="store_true", help="reject outlying track points before the fit")
     cal = sub.add_parser("calibrate", help="camera calibration from a checkerboard image")
     cal.add_argument("--checkerboard", required=True, help="image of the checkerboard on the phantom")
@@ -44,8 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cal.add_argument("--pattern", default="9x6", help="inner corners per row x per column (default 9x6)")
     cal.add_argument("--out", required=True, help="YAML file to write")
     cal.add_argument("--origin-mm", default="0,0",
-                     help="tissue position X,Y (mm) of the board's top-left inner corner (default 0,0)")
-    cal.add_argument("--angle-deg", default="0", help="direction of the board's x axis in the tissue frame, deg")
+                     help="tissue position X,Y (mm) of the board's top-left inner corner "
+                          "(default 0,0)")
+    cal.add_argument("--angle-deg", default="0",
+                     help="direction of the board's x axis in the tissue frame, deg")
     cal.add_argument("--flip-y", action="store_true", help="the camera sees the tissue frame mirrored")
     cal.add_argument("--json", action="store_true", help="print JSON")
 
@@ -74,7 +78,8 @@ def _detect(args: argparse.Namespace) -> Any:
     port = parse_numbers(args.port, count=2, name="--port")
     inward = parse_numbers(args.into_tissue, count=2, name="--into-tissue")
     if inward[0] == 0 and inward[1] == 0:
-        raise CommandError(f"bad --into-tissue {args.into_tissue!r}: must be a non-zero direction", EXIT_BAD_INPUT)
+        raise CommandError(f"bad --into-tissue {args.into_tissue!r}: must be a non-zero direction",
+                           EXIT_BAD_INPUT)
     frame = _load(args.frame)
     reference = _load(args.reference)
     if frame.shape[:2] != reference.shape[:2]:

@@ -150,7 +150,8 @@ def first_arcs(
             if rejections is not None:
                 rejections.add(target_index, "first_side", int(np.count_nonzero(~ok_side)))
                 rejections.add(target_index, "first_angle", int(np.count_nonzero(ok_side & ~ok_angle)))
-                rejections.add(target_index, "first_depth", int(np.count_nonzero(ok_side & ok_angle & ~ok_depth)))
+                rejections.add(target_index, "first_depth",
+                               int(np.count_nonzero(ok_side & ok_angle & ~ok_depth)))
             if not np.any(keep):
                 continue
             arc = BodyArc(ox[keep], oy[keep], phi0[keep], sweep[keep], s)

@@ -22,7 +22,8 @@ class Pose:
 def center_of(pose: Pose, radius_mm: float, bevel: str) -> tuple[float, float]:
     """Centre of the circle the needle follows from ``pose`` when pushed with ``bevel``."""
     s = bevel_sign(bevel)
-    return (pose.x - s * radius_mm * math.sin(pose.heading_rad), pose.y + s * radius_mm * math.cos(pose.heading_rad))
+    return (pose.x - s * radius_mm * math.sin(pose.heading_rad),
+            pose.y + s * radius_mm * math.cos(pose.heading_rad))
 
 
 def advance(pose: Pose, length_mm: float, radius_mm: float, bevel: str) -> Pose:

@@ -53,7 +53,8 @@ class Step:
         op = d.get("op")
         if op == "insert":  # target None: an insertion that reaches no target (a correction)
             target = d.get("target")
-            return cls("insert", length_mm=float(d["length_mm"]), target=None if target is None else int(target))
+            return cls("insert", length_mm=float(d["length_mm"]),
+                       target=None if target is None else int(target))
         if op == "retract":
             return cls("retract", length_mm=float(d["length_mm"]))
         if op == "rotate":
@@ -81,7 +82,8 @@ class Arc:
         k = bevel_sign(self.bevel) / self.radius_mm
         h = math.radians(self.start_heading_deg)
         x0, y0 = self.start_mm
-        return (x0 + (math.sin(h + k * s_mm) - math.sin(h)) / k, y0 - (math.cos(h + k * s_mm) - math.cos(h)) / k)
+        return (x0 + (math.sin(h + k * s_mm) - math.sin(h)) / k,
+                y0 - (math.cos(h + k * s_mm) - math.cos(h)) / k)
 
     @property
     def end_mm(self) -> tuple[float, float]:
@@ -117,11 +119,13 @@ class Plan:
         from needlerig.planner.geometry import center_of, run_steps  # local: plan.py stays a value module
 
         arcs: list[Arc] = []
-        states = run_steps(self.entry_mm, self.insertion_angle_deg, self.initial_bevel, self.steps, self.radius_mm)
+        states = run_steps(self.entry_mm, self.insertion_angle_deg, self.initial_bevel, self.steps,
+                           self.radius_mm)
         for step, state in zip(self.steps, states):
             if step.op == "insert":  # an insert appends its segment to the body
                 start, bevel, length = state.body[-1]
-                arcs.append(Arc((start.x, start.y), math.degrees(start.heading_rad), length, bevel, center_of(start, self.radius_mm, bevel), self.radius_mm))
+                arcs.append(Arc((start.x, start.y), math.degrees(start.heading_rad), length, bevel,
+                                center_of(start, self.radius_mm, bevel), self.radius_mm))
         return arcs
 
     def to_dict(self) -> dict[str, Any]:

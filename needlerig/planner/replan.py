@@ -39,7 +39,8 @@ class Replan:
         }
 
 
-def body_after(entry_mm, angle_deg: float, bevel: Bevel, steps, radius_mm: float) -> tuple[list[tuple[Pose, Bevel, float]], Bevel]:
+def body_after(entry_mm, angle_deg: float, bevel: Bevel, steps,
+               radius_mm: float) -> tuple[list[tuple[Pose, Bevel, float]], Bevel]:
     """The needle body (segments: start pose, bevel, length) and the bevel after ``steps``."""
     try:
         states = run_steps(entry_mm, angle_deg, bevel, steps, radius_mm)
@@ -92,8 +93,8 @@ def replan(
     passes it by a small miss that no retract/rotate branch can repair). Besides
     retract-rotate-insert, a retraction onto an arc cut with the other bevel followed by a
     re-insertion without rotating is allowed: it is what a real needle off its planned body
-    often needs to reach a target the rotated branch can no longer reach. Raises InfeasiblePlanError if no remaining
-    plan exists on the real body.
+    often needs to reach a target the rotated branch can no longer reach. Raises
+    InfeasiblePlanError if no remaining plan exists on the real body.
     """
     if not radius_mm > 0 or not math.isfinite(radius_mm):
         raise PlanError(f"radius must be a finite number > 0 mm, got {radius_mm!r}")
@@ -106,8 +107,10 @@ def replan(
     if not body:
         raise PlanError("replan needs a needle in the tissue (no executed insertion)")
     limits = Limits(
-        max_depth_mm=math.inf if constraints is None or constraints.max_depth_mm is None else constraints.max_depth_mm,
-        min_turn_y_mm=-math.inf if constraints is None or constraints.min_turn_depth_mm is None else constraints.min_turn_depth_mm,
+        max_depth_mm=(math.inf if constraints is None or constraints.max_depth_mm is None
+                      else constraints.max_depth_mm),
+        min_turn_y_mm=(-math.inf if constraints is None or constraints.min_turn_depth_mm is None
+                       else constraints.min_turn_depth_mm),
     )
     root = _chain_of(body, bevel, entry_mm, angle_deg, radius_mm)
     best: tuple[float, list[Chain]] | None = None
@@ -142,7 +145,8 @@ def replan(
     steps: list[Step] = []
     for prev, cur in zip(path, path[1:]):
         if cur.choices[-1][0] == CONTINUE:
-            steps.append(Step("insert", length_mm=float(cur.damage[0] - prev.damage[0]), target=numbers[cur.visited[-1]]))
+            steps.append(Step("insert", length_mm=float(cur.damage[0] - prev.damage[0]),
+                              target=numbers[cur.visited[-1]]))
             continue
         more, _ = transition_steps(prev, cur, radius_mm, numbers[cur.visited[-1]])
         steps.extend(more)
@@ -165,7 +169,8 @@ def replan(
 CONTINUE = -2
 
 
-def _continue_to(chain: Chain, target, t: int, radius_mm: float, limits: Limits, tol_mm: float) -> Chain | None:
+def _continue_to(chain: Chain, target, t: int, radius_mm: float, limits: Limits,
+                 tol_mm: float) -> Chain | None:
     """The chain that inserts further on the current arc to its closest point to ``target``."""
     r = radius_mm
     last = chain.arcs[-1]
@@ -193,7 +198,8 @@ def _normalise_after(executed: list[Step], steps: list[Step], locate) -> list[St
     """Normalise only the new steps (an insert that covers a target must be a new one)."""
     n = len(executed)
     # normalise the whole sequence, then keep the part after what was executed when unchanged
-    merged = normalise(executed + steps, lambda cur, cover, target: locate(cur[n:], cover - n, target) if cover >= n else None)
+    merged = normalise(executed + steps,
+                       lambda cur, cover, target: locate(cur[n:], cover - n, target) if cover >= n else None)
     if merged[:n] == executed:
         return merged[n:]
     return steps

@@ -5,8 +5,9 @@
    its partial damage exceeds the best complete plan found so far (plus a margin that covers
    what the grid may miss between two points).
 2. Every grid minimum of every surviving branch is refined: interior minima by vectorised
-   zooming and a parabola through the flat bottom, minima at the edge of a branch's domain (where a solution ceases to exist, or a
-   constraint becomes active) by bisection onto the edge, to ``X_TOL_MM``.
+   zooming and a parabola through the flat bottom, minima at the edge of a branch's domain
+   (where a solution ceases to exist, or a constraint becomes active) by bisection onto the
+   edge, to ``X_TOL_MM``.
 """
 from __future__ import annotations
 
@@ -211,7 +212,8 @@ def _edge(fun: "BranchFunction", valid_x: float, invalid_x: float, tol: float) -
 
 
 def refine(
-    fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: float = X_TOL_MM, threshold_mm: float = math.inf
+    fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: float = X_TOL_MM,
+    threshold_mm: float = math.inf
 ) -> Optimum | None:
     """Refine every grid minimum of one branch whose grid cost is within ``threshold_mm``;
     return the best."""
@@ -281,11 +283,13 @@ def explain_infeasible(result: SearchResult, radius_mm: float) -> str:
         # the failing target is one that could not follow the deepest prefix
         failing = [t for (t, _reason) in counts if t not in result.deepest]
         target = min(failing) if failing else 0
-        reasons = {reason: c for (t, reason), c in counts.items() if t == target and not reason.startswith("first_")}
+        reasons = {reason: c for (t, reason), c in counts.items()
+                   if t == target and not reason.startswith("first_")}
         if not reasons:
             reasons = {reason: c for (t, reason), c in counts.items() if t == target}
     reason = max(reasons, key=reasons.get) if reasons else "first_far"
-    text = REASONS[reason].replace("2r", f"2r = {2 * radius_mm:g} mm").replace("3r", f"3r = {3 * radius_mm:g} mm")
+    text = (REASONS[reason].replace("2r", f"2r = {2 * radius_mm:g} mm")
+            .replace("3r", f"3r = {3 * radius_mm:g} mm"))
     if result.deepest:
         after = ", ".join(f"P{t + 1}" for t in result.deepest)
         return f"target P{target + 1} cannot be reached after {after}: {text}"
@@ -331,8 +335,10 @@ def _range(name: str, value, default: tuple[float, float]) -> tuple[float, float
 
 def _limits(constraints, angle_range) -> Limits:
     lo_deg, hi_deg = angle_range
-    max_depth = math.inf if constraints is None or constraints.max_depth_mm is None else float(constraints.max_depth_mm)
-    min_turn = -math.inf if constraints is None or constraints.min_turn_depth_mm is None else float(constraints.min_turn_depth_mm)
+    max_depth = (math.inf if constraints is None or constraints.max_depth_mm is None
+                 else float(constraints.max_depth_mm))
+    min_turn = (-math.inf if constraints is None or constraints.min_turn_depth_mm is None
+                else float(constraints.min_turn_depth_mm))
     if not max_depth > 0:
         raise PlanError(f"max depth must be > 0 mm, got {max_depth!r}")
     return Limits(math.radians(lo_deg), math.radians(hi_deg), max_depth, min_turn)
@@ -377,14 +383,16 @@ class Problem:
         return grid_for(lo, hi) if hi > lo else np.array([lo])
 
 
-def make_problem(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any", constraints=None) -> Problem:
+def make_problem(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any",
+                 constraints=None) -> Problem:
     targets, r = _validate(targets_mm, radius_mm)
     default_range = (float(targets[:, 0].min() - 2 * r), float(targets[:, 0].max() + 2 * r))
     if entry_range_mm is None and constraints is not None:
         entry_range_mm = constraints.entry_range_mm
     entry = _range("entry range", entry_range_mm, default_range)
     angle = _range("angle range", None if constraints is None else constraints.angle_range_deg, (0.0, 180.0))
-    return Problem(targets, r, entry, _limits(constraints, angle), _orders(order, len(targets)), _bevels(bevel))
+    return Problem(targets, r, entry, _limits(constraints, angle), _orders(order, len(targets)),
+                   _bevels(bevel))
 
 
 def solve(problem: Problem, *, margin_mm: float | None = None) -> tuple[SearchResult, Optimum | None]:
@@ -394,14 +402,16 @@ def solve(problem: Problem, *, margin_mm: float | None = None) -> tuple[SearchRe
     spacing = (hi - lo) / max(grid.size - 1, 1)
     if margin_mm is None:
         margin_mm = max(0.5, 20.0 * spacing)
-    result = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders, problem.bevels, margin_mm)
+    result = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders,
+                              problem.bevels, margin_mm)
     best: Optimum | None = None
     for branch, lanes, damage in sorted(result.leaves, key=lambda item: float(item[2].min())):
         if best is not None and float(damage.min()) > best.damage_mm + margin_mm:
             continue
         fun = BranchFunction(branch, problem.targets, problem.radius_mm, problem.limits)
         bound = (best.damage_mm if best is not None else float(damage.min())) + margin_mm
-        opt = refine(fun, grid, lanes, threshold_mm=bound) if grid.size > 1 else Optimum(branch, lo, float(damage.min()), 0.0)
+        opt = (refine(fun, grid, lanes, threshold_mm=bound) if grid.size > 1
+               else Optimum(branch, lo, float(damage.min()), 0.0))
         if opt is not None and (best is None or opt.damage_mm < best.damage_mm):
             best = opt
     result.best = best
@@ -419,25 +429,31 @@ def plan(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any
     """
     from needlerig.planner.steps import build_plan
 
-    problem = make_problem(targets_mm, radius_mm, entry_range_mm=entry_range_mm, order=order, bevel=bevel, constraints=constraints)
+    problem = make_problem(targets_mm, radius_mm, entry_range_mm=entry_range_mm, order=order, bevel=bevel,
+                           constraints=constraints)
     result, best = solve(problem)
     if best is None:
-        why = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, problem.grid(), problem.orders, problem.bevels, math.inf, explain=True)
+        why = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, problem.grid(),
+                               problem.orders, problem.bevels, math.inf, explain=True)
         raise InfeasiblePlanError(explain_infeasible(why, problem.radius_mm))
     b = best.branch
-    built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel, b.choices, best.x_mm, reorder=problem.orders is None)
-    built.extras.update({"x_precision_mm": float(best.x_bracket_mm), "grid_points": int(result.grid_x.size), "nodes": result.evaluated_nodes})
+    built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel,
+                       b.choices, best.x_mm, reorder=problem.orders is None)
+    built.extras.update({"x_precision_mm": float(best.x_bracket_mm), "grid_points": int(result.grid_x.size),
+                         "nodes": result.evaluated_nodes})
     return built
 
 
-def cost_curves(problem: Problem, max_orders: int = 24) -> tuple[np.ndarray, dict[tuple[tuple[int, ...], int], np.ndarray]]:
+def cost_curves(problem: Problem,
+                max_orders: int = 24) -> tuple[np.ndarray, dict[tuple[tuple[int, ...], int], np.ndarray]]:
     """Damage against port x on the grid for every (order, initial bevel): min over branches.
 
     Orders are 1-based in the keys. With more than ``max_orders`` orders only the best ones
     (by their grid minimum) are returned. Costs are inf where no branch exists.
     """
     grid = problem.grid()
-    result = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders, problem.bevels, math.inf)
+    result = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, problem.orders,
+                              problem.bevels, math.inf)
     curves: dict[tuple[tuple[int, ...], int], np.ndarray] = {}
     for branch, lanes, damage in result.leaves:
         key = (tuple(t + 1 for t in branch.visited), branch.first_bevel)

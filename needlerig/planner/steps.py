@@ -13,7 +13,7 @@ import numpy as np
 
 from needlerig.planner.chains import Chain, Limits, follow
 from needlerig.planner.geometry import Pose, run_steps
-from needlerig.planner.plan import BEVELS, Bevel, Plan, Step, flip
+from needlerig.planner.plan import BEVELS, Bevel, Plan, Step
 
 ZERO_MM = 1e-6
 #: inserts shorter than this after a rotation are candidates for reaching the target on the way
@@ -35,7 +35,8 @@ def raw_steps(chains: list[Chain], radius_mm: float) -> tuple[list[Step], list[t
     return steps, turning
 
 
-def transition_steps(prev: Chain, cur: Chain, radius_mm: float, target_number: int) -> tuple[list[Step], tuple[float, float]]:
+def transition_steps(prev: Chain, cur: Chain, radius_mm: float,
+                     target_number: int) -> tuple[list[Step], tuple[float, float]]:
     """Retract, rotate and insert steps from 1-lane chain ``prev`` to its extension ``cur``."""
     r = radius_mm
     j = cur.choices[-1][0]
@@ -77,7 +78,8 @@ def normalise(steps: list[Step], locate=None) -> list[Step]:
         changed = False
         depths = _depths(steps)
         for z, s in enumerate(steps):
-            if not (s.op == "insert" and (s.length_mm or 0.0) < SNAP_MM and z > 0 and steps[z - 1].op == "rotate"):
+            if not (s.op == "insert" and (s.length_mm or 0.0) < SNAP_MM and z > 0
+                    and steps[z - 1].op == "rotate"):
                 continue
             depth = depths[z]
             cover = None
@@ -97,12 +99,15 @@ def normalise(steps: list[Step], locate=None) -> list[Step]:
             if nxt_rot is not None and (nxt_ins is None or nxt_rot < nxt_ins):
                 # the next retraction no longer runs back over the dropped short insert,
                 # and the next rotation cancels the one before the dropped insert
-                if not (rest and rest[0].op == "retract" and (rest[0].length_mm or 0.0) >= (s.length_mm or 0.0)):
+                if not (rest and rest[0].op == "retract"
+                        and (rest[0].length_mm or 0.0) >= (s.length_mm or 0.0)):
                     continue
-                rest = [Step("retract", length_mm=(rest[0].length_mm or 0.0) - (s.length_mm or 0.0))] + rest[1:nxt_rot] + rest[nxt_rot + 1 :]
+                rest = ([Step("retract", length_mm=(rest[0].length_mm or 0.0) - (s.length_mm or 0.0))]
+                        + rest[1:nxt_rot] + rest[nxt_rot + 1 :])
             elif nxt_ins is not None:
                 continue
-            split = [Step("insert", length_mm=head, target=s.target), Step("insert", length_mm=c.length_mm - head, target=c.target)]
+            split = [Step("insert", length_mm=head, target=s.target),
+                     Step("insert", length_mm=c.length_mm - head, target=c.target)]
             steps = steps[:cover] + split + steps[cover + 1 : z - 1] + rest
             while steps and steps[-1].op == "retract":
                 steps.pop()
@@ -125,7 +130,8 @@ def normalise(steps: list[Step], locate=None) -> list[Step]:
     return steps
 
 
-def arc_position(start: Pose, bevel: Bevel, radius_mm: float, point: tuple[float, float], length_mm: float) -> float | None:
+def arc_position(start: Pose, bevel: Bevel, radius_mm: float, point: tuple[float, float],
+                 length_mm: float) -> float | None:
     """Arc length from ``start`` at which the arc passes through ``point`` (within ON_TRACK_MM),
     or None if it does not within ``length_mm``."""
     s = 1 if bevel == "left" else -1
@@ -139,7 +145,8 @@ def arc_position(start: Pose, bevel: Bevel, radius_mm: float, point: tuple[float
     return along if along <= length_mm else None
 
 
-def simulate(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, steps: list[Step], radius_mm: float) -> list[tuple[Pose, Bevel]]:
+def simulate(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, steps: list[Step],
+             radius_mm: float) -> list[tuple[Pose, Bevel]]:
     """Tip pose and bevel after each step (retraction follows the body back)."""
     return [(st.pose, st.bevel) for st in run_steps(entry_mm, angle_deg, bevel, steps, radius_mm)]
 

@@ -37,7 +37,6 @@ from needlerig.errors import (
 )
 from needlerig.protocol.tmcl import (
     FRAME_LENGTH,
-    AxisParameter,
     Command,
     FirmwareVersionType,
     Reply,
@@ -263,7 +262,8 @@ class TmclBus:
         self.retries = retries
         self.backoff_s = float(backoff_s)
         self.quiet_s = float(timeout_s if quiet_s is None else quiet_s)
-        self.max_drain_s = float(10 * max(self.quiet_s, self.timeout_s) if max_drain_s is None else max_drain_s)
+        self.max_drain_s = float(10 * max(self.quiet_s, self.timeout_s) if max_drain_s is None
+                                 else max_drain_s)
         self.host_address = host_address
         self.clock: Clock = clock or MonotonicClock()
         self._lock = threading.Lock()
@@ -351,10 +351,6 @@ class TmclBus:
     def set_global_parameter(self, address: int, parameter: int, value: int, bank: int = 0) -> None:
         """SGP: set global parameter ``parameter`` in ``bank``."""
         self.request(address, Command.SGP, parameter, bank, value)
-
-    def actual_position_usteps(self, address: int, motor: int = 0) -> int:
-        """GAP actual position (parameter 1), microsteps."""
-        return self.get_axis_parameter(address, AxisParameter.ACTUAL_POSITION, motor)
 
     def firmware_version(self, address: int) -> str:
         """The module's 8-character firmware version string, e.g. ``"1160V130"``."""

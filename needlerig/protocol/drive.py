@@ -15,11 +15,12 @@ Moves are absolute only (MVP ABS), so a retried request cannot move the axis twi
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 from needlerig.clock import Clock, MonotonicClock
-from needlerig.errors import ConfigError, LimitError, MoveTimeout, NotReadyError
+from needlerig.errors import ConfigError, LimitError, MoveTimeout, NotReadyError, StallError
 from needlerig.protocol.bus import TmclBus
 from needlerig.protocol.tmcl import AxisParameter, Command, MoveType, Request
 
@@ -55,7 +56,8 @@ class AxisUnits:
             raise ValueError(f"min_value {self.min_value} must be below max_value {self.max_value}")
 
     @classmethod
-    def insertion(cls, lead_mm: float, min_mm: float, max_mm: float, microsteps: int = MICROSTEPS) -> "AxisUnits":
+    def insertion(cls, lead_mm: float, min_mm: float, max_mm: float,
+                  microsteps: int = MICROSTEPS) -> "AxisUnits":
         """Linear stage: lead_mm of travel per motor revolution of 200 full steps."""
         if not lead_mm > 0:
             raise ValueError(f"lead_mm must be > 0, got {lead_mm!r}")
@@ -80,9 +82,11 @@ class AxisUnits:
         # half a microstep of tolerance, so that a limit itself is always reachable after rounding
         tol = self.units_per_ustep / 2
         if value < self.min_value - tol:
-            raise LimitError(f"position {value:g} {self.name} is below the soft limit {self.min_value:g} {self.name}")
+            raise LimitError(f"position {value:g} {self.name} is below the soft limit "
+                             f"{self.min_value:g} {self.name}")
         if value > self.max_value + tol:
-            raise LimitError(f"position {value:g} {self.name} is above the soft limit {self.max_value:g} {self.name}")
+            raise LimitError(f"position {value:g} {self.name} is above the soft limit "
+                             f"{self.max_value:g} {self.name}")
 
 
 @dataclass(frozen=True)
@@ -148,7 +152,8 @@ class Axis:
             got = self.bus.get_axis_parameter(self.address, param, self.motor)
             if got != value:
                 raise ConfigError(
-                    f"{self.name}: parameter {param.name.lower()} ({int(param)}) read back {got}, wrote {value}"
+                    f"{self.name}: parameter {param.name.lower()} ({int(param)}) read back {got}, "
+                    f"wrote {value}"
                 )
 
     def configure_motion(self, motion: AxisMotion) -> None:
@@ -193,7 +198,8 @@ class Axis:
         """Absolute move to ``target_usteps`` (soft limits apply); returns it."""
         self._require_ready()
         if isinstance(target_usteps, bool) or not isinstance(target_usteps, int):
-            raise LimitError(f"{self.name}: target must be an integer number of microsteps, got {target_usteps!r}")
+            raise LimitError(f"{self.name}: target must be an integer number of microsteps, "
+                             f"got {target_usteps!r}")
         self.units.check(self.units.from_usteps(target_usteps))
         return self._move(target_usteps)
 
@@ -223,22 +229,49 @@ class Axis:
         """Position-reached flag (parameter 8)."""
         return self.bus.get_axis_parameter(self.address, AxisParameter.POSITION_REACHED, self.motor) != 0
 
-    def wait_reached(self, timeout_s: float, poll_s: float = 0.01) -> int:
-        """Poll the position-reached flag every ``poll_s`` until set; returns the actual position
-        in microsteps. Raises MoveTimeout (the move's own timeout) after ``timeout_s``."""
+    def wait_reached(self, timeout_s: float, poll_s: float = 0.01, *, target_usteps: int | None = None,
+                     stall_s: float | None = None,
+                     should_stop: Callable[[], bool] | None = None) -> int | None:
+        """Poll every ``poll_s`` until the position-reached flag is set; returns the actual
+        position in microsteps. Raises MoveTimeout (the move's own timeout) after ``timeout_s``.
+
+        ``target_usteps``: the position must also equal it (a flag left set by an earlier move is
+        not this move's end). ``stall_s``: StallError once the position has not changed for that
+        long (needs ``target_usteps``: the position is read at every poll). ``should_stop()``:
+        asked before every poll; True ends the wait at once with None (an abort)."""
         if not timeout_s >= 0 or not poll_s > 0:
             raise ValueError(f"need timeout_s >= 0 and poll_s > 0, got {timeout_s!r}, {poll_s!r}")
-        deadline = self.clock.now() + timeout_s
+        now = self.clock.now()
+        deadline = now + timeout_s
+        last_pos, last_change = None, now
         while True:
-            if self.is_reached():
-                return self.position_usteps()
-            if self.clock.now() >= deadline:
+            if should_stop is not None and should_stop():
+                return None
+            pos = None
+            if target_usteps is None:
+                if self.is_reached():
+                    return self.position_usteps()
+            else:
                 pos = self.position_usteps()
-                raise MoveTimeout(
-                    f"{self.name}: target not reached within {timeout_s:g} s "
-                    f"(at {self.units.from_usteps(pos):g} {self.units.name}, {pos} usteps)"
-                )
+                if pos == target_usteps and self.is_reached():
+                    return pos
+            now = self.clock.now()
+            if stall_s is not None and pos is not None:
+                if pos != last_pos:
+                    last_pos, last_change = pos, now
+                elif now - last_change >= stall_s:
+                    raise StallError(f"{self.name} axis stalled at {self._text(pos)} (target "
+                                     f"{self._text(target_usteps)}, "
+                                     f"no progress for {now - last_change:.2f} s)")
+            if now >= deadline:
+                pos = self.position_usteps() if pos is None else pos
+                raise MoveTimeout(f"{self.name}: target "
+                                  f"{'' if target_usteps is None else self._text(target_usteps) + ' '}"
+                                  f"not reached within {timeout_s:g} s (at {self._text(pos)}, {pos} usteps)")
             self.clock.sleep(poll_s)
+
+    def _text(self, usteps: int | None) -> str:
+        return "?" if usteps is None else f"{self.units.from_usteps(usteps):.3f} {self.units.name}"
 
     def firmware_version(self) -> str:
         return self.bus.firmware_version(self.address)

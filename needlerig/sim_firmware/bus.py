@@ -234,7 +234,8 @@ class EmulatedBus:
         with self.lock:
             if self.config.echo:
                 out.append((now + self._byte_time_s(len(data)), bytes(data)))
-            if self._buffer and self._last_byte_s is not None and now - self._last_byte_s > self.config.frame_gap_s:
+            if (self._buffer and self._last_byte_s is not None
+                    and now - self._last_byte_s > self.config.frame_gap_s):
                 self._n["discarded_bytes"] += len(self._buffer)
                 self._buffer.clear()
             self._last_byte_s = now

@@ -85,7 +85,8 @@ class SimCamera:
         # illumination: a linear gradient across the image and a soft vignette
         gx = (uu / w - 0.5)
         gy = (vv / h - 0.5)
-        light = 1.0 + c.illumination_gradient * (0.7 * gx - 0.5 * gy) - 0.25 * c.illumination_gradient * (gx**2 + gy**2) * 4
+        light = (1.0 + c.illumination_gradient * (0.7 * gx - 0.5 * gy)
+                 - 0.25 * c.illumination_gradient * (gx**2 + gy**2) * 4)
         img *= light[..., None]
         if c.show_targets:
             for tx, ty in c.targets_mm:
@@ -121,7 +122,8 @@ class SimCamera:
         region *= (1.0 - cov)[..., None]
         region += cov[..., None] * color
 
-    def _draw_disc(self, img: np.ndarray, center_mm: tuple[float, float], radius_mm: float, color: np.ndarray) -> None:
+    def _draw_disc(self, img: np.ndarray, center_mm: tuple[float, float], radius_mm: float,
+                   color: np.ndarray) -> None:
         c = self.config
         uv = self.mm_to_px(center_mm)
         r_px = radius_mm / c.mm_per_px

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from needlerig.config import from_mapping, load_yaml
+from needlerig.tissue import PhantomConfig
 
 _FIRMWARE = re.compile(r"^\d{4}V\d{3}$")
 
@@ -40,7 +41,8 @@ class ModuleConfig:
         if not 1 <= self.address <= 255:
             raise ValueError(f"address must be 1..255, got {self.address}")
         if not _FIRMWARE.match(self.firmware):
-            raise ValueError(f"firmware must look like '1161V130' (4 digits, V, 3 digits), got {self.firmware!r}")
+            raise ValueError(f"firmware must look like '1161V130' (4 digits, V, 3 digits), "
+                             f"got {self.firmware!r}")
         if not 1 <= self.host_address <= 255:
             raise ValueError(f"host_address must be 1..255, got {self.host_address}")
         if self.boot_time_s < 0:
@@ -140,21 +142,6 @@ class ClockConfig:
 
 
 @dataclass(frozen=True)
-class PhantomConfig:
-    """The gel block in the tissue frame: 0 <= y <= depth_mm, xmin_mm <= x <= xmax_mm."""
-
-    xmin_mm: float = 0.0
-    xmax_mm: float = 250.0
-    depth_mm: float = 150.0
-
-    def __post_init__(self) -> None:
-        if not self.xmax_mm > self.xmin_mm:
-            raise ValueError(f"xmax_mm ({self.xmax_mm}) must be > xmin_mm ({self.xmin_mm})")
-        if not self.depth_mm > 0:
-            raise ValueError(f"depth_mm must be > 0, got {self.depth_mm}")
-
-
-@dataclass(frozen=True)
 class NeedleConfig:
     """The needle's true behaviour (the controller never reads these).
 
@@ -197,7 +184,8 @@ class NeedleConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.initial_angle_deg < 180.0:
-            raise ValueError(f"initial_angle_deg must point into the tissue (0..180), got {self.initial_angle_deg}")
+            raise ValueError(f"initial_angle_deg must point into the tissue (0..180), "
+                             f"got {self.initial_angle_deg}")
 
 
 @dataclass(frozen=True)
@@ -229,7 +217,8 @@ class CameraConfig:
     def __post_init__(self) -> None:
         if self.width_px < 16 or self.height_px < 16:
             raise ValueError(f"image size must be at least 16x16 px, got {self.width_px}x{self.height_px}")
-        for name in ("mm_per_px", "needle_width_mm", "sheath_length_mm", "sheath_width_mm", "target_radius_mm"):
+        for name in ("mm_per_px", "needle_width_mm", "sheath_length_mm", "sheath_width_mm",
+                     "target_radius_mm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.noise_sigma < 0 or self.texture_sigma < 0:

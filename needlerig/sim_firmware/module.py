@@ -20,9 +20,10 @@ Axis parameters (motor 0 only; any other motor byte -> status 4 INVALID_VALUE):
 
 SPEED_MAX = 7 999 774 usteps/s and ACCEL_MAX = 7 629 278 usteps/s^2 are the emulator's
 chosen limits, taken from the pps-unit ranges quoted for TMCM-1160 firmware V1.4x (from
-memory, not checked against a copy of the manual; the controller stays far below). Writing a read-only parameter or an unknown type
-gives status 3 WRONG_TYPE; a value out of range status 4 INVALID_VALUE; an unknown
-command status 2 INVALID_COMMAND; the bus answers a bad checksum with status 1.
+memory, not checked against a copy of the manual; the controller stays far below). Writing
+a read-only parameter or an unknown type gives status 3 WRONG_TYPE; a value out of range
+status 4 INVALID_VALUE; an unknown command status 2 INVALID_COMMAND; the bus answers a bad
+checksum with status 1.
 
 Global parameters: bank 0 types 65 (baud index 0..11), 66 (serial address 1..255), 76
 (reply/host address 1..255) are kept across a reboot (stored at once, like the real

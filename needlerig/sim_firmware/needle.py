@@ -152,7 +152,8 @@ class _Track:
                 continue
             m = max(1, int(math.ceil((b - a) / step_mm)))
             for j in range(m):
-                x, y, _ = arc_point(self.x[i], self.y[i], self.h[i], self.k[i], a - self.s[i] + (b - a) * j / m)
+                x, y, _ = arc_point(self.x[i], self.y[i], self.h[i], self.k[i],
+                                    a - self.s[i] + (b - a) * j / m)
                 pts.append((x, y))
         x, y, _ = self.point(s_b)
         pts.append((x, y))
@@ -194,7 +195,8 @@ class NeedleSim:
             if hasattr(self, "_s_tip"):
                 self.update(now)
                 if self._s_tip > _EPS:
-                    raise NotReadyError(f"cannot place the needle: its tip is {self._s_tip:.2f} mm inside the tissue")
+                    raise NotReadyError(f"cannot place the needle: its tip is {self._s_tip:.2f} mm "
+                                        f"inside the tissue")
             dx, da = self._placement_rng.standard_normal(2)
             x = float(entry_x_mm + dx * self.config.placement_sigma_x_mm)
             x = min(max(x, self.phantom.xmin_mm), self.phantom.xmax_mm)
@@ -215,7 +217,8 @@ class NeedleSim:
     # ------------------------------------------------------------ kinematics
     def _depth_at(self, t: float) -> float:
         c = self.config
-        return (self.insertion_axis.physical_usteps(t) - self._depth_ref) * c.insertion_mm_per_ustep * c.insertion_sign
+        return ((self.insertion_axis.physical_usteps(t) - self._depth_ref) * c.insertion_mm_per_ustep
+                * c.insertion_sign)
 
     def _bevel_at(self, t: float) -> float:
         return self.rotation_axis.physical_usteps(t) * self.config.rotation_deg_per_ustep
@@ -235,8 +238,10 @@ class NeedleSim:
             times = sorted({t0, t1, *self.insertion_axis.breakpoints(t0, t1),
                             *self.rotation_axis.breakpoints(t0, t1)})
             for a, b in zip(times[:-1], times[1:]):
-                v_lin = max(abs(self.insertion_axis.physical_speed(a)), abs(self.insertion_axis.physical_speed(b)))
-                v_rot = max(abs(self.rotation_axis.physical_speed(a)), abs(self.rotation_axis.physical_speed(b)))
+                v_lin = max(abs(self.insertion_axis.physical_speed(a)),
+                            abs(self.insertion_axis.physical_speed(b)))
+                v_rot = max(abs(self.rotation_axis.physical_speed(a)),
+                            abs(self.rotation_axis.physical_speed(b)))
                 n = max(v_lin * (b - a) * c.insertion_mm_per_ustep / c.sample_step_mm,
                         v_rot * (b - a) * c.rotation_deg_per_ustep / c.sample_step_deg)
                 n = int(min(max(1, math.ceil(n)), 1_000_000))

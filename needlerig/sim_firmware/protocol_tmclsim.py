@@ -52,7 +52,7 @@ class Serial(SerialBase):
         self.reset_input_buffer()
 
     def _attach(self, url: str) -> None:
-        from needlerig.sim_firmware.config import ClockConfig, load_sim_config, SimConfig
+        from needlerig.sim_firmware.config import ClockConfig, SimConfig, load_sim_config
         from needlerig.sim_firmware.serve import SimRig, make_clock, registered_rig
 
         parts = urllib.parse.urlsplit(url)

@@ -288,8 +288,9 @@ class SimRig:
         with self.lock:
             now = self.clock.now()
             needle = self.needle.truth()
-            axes = tuple(AxisTruth(m.address, m.physical_usteps(now), m.actual_position(now), m.target_position(),
-                                   m.physical_speed(now), m.position_reached(now), m.stalled, m.reboots)
+            axes = tuple(AxisTruth(m.address, m.physical_usteps(now), m.actual_position(now),
+                                   m.target_position(), m.physical_speed(now), m.position_reached(now),
+                                   m.stalled, m.reboots)
                          for m in self.modules)
             return RigTruth(now, needle, axes)
 
@@ -333,7 +334,8 @@ def _make_handler(rig: SimRig) -> type[BaseHTTPRequestHandler]:
         def log_message(self, format: str, *args: Any) -> None:  # quiet
             return
 
-        def _send(self, code: int, body: bytes, content_type: str, headers: dict[str, str] | None = None) -> None:
+        def _send(self, code: int, body: bytes, content_type: str,
+                  headers: dict[str, str] | None = None) -> None:
             self.send_response(code)
             self.send_header("Content-Type", content_type)
             self.send_header("Content-Length", str(len(body)))

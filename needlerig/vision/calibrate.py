@@ -7,8 +7,9 @@ optionally a reflection) is the special case fitted from two or more known point
 
 Checkerboard convention (``from_checkerboard``): the detected inner-corner grid is
 re-indexed (index flips, and transposes for a square pattern) so that the board's x axis is
-the grid direction closest to image +u and its y axis the one closest to image +v, with the board origin at the corner where both indices
-are smallest (the corner nearest the image's top-left). Board mm are (i * square_mm,
+the grid direction closest to image +u and its y axis the one closest to image +v, with the
+board origin at the corner where both indices are smallest (the corner nearest the image's
+top-left). Board mm are (i * square_mm,
 j * square_mm). Tissue mm = origin_mm + Rot(angle_deg) @ board_mm, with board y negated
 first when ``flip_y`` (a camera that sees the tissue frame mirrored). So a board laid on
 the phantom with its top-left inner corner at the tissue origin and its rows along the

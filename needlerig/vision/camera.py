@@ -14,10 +14,9 @@ emulator's SimCamera). :func:`open_source` picks one from a text spec.
 """
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
-
 import urllib.error
 import urllib.request
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol, runtime_checkable
@@ -125,8 +124,8 @@ class _PollingSource(ABC):
             got = self._try_read()
             if got is not None:
                 image, ts = got
-                frame = Frame(as_bgr(image, f"{self.name} frame"), self.clock.now() if ts is None else float(ts),
-                              self._index)
+                frame = Frame(as_bgr(image, f"{self.name} frame"),
+                              self.clock.now() if ts is None else float(ts), self._index)
                 self._index += 1
                 return frame
             if self.clock.now() >= deadline:
@@ -164,7 +163,8 @@ class VideoCaptureSource(_PollingSource):
         elif isinstance(source, str) and "://" in source:
             ms = int(self.timeout_s * 1000)
             self._cap = cv2.VideoCapture(source, cv2.CAP_ANY,
-                                         [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms])
+                                         [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms,
+                                          cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms])
         else:
             self._cap = cv2.VideoCapture(source)
         if not self._cap.isOpened():

@@ -114,7 +114,8 @@ class NeedleDetector:
         self.inward = _unit(inward)
         c = max(int(params.gain_cell_px), 1)
         self._small_size = (max(w // c, 1), max(h // c, 1))
-        self._ref_small = np.maximum(cv2.resize(self.ref, self._small_size, interpolation=cv2.INTER_AREA), 1.0)
+        self._ref_small = np.maximum(cv2.resize(self.ref, self._small_size,
+                                                interpolation=cv2.INTER_AREA), 1.0)
 
     # -- segmentation -------------------------------------------------------------------
     def difference(self, frame: np.ndarray) -> np.ndarray:
@@ -237,7 +238,8 @@ class NeedleDetector:
             pts.append(q)
         if last_jump > 0:
             # what lies beyond the last gap must be a real continuation, not a bubble
-            beyond = float(np.hypot(*np.diff(np.array(pts[last_jump:]), axis=0).T).sum()) if len(pts) > last_jump + 1 else 0.0
+            beyond = (float(np.hypot(*np.diff(np.array(pts[last_jump:]), axis=0).T).sum())
+                      if len(pts) > last_jump + 1 else 0.0)
             if beyond < 2.0 * p.step_px:
                 pts = pts[:last_jump]
         if len(pts) < 2:
@@ -279,7 +281,8 @@ class NeedleDetector:
         if total < p.min_length_px:
             raise VisionError(f"no needle found: only {total:.1f} px of track at the port")
         s_samples = np.arange(0.0, total + 1e-9, p.sample_spacing_px)
-        c = np.column_stack([np.interp(s_samples, cum, coarse[:, 0]), np.interp(s_samples, cum, coarse[:, 1])])
+        c = np.column_stack([np.interp(s_samples, cum, coarse[:, 0]),
+                             np.interp(s_samples, cum, coarse[:, 1])])
         tan = np.gradient(c, axis=0)
         tan /= np.hypot(tan[:, 0], tan[:, 1])[:, None]
         nrm = np.column_stack([-tan[:, 1], tan[:, 0]])
@@ -293,7 +296,8 @@ class NeedleDetector:
         c = c + off1[:, None] * nrm
         # passes 2, 3: narrow symmetric window centred on the estimate
         offs = np.arange(-5, 6, dtype=np.float64) * 0.5
-        win = np.exp(-0.5 * (offs / p.centroid_sigma_px) ** 2) if p.centroid_sigma_px > 0 else np.ones_like(offs)
+        win = (np.exp(-0.5 * (offs / p.centroid_sigma_px) ** 2) if p.centroid_sigma_px > 0
+               else np.ones_like(offs))
         for _ in range(p.centroid_passes):
             prof = _sample(dd, c, nrm, offs)
             wgt = np.clip(prof, 0.0, None) * win

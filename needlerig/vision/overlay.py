@@ -97,12 +97,14 @@ def draw_plan(image: np.ndarray, plan: "Plan", calibration: CameraCalibration, *
     for tp in plan.turning_points_mm:
         q = calibration.mm_to_px(np.array(tp, dtype=float))
         m = style.marker_px
-        diamond = np.array([[q[0], q[1] - m], [q[0] + m, q[1]], [q[0], q[1] + m], [q[0] - m, q[1]], [q[0], q[1] - m]])
+        diamond = np.array([[q[0], q[1] - m], [q[0] + m, q[1]], [q[0], q[1] + m], [q[0] - m, q[1]],
+                            [q[0], q[1] - m]])
         _polyline(img, diamond, style.turning_point, lw)
     for number, t in enumerate(plan.targets_mm, start=1):
         q = calibration.mm_to_px(np.array(t, dtype=float))
         cv2.circle(img, _fixed(q), style.marker_px * _ONE, style.target, lw, cv2.LINE_AA, _SHIFT)
-        _text(img, str(number), q + np.array([style.marker_px + 2, -style.marker_px]), style.target, style.font_scale)
+        _text(img, str(number), q + np.array([style.marker_px + 2, -style.marker_px]), style.target,
+              style.font_scale)
     return img
 
 
@@ -123,7 +125,8 @@ def draw_tips(image: np.ndarray, measured_px: Sequence[Any], calibration: Camera
     img = as_bgr(image).copy()
     pts = np.asarray(measured_px, dtype=float).reshape(-1, 2)
     errors = tip_errors_mm(pts, expected_mm, calibration) if expected_mm is not None else None
-    exp_px = calibration.mm_to_px(np.asarray(expected_mm, dtype=float).reshape(-1, 2)) if expected_mm is not None else None
+    exp_px = (calibration.mm_to_px(np.asarray(expected_mm, dtype=float).reshape(-1, 2))
+              if expected_mm is not None else None)
     for i, p in enumerate(pts):
         _cross(img, p, style.tip, style.marker_px, style.line_px)
         if errors is not None and exp_px is not None:

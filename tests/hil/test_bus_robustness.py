@@ -14,7 +14,13 @@ import serial
 from pytrinamic.connections.serial_tmcl_interface import SerialTmclInterface
 from pytrinamic.tmcl import TMCLReplyChecksumError, TMCLReplyStatusError
 
-from needlerig.errors import ChecksumError, ReplyMismatchError, TmclStatusError, TmclTimeout, UnknownStatusError
+from needlerig.errors import (
+    ChecksumError,
+    ReplyMismatchError,
+    TmclStatusError,
+    TmclTimeout,
+    UnknownStatusError,
+)
 from needlerig.protocol.bus import BusCounters, PortError, TmclBus
 from needlerig.protocol.tmcl import AxisParameter as AP
 from needlerig.protocol.tmcl import Command, MoveType, Reply, Request, Status

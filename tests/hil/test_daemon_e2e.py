@@ -20,7 +20,8 @@ from typing import Any
 
 import pytest
 
-from needlerig.controller.journal import parse_journal, read_journal, recover
+from needlerig.procedure.journal import parse_journal, read_journal
+from needlerig.procedure.resume import recover
 from tests.hil.test_daemon_process import PY, REPO, TARGETS_MM, Rigged, fire, rigged, walk  # noqa: F401
 
 pytestmark = pytest.mark.hil

@@ -12,8 +12,9 @@ from typing import Any
 
 import pytest
 
-from needlerig.controller.daemon import RigService
-from needlerig.controller.machine import MOTION_STATES, ProcedureMachine, State
+from needlerig.procedure.machine import ProcedureMachine
+from needlerig.procedure.states import MOTION_STATES, State
+from needlerig.service.server import RigService
 from tests.unit.test_machine_fakes import FakePhases
 
 

@@ -21,8 +21,9 @@ from pathlib import Path
 
 import pytest
 
-from needlerig.controller.control_protocol import MAX_LINE_BYTES, ControlError, ErrorCode
-from needlerig.controller.journal import read_journal
+from needlerig.errors import ControlError
+from needlerig.procedure.journal import read_journal
+from needlerig.service.protocol import MAX_LINE_BYTES, ErrorCode
 from tests.hil.test_daemon_process import PY, REPO, Rigged, fire, rigged, walk  # noqa: F401
 from tests.hil.test_daemon_socket import _connect_as
 

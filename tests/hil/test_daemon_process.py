@@ -21,7 +21,8 @@ from typing import Any
 import pytest
 import yaml
 
-from needlerig.controller.control_protocol import ControlClient, ControlError
+from needlerig.clients.connection import ControlClient
+from needlerig.errors import ControlError
 
 pytestmark = pytest.mark.hil
 
@@ -226,7 +227,7 @@ def run_cli(*args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[
 
 
 def test_the_documented_daemon_camera_block_loads_and_is_used(tmp_path: Path) -> None:
-    from needlerig.controller.rig_config import load_rig_config
+    from needlerig.rig_config import load_rig_config
 
     cam = daemon_camera_section("http://127.0.0.1:8765")
     assert cam["source"] == "url" and cam["url"] == "http://127.0.0.1:8765/snapshot.png"

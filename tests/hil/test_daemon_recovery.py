@@ -8,12 +8,15 @@ from typing import Any
 import pytest
 
 from needlerig.clock import FakeClock
-from needlerig.controller.daemon import ProcedureService, shutdown
-from needlerig.controller.journal import Journal, read_journal, recover
-from needlerig.controller.machine import ProcedureMachine, State
-from needlerig.controller.recovery import recover_start
 from needlerig.errors import GuardError, TmclTimeout
+from needlerig.procedure.journal import Journal, read_journal
+from needlerig.procedure.machine import ProcedureMachine
+from needlerig.procedure.resume import recover
+from needlerig.procedure.states import State
 from needlerig.protocol.drive import AxisUnits
+from needlerig.service.daemon import shutdown
+from needlerig.service.rig_service import ProcedureService
+from needlerig.service.startup import decide_start
 from tests.unit.test_machine_fakes import FakePhases
 
 INS = AxisUnits.insertion(2.0, 0.0, 150.0)
@@ -110,7 +113,7 @@ def decide(tmp_path: Path, steps: list, rig: ScriptedRig, **kw: Any):
     journal = Journal.open(path)
     try:
         recovered = recover(journal.existing.records)
-        d = recover_start(recovered, rig, journal=journal, clock=FakeClock(), **kw)
+        d = decide_start(recovered, rig, journal=journal, clock=FakeClock(), **kw)
     finally:
         journal.close()
     return d, read_journal(path).records
@@ -123,23 +126,19 @@ def test_nothing_set_up_starts_disconnected(tmp_path: Path) -> None:
 
 def test_at_target_agreeing_resumes_or_degrades(tmp_path: Path) -> None:
     rig = ScriptedRig({"insertion": mm(40.0), "rotation": 0})
-    d, _ = decide(tmp_path, AT_TARGET, rig, can_restore=True)
-    assert (d.state, d.position_lost, d.degraded) == ("at_target", False, False)
+    d, _ = decide(tmp_path, AT_TARGET, rig)
+    assert (d.state, d.position_lost) == ("at_target", False)
     assert d.next_step == 1 and d.plan_steps == 4 and d.step_in_progress is None
-    other = tmp_path / "without-restore"
-    other.mkdir()
-    d, _ = decide(other, AT_TARGET, rig, can_restore=False)
-    assert d.state == "stopping" and d.degraded and "cannot restore" in d.reason
 
 
-def test_needle_outside_without_restore_resumes_ready(tmp_path: Path) -> None:
-    d, _ = decide(tmp_path, TO_ALIGNED, ScriptedRig({"insertion": 0, "rotation": 0}), can_restore=False)
-    assert d.state == "ready" and d.degraded
+def test_needle_outside_resumes_in_its_rest_state(tmp_path: Path) -> None:
+    d, _ = decide(tmp_path, TO_ALIGNED, ScriptedRig({"insertion": 0, "rotation": 0}))
+    assert d.state == "aligned" and d.positions_trusted and not d.to_dict()["degraded"]
 
 
 def test_an_insertion_that_completed_while_down_resumes_at_rest_with_its_step_next(tmp_path: Path) -> None:
     rig = ScriptedRig({"insertion": mm(40.0), "rotation": 0})
-    d, records = decide(tmp_path, INSERTING, rig, can_restore=True)
+    d, records = decide(tmp_path, INSERTING, rig)
     assert (d.state, d.resume_step, d.step_in_progress, d.complete_move) == ("aligned_for_next", 0, 0, False)
     assert "operator's insert continues step 0" in d.reason and "depth 40.000 mm" in d.reason
     assert d.to_dict()["resume_step"] == 0
@@ -152,25 +151,20 @@ def test_a_completed_part_of_a_step_is_continued_by_the_operator(tmp_path: Path)
     steps = TO_ALIGNED + [("to", ("insert", State.inserting)), ("step", (0, "insert", "started")),
                           ("cmd", ("insertion", 18.0))]  # a mid-course stop short of the step's 40 mm
     rig = ScriptedRig({"insertion": mm(18.0), "rotation": 0})
-    d, _ = decide(tmp_path, steps, rig, can_restore=True)
+    d, _ = decide(tmp_path, steps, rig)
     assert (d.state, d.resume_step, d.complete_move) == ("aligned_for_next", 0, False)
-    other = tmp_path / "without-restore"
-    other.mkdir()
-    d, _ = decide(other, steps, rig, can_restore=False)  # nobody could continue it: the operator decides
-    assert d.state == "stopping" and d.resume_step is None and "only part of step 0" in d.reason
 
 
 MEASURING = AT_TARGET[:-1]  # killed in measuring: the step done, 'measured' not yet fired
 
 
 def test_a_measurement_interrupted_resumes_with_the_step_to_measure(tmp_path: Path) -> None:
-    d, _ = decide(tmp_path, MEASURING, ScriptedRig({"insertion": mm(40.0), "rotation": 0}), can_restore=True)
+    d, _ = decide(tmp_path, MEASURING, ScriptedRig({"insertion": mm(40.0), "rotation": 0}))
     assert (d.state, d.resume_step, d.next_step) == ("aligned_for_next", 0, 1)
     assert "while measuring" in d.reason
     other = tmp_path / "replanned"
     other.mkdir()  # the re-plan after the measurement was journaled: only the 'measured' event is missing
-    d, _ = decide(other, MEASURING + [("plan", None)], ScriptedRig({"insertion": mm(40.0), "rotation": 0}),
-                  can_restore=True)
+    d, _ = decide(other, MEASURING + [("plan", None)], ScriptedRig({"insertion": mm(40.0), "rotation": 0}))
     assert (d.state, d.resume_step, d.next_step) == ("at_target", None, 0)
 
 
@@ -178,21 +172,17 @@ def test_a_completed_retraction_does_not_start_the_rotation(tmp_path: Path) -> N
     steps = AT_TARGET + [("to", ("retract", State.retracting)), ("step", (1, "retract", "started")),
                          ("cmd", ("insertion", 30.0))]
     rig = ScriptedRig({"insertion": mm(30.0), "rotation": 0})
-    d, records = decide(tmp_path, steps, rig, can_restore=True)
+    d, records = decide(tmp_path, steps, rig)
     # at rest at the target, the retraction next: the operator's retract ends it and starts the rotation
     assert (d.state, d.resume_step, d.complete_move) == ("at_target", 1, False)
     assert "operator's retract continues step 1" in d.reason
     assert not any(r.type == "transition" and r["to"] == "rotating" for r in records)
-    other = tmp_path / "without-restore"
-    other.mkdir()
-    d, _ = decide(other, steps, rig, can_restore=False)
-    assert d.state == "stopping" and "rotation on its own" in d.reason
 
 
 def test_a_retraction_stopped_half_way_is_the_operators_decision(tmp_path: Path) -> None:
     steps = AT_TARGET + [("to", ("retract", State.retracting)), ("step", (1, "retract", "started")),
                          ("cmd", ("insertion", 30.0))]
-    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(35.0), "rotation": 0}), can_restore=True)
+    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(35.0), "rotation": 0}))
     assert d.state == "stopping" and d.resume_step is None and "interrupted" in d.reason
 
 
@@ -201,36 +191,35 @@ def test_a_rotation_not_yet_commanded_is_the_next_step_at_the_target(tmp_path: P
                          ("cmd", ("insertion", 30.0)), ("conf", ("insertion", 30.0)),
                          ("to", ("reached", State.rotating)), ("step", (1, "retract", "done")),
                          ("step", (2, "rotate", "started"))]
-    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(30.0), "rotation": 0}), can_restore=True)
+    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(30.0), "rotation": 0}))
     assert (d.state, d.resume_step) == ("at_target", 2) and "operator's rotate continues step 2" in d.reason
     commanded = steps + [("cmd", ("rotation", 180.0))]  # commanded and completed: its completion moves nothing
     other = tmp_path / "commanded"
     other.mkdir()
-    d, _ = decide(other, commanded, ScriptedRig({"insertion": mm(30.0), "rotation": ROT.to_usteps(180.0)}),
-                  can_restore=True)
+    d, _ = decide(other, commanded, ScriptedRig({"insertion": mm(30.0), "rotation": ROT.to_usteps(180.0)}))
     assert (d.state, d.complete_move, d.resume_step) == ("rotating", True, None)
 
 
 def test_a_step_that_had_not_started_goes_back_to_rest(tmp_path: Path) -> None:
-    d, _ = decide(tmp_path, INSERTING, ScriptedRig({"insertion": 0, "rotation": 0}), can_restore=True)
+    d, _ = decide(tmp_path, INSERTING, ScriptedRig({"insertion": 0, "rotation": 0}))
     assert d.state == "aligned" and not d.complete_move
 
 
 def test_interrupted_move_resumes_in_stopping(tmp_path: Path) -> None:
-    d, _ = decide(tmp_path, INSERTING, ScriptedRig({"insertion": mm(22.5), "rotation": 0}), can_restore=True)
+    d, _ = decide(tmp_path, INSERTING, ScriptedRig({"insertion": mm(22.5), "rotation": 0}))
     assert d.state == "stopping" and "interrupted" in d.reason
 
 
 def test_moving_axes_are_waited_for_then_decided(tmp_path: Path) -> None:
     rig = ScriptedRig({"insertion": mm(20.0), "rotation": 0}, moving_reads=3,
                       final={"insertion": mm(40.0), "rotation": 0})
-    d, _ = decide(tmp_path, INSERTING, rig, can_restore=True)
+    d, _ = decide(tmp_path, INSERTING, rig)
     assert d.state == "aligned_for_next" and d.resume_step == 0 and rig.reads == 4 and rig.stops == 0
 
 
 def test_axes_moving_too_long_are_stopped_and_fault(tmp_path: Path) -> None:
     rig = ScriptedRig({"insertion": mm(20.0), "rotation": 0}, moving_reads=10**6)
-    d, records = decide(tmp_path, INSERTING, rig, can_restore=True, wait_timeout_s=1.0, poll_s=0.1)
+    d, records = decide(tmp_path, INSERTING, rig, wait_timeout_s=1.0, poll_s=0.1)
     assert d.state == "fault" and "still moving" in d.reason and rig.stops == 1
     assert records[-1].type == "fault"
 
@@ -242,7 +231,7 @@ def test_axes_moving_too_long_are_stopped_and_fault(tmp_path: Path) -> None:
     (ScriptedRig({}, error=TmclTimeout("no reply from module 1")), "cannot read the drives"),
 ])
 def test_lost_positions_are_a_fault(tmp_path: Path, rig: ScriptedRig, words: str) -> None:
-    d, records = decide(tmp_path, AT_TARGET, rig, can_restore=True)
+    d, records = decide(tmp_path, AT_TARGET, rig)
     assert d.state == "fault" and d.position_lost and words in d.reason
     assert "position" in d.reason
     assert records[-1].type == "fault" and words in records[-1]["reason"]
@@ -279,6 +268,21 @@ class FakeProcedure:
         self.fired: list[str] = []
         self.journal = None
         self.closed = False
+        self.lost = False
+
+    @property
+    def state(self) -> State:
+        return self.machine.state
+
+    @property
+    def position_lost(self) -> bool:
+        return self.lost and self.machine.state is State.fault
+
+    def fault(self, reason: str, *, position_lost: bool = False) -> None:
+        self.lost = self.lost or position_lost
+        if self.machine.state is not State.fault:
+            self.machine.fire("fault", reason=reason)
+        self.abort()
 
     def status(self) -> dict[str, Any]:
         return {"state": self.machine.state.value, "bus": None}
@@ -357,9 +361,9 @@ def test_shutdown_at_rest_moves_nothing(tmp_path: Path) -> None:
 def test_an_old_fault_with_agreeing_drives_stays_fault_with_trusted_positions(tmp_path: Path) -> None:
     steps = AT_TARGET + [("to", ("retract", State.retracting)), ("cmd", ("insertion", 30.0)),
                          ("conf", ("insertion", 33.0)), ("to", ("fault", State.fault))]  # e.g. a stall
-    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(33.0), "rotation": 0}), can_restore=True)
+    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(33.0), "rotation": 0}))
     assert d.state == "fault" and d.positions_trusted and not d.position_lost  # the operator may jog out
     other = tmp_path / "rebooted"
     other.mkdir()
-    d, _ = decide(other, steps, ScriptedRig({"insertion": 0, "rotation": 0}, markers=False), can_restore=True)
+    d, _ = decide(other, steps, ScriptedRig({"insertion": 0, "rotation": 0}, markers=False))
     assert d.state == "fault" and d.position_lost and not d.positions_trusted

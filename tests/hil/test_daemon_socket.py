@@ -17,9 +17,11 @@ from pathlib import Path
 
 import pytest
 
-from needlerig.controller.control_protocol import MAX_LINE_BYTES, ControlClient, ControlError, ErrorCode
-from needlerig.controller.control_server import ControlServer, DaemonError, ServerLimits, bind_unix_socket
-from needlerig.controller.machine import State
+from needlerig.clients.connection import ControlClient
+from needlerig.errors import ControlError, DaemonError
+from needlerig.procedure.states import State
+from needlerig.service.protocol import MAX_LINE_BYTES, ErrorCode
+from needlerig.service.server import ControlServer, ServerLimits, bind_unix_socket
 from tests.hil.test_daemon_fakes import FakeRigService, walk_to_aligned
 
 FAST = ServerLimits(line_timeout_s=0.3, send_timeout_s=0.5, respond_within_s=2.0, progress_period_s=0.05)

@@ -5,8 +5,8 @@ import pytest
 
 from needlerig.clock import FakeClock
 from needlerig.errors import ConfigError, LimitError, MoveTimeout, NotReadyError, TmclStatusError
-from needlerig.protocol.drive import DEG_PER_USTEP, Axis, AxisMotion, AxisUnits, microstep_code
 from needlerig.protocol.bus import TmclBus
+from needlerig.protocol.drive import DEG_PER_USTEP, Axis, AxisMotion, AxisUnits, microstep_code
 from needlerig.protocol.tmcl import AxisParameter as AP
 from needlerig.protocol.tmcl import Command, MoveType
 from tests.support.fake_tmcl_peer import FakeTmclPeer

@@ -13,12 +13,13 @@ from typing import Any, Callable
 import pytest
 
 from needlerig.clock import FakeClock
-from needlerig.controller.recovery import recover_start
-from needlerig.controller.journal import Journal, read_journal, recover
-from needlerig.controller.machine import State
-from needlerig.controller.procedure import FINISH_NOTE, INSERT_NOTE, Procedure
-from needlerig.controller.rig import Rig
+from needlerig.procedure.journal import FINISH_NOTE, INSERT_NOTE, Journal, read_journal
+from needlerig.procedure.procedure import Procedure
+from needlerig.procedure.resume import recover
+from needlerig.procedure.rig import Rig
+from needlerig.procedure.states import State
 from needlerig.protocol.bus import TmclBus
+from needlerig.service.startup import decide_start
 from needlerig.sim_firmware import SimRig
 from tests.hil.test_procedure_walk import CLOSED_TOLERANCE_MM, TARGET_SETS, sim_config
 
@@ -184,7 +185,7 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         journal = Journal.open(path)
         journal.session_start("sha256:test")
         bus = TmclBus(sim.url, clock=sim.clock)
-        d = recover_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, can_restore=True,
+        d = decide_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock,
                           journal=journal)
         assert d.resume_step == k and d.positions_trusted and not d.position_lost, d.reason
         assert d.state == resume_state
@@ -247,16 +248,15 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
 
 def _restart(config: Any, sim: SimRig, path: Path, clock: Any = None) -> tuple[Procedure, Any, Any, Any]:
     """What the daemon does at start (build_service): (procedure, bus, decision, recovered)."""
-    recovered = recover(read_journal(path).records)
-    journal = Journal.open(path)
-    journal.session_start("sha256:test")
-    bus = TmclBus(sim.url, clock=sim.clock)
-    d = recover_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, can_restore=True,
-                      journal=journal)
-    proc = Procedure(config.with_port(sim.url), bus=bus, clock=clock or sim.clock, sim=sim, journal=journal,
-                     initial=State(d.state))
-    proc._own_journal = True
-    proc.restore(recovered, journal.existing.records)
+    records = read_journal(path).records
+    recovered = recover(records)
+    with Journal.open(path) as journal:
+        journal.session_start("sha256:test")
+        bus = TmclBus(sim.url, clock=sim.clock)
+        d = decide_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, journal=journal)
+    proc = Procedure(config.with_port(sim.url).with_journal(str(path)), bus=bus, clock=clock or sim.clock, sim=sim,
+                     initial=State(d.state))  # it opens (and owns) the journal, as the daemon's does
+    proc.restore(recovered, records)
     return proc, bus, d, recovered
 
 

@@ -11,9 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from needlerig.commands.demo import start_on_emulator
-from needlerig.controller.journal import read_journal
-from needlerig.controller.machine import GuardRefused, State, TriggerError
+from needlerig.errors import GuardRefused, TriggerError
+from needlerig.procedure.emulated import start_on_emulator
+from needlerig.procedure.journal import read_journal
+from needlerig.procedure.states import State
 from needlerig.sim_firmware.module import Mode
 from tests.hil.test_procedure_walk import TARGET_SETS, sim_config
 
@@ -89,7 +90,7 @@ def test_stalled_insertion_axis_faults_with_both_axes_stopped(emulated, tmp_path
 def test_abort_during_insertion_stops_both_axes_within_one_poll(emulated, tmp_path: Path) -> None:
     proc, sim = emulated()
     to_aligned(proc)
-    poll_s = proc.p.poll_s
+    poll_s = proc.settings.poll_s
     errors: list[BaseException] = []
     stops: list[float] = []
     depths: list[float] = []
@@ -157,14 +158,14 @@ def test_guards_refuse_insert_before_alignment_and_beyond_the_depth_limit(emulat
     before = [r for r in read_journal(tmp_path / "j.jsonl").records if r.type == "commanded"]
     proc.trigger("align")
     assert "insert" in proc.triggers()
-    proc.p = replace(proc.p, max_depth_mm=10.0)  # the first insertion is deeper than that
+    proc.settings = replace(proc.settings, max_depth_mm=10.0)  # the first insertion is deeper than that
     with pytest.raises(GuardRefused) as info:
         proc.trigger("insert")
     assert info.value.guard == "depth_within_limits"
     assert proc.state is State.aligned and abs(sim.truth().needle.depth_mm) < 1e-9
     after = [r for r in read_journal(tmp_path / "j.jsonl").records if r.type == "commanded"]
     assert len(after) == len(before)  # nothing was sent
-    proc.p = replace(proc.p, max_depth_mm=140.0)
+    proc.settings = replace(proc.settings, max_depth_mm=140.0)
     proc.trigger("insert")
     assert proc.state is State.at_target and proc.queue[0].op in ("insert", "retract")  # not a rotation next
     for name, guard in (("rotate", "follows_plan"), ("withdraw", "plan_complete")):

@@ -9,10 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from needlerig.commands.demo import start_on_emulator
-from needlerig.controller.journal import read_journal
-from needlerig.controller.machine import GuardRefused, State, StateChange
-from needlerig.errors import NotReadyError
+from needlerig.errors import GuardRefused, NotReadyError
+from needlerig.procedure.emulated import start_on_emulator
+from needlerig.procedure.journal import read_journal
+from needlerig.procedure.machine import StateChange
+from needlerig.procedure.states import State
 from tests.hil.test_procedure_walk import TARGET_SETS, sim_config
 
 pytestmark = pytest.mark.hil

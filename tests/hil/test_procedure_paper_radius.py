@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-import needlerig.controller.procedure as procedure
-from needlerig.commands.demo import Disturbances, apply_disturbances, run_on_emulator
-from needlerig.controller.rig_config import load_rig_config
+import needlerig.procedure.correction as correction
+from needlerig.procedure.emulated import Disturbances, apply_disturbances, run_on_emulator
+from needlerig.rig_config import load_rig_config
 
 pytestmark = pytest.mark.hil
 
@@ -41,12 +41,12 @@ def test_closed_loop_paper_radius_completes_within_half_a_millimetre():
     min_turn = config.procedure.min_turn_depth_mm
     assert min_turn is not None
     turning = proc.plan.turning_points_mm
-    assert turning and min(y for _x, y in turning) >= min_turn + procedure.PLAN_TURN_MARGIN_MM - 1e-6
+    assert turning and min(y for _x, y in turning) >= min_turn + correction.PLAN_TURN_MARGIN_MM - 1e-6
 
 
 def test_without_margin_the_plan_turns_at_the_limit_and_the_re_plan_faults(monkeypatch):
     """The cause, kept visible: with no margin the optimal plan turns exactly at min_turn_depth_mm."""
-    monkeypatch.setattr(procedure, "PLAN_TURN_MARGIN_MM", 0.0)
+    monkeypatch.setattr(correction, "PLAN_TURN_MARGIN_MM", 0.0)
     config = paper_config()
     report, proc, _ = run_on_emulator(config, targets_mm=TARGETS_MM, transport="inprocess")
     assert min(y for _x, y in proc.plan.turning_points_mm) < config.procedure.min_turn_depth_mm + 0.5

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-import needlerig.controller.procedure as procedure
-from needlerig.commands.demo import Disturbances, apply_disturbances, run_on_emulator
-from needlerig.controller.rig_config import load_rig_config
+import needlerig.procedure.correction as correction
+from needlerig.procedure.emulated import Disturbances, apply_disturbances, run_on_emulator
+from needlerig.rig_config import load_rig_config
 
 pytestmark = pytest.mark.hil
 
@@ -35,14 +35,14 @@ def paper_config():
 def _finish_retracts(monkeypatch) -> list[bool]:
     """Record, for every mid-course finish chosen, whether it starts by retracting."""
     seen: list[bool] = []
-    orig = procedure.Procedure._choose_finish
+    orig = correction.Correction.choose_finish
 
     def spy(self, *a, **k):
         steps = orig(self, *a, **k)
         seen.append(steps[0].op == "retract")
         return steps
 
-    monkeypatch.setattr(procedure.Procedure, "_choose_finish", spy)
+    monkeypatch.setattr(correction.Correction, "choose_finish", spy)
     return seen
 
 
@@ -56,7 +56,7 @@ def test_target_inside_the_arc_is_reached_by_a_re_branch(monkeypatch):
 
 def test_without_re_branch_the_straight_on_miss_is_accepted(monkeypatch):
     """The cause, kept visible: with the re-branch disabled the P2 finish goes straight on and misses."""
-    monkeypatch.setattr(procedure, "REBRANCH_MISS_MM", float("inf"))
+    monkeypatch.setattr(correction, "REBRANCH_MISS_MM", float("inf"))
     seen = _finish_retracts(monkeypatch)
     report, _proc, _ = run_on_emulator(paper_config(), targets_mm=TARGETS_MM, transport="inprocess")
     assert report.complete, report.fault_reason

@@ -7,10 +7,12 @@ from pathlib import Path
 
 import pytest
 
-from needlerig.commands.demo import start_on_emulator
-from needlerig.controller.journal import Journal, check_against_drives, read_journal, recover
-from needlerig.controller.machine import State
-from needlerig.controller.procedure import Procedure
+from needlerig.procedure.emulated import start_on_emulator
+from needlerig.procedure.journal import read_journal
+from needlerig.procedure.procedure import Procedure
+from needlerig.procedure.resume import recover
+from needlerig.procedure.states import State
+from needlerig.service.startup import check_against_drives
 from tests.hil.test_procedure_walk import TARGET_SETS, sim_config
 
 pytestmark = pytest.mark.hil
@@ -37,10 +39,8 @@ def test_restart_at_a_target_resumes_and_completes(closed_loop: bool, tmp_path: 
         records = read_journal(journal_path).records
         recovered = recover(records)
         assert recovered.state is State.at_target
-        journal = Journal.open(journal_path)
-        restarted = Procedure(config.with_port(sim.url), clock=sim.clock, sim=sim, journal=journal,
-                              initial=recovered.state)
-        restarted._own_journal = True
+        restarted = Procedure(config.with_port(sim.url).with_journal(str(journal_path)), clock=sim.clock, sim=sim,
+                              initial=recovered.state)  # it opens (and owns) the journal, as the daemon's does
         commanded_before = sum(1 for r in records if r.type == "commanded")
         restarted.restore(recovered, records)
         decision = check_against_drives(recovered, restarted.rig.read_usteps(), restarted.rig.boot_markers_present())

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from needlerig.commands.demo import Disturbances, apply_disturbances, start_on_emulator
-from needlerig.controller.journal import read_journal
-from needlerig.controller.rig_config import load_rig_config
 from needlerig.planner import Step
+from needlerig.procedure.emulated import Disturbances, apply_disturbances, start_on_emulator
+from needlerig.procedure.journal import read_journal
+from needlerig.rig_config import load_rig_config
 
 pytestmark = pytest.mark.hil
 
@@ -132,7 +132,7 @@ def test_whole_procedure(n: int, closed_loop: bool, tmp_path: Path) -> None:
 
 def test_closed_loop_beats_open_loop_on_the_same_needle() -> None:
     """Same seeded needle, same targets: the closed loop's worst true-tip error is smaller."""
-    from needlerig.commands.demo import run_on_emulator
+    from needlerig.procedure.emulated import run_on_emulator
 
     errors = {}
     for closed in (False, True):

@@ -7,8 +7,10 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from needlerig.controller.journal import Journal, check_against_drives, parse_journal, recover
-from needlerig.controller.machine import State
+from needlerig.procedure.journal import Journal, parse_journal
+from needlerig.procedure.resume import recover
+from needlerig.procedure.states import State
+from needlerig.service.startup import check_against_drives
 
 AXES = ("insertion", "rotation")
 usteps = st.integers(min_value=-(2**31), max_value=2**31 - 1)

@@ -4,10 +4,10 @@ from __future__ import annotations
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from needlerig.controller.machine import (GUARDS, REST_STATES, TRANSITIONS, GuardRefused, State, StateChange,
-                                          TriggerError)
-from needlerig.errors import RigError
-from tests.unit.test_machine_fakes import THREE_TARGETS_MM, FakePhases, make
+from needlerig.errors import GuardRefused, RigError, TriggerError
+from needlerig.procedure.machine import StateChange
+from needlerig.procedure.states import GUARDS, REST_STATES, TRANSITIONS, State
+from tests.unit.test_machine_fakes import THREE_TARGETS_MM, FakePhases
 
 TRIGGERS = sorted({spec.trigger for spec in TRANSITIONS})
 PHASE_METHODS = sorted([f"on_enter_{s.value}" for s in State] + ["jog", "stop_all"])
@@ -41,7 +41,7 @@ def test_random_sequences_respect_the_table(start, auto, advance, script) -> Non
     fake.radius_mm = 50.0
     fake.targets_mm = THREE_TARGETS_MM
     fake.steps = tuple(fake.default_steps)
-    from needlerig.controller.machine import ProcedureMachine
+    from needlerig.procedure.machine import ProcedureMachine
     m = fake.bind(ProcedureMachine(fake, initial=start))
     violations: list[str] = []
 

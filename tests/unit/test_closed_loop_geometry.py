@@ -10,13 +10,21 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from needlerig.controller.closed_loop import (BodyEstimate, arc_centre, biased_first_arc, body_points,
-                                              finish_options, fit_body, replan_or_extend, z_options)
 from needlerig.errors import PlanError
 from needlerig.planner import Constraints, Step
 from needlerig.planner.geometry import Pose, advance
 from needlerig.planner.replan import replan
 from needlerig.planner.steps import simulate
+from needlerig.procedure.closed_loop import (
+    BodyEstimate,
+    arc_centre,
+    biased_first_arc,
+    body_points,
+    finish_options,
+    fit_body,
+    replan_or_extend,
+    z_options,
+)
 
 R = 60.0
 

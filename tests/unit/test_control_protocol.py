@@ -8,8 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from needlerig.controller import control_protocol as cp
-from needlerig.controller.control_protocol import ErrorCode, ProtocolError, parse_request
+from needlerig.errors import ControlError, ProtocolError
+from needlerig.service import protocol as cp
+from needlerig.service.protocol import ErrorCode, parse_request
 
 PROPS = settings(deadline=None, max_examples=150)
 
@@ -127,7 +128,8 @@ def test_responses_and_events_are_one_json_line() -> None:
 
 
 def test_event_from_a_machine_event() -> None:
-    from needlerig.controller.machine import State, StateChange
+    from needlerig.procedure.machine import StateChange
+    from needlerig.procedure.states import State
 
     change = StateChange("insert", State.aligned, State.inserting, {"x": (1, 2)})
     ev = json.loads(cp.event_line(change))
@@ -139,7 +141,7 @@ def test_parse_message_tells_responses_from_events() -> None:
     assert cp.parse_message(b'{"ok": true, "result": 1}')["result"] == 1
     assert cp.parse_message(b'{"event": "status"}')["event"] == "status"
     for bad in (b"nope", b"[1]", b'{"neither": 1}'):
-        with pytest.raises(cp.ControlError):
+        with pytest.raises(ControlError):
             cp.parse_message(bad)
 
 

@@ -7,9 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from needlerig.cli import CommandError
-from needlerig.commands.ctl import describe_step, format_status, parse_kv
-from needlerig.controller.menu import Menu, parse_choice
+from needlerig.clients.menu import Menu, parse_choice
+from needlerig.text import describe_step, format_status, parse_kv
 
 OPTIONS = ["retract", "jog", "abort"]
 
@@ -18,7 +17,7 @@ def test_parse_kv_types() -> None:
     assert parse_kv(["axis=insertion", "step=-1.5", "fast=true", "n=3"]) == {
         "axis": "insertion", "step": -1.5, "fast": True, "n": 3.0}
     for bad in (["step"], ["1x=2"], ["step=nan"], ["step=inf"]):
-        with pytest.raises(CommandError):
+        with pytest.raises(ValueError, match=bad[0]):
             parse_kv(bad)
 
 

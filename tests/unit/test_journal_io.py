@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import needlerig.controller.journal as journal_mod
-from needlerig.controller.journal import (Journal, JournalCorrupt, JournalError, Record, config_digest,
-                                          parse_journal, read_journal, recover)
-from needlerig.controller.machine import State
+from needlerig.errors import JournalCorrupt, JournalError
 from needlerig.planner.plan import Plan, Step
+from needlerig.procedure.journal import Journal, Record, config_digest, parse_journal, read_journal
+from needlerig.procedure.resume import recover
+from needlerig.procedure.states import State
 
 
 class Clock:
@@ -219,7 +219,7 @@ def test_values_are_made_json_safe(tmp_path: Path) -> None:
     with Journal.open(tmp_path / "j.jsonl") as j:
         rec = j.measurement("tip", {"tip_mm": np.array([1.5, 2.5]), "n": np.int64(3), "err": math.nan,
                                     "big": math.inf, "c": Colour.red, "pair": (1, 2)})
-    assert rec["values"] == {"tip_mm": [1.5, 2.5], "n": 3, "err": "nan", "big": "inf", "c": "red", "pair": [1, 2]}
+    assert rec["values"] == {"tip_mm": [1.5, 2.5], "n": 3, "err": None, "big": None, "c": "red", "pair": [1, 2]}
     assert read_journal(tmp_path / "j.jsonl").records[0] == rec
 
 
@@ -239,7 +239,7 @@ def test_unreadable_journal_is_one_clear_error(tmp_path: Path) -> None:
 
 
 def test_the_journal_as_machine_listener_records_transitions_and_refusals(tmp_path: Path) -> None:
-    from needlerig.controller.machine import GuardRefused
+    from needlerig.errors import GuardRefused
     from tests.unit.test_machine_fakes import THREE_TARGETS_MM, make
     m, fake = make(auto=True, auto_advance=True, max_depth_mm=44.0)
     path = tmp_path / "j.jsonl"

@@ -5,9 +5,11 @@ from typing import Any
 
 import pytest
 
-from needlerig.controller.journal import (JournalError, Record, RecoveredState, check_against_drives, parse_journal,
-                                          recover)
-from needlerig.controller.machine import State
+from needlerig.errors import JournalError
+from needlerig.procedure.journal import Record, parse_journal
+from needlerig.procedure.resume import RecoveredState, recover
+from needlerig.procedure.states import State
+from needlerig.service.startup import check_against_drives
 
 S = State
 MM = 51200  # usteps per mm of insertion in these tests
@@ -272,8 +274,8 @@ def test_an_unknown_state_in_the_journal_is_an_error() -> None:
 
 def test_kill_mid_insertion_then_restart_completes_the_procedure(tmp_path) -> None:
     """The daemon's use of the API: journal, crash, recover, decide, rebuild, go on."""
-    from needlerig.controller.journal import Journal, read_journal
-    from needlerig.controller.machine import ProcedureMachine
+    from needlerig.procedure.journal import Journal, read_journal
+    from needlerig.procedure.machine import ProcedureMachine
     from tests.unit.test_machine_fakes import THREE_TARGETS_MM, FakePhases
 
     class JournalingFake(FakePhases):

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from needlerig.controller.machine import Firing, Phases, ProcedureMachine, State
+from needlerig.procedure.machine import Firing, Phases, ProcedureMachine
+from needlerig.procedure.states import State
 
 #: a 3-target plan: insert to t1, retract, flip, insert to t2, retract, flip, insert to t3
 THREE_TARGET_STEPS: tuple[tuple[str, float], ...] = (

@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import pytest
 
-from needlerig.controller.machine import State, StateChange, TriggerError
-from needlerig.errors import TmclTimeout, VisionError
+from needlerig.errors import TmclTimeout, TriggerError, VisionError
+from needlerig.procedure.machine import StateChange
+from needlerig.procedure.states import State
 from tests.unit.test_machine_fakes import THREE_TARGETS_MM, make
 
 S = State
@@ -153,7 +154,7 @@ def test_fault_is_left_only_by_reset() -> None:
 
 
 def test_machine_can_start_in_fault_with_a_reason() -> None:
-    from needlerig.controller.machine import ProcedureMachine
+    from needlerig.procedure.machine import ProcedureMachine
     from tests.unit.test_machine_fakes import FakePhases
     m = ProcedureMachine(FakePhases(), initial=S.fault, fault_reason="position lost: drive 1 rebooted")
     assert m.state is S.fault and m.fault_reason == "position lost: drive 1 rebooted"

@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import pytest
 
-from needlerig.controller.machine import TRANSITIONS, GuardRefused, Refusal, State, TriggerError
-from needlerig.errors import GuardError
+from needlerig.errors import GuardError, GuardRefused, TriggerError
+from needlerig.procedure.machine import Refusal
+from needlerig.procedure.states import TRANSITIONS, State
 from tests.unit.test_machine_fakes import THREE_TARGETS_MM, make
 
 S = State

@@ -6,8 +6,18 @@ import re
 import pytest
 
 from needlerig.cli import main
-from needlerig.controller.machine import (GUARDS, MOTION_STATES, REST_STATES, TRANSITIONS, ProcedureMachine,
-                                          State, TransitionSpec, TriggerError, to_mermaid, validate_table)
+from needlerig.errors import TriggerError
+from needlerig.procedure.machine import ProcedureMachine
+from needlerig.procedure.states import (
+    GUARDS,
+    MOTION_STATES,
+    REST_STATES,
+    TRANSITIONS,
+    State,
+    TransitionSpec,
+    to_mermaid,
+    validate_table,
+)
 from tests.unit.test_machine_fakes import FakePhases, make
 
 S = State
@@ -132,7 +142,7 @@ def test_mermaid_lists_every_edge_of_the_table() -> None:
 
 
 def test_states_command_prints_the_diagram(capsys) -> None:
-    from needlerig.controller.machine import PROCEDURE_TRANSITIONS
+    from needlerig.procedure.states import PROCEDURE_TRANSITIONS
 
     assert main(["states"]) == 0
     out = capsys.readouterr().out

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from needlerig.controller.machine import Refusal, State, StateChange
+from needlerig.procedure.machine import Refusal, StateChange
+from needlerig.procedure.states import State
 from tests.unit.test_machine_fakes import THREE_TARGETS_MM, make
 
 S = State

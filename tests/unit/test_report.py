@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from needlerig.controller.report import PhaseTime, ProcedureReport, TargetResult
+from needlerig.procedure.report import PhaseTime, ProcedureReport, TargetResult
 
 JSON_KEYS = {"targets_mm", "measured_mm", "true_mm", "errors_mm", "tissue_damage_mm", "turns", "closed_loop",
              "radius_estimate_mm", "phases"}

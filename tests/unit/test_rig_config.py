@@ -7,8 +7,8 @@ import pytest
 import yaml
 
 from needlerig.config import load_yaml
-from needlerig.controller.rig_config import (RigConfig, load_rig_config, rig_config_from_mapping)
 from needlerig.errors import ConfigError
+from needlerig.rig_config import RigConfig, load_rig_config, rig_config_from_mapping
 from needlerig.sim_firmware.config import SimConfig
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"

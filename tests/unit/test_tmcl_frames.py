@@ -6,7 +6,14 @@ from pytrinamic.helpers import to_signed_32
 from pytrinamic.modules.TMCM1160 import TMCM1160
 from pytrinamic.tmcl import TMCLCommand, TMCLReply, TMCLRequest, TMCLStatus
 
-from needlerig.errors import ChecksumError, FrameError, FrameLengthError, LimitError, ReplyMismatchError, UnknownStatusError
+from needlerig.errors import (
+    ChecksumError,
+    FrameError,
+    FrameLengthError,
+    LimitError,
+    ReplyMismatchError,
+    UnknownStatusError,
+)
 from needlerig.protocol.bus import ReplyMatcher
 from needlerig.protocol.tmcl import (
     AxisParameter,

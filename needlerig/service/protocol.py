@@ -1,6 +1,8 @@
 """The rig service's control protocol: JSON lines, one request and one response per line.
 
-Shared by the daemon (``controller/daemon.py``), ``needlerig ctl`` and ``needlerig menu``.
+Shared by the daemon (``needlerig.service``) and its clients (``needlerig.clients``: ``ctl`` and
+the menu); this module is the only part of the service a client imports. It encodes and decodes;
+the connection is :class:`needlerig.clients.connection.ControlClient`.
 Every line is one UTF-8 JSON object ending in ``\\n`` and at most :data:`MAX_LINE_BYTES`
 bytes long (newline included).
 
@@ -32,21 +34,24 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import socket
-import time
-from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from needlerig.errors import RigError
+from needlerig.errors import ControlError, ProtocolError
+from needlerig.jsonable import to_jsonable
+from needlerig.procedure.states import MOTION_STATES
 
 __all__ = [
-    "MAX_LINE_BYTES", "COMMANDS", "CONTROL_COMMANDS", "ErrorCode", "ProtocolError", "Request",
-    "parse_request", "encode", "ok_response", "error_response", "event_line", "parse_message",
-    "ControlError", "ControlClient", "MAX_TARGETS", "check_targets", "request_once", "targets_arg",
+    "COMMANDS", "CONTROL_COMMANDS", "DEFAULT_SOCKET_PATH", "MAX_LINE_BYTES", "MAX_TARGETS", "MOTION_STATE_NAMES",
+    "ErrorCode", "Request", "check_targets", "encode", "error_response", "event_line", "ok_response",
+    "parse_message", "parse_request", "targets_arg",
 ]
+
+#: where the daemon serves and the clients connect unless told otherwise (control.socket_path, --socket)
+DEFAULT_SOCKET_PATH = "/run/needlerig/control.sock"
+#: the machine's motion states by name (an axis is driven by a procedure step in them)
+MOTION_STATE_NAMES: frozenset[str] = frozenset(s.value for s in MOTION_STATES)
 
 #: longest accepted line in bytes, newline included (64 KiB)
 MAX_LINE_BYTES = 64 * 1024
@@ -55,6 +60,8 @@ MAX_TARGETS = 64
 #: longest trigger or argument name, and longest string id/argument value
 MAX_NAME_CHARS = 64
 MAX_STRING_CHARS = 1024
+#: most keyword arguments one trigger request may carry
+MAX_TRIGGER_ARGS = 16
 
 
 class ErrorCode:
@@ -72,15 +79,6 @@ class ErrorCode:
     UNAUTHORIZED = "unauthorized"
     BUSY = "too_many_clients"
     INTERNAL = "internal"
-
-
-class ProtocolError(RigError):
-    """A request is invalid; ``code`` is an :class:`ErrorCode` string."""
-
-    def __init__(self, code: str, message: str, request_id: Any = None) -> None:
-        self.code = code
-        self.request_id = request_id
-        super().__init__(message)
 
 
 #: command -> {argument: required?}; types are checked in parse_request
@@ -223,8 +221,8 @@ def parse_request(line: bytes | str) -> Request:
             extra = obj.get("args", {})
             if not isinstance(extra, dict):
                 raise ProtocolError(ErrorCode.BAD_REQUEST, f"'args' must be an object, got {type(extra).__name__}")
-            if len(extra) > 16:
-                raise ProtocolError(ErrorCode.BAD_REQUEST, "'args' has more than 16 entries")
+            if len(extra) > MAX_TRIGGER_ARGS:
+                raise ProtocolError(ErrorCode.BAD_REQUEST, f"'args' has more than {MAX_TRIGGER_ARGS} entries")
             args["args"] = {_check_name(k, "argument name"): _check_arg_value(k, v) for k, v in extra.items()}
         elif cmd == "set_targets":
             args["targets_mm"] = check_targets(obj["targets_mm"])
@@ -243,31 +241,9 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a finite number")
 
 
-def _json_safe(value: Any) -> Any:
-    """Tuples -> lists, non-finite floats -> null, objects with to_dict() -> dicts, else repr."""
-    if value is None or isinstance(value, (bool, str, int)):
-        return value
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if hasattr(value, "value") and hasattr(value, "name") and isinstance(getattr(value, "value"), (str, int)):
-        return value.value  # an Enum
-    if hasattr(value, "to_dict") and callable(value.to_dict):
-        return _json_safe(value.to_dict())
-    if hasattr(value, "tolist") and callable(value.tolist):
-        return _json_safe(value.tolist())
-    import dataclasses
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return _json_safe(dataclasses.asdict(value))
-    return repr(value)
-
-
 def encode(obj: Mapping[str, Any]) -> bytes:
     """One compact ASCII JSON line (newline included); values are made JSON-safe first."""
-    return (json.dumps(_json_safe(obj), separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+    return (json.dumps(to_jsonable(obj), separators=(",", ":"), ensure_ascii=True, allow_nan=False)
             + "\n").encode("ascii")
 
 
@@ -297,163 +273,6 @@ def parse_message(line: bytes) -> dict[str, Any]:
     if not isinstance(obj, dict) or ("ok" not in obj and "event" not in obj):
         raise ControlError(ErrorCode.MALFORMED, f"daemon sent an unexpected line: {_short(obj)}")
     return obj
-
-
-# ====================================================================== client
-class ControlError(RigError):
-    """The daemon answered with an error, or could not be reached (``code`` "unreachable")."""
-
-    def __init__(self, code: str, message: str) -> None:
-        self.code = code
-        super().__init__(message)
-
-
-class ControlClient:
-    """A connection to the daemon: ``request()`` one at a time, events queued between them.
-
-    ``address`` is a Unix socket path, or ``(host, port)`` for the loopback TCP listener (then
-    ``token`` is sent first). ``timeout_s`` bounds connecting and each response (real time: the
-    daemon's answer does not follow a simulated clock).
-    """
-
-    def __init__(self, address: str | os.PathLike[str] | tuple[str, int], *, timeout_s: float = 10.0,
-                 token: str | None = None) -> None:
-        self.address = address
-        self.timeout_s = timeout_s
-        self._token = token
-        self._sock: socket.socket | None = None
-        self._buffer = b""
-        self._events: deque[dict[str, Any]] = deque()
-        self._next_id = 1
-
-    # ------------------------------------------------------------ connection
-    def connect(self) -> "ControlClient":
-        self.close()
-        try:
-            if isinstance(self.address, tuple):
-                sock = socket.create_connection(self.address, timeout=self.timeout_s)
-            else:
-                sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-                sock.settimeout(self.timeout_s)
-                sock.connect(os.fspath(self.address))
-        except OSError as exc:
-            where = self.address if isinstance(self.address, tuple) else os.fspath(self.address)
-            raise ControlError("unreachable", f"cannot connect to the daemon at {where}: "
-                               f"{exc.strerror or exc}") from None
-        self._sock = sock
-        self._buffer = b""
-        self._events.clear()
-        if self._token is not None:
-            self.request("auth", token=self._token)
-        return self
-
-    @property
-    def connected(self) -> bool:
-        return self._sock is not None
-
-    def fileno(self) -> int:
-        if self._sock is None:
-            raise ControlError("unreachable", "not connected")
-        return self._sock.fileno()
-
-    def close(self) -> None:
-        if self._sock is not None:
-            try:
-                self._sock.close()
-            finally:
-                self._sock = None
-
-    def __enter__(self) -> "ControlClient":
-        if self._sock is None:
-            self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    # ------------------------------------------------------------ requests
-    def send_raw(self, data: bytes) -> None:
-        """Send bytes as they are (tests, fuzzing)."""
-        if self._sock is None:
-            raise ControlError("unreachable", "not connected")
-        try:
-            self._sock.sendall(data)
-        except OSError as exc:
-            self.close()
-            raise ControlError("unreachable", f"daemon connection lost: {exc.strerror or exc}") from None
-
-    def request(self, cmd: str, **args: Any) -> Any:
-        """Send one request and return its ``result``; ControlError with the daemon's message."""
-        rid = self._next_id
-        self._next_id += 1
-        body: dict[str, Any] = {"cmd": cmd, "id": rid, **args}
-        self.send_raw(encode(body))
-        deadline = time.monotonic() + self.timeout_s
-        while True:
-            line = self._read_line(deadline - time.monotonic())
-            msg = None if line is None else parse_message(line)
-            if msg is None:
-                raise ControlError("timeout", f"no answer to {cmd!r} within {self.timeout_s:g} s")
-            if "ok" not in msg:
-                self._events.append(msg)
-                continue
-            if msg.get("id") not in (rid, None):
-                continue  # a stale answer to an earlier, timed-out request
-            if msg["ok"]:
-                return msg.get("result")
-            err = msg.get("error") or {}
-            raise ControlError(str(err.get("code", ErrorCode.INTERNAL)), str(err.get("message", "error")))
-
-    def pending_event(self) -> dict[str, Any] | None:
-        """An event already received (while waiting for a response), or None."""
-        return self._events.popleft() if self._events else None
-
-    def read_message(self, timeout_s: float | None) -> dict[str, Any] | None:
-        """The next line from the daemon (queued events first); None on timeout.
-
-        ControlError "unreachable" when the daemon closed the connection.
-        """
-        if self._events:
-            return self._events.popleft()
-        line = self._read_line(timeout_s)
-        return None if line is None else parse_message(line)
-
-    def _read_line(self, timeout_s: float | None) -> bytes | None:
-        if self._sock is None:
-            raise ControlError("unreachable", "not connected")
-        deadline = None if timeout_s is None else time.monotonic() + max(0.0, timeout_s)
-        while b"\n" not in self._buffer:
-            if len(self._buffer) > 16 * MAX_LINE_BYTES:
-                self.close()
-                raise ControlError(ErrorCode.TOO_LONG, "daemon sent an over-long line")
-            remaining = None if deadline is None else deadline - time.monotonic()
-            if remaining is not None and remaining <= 0:
-                return None
-            self._sock.settimeout(remaining)
-            try:
-                chunk = self._sock.recv(65536)
-            except (socket.timeout, BlockingIOError):
-                return None
-            except OSError as exc:
-                self.close()
-                raise ControlError("unreachable", f"daemon connection lost: {exc.strerror or exc}") from None
-            if not chunk:
-                self.close()
-                raise ControlError("unreachable", "the daemon closed the connection")
-            self._buffer += chunk
-        line, _, self._buffer = self._buffer.partition(b"\n")
-        return line
-
-    def has_buffered_line(self) -> bool:
-        """True if a complete line (or a queued event) can be read without waiting."""
-        return bool(self._events) or b"\n" in self._buffer
-
-
-def request_once(address: str | os.PathLike[str] | tuple[str, int], cmd: str, *, timeout_s: float = 10.0,
-                 token: str | None = None, **args: Any) -> Any:
-    """Connect, send one request, return its result, close (``needlerig ctl``)."""
-    with ControlClient(address, timeout_s=timeout_s, token=token) as client:
-        return client.request(cmd, **args)
 
 
 def targets_arg(targets_mm: Sequence[Sequence[float]]) -> list[list[float]]:

@@ -1,57 +1,31 @@
-"""The procedure's finite state machine: states, triggers and guards declared as data.
+"""The procedure's finite state machine: runs the table of ``needlerig.procedure.states``.
 
-The machine is thin. It knows which trigger may move the procedure from which state to
-which, and which named guards must hold; the work is done by a *phases* object (see
-:class:`Phases`) that ``controller/procedure.py`` implements against the real rig:
+The machine is thin. It knows which trigger may move the procedure from which state to which,
+and which named guards must hold; the work is done by a *phases* object (:class:`Phases`, which
+``needlerig.procedure.procedure.Procedure`` implements against the rig):
 
-* on entering state ``S`` the machine calls ``phases.on_enter_S(firing)``. A phase that
-  starts motion returns at once; when the motion completes (or a measurement is ready)
-  the procedure fires the completion trigger (``reached``, ``measured``) with
-  :meth:`ProcedureMachine.fire`. Firing from inside a callback is queued (``queued=True``)
-  and runs after the current transition has finished.
+* on entering state ``S`` the machine calls ``phases.on_enter_S(firing)``. A phase that starts
+  motion queues it and returns; when the motion completes (or a measurement is ready) the
+  procedure fires the completion trigger (``reached``, ``measured``) with
+  :meth:`ProcedureMachine.fire`. Firing from inside a callback is queued (``queued=True``) and
+  runs after the current transition has finished.
 * a guard named ``g`` in the table is ``phases.g(firing) -> bool``. Guards are read-only.
-* internal transitions (``jog``; ``abort`` in ``disconnected``/``fault``) do not change
-  state; they call the action named in the table (``phases.jog``, ``phases.stop_all``).
+* internal transitions (``jog``; ``abort`` in ``disconnected``/``fault``) do not change state;
+  they call the action named in the table (``phases.jog``, ``phases.stop_all``).
 * an exception raised by a guard, a phase, an action or a listener routes the machine to
-  ``fault`` with the reason; pending queued triggers are dropped. ``fault`` is left only by
-  the operator's ``reset``.
+  ``fault`` with the reason; pending queued triggers are dropped. ``fault`` is left only by the
+  operator's ``reset``.
 
-Listeners (the journal, the daemon's ``subscribe``) are registered with
+Listeners (the journal, the daemon's clients) are registered with
 :meth:`ProcedureMachine.add_listener` and receive a :class:`StateChange` for every executed
-transition, *before* the destination's phase runs (so the journal holds the transition
-before any move it causes), and a :class:`Refusal` for every trigger a guard refused.
-Listeners run in the firing thread under the machine's lock: they must be quick (the
-daemon should put events on a queue). A listener that raises faults the machine (a journal
-that cannot write is a fault) but never keeps ``stopping``/``fault`` from stopping the axes.
+transition, *before* the destination's phase runs (so the journal holds the transition before
+any move it causes), and a :class:`Refusal` for every trigger a guard refused. Listeners run in
+the firing thread under the machine's lock: they must be quick (the daemon puts events on a
+queue). A listener that raises faults the machine (a journal that cannot write is a fault) but
+never keeps ``stopping``/``fault`` from stopping the axes.
 
-A procedure implements the phases like this (sketch)::
-
-    class Procedure:                                  # satisfies Phases
-        def on_enter_inserting(self, firing):
-            target_mm = self.depth_mm + self.plan.steps[self.next_step].length_mm
-            self.journal.commanded("insertion", usteps(target_mm), target_mm, "mm")  # before sending
-            self.rig.start_insertion_to(target_mm)    # MVP ABS, returns at once
-            self.poller.on_reached(lambda: self.machine.fire("reached"))
-        def depth_within_limits(self, firing):
-            return self.limits.contains(self.depth_mm + self.next_insert_mm())
-
-and the daemon wires it up and subscribes::
-
-    machine = ProcedureMachine(procedure, initial=decision.state, fault_reason=...)
-    machine.add_listener(journal.record_event)              # durable, may fault the machine
-    unsubscribe = machine.add_listener(lambda e: client_queue.put(e.to_dict()))  # never raise here
-    machine.fire("insert")                          # GuardRefused / TriggerError -> error response
-    machine.state, machine.fault_reason, machine.options()  # for status and the menu
-
-Threads: :meth:`fire` takes a re-entrant lock, so the daemon's socket thread and its motion
-poll thread may both fire; phases' callbacks must therefore return quickly.
-
-Deviations from the brief's state list, both for the same reason (a state per thing the
-needle may be doing, so that abort/fault and crash recovery know it):
-``calibrating`` (the calibration insertion and full retraction move the needle, so they
-need a moving state in which abort is served) and ``aligned_for_next`` (DESIGN.md's name:
-the needle is inside the tissue at a turning point with the bevel flipped, ready for the
-next insertion; unlike ``aligned`` it offers no re-planning or re-alignment).
+Threads: :meth:`ProcedureMachine.fire` takes a re-entrant lock, so a socket thread and a motion
+thread may both fire; callbacks must therefore return quickly.
 """
 from __future__ import annotations
 
@@ -59,131 +33,31 @@ import logging
 import threading
 import types
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field, replace
-from enum import Enum
-from typing import Any, Literal, Protocol, runtime_checkable
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
 
 from transitions import Machine, MachineError
 
-from needlerig.errors import GuardError, RigError
+from needlerig.errors import GuardRefused, TriggerError
+from needlerig.procedure.states import (
+    SAFETY_STATES,
+    TRANSITIONS,
+    State,
+    TransitionSpec,
+    Who,
+    names_in,
+    to_mermaid,
+    validate_table,
+)
 
 __all__ = [
-    "State", "TransitionSpec", "TRANSITIONS", "GUARDS", "ACTIONS", "MOTION_STATES", "REST_STATES",
-    "SAFETY_STATES", "Firing", "StateChange", "Refusal", "MachineEvent", "TriggerOption", "Phases",
-    "ProcedureMachine", "TriggerError", "GuardRefused", "to_mermaid",
+    "Firing", "MachineEvent", "Phases", "ProcedureMachine", "Refusal", "StateChange", "TriggerOption",
 ]
 
 _LOG = logging.getLogger(__name__)
 # transitions logs every callback at INFO; keep a daemon's INFO log readable unless configured otherwise
 if logging.getLogger("transitions").level == logging.NOTSET:
     logging.getLogger("transitions").setLevel(logging.WARNING)
-
-
-class State(str, Enum):
-    """Procedure states; the value is the name used in the journal and on the socket."""
-
-    disconnected = "disconnected"  # bus closed
-    idle = "idle"  # bus open, drives found, axes not yet zeroed
-    ready = "ready"  # drives configured, axes zeroed at the loaded position
-    calibrating = "calibrating"  # camera mapping + calibration insertion and full retraction
-    calibrated = "calibrated"  # radius of curvature known
-    targeted = "targeted"  # targets set and validated
-    planned = "planned"  # plan computed
-    aligned = "aligned"  # operator confirmed the needle at the port and angle (needle outside)
-    inserting = "inserting"
-    measuring = "measuring"
-    at_target = "at_target"
-    retracting = "retracting"
-    rotating = "rotating"
-    aligned_for_next = "aligned_for_next"  # inside, at a turning point, bevel flipped
-    withdrawing = "withdrawing"
-    done = "done"
-    fault = "fault"
-    stopping = "stopping"
-
-
-#: states in which an axis is driven by a procedure step
-MOTION_STATES: frozenset[State] = frozenset(
-    {State.calibrating, State.inserting, State.retracting, State.rotating, State.withdrawing}
-)
-#: states in which no procedure step runs: manual jog is allowed here
-REST_STATES: frozenset[State] = frozenset(
-    {State.ready, State.calibrated, State.targeted, State.planned, State.aligned, State.at_target,
-     State.aligned_for_next, State.done, State.stopping, State.fault}
-)
-#: states whose phase stops the axes: it runs even if a listener failed
-SAFETY_STATES: frozenset[State] = frozenset({State.stopping, State.fault})
-
-Who = Literal["operator", "procedure"]
-
-
-@dataclass(frozen=True)
-class TransitionSpec:
-    """One row of the transition table.
-
-    ``dest`` None means an internal transition: the state does not change and ``action``
-    (a phases method name) runs instead of an on-enter phase. ``by`` says who fires the
-    trigger: the operator (listed in the menu) or the procedure (completion events).
-    """
-
-    trigger: str
-    sources: tuple[State, ...]
-    dest: State | None
-    guards: tuple[str, ...] = ()
-    by: Who = "operator"
-    action: str | None = None
-
-    def dest_for(self, source: State) -> State:
-        return source if self.dest is None else self.dest
-
-
-_ALL = tuple(State)
-_S = State
-
-#: The procedure, as data (DESIGN.md "The procedure"). Order = menu order.
-TRANSITIONS: tuple[TransitionSpec, ...] = (
-    TransitionSpec("connect", (_S.disconnected,), _S.idle),
-    TransitionSpec("setup", (_S.idle,), _S.ready),
-    TransitionSpec("calibrate", (_S.ready, _S.calibrated, _S.targeted, _S.planned, _S.done),
-                   _S.calibrating, ("at_rest",)),
-    TransitionSpec("reached", (_S.calibrating,), _S.calibrated, ("radius_calibrated",), by="procedure"),
-    TransitionSpec("set_targets", (_S.calibrated, _S.targeted, _S.planned, _S.aligned, _S.done),
-                   _S.targeted, ("targets_valid",)),
-    TransitionSpec("plan", (_S.targeted, _S.planned), _S.planned, ("radius_calibrated", "targets_valid")),
-    TransitionSpec("align", (_S.planned, _S.aligned), _S.aligned),
-    TransitionSpec("insert", (_S.aligned, _S.aligned_for_next), _S.inserting,
-                   ("at_rest", "depth_within_limits")),
-    TransitionSpec("reached", (_S.inserting,), _S.measuring, by="procedure"),
-    TransitionSpec("measured", (_S.measuring,), _S.at_target, by="procedure"),
-    TransitionSpec("retract", (_S.at_target,), _S.retracting, ("at_rest", "retract_not_past_port")),
-    TransitionSpec("reached", (_S.retracting,), _S.rotating, ("at_rest",), by="procedure"),
-    TransitionSpec("rotate", (_S.at_target,), _S.rotating, ("at_rest",)),
-    TransitionSpec("reached", (_S.rotating,), _S.aligned_for_next, by="procedure"),
-    TransitionSpec("withdraw", (_S.at_target,), _S.withdrawing, ("at_rest", "plan_complete")),
-    TransitionSpec("withdraw", (_S.stopping,), _S.withdrawing, ("at_rest",)),
-    TransitionSpec("reached", (_S.withdrawing,), _S.done, by="procedure"),
-    TransitionSpec("release", (_S.stopping,), _S.idle, ("at_rest",)),
-    TransitionSpec("jog", tuple(s for s in _ALL if s in REST_STATES), None,
-                   ("at_rest", "jog_within_limits"), action="jog"),
-    TransitionSpec("abort", tuple(s for s in _ALL if s not in (_S.disconnected, _S.fault)), _S.stopping),
-    TransitionSpec("abort", (_S.disconnected, _S.fault), None, action="stop_all"),
-    TransitionSpec("fault", tuple(s for s in _ALL if s is not _S.fault), _S.fault, by="procedure"),
-    TransitionSpec("reset", (_S.fault,), _S.idle, ("at_rest",)),
-)
-
-
-def _names(table: Iterable[TransitionSpec], attr: str) -> frozenset[str]:
-    out: set[str] = set()
-    for spec in table:
-        value = getattr(spec, attr)
-        out.update(value if isinstance(value, tuple) else ([value] if value else []))
-    return frozenset(out)
-
-
-#: every guard name used by the table: each is a predicate on the phases object
-GUARDS: frozenset[str] = _names(TRANSITIONS, "guards")
-#: every action name used by internal transitions
-ACTIONS: frozenset[str] = _names(TRANSITIONS, "action")
 
 
 @dataclass(frozen=True)
@@ -258,27 +132,6 @@ class TriggerOption:
     error: str | None = None  # a guard raised while probing (reported, never a fault)
 
 
-class TriggerError(RigError):
-    """A trigger is unknown, or not allowed in the current state (nothing happened)."""
-
-    def __init__(self, message: str, trigger: str, state: State, allowed: tuple[str, ...]) -> None:
-        self.trigger = trigger
-        self.state = state
-        self.allowed = allowed
-        super().__init__(message)
-
-
-class GuardRefused(GuardError):
-    """A guard refused a trigger; ``.guard`` names it (nothing happened)."""
-
-    def __init__(self, refusal: Refusal) -> None:
-        self.refusal = refusal
-        self.trigger = refusal.trigger
-        self.state = refusal.state
-        self.guard = refusal.guard
-        super().__init__(refusal.message)
-
-
 @runtime_checkable
 class Phases(Protocol):
     """What the procedure provides. Every method gets the :class:`Firing` being processed.
@@ -343,27 +196,6 @@ def _phase_method(state: State) -> str:
     return f"on_enter_{state.value}"
 
 
-def validate_table(table: Iterable[TransitionSpec]) -> tuple[TransitionSpec, ...]:
-    """Check the table: known states, one row per (trigger, source), actions for internal rows."""
-    table = tuple(table)
-    seen: dict[tuple[str, State], TransitionSpec] = {}
-    for spec in table:
-        if not spec.trigger.isidentifier():
-            raise ValueError(f"trigger {spec.trigger!r} is not an identifier")
-        if not spec.sources:
-            raise ValueError(f"trigger {spec.trigger!r} has no source state")
-        for s in (*spec.sources, *(() if spec.dest is None else (spec.dest,))):
-            if not isinstance(s, State):
-                raise ValueError(f"trigger {spec.trigger!r}: {s!r} is not a State")
-        for s in spec.sources:
-            if (spec.trigger, s) in seen:
-                raise ValueError(f"trigger {spec.trigger!r} has two rows from state {s.value}")
-            seen[(spec.trigger, s)] = spec
-        if spec.dest is None and not spec.action:
-            raise ValueError(f"internal trigger {spec.trigger!r} needs an action")
-    return table
-
-
 class ProcedureMachine:
     """The procedure's state machine around a :class:`Phases` object (see module doc).
 
@@ -391,17 +223,17 @@ class ProcedureMachine:
             self._fault_reason = "fault (no reason given)"
 
         self._model = types.SimpleNamespace()
-        self._m = Machine(model=self._model, states=list(State), initial=initial, transitions=[],
+        self._machine = Machine(model=self._model, states=list(State), initial=initial, transitions=[],
                           auto_transitions=False, queued=True, send_event=True,
                           ignore_invalid_triggers=False, on_exception=self._on_exception,
                           prepare_event=self._prepare_event, finalize_event=self._finalize_event)
         for state in State:
-            self._m.get_state(state).add_callback("enter", self._entered)
+            self._machine.get_state(state).add_callback("enter", self._entered)
         for spec in self._table:
             cond = [lambda ev, spec=spec: self._guards_pass(spec, ev)]
             for source in spec.sources:
                 after = [lambda ev, spec=spec: self._internal(spec, ev)] if spec.dest is None else None
-                self._m.add_transition(spec.trigger, source, spec.dest, conditions=cond, after=after)
+                self._machine.add_transition(spec.trigger, source, spec.dest, conditions=cond, after=after)
 
     # ----------------------------------------------------------------- queries
     @property
@@ -483,11 +315,11 @@ class ProcedureMachine:
         a trigger not allowed by then is a fault.
         """
         with self._lock:
-            if trigger not in self._m.events:
+            if trigger not in self._machine.events:
                 raise TriggerError(f"unknown trigger {trigger!r} (known: {', '.join(self._triggers)})",
                                    trigger, self.state, self.allowed_triggers())
             if self._processing:
-                self._m.events[trigger].trigger(self._model, **kwargs)
+                self._machine.events[trigger].trigger(self._model, **kwargs)
                 return self.state
             state = self.state
             if (trigger, state) not in self._by_key:
@@ -497,7 +329,7 @@ class ProcedureMachine:
             self._processing = True
             self._first_outcome = None
             try:
-                self._m.events[trigger].trigger(self._model, **kwargs)
+                self._machine.events[trigger].trigger(self._model, **kwargs)
             finally:
                 self._processing = False
                 refusals, self._refusals = self._refusals, []
@@ -512,8 +344,8 @@ class ProcedureMachine:
 
     # ----------------------------------------------------------------- internals
     def _check_phases(self) -> None:
-        needed = [_phase_method(s) for s in State] + sorted(_names(self._table, "guards")) + sorted(
-            _names(self._table, "action"))
+        needed = [_phase_method(s) for s in State] + sorted(names_in(self._table, "guards")) + sorted(
+            names_in(self._table, "action"))
         missing = [n for n in needed if not callable(getattr(self._phases, n, None))]
         if missing:
             raise TypeError(f"phases object {type(self._phases).__name__} lacks: {', '.join(missing)}")
@@ -592,7 +424,7 @@ class ProcedureMachine:
         else:
             reason = f"{type(err).__name__}: {err} (during {name!r} from {where})"
         # drop what the failed phase queued: nothing may run after an error but the fault
-        queue = self._m._transition_queue  # transitions 0.9: deque, [0] is the running event
+        queue = self._machine._transition_queue  # transitions 0.9: deque, [0] is the running event
         while len(queue) > 1:
             queue.pop()
         if self.state is State.fault:
@@ -600,36 +432,6 @@ class ProcedureMachine:
             _LOG.error("error while in fault: %s", reason)
             return
         _LOG.error("fault: %s", reason)
-        self._m.events["fault"].trigger(self._model, reason=reason)
+        self._machine.events["fault"].trigger(self._model, reason=reason)
 
 
-def to_mermaid(table: Iterable[TransitionSpec] = TRANSITIONS, *, initial: State = State.disconnected) -> str:
-    """A Mermaid ``stateDiagram-v2`` of the table: one ``A --> B : trigger [guards]`` line per edge."""
-    lines = ["stateDiagram-v2", f"    [*] --> {initial.value}"]
-    for spec in table:
-        label = spec.trigger
-        if spec.guards:
-            label += " [" + ", ".join(spec.guards) + "]"
-        for source in spec.sources:
-            lines.append(f"    {source.value} --> {spec.dest_for(source).value} : {label}")
-    return "\n".join(lines) + "\n"
-
-
-def _procedure_table() -> tuple[TransitionSpec, ...]:
-    """TRANSITIONS as a real procedure runs them: plans may reach a target on the way to the
-    next (``insert`` from ``at_target``), and the operator cannot skip a plan step (guard
-    ``follows_plan`` on every operator insert, retract and rotate)."""
-    rows = []
-    for spec in TRANSITIONS:
-        if spec.trigger in ("insert", "retract", "rotate") and spec.by == "operator":
-            spec = replace(spec, guards=spec.guards + ("follows_plan",))
-        rows.append(spec)
-    insert = next(s for s in TRANSITIONS if s.trigger == "insert")
-    if State.at_target not in insert.sources:
-        rows.append(TransitionSpec("insert", (State.at_target,), State.inserting,
-                                   ("at_rest", "depth_within_limits", "follows_plan")))
-    return tuple(rows)
-
-
-#: The table the procedure (controller.procedure) runs; ``needlerig states`` prints it.
-PROCEDURE_TRANSITIONS: tuple[TransitionSpec, ...] = _procedure_table()

@@ -13,7 +13,8 @@ path, see :func:`needlerig.config.from_mapping`)::
                 phantom bounds, poll period, stall detection, mid-course correction
     journal:    path (None: no journal)
     control:    the daemon's control socket (path, mode, group; optional loopback TCP + token)
-    sim:        the emulated rig, delegated to :mod:`needlerig.sim_firmware.config`
+    sim:        the emulated rig, delegated to :mod:`needlerig.sim_firmware.config` (imported only
+                when the file has a ``sim:`` section: a real rig's config never loads the emulator)
 
 Units are in the names: mm (tissue frame), deg, s, usteps (microsteps), px.
 """
@@ -27,7 +28,7 @@ from typing import Any, Literal
 from needlerig.config import from_mapping, load_yaml
 from needlerig.errors import ConfigError
 from needlerig.protocol.drive import AxisMotion, AxisUnits
-from needlerig.sim_firmware.config import PhantomConfig, SimConfig, sim_config_from_mapping
+from needlerig.tissue import PhantomConfig, target_problem
 
 Point = tuple[float, float]
 
@@ -247,7 +248,8 @@ class ProcedureSection:
     ``tolerance_mm``: a target counts as reached within this distance (report, tests).
     ``poll_s``: motion poll period; ``stall_s``: no progress for this long = a stall.
     ``stop_timeout_s``: after a stop (abort, fault), how long to wait for the axes to come to
-    rest before their positions are journaled.
+    rest before their positions are journaled. ``settle_s``: after a move and before its
+    measurement frame, how long to let the gel settle (0: measure at once).
     """
 
     closed_loop: bool = True
@@ -301,7 +303,7 @@ class ControlSection:
     (and ``group`` if set); a TCP listener only when ``tcp_port`` is set, on loopback, with
     ``token`` required."""
 
-    socket_path: str = "/run/needlerig/control.sock"
+    socket_path: str | None = None  # None: the protocol's DEFAULT_SOCKET_PATH (needlerig.service.protocol)
     mode: str = "0600"  # octal text: "0600" or "0660"
     group: str | None = None
     tcp_port: int | None = None
@@ -323,7 +325,8 @@ class ControlSection:
 
 @dataclass(frozen=True)
 class RigConfig:
-    """The whole rig. ``sim`` is None when the file has no ``sim:`` section (real hardware)."""
+    """The whole rig. ``sim`` (a :class:`needlerig.sim_firmware.config.SimConfig`) is None when the
+    file has no ``sim:`` section (real hardware)."""
 
     bus: BusSection = field(default_factory=BusSection)
     axes: AxesSection = field(default_factory=AxesSection)
@@ -331,7 +334,7 @@ class RigConfig:
     procedure: ProcedureSection = field(default_factory=ProcedureSection)
     journal: JournalSection = field(default_factory=JournalSection)
     control: ControlSection = field(default_factory=ControlSection)
-    sim: SimConfig | None = None
+    sim: Any = None  # SimConfig | None, typed loosely so that this module does not import the emulator
 
     def with_port(self, port: str) -> "RigConfig":
         return replace(self, bus=replace(self.bus, port=port))
@@ -339,7 +342,10 @@ class RigConfig:
     def with_procedure(self, **changes: Any) -> "RigConfig":
         return replace(self, procedure=replace(self.procedure, **changes))
 
-    def with_sim(self, sim: SimConfig) -> "RigConfig":
+    def with_journal(self, path: str | None) -> "RigConfig":
+        return replace(self, journal=JournalSection(path))
+
+    def with_sim(self, sim: Any) -> "RigConfig":
         return replace(self, sim=sim)
 
 
@@ -359,6 +365,10 @@ def rig_config_from_mapping(data: Any, path: str = "") -> RigConfig:
     rest = {k: v for k, v in data.items() if k != "sim"}
     config = from_mapping(RigConfig, rest, path)
     if "sim" in data:
+        from needlerig.sim_firmware.config import (
+            sim_config_from_mapping,  # only a config with a sim asks for it
+        )
+
         sim_path = f"{path}.sim" if path else "sim"
         config = replace(config, sim=sim_config_from_mapping(data["sim"], sim_path))
     _cross_check(config)
@@ -373,9 +383,10 @@ def _cross_check(config: RigConfig) -> None:
     if p.calibration_depth_mm > p.max_depth_mm:
         raise ConfigError(f"procedure.calibration_depth_mm: {p.calibration_depth_mm:g} mm is beyond "
                           f"procedure.max_depth_mm {p.max_depth_mm:g} mm")
-    for i, (x, y) in enumerate(p.targets_mm):
-        ph = p.phantom
-        if not (ph.xmin_mm <= x <= ph.xmax_mm and 0 < y <= ph.depth_mm):
+    for i, target in enumerate(p.targets_mm):
+        problem = target_problem([target], p.phantom)
+        if problem is not None:
+            x, y = target
             raise ConfigError(f"procedure.targets_mm[{i}]: ({x:g}, {y:g}) mm is outside the phantom")
     if config.camera.source == "sim" and config.sim is None:
         raise ConfigError("camera.source: 'sim' needs a sim: section (the emulated rig)")

@@ -7,7 +7,8 @@ every position read back after a move is journaled as confirmed (when a journal 
 Setup writes a boot marker into a user variable (GGP/SGP bank 2) of each drive: a drive
 that rebooted reads 0 there, so a restarted controller knows its counter restarted.
 Thread-safety: the bus serialises transactions; :meth:`Rig.stop_all` may be called from any
-thread at any time and always tries both axes.
+thread at any time and always tries both axes. :func:`open_bus` is the one place a bus is opened
+from the config.
 """
 from __future__ import annotations
 
@@ -16,14 +17,14 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from needlerig.clock import Clock, MonotonicClock
-from needlerig.controller.rig_config import AxesSection
-from needlerig.errors import LimitError, RigError
+from needlerig.errors import LimitError, PositionLost, RigError
 from needlerig.protocol.bus import TmclBus
 from needlerig.protocol.drive import Axis
 from needlerig.protocol.tmcl import GlobalBank
+from needlerig.rig_config import AxesSection, BusSection
 
 if TYPE_CHECKING:
-    from needlerig.controller.journal import Journal
+    from needlerig.procedure.journal import Journal
 
 _LOG = logging.getLogger(__name__)
 INSERTION = "insertion"
@@ -49,6 +50,19 @@ class SetupInfo:
     """What setup found: firmware versions per axis name."""
 
     firmware: dict[str, str]
+
+
+#: the pyserial URL scheme of the in-process emulator (needlerig.sim_firmware.protocol_tmclsim)
+EMULATOR_SCHEME = "tmclsim://"
+
+
+def open_bus(section: BusSection, *, clock: Clock | None = None) -> TmclBus:
+    """Open the RS-485 bus the config names. A ``tmclsim://`` port is the emulator in this process:
+    only then is the emulator imported (it registers that URL scheme with pyserial)."""
+    if section.port.startswith(EMULATOR_SCHEME):
+        import needlerig.sim_firmware  # noqa: F401  (the config asks for the in-process emulator)
+    return TmclBus(section.port, baudrate=section.baud, echo=section.echo, timeout_s=section.timeout_s,
+                   retries=section.retries, host_address=section.host_address, clock=clock)
 
 
 class Rig:
@@ -108,7 +122,7 @@ class Rig:
         the drives' present counters (no re-zeroing). Refused if a boot marker is gone."""
         missing = [n for n, ok in self.boot_markers_present().items() if not ok]
         if missing:
-            raise RigError(f"position lost: {', '.join(missing)} drive rebooted (boot marker gone)")
+            raise PositionLost(f"position lost: {', '.join(missing)} drive rebooted (boot marker gone)")
         for name in AXIS_NAMES:
             self.axis(name).adopt_counter()
         return self.position()
@@ -118,12 +132,6 @@ class Rig:
         return self.insertion.is_zeroed and self.rotation.is_zeroed
 
     # ------------------------------------------------------------------ motion
-    def check_depth(self, depth_mm: float) -> None:
-        self.insertion.units.check(depth_mm)
-
-    def check_bevel(self, bevel_deg: float) -> None:
-        self.rotation.units.check(bevel_deg)
-
     def move_depth(self, depth_mm: float) -> int:
         """Absolute move of the insertion axis to ``depth_mm``; returns the target in usteps."""
         return self._move(INSERTION, depth_mm)
@@ -187,4 +195,4 @@ class Rig:
         return any(self.moving().values())
 
 
-__all__ = ["AXIS_NAMES", "INSERTION", "ROTATION", "Rig", "RigPosition", "SetupInfo"]
+__all__ = ["AXIS_NAMES", "EMULATOR_SCHEME", "INSERTION", "ROTATION", "Rig", "RigPosition", "SetupInfo", "open_bus"]

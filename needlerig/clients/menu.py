@@ -1,4 +1,4 @@
-"""A plain terminal menu for the rig service (works over ssh and from a pipe).
+"""A plain terminal menu for the rig service (works over ssh and from a pipe): a client of the daemon.
 
 The header shows the state, depth (mm) and bevel (deg) read from the drives, the current
 target, the last measurement, the bus counters and who controls the rig; below it the
@@ -25,14 +25,15 @@ import time
 from collections.abc import Callable
 from typing import Any, TextIO
 
-from needlerig.controller.control_protocol import ControlClient, ControlError, ProtocolError, check_targets
+from needlerig.clients.connection import ControlClient
+from needlerig.errors import ControlError, ProtocolError
+from needlerig.service.protocol import MOTION_STATE_NAMES, check_targets
+from needlerig.text import format_status, parse_kv
 
-__all__ = ["Menu", "MOTION_STATES", "parse_choice"]
+__all__ = ["Menu", "parse_choice"]
 
-#: machine motion states (names), for progress and pipe pacing
-MOTION_STATES = frozenset({"calibrating", "inserting", "retracting", "rotating", "withdrawing"})
 #: states a procedure step passes through without an operator (pipe mode waits through them)
-_TRANSIENT = MOTION_STATES | {"measuring"}
+_TRANSIENT = MOTION_STATE_NAMES | {"measuring"}
 
 
 def parse_choice(text: str, options: list[str]) -> tuple[str, Any]:
@@ -65,23 +66,11 @@ def parse_choice(text: str, options: list[str]) -> tuple[str, Any]:
         return "error", f"unknown choice {head!r}: type a number, a trigger name, a, r or q"
     if name == "set_targets" and rest and "=" not in rest[0]:
         return _targets(rest)
-    kwargs: dict[str, Any] = {}
-    for item in rest:
-        key, sep, value = item.partition("=")
-        if not sep or not key.isidentifier():
-            return "error", f"bad argument {item!r}: expected KEY=VALUE"
-        kwargs[key] = _value(value)
-    return "trigger", (name, kwargs)
-
-
-def _value(text: str) -> Any:
-    if text in ("true", "false"):
-        return text == "true"
     try:
-        v = float(text)
-    except ValueError:
-        return text
-    return v if v == v and v not in (float("inf"), float("-inf")) else text
+        kwargs = parse_kv(rest)
+    except ValueError as exc:
+        return "error", str(exc)
+    return "trigger", (name, kwargs)
 
 
 def _targets(words: list[str]) -> tuple[str, Any]:
@@ -172,8 +161,6 @@ class Menu:
 
     def render(self, *, if_changed: bool = False) -> None:
         """Print the header and the numbered triggers (``if_changed``: only if state or options changed)."""
-        from needlerig.commands.ctl import format_status
-
         st = self.status
         key = (st.get("state"), tuple(self.options))
         if if_changed and key == self._rendered:

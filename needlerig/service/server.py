@@ -1,7 +1,7 @@
-"""The daemon's control socket: serves a :class:`~needlerig.controller.daemon.RigService` to clients.
+"""The daemon's control socket: serves a :class:`RigService` to clients.
 
 * :class:`ControlServer` - the Unix control socket (mode 0600, or 0660 with a group), JSON
-  lines per :mod:`needlerig.controller.control_protocol`, one thread pair per client.
+  lines per :mod:`needlerig.service.protocol`, one thread pair per client.
   The first client to send ``trigger``/``set_targets`` becomes the *controlling* client until
   it disconnects; every other client is read-only (``status``, ``triggers``, ``subscribe``).
   ``abort`` is served to every client at any time, also while a trigger's motion runs (a
@@ -14,12 +14,12 @@
   phase's motion completes): the response comes when the trigger returns, or as soon as the
   machine enters a motion state (``"running": true``); its end is then published as a
   ``trigger_done`` event.
-* :class:`ServerLimits` (real seconds, bytes), the socket helpers :func:`bind_unix_socket`,
-  :func:`peer_credentials` (SO_PEERCRED) and :func:`sd_notify` (systemd), and
-  :class:`DaemonError` (the daemon cannot start: socket in use, bad permissions, bad options).
+* :class:`ServerLimits` (real seconds, bytes) and the socket helpers :func:`bind_unix_socket` and
+  :func:`peer_credentials` (SO_PEERCRED); a socket that cannot be set up is a
+  :class:`~needlerig.errors.DaemonError`.
 
-It imports neither the machine nor the procedure: the service is anything with the
-``RigService`` methods (tests drive it with a fake service).
+The service is anything with the :class:`RigService` methods (tests drive it with a fake service);
+errors it raises are told apart by type (:func:`classify`).
 """
 from __future__ import annotations
 
@@ -38,26 +38,35 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol, runtime_checkable
 
-from needlerig.controller import control_protocol as cp
-from needlerig.controller.control_protocol import ErrorCode, ProtocolError
-from needlerig.errors import GuardError, RigError
+from needlerig.errors import DaemonError, GuardError, ProtocolError, RigError, TriggerError
+from needlerig.service import protocol as cp
+from needlerig.service.protocol import MOTION_STATE_NAMES, ErrorCode
 
-if TYPE_CHECKING:
-    from needlerig.controller.daemon import RigService
-
-__all__ = ["ControlServer", "DaemonError", "MOTION_STATE_NAMES", "ServerLimits", "bind_unix_socket",
-           "peer_credentials", "sd_notify"]
+__all__ = ["ControlServer", "RigService", "ServerLimits", "bind_unix_socket", "classify", "peer_credentials"]
 
 _LOG = logging.getLogger("needlerig.daemon")  # the daemon's log (one name for all its parts)
 
-#: the machine's motion states by name (kept here so the server does not import the machine)
-MOTION_STATE_NAMES: frozenset[str] = frozenset({"calibrating", "inserting", "retracting", "rotating", "withdrawing"})
 
+@runtime_checkable
+class RigService(Protocol):
+    """What the control socket serves (``needlerig.service.rig_service.ProcedureService`` around a
+    ``needlerig.procedure.Procedure``).
 
-class DaemonError(RigError):
-    """The daemon cannot start (socket in use, bad permissions, bad options)."""
+    ``status()`` must be JSON-able and hold at least ``"state"``; ``trigger`` may block until
+    the phase's motion is done; ``abort`` must be thread-safe and callable during ``trigger``;
+    listeners get machine events (objects with ``to_dict()`` or dicts with ``"event"``).
+    """
+
+    def status(self) -> dict[str, Any]: ...
+    def triggers(self) -> list[str]: ...
+    def trigger(self, name: str, **kwargs: Any) -> Any: ...
+    def set_targets(self, targets_mm: list[tuple[float, float]]) -> Any: ...
+    def abort(self) -> Any: ...
+    def add_listener(self, callback: Callable[[Any], None]) -> Any: ...
+    def close(self) -> None: ...
+
 
 
 @dataclass(frozen=True)
@@ -153,20 +162,19 @@ def peer_credentials(sock: socket.socket) -> tuple[int, int, int] | None:
     return pid, uid, gid
 
 
-def sd_notify(message: str) -> bool:
-    """Tell systemd (``Type=notify``) e.g. ``READY=1``; False when not run by systemd."""
-    address = os.environ.get("NOTIFY_SOCKET")
-    if not address:
-        return False
-    if address.startswith("@"):
-        address = "\0" + address[1:]
-    try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
-            s.connect(address)
-            s.sendall(message.encode())
-        return True
-    except OSError:
-        return False
+def classify(exc: BaseException) -> tuple[str, str]:
+    """An exception from the service -> (error code, message)."""
+    name = type(exc).__name__
+    if isinstance(exc, ProtocolError):
+        return exc.code, str(exc)
+    if isinstance(exc, GuardError):
+        return ErrorCode.REFUSED, str(exc)
+    if isinstance(exc, TriggerError):
+        return ErrorCode.NOT_ALLOWED, str(exc)
+    if isinstance(exc, (RigError, ValueError)):
+        return ErrorCode.RIG, f"{name}: {exc}" if not isinstance(exc, RigError) else str(exc)
+    _LOG.error("internal error serving a request", exc_info=exc)
+    return ErrorCode.INTERNAL, f"{name}: {exc}"
 
 
 # ====================================================================== per-client connection
@@ -613,23 +621,9 @@ class ControlServer:
         except ProtocolError as exc:
             conn.push(cp.error_response(exc.code, str(exc), rid))
         except Exception as exc:
-            code, message = self._classify(exc)
+            code, message = classify(exc)
             conn.push(cp.error_response(code, message, rid))
 
-    @staticmethod
-    def _classify(exc: BaseException) -> tuple[str, str]:
-        """An exception from the service -> (error code, message)."""
-        name = type(exc).__name__
-        if isinstance(exc, ProtocolError):
-            return exc.code, str(exc)
-        if isinstance(exc, GuardError):
-            return ErrorCode.REFUSED, str(exc)
-        if name == "TriggerError":
-            return ErrorCode.NOT_ALLOWED, str(exc)
-        if isinstance(exc, (RigError, ValueError)):
-            return ErrorCode.RIG, f"{name}: {exc}" if not isinstance(exc, RigError) else str(exc)
-        _LOG.error("internal error serving a request", exc_info=exc)
-        return ErrorCode.INTERNAL, f"{name}: {exc}"
 
     def _claim(self, conn: _Connection) -> None:
         with self._lock:
@@ -705,19 +699,19 @@ class ControlServer:
 
     def _answer(self, conn: _Connection, rid: Any, outcome: Mapping[str, Any]) -> None:
         if "error" in outcome:
-            code, message = self._classify(outcome["error"])
+            code, message = classify(outcome["error"])
             conn.push(cp.error_response(code, message, rid))
             return
         try:
             conn.push(cp.ok_response({**self._status(conn), "running": False}, rid))
         except Exception as exc:
-            code, message = self._classify(exc)
+            code, message = classify(exc)
             conn.push(cp.error_response(code, message, rid))
 
     def _publish_done(self, name: str, outcome: Mapping[str, Any]) -> None:
         event: dict[str, Any] = {"event": "trigger_done", "trigger": name, "succeeded": "error" not in outcome}
         if "error" in outcome:
-            code, message = self._classify(outcome["error"])
+            code, message = classify(outcome["error"])
             event["error"] = {"code": code, "message": message}
             _LOG.warning("trigger %s ended with %s: %s", name, code, message)
         try:

@@ -1,0 +1,231 @@
+"""The closed loop's decisions: how the procedure plans, aims, splits, re-plans and finishes on the
+needle body it measures.
+
+:mod:`needlerig.procedure.closed_loop` holds the pure geometry (body fit, finishes, biased aims);
+this module decides when and how to use it, from the procedure's settings
+(``procedure.correction``, ``min_turn_depth_mm`` ...) and the course so far (the executed steps and
+the bevel they started with). It never touches the rig, the camera or the journal:
+:class:`~needlerig.procedure.procedure.Procedure` feeds it and carries out what it returns.
+
+Numbers (mm unless named): :data:`PLAN_TURN_MARGIN_MM`, :data:`RELAXED_TURN_DEPTH_MM`,
+:data:`TURN_COST_MM`, :data:`REBRANCH_MISS_MM`, :data:`AIM_EXTRA_MM`, :data:`MISS_COST_PER_MM`,
+:data:`UNREACHABLE_COST_MM`, :data:`BACK_MARGIN_MM`.
+"""
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from needlerig.errors import PlanError
+from needlerig.planner import Constraints, Plan, Step
+from needlerig.planner.geometry import Pose
+from needlerig.planner.plan import Bevel
+from needlerig.procedure.closed_loop import (
+    BodyEstimate,
+    bias_targets,
+    biased_first_arc,
+    finish_options,
+    fit_body,
+    replan_or_extend,
+    z_options,
+)
+from needlerig.rig_config import ProcedureSection
+from needlerig.text import describe_step
+
+_LOG = logging.getLogger(__name__)
+
+#: the shallowest turning point (tissue y, mm) a re-plan may use when the configured one is infeasible
+RELAXED_TURN_DEPTH_MM = 0.5
+#: closed loop: how much deeper (mm) than ``min_turn_depth_mm`` the initial plan keeps its turning
+#: points, so that a re-plan on the real body still finds them inside the allowed depth
+PLAN_TURN_MARGIN_MM = 3.0
+#: how much tissue damage (mm) one extra turn is worth when choosing a mid-course finish
+TURN_COST_MM = 3.0
+#: closed loop: a mid-course finish that would miss by more than this (mm; the target lies inside
+#: the present arc, where no flip can turn) is replaced by retracting to a branch point on the
+#: track and re-inserting, if that pays (it costs the re-inserted length in damage)
+REBRANCH_MISS_MM = 0.3
+#: the first insertion is aimed to the inner side of its target only when it is this much longer
+#: (mm) than the mid-course lead and the shortest first part together
+AIM_EXTRA_MM = 5.0
+#: a finish's miss beyond the tolerance costs this much damage (mm) per mm: a miss outweighs any length
+MISS_COST_PER_MM = 1000.0
+#: the cost (mm) of a finish from whose body the remaining targets cannot be planned
+UNREACHABLE_COST_MM = 1e6
+#: a finish may retract at most the last insertion's length less this (mm) before it flips
+BACK_MARGIN_MM = 1.0
+
+
+@dataclass(frozen=True)
+class Course:
+    """What the needle did so far: the executed steps from the port and the bevel they began with."""
+
+    steps: tuple[Step, ...]
+    start_bevel: Bevel
+
+    def args(self, body: BodyEstimate) -> tuple:
+        """The ``planner.replan`` arguments for this course on ``body``."""
+        return ((body.entry_x_mm, 0.0), body.angle_deg, self.start_bevel, list(self.steps), body.radius_mm)
+
+
+class Correction:
+    """The closed-loop decisions under ``settings`` (module doc); ``say`` prints a progress line."""
+
+    def __init__(self, settings: ProcedureSection, say: Callable[[str], None] = lambda text: None) -> None:
+        self.settings = settings
+        self.say = say
+
+    def constraints(self, min_turn_depth_mm: float | None = ...) -> Constraints:  # type: ignore[assignment]
+        s = self.settings
+        depth = s.min_turn_depth_mm if min_turn_depth_mm is ... else min_turn_depth_mm
+        return Constraints(entry_range_mm=tuple(s.entry_range_mm), max_depth_mm=s.max_depth_mm,
+                           min_turn_depth_mm=depth)
+
+    # ------------------------------------------------------------------ before the needle moves
+    def initial_plan(self, targets_mm: list[tuple[float, float]], radius_mm: float, *, closed_loop: bool) -> Plan:
+        """The plan to execute. In closed loop, turning points are first kept PLAN_TURN_MARGIN_MM
+        deeper than the configured ``min_turn_depth_mm``: an optimal plan often turns exactly at
+        that limit near the port, and the real body (aimed inside for the correction, placed with
+        an error) then needs its turning point shallower than any re-plan may use. Falls back to
+        the configured constraints when the stricter ones leave no plan."""
+        from needlerig.planner import plan as make_plan
+
+        cons = self.constraints()
+        entry = tuple(self.settings.entry_range_mm)
+        if closed_loop and cons.min_turn_depth_mm is not None and PLAN_TURN_MARGIN_MM > 0:
+            strict = replace(cons, min_turn_depth_mm=cons.min_turn_depth_mm + PLAN_TURN_MARGIN_MM)
+            try:
+                return make_plan(targets_mm, radius_mm, constraints=strict, entry_range_mm=entry)
+            except PlanError:
+                pass
+        return make_plan(targets_mm, radius_mm, constraints=cons, entry_range_mm=entry)
+
+    def aim(self, plan: Plan, first: Step, radius_mm: float) -> tuple[float, Step]:
+        """(insertion angle, first step) to align with: with the mid-course correction on and a long
+        enough first insertion, aimed ``margin_mm`` to the inner side of its target (a flip can then
+        correct outwards); else the plan's own."""
+        corr = self.settings.correction
+        if corr.enabled and first.op == "insert" and first.target is not None \
+                and (first.length_mm or 0.0) >= corr.lead_mm + corr.min_first_mm + AIM_EXTRA_MM:
+            angle, length = biased_first_arc(plan.entry_mm, plan.insertion_angle_deg, plan.initial_bevel, radius_mm,
+                                             plan.targets_mm[first.target - 1], corr.margin_mm)
+            return angle, replace(first, length_mm=length)
+        return plan.insertion_angle_deg, first
+
+    def first_part_mm(self, step: Step) -> float | None:
+        """How far an insertion goes before its mid-course measurement (None: in one go)."""
+        corr = self.settings.correction
+        length = float(step.length_mm or 0.0)
+        if corr.enabled and step.target is not None and length >= corr.lead_mm + corr.min_first_mm:
+            return length - corr.lead_mm
+        return None
+
+    # ------------------------------------------------------------------ after a measurement
+    @staticmethod
+    def estimate_body(track_mm: np.ndarray, tip_mm: tuple[float, float], course: Course, prior: BodyEstimate,
+                      radius_prior_mm: float) -> BodyEstimate:
+        """Port x, insertion angle and radius that explain the observed track."""
+        return fit_body(track_mm, tip_mm, list(course.steps), course.start_bevel, prior,
+                        radius_prior_mm=radius_prior_mm)
+
+    @staticmethod
+    def model_tip(body: BodyEstimate, course: Course) -> tuple[Pose, Bevel]:
+        """Where the course leaves the tip on ``body`` (pose and bevel)."""
+        from needlerig.planner.steps import simulate
+
+        poses = simulate((body.entry_x_mm, 0.0), body.angle_deg, course.start_bevel, list(course.steps),
+                         body.radius_mm)
+        return poses[-1]
+
+    def replan(self, body: BodyEstimate, course: Course, remaining: dict[int, tuple[float, float]]) -> list[Step]:
+        """The remaining targets re-planned on the body the needle really made."""
+        from needlerig.planner.replan import replan
+
+        args = course.args(body)
+        try:
+            try:
+                steps, _ = replan_or_extend(args, remaining, self.constraints())
+            except PlanError:
+                # turning points may have moved towards the surface on the real body: allow them
+                # down to RELAXED_TURN_DEPTH_MM (still inside the tissue) before giving up
+                relaxed = self.constraints(min(RELAXED_TURN_DEPTH_MM, self.settings.min_turn_depth_mm or 0.0))
+                steps, _ = replan_or_extend(args, remaining, relaxed)
+                self.say(f"  re-plan: turning point allowed down to y = {relaxed.min_turn_depth_mm:g} mm")
+            corr = self.settings.correction
+            if corr.enabled and corr.margin_mm > 0 and len(steps) >= 3 and steps[0].op == "retract" \
+                    and steps[1].op == "rotate" and steps[2].op == "insert":
+                biased = bias_targets(args, steps, remaining, corr.margin_mm)
+                if biased is not None:
+                    try:
+                        rb = replan(*args, biased, constraints=self.constraints())
+                        ins = next((st for st in rb.steps if st.op == "insert"), None)
+                        if rb.steps and rb.steps[0].op == "retract" and ins is not None \
+                                and ins.target == steps[2].target \
+                                and (ins.length_mm or 0.0) >= corr.lead_mm + corr.min_first_mm:
+                            steps = list(rb.steps)
+                    except PlanError:
+                        pass
+        except PlanError as exc:
+            _LOG.debug("re-plan failed from %r for %r", args, remaining)
+            raise PlanError(f"re-plan from the measured needle body failed: {exc}") from None
+        return steps
+
+    def choose_finish(self, body: BodyEstimate, course: Course, pose: Pose, bevel: Bevel, target: int,
+                      target_mm: tuple[float, float], rest: dict[int, tuple[float, float]]) -> list[Step]:
+        """The finishing steps that pay: the smallest miss first, then the least damage for this and
+        the remaining targets ``rest`` (each option is tried by re-planning the rest on its body)."""
+        last = course.steps[-1] if course.steps and course.steps[-1].op == "insert" else None
+        back = 0.0 if last is None else max(0.0, (last.length_mm or 0.0) - BACK_MARGIN_MM)
+        options = finish_options(pose, bevel, body.radius_mm, target_mm, max_back_mm=back)
+        options += [(0.0, steps) for _dh, steps in z_options(pose, bevel, body.radius_mm, target_mm)]
+        tol = self.settings.correction.continue_tolerance_mm
+        if not options or min(m for m, _ in options) > REBRANCH_MISS_MM:
+            options += self._rebranch_options(body, course, target, target_mm, tol)
+        if not options:
+            raise PlanError(f"P{target} cannot be reached from the measured needle state")
+        best = None
+        for miss, steps in options:
+            cost = MISS_COST_PER_MM * (0.0 if miss <= tol else miss) \
+                + sum(st.length_mm or 0.0 for st in steps if st.op == "insert") \
+                + TURN_COST_MM * sum(1 for st in steps if st.op == "rotate")
+            if rest:
+                try:
+                    longer = Course(course.steps + tuple(steps), course.start_bevel)
+                    _, added = replan_or_extend(longer.args(body), rest, self.constraints())
+                    cost += added
+                except (PlanError, ValueError):
+                    cost += UNREACHABLE_COST_MM  # the rest would be unreachable from this body
+            _LOG.debug("finish option %s: miss %.3f cost %.2f", [describe_step(x) for x in steps], miss, cost)
+            if best is None or cost < best[0]:
+                best = (cost, miss, steps)
+        assert best is not None
+        _, miss, steps = best
+        if miss > self.settings.tolerance_mm:
+            raise PlanError(f"P{target} cannot be reached from the measured needle state (the best finish "
+                            f"misses it by {miss:.2f} mm)")
+        return steps
+
+    def _rebranch_options(self, body: BodyEstimate, course: Course, target: int, target_mm: tuple[float, float],
+                          tol_mm: float) -> list[tuple[float, list[Step]]]:
+        """When no finish from the tip reaches ``target`` (it lies inside the present arc, where
+        no flip can turn), the re-planned way there on the fitted body: retract along the track
+        to a branch point, [rotate,] insert to the target. (miss 0, steps) or nothing."""
+        from needlerig.planner.replan import replan
+
+        try:
+            rp = replan(*course.args(body), {target: target_mm}, constraints=self.constraints(),
+                        approach_tol_mm=tol_mm)
+        except (PlanError, ValueError):
+            return []
+        steps = list(rp.steps)
+        end = next((i for i, st in enumerate(steps) if st.op == "insert" and st.target == target), None)
+        if end is None or not steps or steps[0].op != "retract":
+            return []
+        return [(0.0, steps[:end + 1])]
+
+
+__all__ = ["AIM_EXTRA_MM", "PLAN_TURN_MARGIN_MM", "REBRANCH_MISS_MM", "RELAXED_TURN_DEPTH_MM", "TURN_COST_MM",
+           "Correction", "Course"]

@@ -1,0 +1,146 @@
+"""The procedure on the emulated rig: start it in this process, or reach one in another process.
+
+The emulated rig stands in for the operator's hands (placing the needle at the port at align)
+and knows the truth (where the tip really is, for reports). A procedure talks to it through a
+*link* with ``place(entry_x_mm, angle_deg) -> dict`` and ``true_tip_mm() -> (x, y)``:
+:class:`InProcessLink` around a :class:`needlerig.sim_firmware.SimRig` in this process (it
+also offers its ``camera``), :class:`HttpSimLink` for one in another process (``needlerig
+sim-firmware --camera-http``; config ``camera.place_url``). :func:`start_on_emulator` starts the
+emulator with a stepped clock and a Procedure on it (the demo, tests, benchmarks). The emulator
+package is imported only here, and only when one is started.
+"""
+from __future__ import annotations
+
+import json
+import urllib.request
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+#: seconds to wait for the emulator's HTTP endpoints
+HTTP_TIMEOUT_S = 2.0
+#: the emulated camera's noise is seeded with the needle's seed plus this (two independent streams)
+CAMERA_SEED_OFFSET = 11
+
+
+class HttpSimLink:
+    """The emulator's placement/truth endpoints when it runs in another process (POST /place, GET /truth)."""
+
+    camera = None  # its frames come over HTTP (camera.source url), not through the link
+
+    def __init__(self, base_url: str, timeout_s: float = HTTP_TIMEOUT_S) -> None:
+        self.base = base_url.rstrip("/")
+        if self.base.endswith("/place"):
+            self.base = self.base[: -len("/place")]
+        self.timeout_s = timeout_s
+
+    def place(self, entry_x_mm: float, angle_deg: float) -> dict[str, Any]:
+        body = json.dumps({"entry_x_mm": entry_x_mm, "angle_deg": angle_deg}).encode()
+        req = urllib.request.Request(self.base + "/place", body, {"Content-Type": "application/json"})
+        with urllib.request.urlopen(req, timeout=self.timeout_s) as r:
+            return json.loads(r.read())
+
+    def true_tip_mm(self) -> tuple[float, float]:
+        with urllib.request.urlopen(self.base + "/truth", timeout=self.timeout_s) as r:
+            tip = json.loads(r.read())["needle"]["tip_mm"]
+        return float(tip[0]), float(tip[1])
+
+
+class InProcessLink:
+    """The same two endpoints on a SimRig in this process, and its camera."""
+
+    def __init__(self, rig: Any) -> None:
+        self.rig = rig
+
+    @property
+    def camera(self) -> Any:
+        return self.rig.camera
+
+    def place(self, entry_x_mm: float, angle_deg: float) -> dict[str, Any]:
+        return dict(vars(self.rig.place(entry_x_mm, angle_deg)))
+
+    def true_tip_mm(self) -> tuple[float, float]:
+        t = self.rig.truth().needle.tip_mm
+        return float(t[0]), float(t[1])
+
+
+def sim_link(sim: Any = None, place_url: str | None = None) -> Any:
+    """The link for a procedure: ``sim`` (a SimRig, or a link already), else one to ``place_url``, else None."""
+    if sim is not None:
+        return sim if hasattr(sim, "true_tip_mm") else InProcessLink(sim)
+    return HttpSimLink(place_url) if place_url else None
+
+
+@dataclass(frozen=True)
+class Disturbances:
+    """Overrides of the emulated needle (None: keep the config's value)."""
+
+    true_radius_mm: float | None = None
+    placement_sigma_mm: float | None = None
+    angle_sigma_deg: float | None = None
+    curvature_noise: float | None = None
+    seed: int | None = None
+
+
+def apply_disturbances(config: Any, d: Disturbances) -> Any:
+    """The RigConfig with the sim's needle (and seeds) overridden; the camera shows no target markers
+    (a marker under the tip would bias the detection)."""
+    sim = config.sim
+    needle = sim.needle
+    changes: dict[str, Any] = {}
+    if d.true_radius_mm is not None:
+        changes["true_radius_mm"] = d.true_radius_mm
+    if d.placement_sigma_mm is not None:
+        changes["placement_sigma_x_mm"] = d.placement_sigma_mm
+    if d.angle_sigma_deg is not None:
+        changes["placement_sigma_angle_deg"] = d.angle_sigma_deg
+    if d.curvature_noise is not None:
+        changes["curvature_noise_rel"] = d.curvature_noise
+    camera = replace(sim.camera, show_targets=False, targets_mm=())
+    if d.seed is not None:
+        changes["seed"] = d.seed
+        camera = replace(camera, seed=d.seed + CAMERA_SEED_OFFSET)
+    needle = replace(needle, **changes)  # ValueError names a bad value
+    return config.with_sim(replace(sim, needle=needle, camera=camera))
+
+
+def start_on_emulator(config: Any, *, transport: str = "pty", out_dir: str | Path | None = None,
+                      journal_path: str | Path | None = None, progress: Callable[[str], None] | None = None):
+    """Start the emulator (``config.sim``) with a stepped clock and a Procedure on it; returns
+    (procedure, sim). ``transport`` "pty" (the real serial path over a pseudo-terminal) or
+    "inprocess" (tmclsim://). The procedure owns the journal at ``journal_path``; the caller
+    closes both (``proc.close(); sim.stop()``)."""
+    from needlerig.clock import FakeClock
+    from needlerig.procedure.procedure import Procedure
+    from needlerig.sim_firmware import SimRig
+
+    clock = FakeClock()
+    sim = SimRig.start(config.sim, transport=transport, clock=clock)
+    try:
+        if journal_path is not None:
+            Path(journal_path).parent.mkdir(parents=True, exist_ok=True)
+            config = config.with_journal(str(journal_path))
+        proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, out_dir=out_dir, on_progress=progress)
+    except BaseException:
+        sim.stop()
+        raise
+    return proc, sim
+
+
+def run_on_emulator(config: Any, *, targets_mm: Any, transport: str = "pty", out_dir: str | Path | None = None,
+                    journal_path: str | Path | None = None, progress: Callable[[str], None] | None = None):
+    """Run the whole procedure on a fresh emulator (see :func:`start_on_emulator`); returns
+    (report, procedure, sim), both already closed."""
+    proc, sim = start_on_emulator(config, transport=transport, out_dir=out_dir, journal_path=journal_path,
+                                  progress=progress)
+    try:
+        proc.targets_mm = tuple((float(x), float(y)) for x, y in targets_mm)
+        report = proc.run_all()
+        return report, proc, sim
+    finally:
+        proc.close()
+        sim.stop()
+
+
+__all__ = ["CAMERA_SEED_OFFSET", "Disturbances", "apply_disturbances", "HTTP_TIMEOUT_S", "HttpSimLink", "InProcessLink", "run_on_emulator", "sim_link", "start_on_emulator"]

@@ -1,0 +1,940 @@
+"""What each phase of the procedure does with the rig, the camera and the planner.
+
+Interface (for the daemon, a script, a test or the demo) -- stable::
+
+    from needlerig.procedure import Procedure
+    from needlerig.rig_config import load_rig_config
+
+    proc = Procedure(config,                      # RigConfig (load_rig_config(path))
+                     bus=None,                    # injected TmclBus (tests, the daemon); else opened from config.bus
+                     camera=None,                 # injected FrameSource; else opened from config.camera
+                     clock=None,                  # Clock for every wait/poll (default MonotonicClock)
+                     journal=None,                # injected Journal; else Journal.open(config.journal.path)
+                                                  # (no journal when that path is None)
+                     sim=None,                    # the SimRig (or a link) when emulated: align places the needle
+                     out_dir=None,                # where overlays/plots are saved (None: not saved)
+                     initial=State.disconnected,  # a restarted daemon passes the recovered state ...
+                     fault_reason=None,           # ... and the reason when that is State.fault
+                     position_lost=False)         # ... and whether that fault is a lost position
+    proc.machine            # the ProcedureMachine (its listeners, options(), to_mermaid())
+    proc.rig                # the Rig (depth_mm / bevel_deg, stop_all, read_usteps, boot markers); None until connect
+    proc.status() -> dict   # JSON-able: {"state", "fault_reason", "depth_mm", "bevel_deg" (read from the drives,
+                            #  None when the bus is closed), "moving", "target" (number of the current/next
+                            #  target or None), "next_trigger", "targets_mm", "plan" (dict or None),
+                            #  "next_steps", "radius_mm", "closed_loop", "measurements" [dicts],
+                            #  "bus" (BusCounters as dict), "last_error", "phases"}
+    proc.triggers() -> list[str]   # operator triggers allowed now (guards probed)
+    proc.trigger(name, **kwargs) -> State
+                            # fire one operator trigger; phases that move the needle run until their
+                            # completion event (reached/measured). Raises TriggerError / GuardRefused
+                            # (nothing happened); errors during motion end in fault.
+    proc.set_targets(targets_mm) -> State         # = trigger("set_targets", ...)
+    proc.abort() -> None    # thread-safe, callable while trigger() runs in another thread: stops both
+                            # axes at once (MST on each), then the machine goes to stopping
+    proc.fault(reason, position_lost=False)       # enter fault from outside (a watchdog) and stop the axes
+    proc.position_lost      # in fault because a drive's position is no longer known
+    proc.add_listener(callback) -> unsubscribe    # callback(StateChange | Refusal), see machine.py
+    proc.next_trigger() -> str | None             # what the plan does next (for run_all / a menu hint)
+    proc.run_all(progress=None) -> ProcedureReport  # every phase automatically (demo, tests)
+    proc.report() -> ProcedureReport
+    proc.restore(recovered, records=None)         # after a restart (built with initial = the start state):
+                                                  # plan, progress, measurements, body fit from the journal
+                                                  # (procedure.resume.rebuild); reopens the bus and adopts
+                                                  # the drives' positions; an interrupted step stays next
+                                                  # and its trigger runs what is left of it
+    proc.attach_drives(adopt=...)                 # after a restart: reach the drives without connecting
+    proc.complete_move() -> State                 # after a restart: the recovered move had completed
+    proc.close()            # stop the axes if moving, close bus, camera and journal (idempotent)
+
+Journal: every transition (machine listener), every commanded absolute target (before it is sent,
+by the Rig), every confirmed position (after a stop: once the axes are at rest), measurements,
+plans (also at align: the aimed first insertion) and step progress, and before any move of an
+insertion step its absolute targets (``insert segments`` note) and of its mid-course finish
+(``mid-course finish`` note).
+
+Where the work is: :mod:`~needlerig.procedure.motion` runs the segments a phase queues (outside
+the machine's lock, so :meth:`Procedure.abort` can always get in); :mod:`~needlerig.procedure.sensing`
+holds the camera, calibration, reference frame and overlays; :mod:`~needlerig.procedure.correction`
+makes the closed loop's decisions on the geometry of :mod:`~needlerig.procedure.closed_loop`;
+:mod:`~needlerig.procedure.resume` rebuilds what a restart lost. This module is the phases, the
+guards and the public interface that ties them together.
+
+Closed loop (``procedure.closed_loop``): after every measurement the port, insertion angle and
+radius are re-estimated from the observed track, and the remaining steps are re-planned on that
+body. With ``procedure.correction.enabled`` every insertion long enough stops ``lead_mm`` before
+its target, measures, and finishes on the measured state (straight on, or with a flip: insertions
+aim ``margin_mm`` to the inner side of their target). The extra turns are counted in the report.
+
+The machine table is :data:`~needlerig.procedure.states.PROCEDURE_TRANSITIONS`.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from needlerig.clock import Clock, MonotonicClock
+from needlerig.errors import NotReadyError, PlanError, PositionLost, RigError, TriggerError, VisionError
+from needlerig.planner import Plan, Step
+from needlerig.planner.plan import Bevel, flip
+from needlerig.procedure.closed_loop import BodyEstimate
+from needlerig.procedure.correction import Correction, Course
+from needlerig.procedure.emulated import sim_link
+from needlerig.procedure.journal import EXECUTED_NOTE, FINISH_NOTE, INSERT_NOTE, Journal
+from needlerig.procedure.machine import Firing, ProcedureMachine, StateChange
+from needlerig.procedure.motion import Motion, Segment
+from needlerig.procedure.report import PhaseTime, ProcedureReport, TargetResult
+from needlerig.procedure.resume import Resume, rebuild
+from needlerig.procedure.rig import INSERTION, ROTATION, Rig, RigPosition, open_bus
+from needlerig.procedure.sensing import Measurement, Sensing
+from needlerig.procedure.states import PROCEDURE_TRANSITIONS, State
+from needlerig.rig_config import RigConfig
+from needlerig.text import describe_step
+from needlerig.tissue import target_problem
+
+_LOG = logging.getLogger(__name__)
+
+#: the guide line drawn along the planned insertion angle in the align overlay (mm)
+ALIGN_GUIDE_MM = 40.0
+#: calibration: track points closer to the surface than this (tissue y, mm) are left out of the
+#: circle fit (the sheath at the port bends the needle there)
+CALIBRATION_SKIP_DEPTH_MM = 2.0
+#: calibration: the fewest track points a circle is fitted to
+CALIBRATION_MIN_POINTS = 10
+#: a retraction must end at least this deep (mm): never past the port
+PORT_EPSILON_MM = 1e-6
+#: the trigger the plan fires next from each rest state (at_target and calibrated depend on the plan)
+_NEXT_TRIGGER = {State.disconnected: "connect", State.idle: "setup", State.ready: "calibrate",
+                 State.planned: "align", State.aligned: "insert", State.aligned_for_next: "insert",
+                 State.stopping: "withdraw"}
+
+
+class Procedure:
+    """The machine's phases against a Rig, a frame source, vision and the planner (module doc)."""
+
+    def __init__(self, config: RigConfig, *, bus: Any = None, camera: Any = None, clock: Clock | None = None,
+                 journal: Journal | None = None, sim: Any = None, out_dir: str | Path | None = None,
+                 initial: State = State.disconnected, fault_reason: str | None = None,
+                 position_lost: bool = False, on_progress: Callable[[str], None] | None = None) -> None:
+        self.config = config
+        self.settings = config.procedure
+        self.clock: Clock = clock or MonotonicClock()
+        self._injected_bus = bus
+        self._bus: Any = None
+        self.sim = sim_link(sim, config.camera.place_url)
+        self.sensing = Sensing(config, clock=self.clock, camera=camera, sim=self.sim, out_dir=out_dir)
+        self._own_journal = journal is None and config.journal.path is not None
+        self.journal = journal if journal is not None else (Journal.open(config.journal.path)
+                                                            if config.journal.path else None)
+        self.rig: Rig | None = None
+        self._progress = on_progress
+        self.correction = Correction(self.settings, self._say)
+        self.motion = Motion(lambda: self.rig, clock=self.clock, settings=self.settings, axes=config.axes,
+                             on_step=self._step_moved, on_measure=self._run_measure)
+        # what the procedure knows
+        self.closed_loop = self.settings.closed_loop
+        self.radius_mm: float | None = None
+        self.targets_mm: tuple[tuple[float, float], ...] | None = None
+        self.plan: Plan | None = None
+        self.aim_angle_deg: float | None = None
+        self.queue: list[Step] = []
+        self.executed: list[Step] = []
+        self.executed_start_bevel: Bevel | None = None
+        self.body: BodyEstimate | None = None
+        self.measurements: list[Measurement] = []
+        self.reached: dict[int, Measurement] = {}
+        self.placement: dict[str, Any] | None = None
+        self.extra_turns = 0
+        self.replans = 0
+        self.last_error: str | None = None
+        self.phase_times: list[PhaseTime] = []
+        self._phase_start: tuple[str, str, float, float] | None = None
+        self._port_mm: tuple[float, float] | None = None
+        self._busy = threading.Lock()
+        self._current_target: int | None = None
+        self._step_index = 0
+        self._active_step: int | None = None
+        self._journaled_steps: list[Step] = []
+        self._resume: Resume | None = None
+        self._position_lost = position_lost and initial is State.fault
+        self._closed = False
+        self.machine = ProcedureMachine(self, initial=initial, fault_reason=fault_reason, table=PROCEDURE_TRANSITIONS)
+        if self.journal is not None:
+            self.machine.add_listener(self.journal.record_event)
+        self.machine.add_listener(self._on_event)
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def state(self) -> State:
+        return self.machine.state
+
+    @property
+    def out_dir(self) -> Path | None:
+        return self.sensing.out_dir
+
+    @property
+    def calibration(self) -> Any:
+        """The camera's px -> mm mapping (vision.calibrate.CameraCalibration), None before calibrate."""
+        return self.sensing.calibration
+
+    @property
+    def position_lost(self) -> bool:
+        """In fault because a drive's position is no longer known (its counter cannot be trusted)."""
+        return self._position_lost and self.machine.state is State.fault
+
+    def add_listener(self, callback: Callable[[Any], None]) -> Callable[[], None]:
+        return self.machine.add_listener(callback)
+
+    def triggers(self) -> list[str]:
+        """Operator triggers allowed now, guards probed (for a menu)."""
+        return [o.trigger for o in self.machine.options(by="operator") if o.allowed]
+
+    def next_trigger(self) -> str | None:
+        """The operator trigger the procedure would fire next (None when there is nothing to do)."""
+        s = self.machine.state
+        if s in _NEXT_TRIGGER:
+            return _NEXT_TRIGGER[s]
+        if s is State.calibrated:
+            return "set_targets" if (self.targets_mm or self.settings.targets_mm) else None
+        if s is State.targeted:
+            return "plan"
+        if s is State.at_target:
+            return self.queue[0].op if self.queue else "withdraw"
+        return None
+
+    def trigger(self, name: str, **kwargs: Any) -> State:
+        """Fire operator trigger ``name`` and run the motion it starts to completion (module doc)."""
+        if not self._busy.acquire(blocking=False):
+            raise NotReadyError(f"cannot fire {name!r}: a phase is running (abort is always possible)")
+        try:
+            self.motion.reset_abort()
+            self.machine.fire(name, **kwargs)
+            self._drive()
+            return self.machine.state
+        finally:
+            self._busy.release()
+
+    def set_targets(self, targets_mm: Any) -> State:
+        return self.trigger("set_targets", targets_mm=[(float(x), float(y)) for x, y in targets_mm])
+
+    def abort(self) -> None:
+        """Stop both axes now (any thread), then take the machine to stopping."""
+        self.motion.abort()
+        if self.rig is not None:
+            problems = self.rig.stop_all()
+            if problems:
+                self.last_error = "; ".join(problems)
+        try:
+            self.machine.fire("abort")
+        except TriggerError:
+            pass
+
+    def fault(self, reason: str, *, position_lost: bool = False) -> None:
+        """Enter fault from outside the phases (a watchdog), then stop the axes (ends a running wait)."""
+        self._position_lost = self._position_lost or position_lost
+        if self.machine.state is not State.fault:
+            try:
+                self.machine.fire("fault", reason=reason)
+            except RigError as exc:  # e.g. the machine moved to fault meanwhile
+                _LOG.warning("could not enter fault: %s", exc)
+        self.abort()  # in fault: only stops the axes and journals where they rest
+
+    def complete_move(self) -> State:
+        """After a restart whose recovery found the recovered state's move complete: fire its
+        completion as if it had been watched (the start decision makes sure that moves nothing)."""
+        with self._busy:
+            self.machine.fire("reached")
+            self._drive()
+            return self.machine.state
+
+    def attach_drives(self, *, adopt: bool) -> None:
+        """After a restart: reach the drives on the bus without a connect transition (status reads
+        them, abort stops them). ``adopt``: moves may start from the drives' present counters (they
+        agreed with the journal); otherwise only after a new setup."""
+        if self.rig is None:
+            self._open_rig()
+        assert self.rig is not None
+        if adopt and not self.rig.is_set_up:
+            self.rig.adopt_positions()
+
+    def run_all(self, progress: Callable[[str], None] | None = None) -> ProcedureReport:
+        """Run every phase automatically from the current state to done (or fault/stopping)."""
+        if progress is not None:
+            self._progress = progress
+        if self.machine.state is State.calibrated and not self.targets_mm and not self.settings.targets_mm:
+            raise PlanError("no targets: give them in procedure.targets_mm or with set_targets")
+        while self.machine.state not in (State.done, State.fault):
+            name = self.next_trigger()
+            if name is None:
+                break
+            if name == "set_targets":
+                self.set_targets(self.targets_mm or self.settings.targets_mm)
+            else:
+                self.trigger(name)
+            if self.machine.state is State.stopping and name != "withdraw":
+                break
+        if self.machine.state is State.fault:
+            self._say(f"fault: {self.machine.fault_reason}")
+        return self.report()
+
+    def status(self) -> dict[str, Any]:
+        depth = bevel = None
+        moving = None
+        if self.rig is not None:
+            try:
+                pos = self.rig.position()
+                depth, bevel = pos.depth_mm, pos.bevel_deg
+                moving = self.rig.is_moving()
+            except RigError as exc:
+                self.last_error = str(exc)
+        if self.machine.state in (State.inserting, State.measuring, State.at_target) and self._current_target:
+            nxt = self._current_target
+        else:
+            nxt = next((s.target for s in self.queue if s.op == "insert" and s.target is not None), None)
+        return {
+            "state": self.machine.state.value, "fault_reason": self.machine.fault_reason,
+            "depth_mm": depth, "bevel_deg": bevel, "moving": moving,
+            "target": nxt, "next_trigger": self.next_trigger(),
+            "targets_mm": None if self.targets_mm is None else [list(t) for t in self.targets_mm],
+            "plan": None if self.plan is None else self.plan.to_dict(),
+            "next_steps": [s.to_dict() for s in self.queue],
+            "radius_mm": self.radius_mm, "closed_loop": self.closed_loop,
+            "measurements": [m.to_dict() for m in self.measurements],
+            "bus": None if self._bus is None else dict(vars(self._bus.counters)),
+            "last_error": self.last_error,
+            "phases": [t.to_dict() for t in self.phase_times],
+        }
+
+    def report(self) -> ProcedureReport:
+        targets = self.targets_mm or ()
+        rows = []
+        for k, t in enumerate(targets, start=1):
+            m = self.reached.get(k)
+            rows.append(TargetResult(k, (float(t[0]), float(t[1])), None if m is None else m.tip_mm,
+                                     None if m is None else m.true_tip_mm))
+        damage = float(sum(s.length_mm or 0.0 for s in self.executed if s.op == "insert"))
+        turns = sum(1 for s in self.executed if s.op == "rotate")
+        plan = self.plan
+        return ProcedureReport(
+            targets=tuple(rows), closed_loop=self.closed_loop, radius_estimate_mm=self.radius_mm,
+            tissue_damage_mm=damage, planned_damage_mm=None if plan is None else plan.tissue_damage_mm,
+            turns=turns, planned_turns=None if plan is None else plan.turns, extra_turns=self.extra_turns,
+            phases=tuple(self.phase_times), state=self.machine.state.value, fault_reason=self.machine.fault_reason,
+            entry_mm=None if plan is None else plan.entry_mm, true_entry_mm=self._placement_entry(),
+            replans=self.replans)
+
+    def executed_plan(self) -> Plan:
+        """The executed steps as a Plan on the best estimate of the real port, angle and radius
+        (for drawing what the needle did; mid-course and extension steps included)."""
+        assert self.plan is not None
+        est = self.body
+        x = est.entry_x_mm if est else self.plan.entry_mm[0]
+        angle = est.angle_deg if est else (self.aim_angle_deg or self.plan.insertion_angle_deg)
+        r = est.radius_mm if est else (self.radius_mm or self.plan.radius_mm)
+        steps = tuple(self.executed)
+        order = tuple(s.target for s in steps if s.op == "insert" and s.target is not None)
+        return Plan(r, self.plan.targets_mm, order, (x, 0.0), angle, self._course().start_bevel, (), steps,
+                    float(sum(s.length_mm or 0.0 for s in steps if s.op == "insert")))
+
+    def restore(self, recovered: Any, records: Any = None) -> None:
+        """After a controller restart: rebuild what the procedure knew from the journal's
+        :class:`~needlerig.procedure.resume.RecoveredState` (and its ``records``, see
+        :func:`~needlerig.procedure.resume.rebuild`) and reopen the bus, adopting the drives'
+        positions (boot markers checked) when the axes had been set up. Build the Procedure with
+        ``initial`` = the recovered state first; this never moves anything."""
+        state = self.machine.state
+        if state is not State.disconnected:
+            self._open_rig()
+            assert self.rig is not None
+            if state not in (State.idle, State.fault) or recovered.plan is not None:
+                self.rig.adopt_positions()
+        found = rebuild(recovered, records, state=state, depth_mm=self._depth_now)
+        self.radius_mm = found.radius_mm
+        self.measurements = found.measurements
+        if self.radius_mm is not None or recovered.plan:
+            self.sensing.load_calibration()
+        if found.plan is None:
+            return
+        self.plan = found.plan
+        self.targets_mm = found.plan.targets_mm
+        self.executed, self.executed_start_bevel = found.executed, found.executed_start_bevel
+        self.aim_angle_deg, self.extra_turns = found.aim_angle_deg, found.extra_turns
+        self.body, self.reached = found.body, found.reached
+        self._journaled_steps, self.queue = found.journaled_steps, found.queue
+        self._step_index, self._active_step = found.step_index, found.active_step
+        self._current_target, self._resume = found.current_target, found.resume
+        self._port_mm = (self.plan.entry_mm[0], 0.0)
+        self.sensing.load_reference(self._reference_path())
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._bus is not None and self.rig is not None and self.motion.moving:
+                self.rig.stop_all()
+        finally:
+            if self._bus is not None and self._injected_bus is None:
+                self._bus.close()
+            self.sensing.close()
+            if self.journal is not None and self._own_journal:
+                self.journal.close()
+
+    def __enter__(self) -> "Procedure":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ motion
+    def _drive(self) -> None:
+        """Run the segments the phase queued, then fire its completion trigger (and again for
+        what that phase queues). Any error during motion stops both axes and faults with the reason."""
+        while (job := self.motion.take()) is not None:
+            segments, completion = job
+            state = self.machine.state
+            try:
+                done = self.motion.run(segments)
+            except Exception as exc:
+                reason = f"{type(exc).__name__}: {exc}"
+                self.last_error = reason
+                if self.rig is not None:
+                    self.rig.stop_all()
+                self.motion.moving = False
+                self._position_lost = self._position_lost or isinstance(exc, PositionLost)
+                if self.machine.state is not State.fault:
+                    try:
+                        self.machine.fire("fault", reason=reason)
+                    except TriggerError:
+                        pass
+                return
+            self.motion.moving = False
+            if not done or self.motion.aborted:
+                return
+            if completion is not None and self.machine.state is state:
+                try:
+                    self.machine.fire(completion)
+                except TriggerError:
+                    if not self.motion.aborted:
+                        raise
+
+    def _step_moved(self, seg: Segment, pos: RigPosition, start_usteps: int) -> None:
+        """A move that made a plan step ended: record it as executed (its real length)."""
+        assert seg.step is not None and self.rig is not None
+        step = seg.step
+        if step.op in ("insert", "retract") and seg.kind == "depth":
+            start = self.rig.insertion.units.from_usteps(start_usteps) if seg.start_mm is None else seg.start_mm
+            step = replace(step, length_mm=abs(pos.depth_mm - start))
+        if step.op == "insert" and self.executed_start_bevel is None:
+            self.executed_start_bevel = self._current_bevel()
+        self.executed.append(step)
+        self._note(EXECUTED_NOTE, step=step.to_dict(), start_bevel=self.executed_start_bevel)
+
+    def _run_measure(self, seg: Segment) -> None:
+        if seg.label == "calibration":
+            self._calibration_fit()
+        elif seg.label == "midcourse" and seg.target is not None:
+            self._midcourse(seg.target)
+        else:
+            raise RigError(f"unknown measurement segment {seg.label!r}")
+
+    def _stop_quietly(self) -> None:
+        """Stop both axes, wait until they are at rest (bounded) and journal where they stopped."""
+        problems = self.motion.stop()
+        if problems:
+            self.last_error = "; ".join(problems)
+        if self.rig is not None:
+            problem = self.motion.confirm_at_rest()
+            if problem is not None:
+                self.last_error = problem
+                _LOG.warning("%s", problem)
+
+    # ------------------------------------------------------------------ helpers
+    def _say(self, text: str) -> None:
+        _LOG.info("%s", text)
+        if self._progress is not None:
+            self._progress(text)
+
+    def _on_event(self, event: Any) -> None:
+        """Machine listener: time each phase; leaving fault forgets a lost position."""
+        if not isinstance(event, StateChange) or event.internal:
+            return
+        if event.source is State.fault:
+            self._position_lost = False
+        now, wall = self.clock.now(), time.monotonic()
+        if self._phase_start is not None:
+            state, trig, t0, w0 = self._phase_start
+            self.phase_times.append(PhaseTime(state, trig, t0, now - t0, wall - w0))
+        self._phase_start = (event.dest.value, event.trigger, now, wall)
+
+    def _note(self, text: str, **fields: Any) -> None:
+        if self.journal is not None:
+            self.journal.note(text, **fields)
+
+    def _open_rig(self) -> None:
+        self._bus = self._injected_bus or open_bus(self.config.bus, clock=self.clock)
+        self.rig = Rig(self._bus, self.config.axes, clock=self.clock, journal=self.journal)
+        self._say(f"connect: bus {getattr(self._bus, 'port_name', self.config.bus.port)}")
+
+    def _pop_step(self) -> Step:
+        """Take the next plan step, journaling it as started (index into the last journaled plan)."""
+        step = self.queue.pop(0)
+        self._active_step = self._step_index
+        self._step_index += 1
+        if self.journal is not None:
+            self.journal.step(self._active_step, step.op, "started")
+        return step
+
+    def _finish_step(self) -> None:
+        if self._active_step is not None and self.journal is not None:
+            steps = self._journaled_steps
+            op = steps[self._active_step].op if 0 <= self._active_step < len(steps) else "insert"
+            self.journal.step(self._active_step, op, "done")
+        self._active_step = None
+
+    def _plan_record(self, steps: Any) -> dict[str, Any]:
+        """A plan record for the journal: the plan with ``steps`` = what is to run from now on,
+        plus what a restarted controller needs (see procedure.resume.rebuild)."""
+        assert self.plan is not None
+        self._journaled_steps = list(steps)
+        d = self.plan.to_dict()
+        d["steps"] = [s.to_dict() for s in steps]
+        d["original_steps"] = [s.to_dict() for s in self.plan.steps]
+        d["executed_steps"] = [s.to_dict() for s in self.executed]
+        d["executed_start_bevel"] = self.executed_start_bevel
+        d["aim_angle_deg"] = self.aim_angle_deg
+        d["calibrated_radius_mm"] = self.radius_mm
+        d["body"] = None if self.body is None else self.body.to_dict()
+        d["reached"] = {str(k): m.to_dict() for k, m in self.reached.items()}
+        d["extra_turns"] = self.extra_turns
+        return d
+
+    def _journal_plan(self, steps: list[Step]) -> None:
+        """Journal what is to run from now on; the step count starts again at 0."""
+        if self.journal is not None:
+            self.journal.plan(self._plan_record(steps), first_step=0)
+        self._step_index, self._active_step = 0, None
+
+    def _current_bevel(self) -> Bevel:
+        assert self.rig is not None
+        angle = self.rig.bevel_deg()
+        left = self.config.axes.rotation.left_bevel_deg
+        return "left" if math.cos(math.radians(angle - left)) > 0 else "right"
+
+    def _bevel_angle(self, bevel: Bevel) -> float:
+        return self.config.axes.rotation.bevel_deg(bevel)
+
+    def _depth_now(self) -> float:
+        assert self.rig is not None
+        return self.rig.depth_mm()
+
+    def _course(self) -> Course:
+        assert self.plan is not None
+        return Course(tuple(self.executed), self.executed_start_bevel or self.plan.initial_bevel)
+
+    def _placement_entry(self) -> tuple[float, float] | None:
+        x = None if self.placement is None else self.placement.get("entry_x_mm")
+        return None if x is None else (float(x), 0.0)
+
+    def _reference_path(self) -> Path | None:
+        if self.journal is None:
+            return None
+        jp = Path(self.journal.path)
+        return jp.with_name(jp.stem + ".reference.png")
+
+    def _measure(self, kind: str, target: int | None) -> tuple[Measurement, np.ndarray]:
+        assert self._port_mm is not None
+        self.motion.settle()
+        target_mm = self.targets_mm[target - 1] if target is not None and self.targets_mm else None
+        return self.sensing.measure(kind, target, port_x_mm=self._port_mm[0], depth_mm=self._depth_now(),
+                                    target_mm=target_mm)
+
+    def _record_measurement(self, m: Measurement) -> None:
+        self.measurements.append(m)
+        if self.journal is not None:
+            self.journal.measurement(m.kind, m.to_dict(), target=m.target, step=len(self.executed))
+
+    def _remaining(self, *, besides: int | None = None) -> dict[int, tuple[float, float]]:
+        """The targets not yet reached (and not ``besides``), by number."""
+        assert self.targets_mm is not None
+        return {k: self.targets_mm[k - 1] for k in range(1, len(self.targets_mm) + 1)
+                if k not in self.reached and k != besides}
+
+    # ------------------------------------------------------------------ phases
+    def on_enter_disconnected(self, firing: Firing) -> None:
+        if self._bus is not None and self._injected_bus is None:
+            self._bus.close()
+        self._bus, self.rig = None, None
+
+    def on_enter_idle(self, firing: Firing) -> None:
+        if firing.trigger == "connect" or self.rig is None:
+            self._open_rig()
+
+    def on_enter_ready(self, firing: Firing) -> None:
+        assert self.rig is not None
+        info = self.rig.setup()
+        self._note("setup done", firmware=info.firmware)
+        self._say("setup: firmware " + ", ".join(f"{k} {v}" for k, v in info.firmware.items())
+                  + "; speeds, currents, 256 microsteps configured and read back; axes zeroed")
+
+    def on_enter_calibrating(self, firing: Firing) -> None:
+        assert self.rig is not None
+        cal = self.sensing.load_calibration()
+        s = self.settings
+        x, a = s.calibration_entry_x_mm, s.calibration_angle_deg
+        if self.sim is not None:
+            self.sim.place(x, a)
+        self._port_mm = (x, 0.0)
+        self.sensing.take_reference()
+        self._say(f"calibrate: camera mapping ({cal.kind}); calibration insertion to "
+                  f"{s.calibration_depth_mm:g} mm at port x {x:g} mm")
+        self.motion.start([Segment("bevel", self._bevel_angle("left")), Segment("depth", s.calibration_depth_mm),
+                           Segment("measure", label="calibration"), Segment("depth", 0.0)], "reached")
+
+    def _calibration_fit(self) -> None:
+        from needlerig.vision.circle import fit_circle
+
+        assert self._port_mm is not None
+        m, track = self._measure("calibration", None)
+        pts = track[track[:, 1] > CALIBRATION_SKIP_DEPTH_MM]
+        if len(pts) < CALIBRATION_MIN_POINTS:
+            raise VisionError(f"calibration track too short ({len(pts)} points)")
+        circle = fit_circle(pts, ordered=True)
+        h = math.radians(self.settings.calibration_angle_deg)
+        to_centre = (circle.center[0] - self._port_mm[0], circle.center[1])
+        # the left normal of the insertion heading points to the centre of a left (CCW) curve
+        side = "left" if -math.sin(h) * to_centre[0] + math.cos(h) * to_centre[1] > 0 else "right"
+        r0 = self.settings.nominal_radius_mm
+        if side != "left":
+            raise RigError(f"calibration: the needle curved {side} with the bevel at "
+                           f"{self._bevel_angle('left'):g} deg (axes.rotation.left_bevel_deg is wrong?)")
+        if abs(circle.radius - r0) > self.settings.radius_tolerance_rel * r0:
+            raise RigError(f"calibration: radius {circle.radius:.1f} mm is more than "
+                           f"{100 * self.settings.radius_tolerance_rel:.0f}% from the nominal {r0:g} mm")
+        self.radius_mm = float(circle.radius)
+        m = replace(m, fit={"radius_mm": circle.radius, "radius_stderr_mm": circle.radius_stderr, "rms_mm": circle.rms})
+        self._record_measurement(m)
+        self._say(f"calibrate: radius {circle.radius:.2f} mm (+- {circle.radius_stderr:.2f}) from "
+                  f"{len(pts)} track points; nominal was {r0:g} mm")
+
+    def on_enter_calibrated(self, firing: Firing) -> None:
+        self._note("calibrated", radius_mm=self.radius_mm)
+
+    def on_enter_targeted(self, firing: Firing) -> None:
+        targets = firing.kwargs.get("targets_mm")
+        chosen = targets if targets is not None else self.settings.targets_mm
+        self.targets_mm = tuple((float(x), float(y)) for x, y in chosen)
+        self.plan, self.queue, self._resume = None, [], None
+        self._say("targets: " + ", ".join(f"P{i} ({x:g}, {y:g})" for i, (x, y) in enumerate(self.targets_mm, 1)))
+
+    def on_enter_planned(self, firing: Firing) -> None:
+        assert self.targets_mm and self.radius_mm
+        self.plan = plan = self.correction.initial_plan(list(self.targets_mm), self.radius_mm,
+                                                         closed_loop=self.closed_loop)
+        self.queue = list(plan.steps)
+        self._resume = None
+        self.executed, self.executed_start_bevel, self.reached = [], None, {}
+        self.aim_angle_deg = plan.insertion_angle_deg
+        self._journal_plan(list(plan.steps))
+        self._say(f"plan: port x {plan.entry_mm[0]:.2f} mm, angle {plan.insertion_angle_deg:.2f} deg, bevel "
+                  f"{plan.initial_bevel}, order {'-'.join(f'P{k}' for k in plan.order)}, damage "
+                  f"{plan.tissue_damage_mm:.2f} mm, {plan.turns} turn(s); steps: "
+                  + ", ".join(describe_step(s) for s in plan.steps))
+        self.sensing.plot(plan, "plan.png")
+        self.sensing.save_plan(plan, "plan")
+
+    def on_enter_aligned(self, firing: Firing) -> None:
+        assert self.plan is not None and self.radius_mm is not None
+        plan = self.plan
+        angle = plan.insertion_angle_deg
+        if self.closed_loop and self.queue:
+            angle, self.queue[0] = self.correction.aim(plan, self.queue[0], self.radius_mm)
+        self.aim_angle_deg = angle
+        self._resume = None
+        self._journal_plan(self.queue)  # what is to run now: the aimed angle and first length included
+        if self.sim is not None:
+            self.placement = self.sim.place(plan.entry_mm[0], angle)
+        self._port_mm = (plan.entry_mm[0], 0.0)
+        self.sensing.take_reference()
+        self.sensing.save_reference(self._reference_path())
+        self.sensing.save_plan(replace(plan, insertion_angle_deg=angle), "align_guide", image=self.sensing.reference,
+                               guide_length_mm=ALIGN_GUIDE_MM)
+        aimed = angle - plan.insertion_angle_deg
+        self._say(f"align: needle at port x {plan.entry_mm[0]:.2f} mm, angle {angle:.2f} deg"
+                  + (f" (aimed {aimed:+.2f} deg for the correction)" if aimed else "") + "; operator confirmed")
+
+    def _take_resume(self) -> Resume | None:
+        """The rest of an interrupted step if it is the queue's next step (it is used up)."""
+        resume, self._resume = self._resume, None
+        if resume is not None and resume.index == self._step_index and self.queue and self.queue[0] == resume.step:
+            return resume
+        return None
+
+    def on_enter_inserting(self, firing: Firing) -> None:
+        assert self.plan is not None
+        resume = self._take_resume()
+        step = self._pop_step()
+        self._current_target = step.target
+        if resume is not None:
+            self._say(f"insert: continuing step {resume.index} ({resume.what})")
+            self.motion.start(resume.segments, "reached")
+            return
+        depth = self._depth_now()
+        segs: list[Segment] = []
+        bevel_deg = None
+        if not self.executed:  # outside the tissue: set the initial bevel first
+            bevel_deg = self._bevel_angle(self.plan.initial_bevel)
+            segs.append(Segment("bevel", bevel_deg))
+        length = float(step.length_mm or 0.0)
+        first = self.correction.first_part_mm(step) if self.closed_loop else None
+        first_depth = None if first is None else depth + first
+        if first is not None:
+            segs.append(Segment("depth", depth + first, step=Step("insert", length_mm=first, target=None)))
+            segs.append(Segment("measure", label="midcourse", target=step.target))
+        else:
+            segs.append(Segment("depth", depth + length, step=Step("insert", length_mm=length, target=step.target)))
+        # before any move: the absolute targets of this step, so that a restarted controller
+        # can finish it with the same absolute moves (procedure.resume)
+        self._note(INSERT_NOTE, index=self._active_step, target=step.target, start_depth_mm=depth,
+                   bevel_deg=bevel_deg, first_depth_mm=first_depth, end_depth_mm=depth + length, split=first is not None)
+        lead = self.settings.correction.lead_mm
+        self._say(f"insert: {length:.2f} mm " + (f"towards P{step.target}" if step.target else "past the target, to turn")
+                  + (f" (stopping {lead:g} mm before it to measure)" if first is not None else ""))
+        self.motion.start(segs, "reached")
+
+    def _midcourse(self, target: int) -> None:
+        """Measure part way, re-estimate the body, and finish the insertion on the real state."""
+        assert self.targets_mm is not None
+        m, track = self._measure("midcourse", target)
+        est = self._estimate_body(track, m.tip_mm)
+        m = replace(m, fit=est.to_dict())
+        self._record_measurement(m)
+        course = self._course()
+        pose, bevel = self.correction.model_tip(est, course)
+        finish = self.correction.choose_finish(est, course, pose, bevel, target, self.targets_mm[target - 1],
+                                               self._remaining(besides=target))
+        last = max(i for i, st in enumerate(finish) if st.op == "insert")
+        finish[last] = replace(finish[last], target=target)  # the finish ends at the target
+        depth = self._depth_now()
+        segs: list[Segment] = []
+        for st in finish:
+            if st.op in ("insert", "retract"):
+                depth += st.length_mm if st.op == "insert" else -st.length_mm
+                segs.append(Segment("depth", depth, step=st))
+            else:
+                bevel = flip(bevel)
+                segs.append(Segment("bevel", self._bevel_angle(bevel), step=Step("rotate", angle_deg=180.0)))
+        flips = sum(1 for s in finish if s.op == "rotate")
+        self.extra_turns += flips
+        self._note(FINISH_NOTE, index=self._active_step, target=target, flips=flips,
+                   segments=[sg.to_dict() for sg in segs])
+        self._say(f"  mid-course: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, fit port x {est.entry_x_mm:.2f} "
+                  f"angle {est.angle_deg:.2f} r {est.radius_mm:.2f} (rms {est.rms_mm:.3f} mm); finish "
+                  + ", ".join(describe_step(s) for s in finish) + (f" (+{flips} turn)" if flips else ""))
+        assert not self.motion.has_queued
+        self.motion.run(deque(segs))  # the finishing moves run now, within this phase
+
+    def on_enter_measuring(self, firing: Firing) -> None:
+        target = self._current_target
+        self._finish_step()
+        m, track = self._measure("target" if target is not None else "waypoint", target)
+        if self.closed_loop:
+            est = self._estimate_body(track, m.tip_mm)
+            m = replace(m, fit=est.to_dict())
+        self._record_measurement(m)
+        if target is None:  # an insertion past a target, to turn where the rest can be reached
+            self._say(f"measure: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm past the target")
+        else:
+            assert self.targets_mm is not None
+            self.reached[target] = m
+            t = self.targets_mm[target - 1]
+            err = math.hypot(m.tip_mm[0] - t[0], m.tip_mm[1] - t[1])
+            true_txt = ""
+            if m.true_tip_mm is not None:
+                true_err = math.hypot(m.true_tip_mm[0] - t[0], m.true_tip_mm[1] - t[1])
+                true_txt = f", true tip error {true_err:.3f} mm"
+            self._say(f"measure: P{target} tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, measured error "
+                      f"{err:.3f} mm" + true_txt)
+        if self.closed_loop:
+            self._replan_remaining()
+        self.machine.fire("measured")
+
+    def on_enter_at_target(self, firing: Firing) -> None:
+        pass
+
+    def on_enter_retracting(self, firing: Firing) -> None:
+        resume = self._take_resume()
+        step = self._pop_step()
+        if resume is not None:
+            self._say(f"retract: continuing step {resume.index} ({resume.what})")
+            self.motion.start(resume.segments, "reached")
+            return
+        depth = self._depth_now() - float(step.length_mm or 0.0)
+        self._say(f"retract: {step.length_mm:.2f} mm to depth {depth:.2f} mm")
+        self.motion.start([Segment("depth", depth, step=step)], "reached")
+
+    def on_enter_rotating(self, firing: Firing) -> None:
+        self._finish_step()
+        if self.queue and self.queue[0].op == "rotate":
+            step = self._pop_step()
+            new = flip(self._current_bevel())
+            self._say(f"rotate: 180 deg (bevel {new})")
+            self.motion.start([Segment("bevel", self._bevel_angle(new), step=step)], "reached")
+        else:  # a plan may retract without flipping: nothing to turn
+            self.motion.start([], "reached")
+
+    def on_enter_aligned_for_next(self, firing: Firing) -> None:
+        self._finish_step()
+
+    def on_enter_withdrawing(self, firing: Firing) -> None:
+        self._resume = None
+        self._say("withdraw: back to the port")
+        depth = self._depth_now()
+        self.motion.start([Segment("depth", 0.0, step=Step("retract", length_mm=depth) if depth > 0 else None)],
+                          "reached")
+
+    def on_enter_done(self, firing: Firing) -> None:
+        self.queue = []
+        self._say("done: needle withdrawn")
+        if self.plan is not None:
+            tips = [self.reached[k].tip_mm for k in sorted(self.reached)]
+            loop = "closed" if self.closed_loop else "open"
+            self.sensing.plot(self.executed_plan(), "result.png", measured_mm=tips or None,
+                              title=f"{loop} loop: executed steps (model) and measured tips")
+
+    def on_enter_fault(self, firing: Firing) -> None:
+        self._stop_quietly()
+        self._say(f"FAULT: {self.machine.fault_reason} (both axes stopped)")
+
+    def on_enter_stopping(self, firing: Firing) -> None:
+        self.motion.abort()
+        self._stop_quietly()
+        self._say("abort: both axes stopped")
+
+    # ------------------------------------------------------------------ actions
+    def jog(self, firing: Firing) -> None:
+        assert self.rig is not None
+        axis, step = firing.kwargs["axis"], float(firing.kwargs["step"])
+        now = self.rig.depth_mm() if axis == INSERTION else self.rig.bevel_deg()
+        self._say(f"jog: {axis} by {step:+g} to {now + step:g}")
+        self.motion.start([Segment("depth" if axis == INSERTION else "bevel", now + step)], None)
+
+    def stop_all(self, firing: Firing) -> None:
+        """``abort`` where the state stays (fault, disconnected): stop, journal the rest positions."""
+        self._stop_quietly()
+
+    # ------------------------------------------------------------------ guards
+    def at_rest(self, firing: Firing) -> bool:
+        if self.motion.moving:
+            return False
+        if self.rig is None:
+            return True
+        try:
+            return not self.rig.is_moving()
+        except RigError:
+            return False
+
+    def radius_calibrated(self, firing: Firing) -> bool:
+        return self.radius_mm is not None
+
+    def targets_valid(self, firing: Firing) -> bool:
+        targets = firing.kwargs.get("targets_mm") if firing.trigger == "set_targets" else self.targets_mm
+        if targets is None and firing.trigger == "set_targets":
+            configured = self.settings.targets_mm
+            targets = configured if not firing.probe else (configured or [(1.0, 1.0)])
+        return self.target_problem(targets) is None
+
+    def target_problem(self, targets: Any) -> str | None:
+        """Why ``targets`` are not acceptable (None when they are)."""
+        s = self.settings
+        return target_problem(targets, s.phantom, entry_range_mm=tuple(s.entry_range_mm),
+                              radius_mm=self.radius_mm or s.nominal_radius_mm)
+
+    def _resuming_next(self) -> Resume | None:
+        """The rest of an interrupted step, when it is the plan's next step."""
+        r = self._resume
+        return r if r is not None and r.index == self._step_index and self.queue and self.queue[0] == r.step else None
+
+    def depth_within_limits(self, firing: Firing) -> bool:
+        if not self.queue or self.queue[0].op != "insert" or self.rig is None:
+            return False
+        resume = self._resuming_next()
+        try:
+            if resume is not None:
+                depth = resume.end_depth_mm  # the rest of an interrupted step: its absolute targets
+            else:
+                depth = self._depth_now() + float(self.queue[0].length_mm or 0.0)
+        except RigError:
+            return False
+        return 0.0 <= depth <= min(self.settings.max_depth_mm, self.config.axes.insertion.max_mm)
+
+    def retract_not_past_port(self, firing: Firing) -> bool:
+        if not self.queue or self.queue[0].op != "retract" or self.rig is None:
+            return False
+        resume = self._resuming_next()
+        try:
+            if resume is not None:
+                return resume.end_depth_mm > PORT_EPSILON_MM  # an interrupted retraction: its absolute target
+            return self._depth_now() - float(self.queue[0].length_mm or 0.0) > PORT_EPSILON_MM
+        except RigError:
+            return False
+
+    def plan_complete(self, firing: Firing) -> bool:
+        return bool(self.targets_mm) and not self._remaining() and not self.queue
+
+    def jog_within_limits(self, firing: Firing) -> bool:
+        if firing.probe:
+            return self.rig is not None and self.rig.is_set_up
+        if self.rig is None or not self.rig.is_set_up:
+            return False
+        axis, step = firing.kwargs.get("axis"), firing.kwargs.get("step")
+        if axis not in (INSERTION, ROTATION) or isinstance(step, bool) or not isinstance(step, (int, float)):
+            return False
+        try:
+            now = self.rig.depth_mm() if axis == INSERTION else self.rig.bevel_deg()
+            self.rig.axis(axis).units.check(now + float(step))
+        except RigError:
+            return False
+        return True
+
+    def follows_plan(self, firing: Firing) -> bool:
+        """The trigger is the plan's next step (insert/retract/rotate)."""
+        return bool(self.queue) and self.queue[0].op == firing.trigger
+
+    # ------------------------------------------------------------------ closed loop
+    def _estimate_body(self, track_mm: np.ndarray, tip_mm: tuple[float, float]) -> BodyEstimate:
+        assert self.plan is not None and self.radius_mm is not None
+        prior = self.body or BodyEstimate(self.plan.entry_mm[0], self.aim_angle_deg or self.plan.insertion_angle_deg,
+                                          self.radius_mm, 0.0, 0)
+        self.body = self.correction.estimate_body(track_mm, tip_mm, self._course(), prior, self.radius_mm)
+        return self.body
+
+    def _replan_remaining(self) -> None:
+        """Re-plan the remaining targets on the body the needle really made (closed loop)."""
+        remaining = self._remaining()
+        if not remaining:
+            self.queue = []
+            return
+        if self.body is None:
+            return
+        est = self.body
+        steps = self.correction.replan(est, self._course(), remaining)
+        self.queue = steps
+        self.replans += 1
+        self._note("re-plan", steps=[s.to_dict() for s in steps], entry_x_mm=est.entry_x_mm,
+                   angle_deg=est.angle_deg, radius_mm=est.radius_mm)
+        self._journal_plan(steps)
+        self.radius_mm = est.radius_mm
+        self._say("  re-plan on the measured body (port x %.2f, angle %.2f deg, r %.2f mm): %s"
+                  % (est.entry_x_mm, est.angle_deg, est.radius_mm, ", ".join(describe_step(s) for s in steps)))
+
+
+__all__ = ["ALIGN_GUIDE_MM", "Procedure"]

@@ -1,0 +1,209 @@
+"""What the procedure sees: the camera, the px -> mm calibration, the needle-free reference frame,
+needle measurements, and the overlays and plots it saves.
+
+The camera is opened from ``config.camera`` on first use (or injected); OpenCV and the vision
+modules are imported only when a frame is needed. A :class:`Measurement` is one tip (and track)
+found in a frame, in tissue mm; ``true_tip_mm`` is filled only on the emulated rig, for the
+report (the procedure never steers by it).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from needlerig.clock import Clock
+from needlerig.errors import VisionError
+from needlerig.rig_config import RigConfig
+
+_LOG = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One vision measurement (tissue mm). ``true_tip_mm`` only on the emulated rig."""
+
+    kind: str  # "calibration" | "midcourse" | "target" | "waypoint"
+    target: int | None
+    depth_mm: float
+    tip_mm: tuple[float, float]
+    track_points: int
+    confidence: float
+    true_tip_mm: tuple[float, float] | None = None
+    fit: dict[str, float] | None = None
+    time_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "target": self.target, "depth_mm": self.depth_mm, "tip_mm": list(self.tip_mm),
+                "track_points": self.track_points, "confidence": self.confidence,
+                "true_tip_mm": None if self.true_tip_mm is None else list(self.true_tip_mm),
+                "fit": self.fit, "time_s": self.time_s}
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "Measurement":
+        """Inverse of :meth:`to_dict` (a journaled measurement's values; missing fields default)."""
+        tip = d.get("tip_mm")
+        true = d.get("true_tip_mm")
+        return cls(str(d.get("kind", "target")), d.get("target"), float(d.get("depth_mm", 0.0)),
+                   (float(tip[0]), float(tip[1])), int(d.get("track_points", 0)), float(d.get("confidence", 0.0)),
+                   None if true is None else (float(true[0]), float(true[1])), d.get("fit"),
+                   float(d.get("time_s", 0.0)))
+
+
+class Sensing:
+    """The camera side of the procedure (module doc). ``sim`` is the emulator link (see
+    :mod:`needlerig.procedure.emulated`), None on a real rig."""
+
+    def __init__(self, config: RigConfig, *, clock: Clock, camera: Any = None, sim: Any = None,
+                 out_dir: str | Path | None = None) -> None:
+        self.config = config
+        self.clock = clock
+        self.sim = sim
+        self._camera = camera
+        self._own_camera = camera is None
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.calibration: Any = None  # vision.calibrate.CameraCalibration
+        self.reference: np.ndarray | None = None  # the frame with the needle outside the tissue
+        self._saved = 0
+
+    # ------------------------------------------------------------------ camera
+    def source(self) -> Any:
+        """The frame source, opened from ``config.camera`` on first use."""
+        if self._camera is None:
+            from needlerig.vision.camera import (
+                ImageFolderSource,
+                SimulatedSource,
+                VideoCaptureSource,
+                open_source,
+            )
+
+            c = self.config.camera
+            if c.source == "sim":
+                if self.sim is None or getattr(self.sim, "camera", None) is None:
+                    raise VisionError("camera.source sim needs the emulated rig in this process")
+                self._camera = SimulatedSource(self.sim.camera, timeout_s=c.timeout_s, clock=self.clock)
+            elif c.source == "device":
+                self._camera = VideoCaptureSource(c.device, timeout_s=c.timeout_s)
+            elif c.source == "folder":
+                self._camera = ImageFolderSource(c.folder, timeout_s=c.timeout_s)
+            else:
+                self._camera = open_source(c.url, timeout_s=c.timeout_s)
+        return self._camera
+
+    def frame(self) -> np.ndarray:
+        return self.source().read().image
+
+    def load_calibration(self) -> Any:
+        """The px -> mm mapping the config names (``camera.calibration``)."""
+        from needlerig.vision.calibrate import CameraCalibration
+        from needlerig.vision.camera import read_image
+
+        c = self.config.camera.calibration
+        if c.kind == "scale":
+            cal = CameraCalibration.from_scale(c.mm_per_px, tuple(c.origin_px), x_axis_angle_deg=c.x_axis_angle_deg,
+                                               flip_y=c.flip_y)
+        elif c.kind == "points":
+            cal = CameraCalibration.from_points(np.array(c.px_points), np.array(c.mm_points))
+        elif c.kind == "file":
+            cal = CameraCalibration.load_yaml(c.file)
+        else:
+            cal = CameraCalibration.from_checkerboard(read_image(c.image), tuple(c.pattern), c.square_mm)
+        self.calibration = cal
+        return cal
+
+    # ------------------------------------------------------------------ reference frame
+    def take_reference(self) -> None:
+        """The needle-free frame every detection is differenced against (needle outside)."""
+        self.reference = self.frame()
+
+    def save_reference(self, path: Path | None) -> None:
+        """Keep the reference frame on disk (a restarted controller cannot retake it)."""
+        if path is not None and self.reference is not None:
+            import cv2
+
+            cv2.imwrite(str(path), self.reference)
+
+    def load_reference(self, path: Path | None) -> None:
+        if path is not None and path.exists():
+            from needlerig.vision.camera import read_image
+
+            self.reference = read_image(path)
+
+    # ------------------------------------------------------------------ measuring
+    def measure(self, kind: str, target: int | None, *, port_x_mm: float, depth_mm: float,
+                target_mm: tuple[float, float] | None = None) -> tuple[Measurement, np.ndarray]:
+        """Detect the needle in a new frame: the measurement and the track (N, 2) in tissue mm.
+        The detection overlay is saved (with the target when ``target_mm`` is given)."""
+        from needlerig.vision.needle import detect_needle
+
+        if self.reference is None or self.calibration is None:
+            raise VisionError("no reference frame (align first)")
+        frame = self.frame()
+        cal = self.calibration
+        det = detect_needle(frame, self.reference, cal.port_px(port_x_mm), into_tissue_px=cal.into_tissue_px(port_x_mm))
+        track_mm = cal.px_to_mm(np.asarray(det.track_px, dtype=float))
+        tip = cal.px_to_mm(np.asarray(det.tip_px, dtype=float))
+        m = Measurement(kind, target, depth_mm, (float(tip[0]), float(tip[1])), int(len(track_mm)),
+                        float(det.confidence), self.true_tip_mm(), time_s=self.clock.now())
+        if self.out_dir is not None:
+            from needlerig.vision.overlay import draw_detection, draw_tips
+
+            img = draw_detection(frame, det)
+            if target_mm is not None:
+                img = draw_tips(img, [det.tip_px], cal, expected_mm=[target_mm])
+            self.save(f"{kind}_{target or 0}", img)
+        return m, track_mm
+
+    def true_tip_mm(self) -> tuple[float, float] | None:
+        """The emulated tip (for the report only), None on a real rig or if the emulator does not answer."""
+        if self.sim is None:
+            return None
+        try:
+            return self.sim.true_tip_mm()
+        except Exception as exc:  # the truth is for the report only
+            _LOG.warning("no true tip from the emulator: %s", exc)
+            return None
+
+    # ------------------------------------------------------------------ files
+    def save(self, name: str, image: np.ndarray) -> None:
+        """Save an overlay as ``NN_name.png`` in ``out_dir`` (numbered in the order taken)."""
+        if self.out_dir is None:
+            return
+        import cv2
+
+        self._saved += 1
+        cv2.imwrite(str(self.out_dir / f"{self._saved:02d}_{name}.png"), image)
+
+    def save_plan(self, plan: Any, name: str, *, image: np.ndarray | None = None,
+                  guide_length_mm: float | None = None) -> None:
+        """The plan drawn on a frame (the reference, or a new one), as an overlay."""
+        if self.out_dir is None:
+            return
+        from needlerig.vision.overlay import draw_plan
+
+        base = self.frame() if image is None else image
+        kwargs = {} if guide_length_mm is None else {"guide_length_mm": guide_length_mm}
+        self.save(name, draw_plan(base, plan, self.calibration, **kwargs))
+
+    def plot(self, plan: Any, filename: str, **kwargs: Any) -> None:
+        """A matplotlib figure of ``plan`` in the tissue frame (``needlerig.plots.plot_plan``)."""
+        if self.out_dir is None:
+            return
+        from needlerig.plots import plot_plan
+
+        plot_plan(plan, self.out_dir / filename, **kwargs)
+
+    def close(self) -> None:
+        if self._camera is not None and self._own_camera:
+            try:
+                self._camera.close()
+            except Exception:  # closing a camera must not hide the real outcome
+                _LOG.exception("closing the camera")
+
+
+__all__ = ["Measurement", "Sensing"]

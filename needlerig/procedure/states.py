@@ -1,0 +1,182 @@
+"""The procedure as data: its states, its transition table and a Mermaid drawing of it.
+
+No behaviour lives here (``needlerig.procedure.machine`` runs the table, ``procedure.py`` does the
+work), and nothing but the standard library is imported, so the daemon's clients can name states
+through the wire protocol without importing the state machine.
+
+Deviations from the brief's state list, both for the same reason (a state per thing the needle
+may be doing, so that abort/fault and crash recovery know it): ``calibrating`` (the calibration
+insertion and full retraction move the needle, so they need a moving state in which abort is
+served) and ``aligned_for_next`` (DESIGN.md's name: the needle is inside the tissue at a turning
+point with the bevel flipped, ready for the next insertion; unlike ``aligned`` it offers no
+re-planning or re-alignment).
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from enum import Enum
+from typing import Literal
+
+
+class State(str, Enum):
+    """Procedure states; the value is the name used in the journal and on the socket."""
+
+    disconnected = "disconnected"  # bus closed
+    idle = "idle"  # bus open, drives found, axes not yet zeroed
+    ready = "ready"  # drives configured, axes zeroed at the loaded position
+    calibrating = "calibrating"  # camera mapping + calibration insertion and full retraction
+    calibrated = "calibrated"  # radius of curvature known
+    targeted = "targeted"  # targets set and validated
+    planned = "planned"  # plan computed
+    aligned = "aligned"  # operator confirmed the needle at the port and angle (needle outside)
+    inserting = "inserting"
+    measuring = "measuring"
+    at_target = "at_target"
+    retracting = "retracting"
+    rotating = "rotating"
+    aligned_for_next = "aligned_for_next"  # inside, at a turning point, bevel flipped
+    withdrawing = "withdrawing"
+    done = "done"
+    fault = "fault"
+    stopping = "stopping"
+
+
+#: states in which an axis is driven by a procedure step
+MOTION_STATES: frozenset[State] = frozenset(
+    {State.calibrating, State.inserting, State.retracting, State.rotating, State.withdrawing}
+)
+#: states in which no procedure step runs: manual jog is allowed here
+REST_STATES: frozenset[State] = frozenset(
+    {State.ready, State.calibrated, State.targeted, State.planned, State.aligned, State.at_target,
+     State.aligned_for_next, State.done, State.stopping, State.fault}
+)
+#: states whose phase stops the axes: it runs even if a listener failed
+SAFETY_STATES: frozenset[State] = frozenset({State.stopping, State.fault})
+
+Who = Literal["operator", "procedure"]
+
+
+@dataclass(frozen=True)
+class TransitionSpec:
+    """One row of the transition table.
+
+    ``dest`` None means an internal transition: the state does not change and ``action``
+    (a phases method name) runs instead of an on-enter phase. ``by`` says who fires the
+    trigger: the operator (listed in the menu) or the procedure (completion events).
+    """
+
+    trigger: str
+    sources: tuple[State, ...]
+    dest: State | None
+    guards: tuple[str, ...] = ()
+    by: Who = "operator"
+    action: str | None = None
+
+    def dest_for(self, source: State) -> State:
+        return source if self.dest is None else self.dest
+
+
+_ALL = tuple(State)
+
+#: The procedure, as data (DESIGN.md "The procedure"). Order = menu order.
+TRANSITIONS: tuple[TransitionSpec, ...] = (
+    TransitionSpec("connect", (State.disconnected,), State.idle),
+    TransitionSpec("setup", (State.idle,), State.ready),
+    TransitionSpec("calibrate", (State.ready, State.calibrated, State.targeted, State.planned, State.done),
+                   State.calibrating, ("at_rest",)),
+    TransitionSpec("reached", (State.calibrating,), State.calibrated, ("radius_calibrated",), by="procedure"),
+    TransitionSpec("set_targets", (State.calibrated, State.targeted, State.planned, State.aligned, State.done),
+                   State.targeted, ("targets_valid",)),
+    TransitionSpec("plan", (State.targeted, State.planned), State.planned, ("radius_calibrated", "targets_valid")),
+    TransitionSpec("align", (State.planned, State.aligned), State.aligned),
+    TransitionSpec("insert", (State.aligned, State.aligned_for_next), State.inserting,
+                   ("at_rest", "depth_within_limits")),
+    TransitionSpec("reached", (State.inserting,), State.measuring, by="procedure"),
+    TransitionSpec("measured", (State.measuring,), State.at_target, by="procedure"),
+    TransitionSpec("retract", (State.at_target,), State.retracting, ("at_rest", "retract_not_past_port")),
+    TransitionSpec("reached", (State.retracting,), State.rotating, ("at_rest",), by="procedure"),
+    TransitionSpec("rotate", (State.at_target,), State.rotating, ("at_rest",)),
+    TransitionSpec("reached", (State.rotating,), State.aligned_for_next, by="procedure"),
+    TransitionSpec("withdraw", (State.at_target,), State.withdrawing, ("at_rest", "plan_complete")),
+    TransitionSpec("withdraw", (State.stopping,), State.withdrawing, ("at_rest",)),
+    TransitionSpec("reached", (State.withdrawing,), State.done, by="procedure"),
+    TransitionSpec("release", (State.stopping,), State.idle, ("at_rest",)),
+    TransitionSpec("jog", tuple(s for s in _ALL if s in REST_STATES), None,
+                   ("at_rest", "jog_within_limits"), action="jog"),
+    TransitionSpec("abort", tuple(s for s in _ALL if s not in (State.disconnected, State.fault)), State.stopping),
+    TransitionSpec("abort", (State.disconnected, State.fault), None, action="stop_all"),
+    TransitionSpec("fault", tuple(s for s in _ALL if s is not State.fault), State.fault, by="procedure"),
+    TransitionSpec("reset", (State.fault,), State.idle, ("at_rest",)),
+)
+
+
+def names_in(table: Iterable[TransitionSpec], attr: str) -> frozenset[str]:
+    out: set[str] = set()
+    for spec in table:
+        value = getattr(spec, attr)
+        out.update(value if isinstance(value, tuple) else ([value] if value else []))
+    return frozenset(out)
+
+
+#: every guard name used by the table: each is a predicate on the phases object
+GUARDS: frozenset[str] = names_in(TRANSITIONS, "guards")
+
+
+def validate_table(table: Iterable[TransitionSpec]) -> tuple[TransitionSpec, ...]:
+    """Check the table: known states, one row per (trigger, source), actions for internal rows."""
+    table = tuple(table)
+    seen: dict[tuple[str, State], TransitionSpec] = {}
+    for spec in table:
+        if not spec.trigger.isidentifier():
+            raise ValueError(f"trigger {spec.trigger!r} is not an identifier")
+        if not spec.sources:
+            raise ValueError(f"trigger {spec.trigger!r} has no source state")
+        for s in (*spec.sources, *(() if spec.dest is None else (spec.dest,))):
+            if not isinstance(s, State):
+                raise ValueError(f"trigger {spec.trigger!r}: {s!r} is not a State")
+        for s in spec.sources:
+            if (spec.trigger, s) in seen:
+                raise ValueError(f"trigger {spec.trigger!r} has two rows from state {s.value}")
+            seen[(spec.trigger, s)] = spec
+        if spec.dest is None and not spec.action:
+            raise ValueError(f"internal trigger {spec.trigger!r} needs an action")
+    return table
+
+
+def to_mermaid(table: Iterable[TransitionSpec] = TRANSITIONS, *, initial: State = State.disconnected) -> str:
+    """A Mermaid ``stateDiagram-v2`` of the table: one ``A --> B : trigger [guards]`` line per edge."""
+    lines = ["stateDiagram-v2", f"    [*] --> {initial.value}"]
+    for spec in table:
+        label = spec.trigger
+        if spec.guards:
+            label += " [" + ", ".join(spec.guards) + "]"
+        for source in spec.sources:
+            lines.append(f"    {source.value} --> {spec.dest_for(source).value} : {label}")
+    return "\n".join(lines) + "\n"
+
+
+def _procedure_table() -> tuple[TransitionSpec, ...]:
+    """TRANSITIONS as a real procedure runs them: plans may reach a target on the way to the
+    next (``insert`` from ``at_target``), and the operator cannot skip a plan step (guard
+    ``follows_plan`` on every operator insert, retract and rotate)."""
+    rows = []
+    for spec in TRANSITIONS:
+        if spec.trigger in ("insert", "retract", "rotate") and spec.by == "operator":
+            spec = replace(spec, guards=spec.guards + ("follows_plan",))
+        rows.append(spec)
+    insert = next(s for s in TRANSITIONS if s.trigger == "insert")
+    if State.at_target not in insert.sources:
+        rows.append(TransitionSpec("insert", (State.at_target,), State.inserting,
+                                   ("at_rest", "depth_within_limits", "follows_plan")))
+    return tuple(rows)
+
+
+#: The table the procedure (``needlerig.procedure.procedure``) runs; ``needlerig states`` prints it.
+PROCEDURE_TRANSITIONS: tuple[TransitionSpec, ...] = _procedure_table()
+
+
+__all__ = [
+    "GUARDS", "MOTION_STATES", "PROCEDURE_TRANSITIONS", "REST_STATES", "SAFETY_STATES", "TRANSITIONS", "State",
+    "TransitionSpec", "Who", "names_in", "to_mermaid", "validate_table",
+]

@@ -1,0 +1,202 @@
+"""The rig service: loads the config, decides where to start, and serves the control socket.
+
+* :func:`build_service` - opens the journal and the bus, lets :mod:`~needlerig.service.startup`
+  decide from the journal and the drives where to start (resume, or fault "position lost"),
+  builds the Procedure in that state and restores what it knew (``Procedure.restore``).
+* :func:`run_daemon` - serves :class:`~needlerig.service.server.ControlServer` until SIGTERM or
+  SIGINT; :func:`shutdown` then stops both axes if a motion runs (abort; the procedure journals
+  where they came to rest) and journals why the daemon stopped. :func:`sd_notify` tells systemd.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from needlerig.errors import RigError
+from needlerig.procedure.states import MOTION_STATES, State
+from needlerig.service.protocol import DEFAULT_SOCKET_PATH, MOTION_STATE_NAMES
+from needlerig.service.rig_service import WATCHDOG_S, ProcedureService
+from needlerig.service.server import ControlServer, ServerLimits
+from needlerig.service.startup import WAIT_TIMEOUT_S, StartDecision, decide_start
+
+__all__ = ["DaemonOptions", "ProcedureService", "build_service", "run_daemon", "sd_notify", "setup_logging",
+           "shutdown"]
+
+_LOG = logging.getLogger("needlerig.daemon")
+
+#: how long shutdown waits for a running trigger to end after stopping the axes (s)
+SHUTDOWN_WAIT_S = 5.0
+
+
+@dataclass(frozen=True)
+class DaemonOptions:
+    """``needlerig daemon`` options; ``socket_path``/``port`` override the config's."""
+
+    config_path: str
+    socket_path: str | None = None
+    port: str | None = None
+    out_dir: str | None = None
+    limits: ServerLimits = ServerLimits()
+    watchdog_s: float = WATCHDOG_S
+    recovery_wait_s: float = WAIT_TIMEOUT_S
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    """Timestamped log lines on stderr (journald keeps them under systemd)."""
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+def build_service(options: DaemonOptions) -> tuple[ProcedureService, Any]:
+    """Load the config, open journal and bus, decide the start state, build the Procedure.
+
+    Returns the service and the effective RigConfig. Raises ConfigError / DaemonError / RigError.
+    """
+    from needlerig.procedure import Procedure
+    from needlerig.procedure.journal import Journal, config_digest
+    from needlerig.procedure.resume import recover
+    from needlerig.procedure.rig import Rig, open_bus
+    from needlerig.rig_config import load_rig_config
+
+    config = load_rig_config(options.config_path)
+    if options.port:
+        config = config.with_port(options.port)
+    digest = config_digest(_digest_view(config))
+    journal = None
+    if config.journal.path:
+        Path(config.journal.path).parent.mkdir(parents=True, exist_ok=True)
+        journal = Journal.open(config.journal.path)
+    else:
+        _LOG.warning("no journal.path configured: a restarted daemon will not know where the needle is")
+    bus = None
+    try:
+        recovered = recover(journal.existing.records) if journal is not None else None
+        if journal is not None:
+            journal.session_start(digest)
+        bus = open_bus(config.bus)
+        if recovered is None:
+            start = StartDecision("disconnected", "no journal")
+        else:
+            start = decide_start(recovered, Rig(bus, config.axes, journal=journal), config_digest=digest,
+                                 wait_timeout_s=options.recovery_wait_s, journal=journal)
+        _LOG.info("start: %s (%s)", start.state, start.reason)
+        if journal is not None:
+            journal.note("daemon start decision", **start.to_dict())
+        state = State(start.state)
+        proc = Procedure(config, bus=bus, journal=journal, out_dir=options.out_dir, initial=state,
+                         fault_reason=start.reason if state is State.fault else None,
+                         position_lost=start.position_lost)
+        if state is not State.disconnected:
+            if start.positions_trusted and recovered is not None:
+                proc.restore(recovered, journal.existing.records if journal is not None else ())
+            # the drives are there: status reads them and abort can stop them; moves only once the
+            # counters are adopted (they agreed with the journal) or after a new setup
+            proc.attach_drives(adopt=start.positions_trusted)
+        service = ProcedureService(proc, bus=bus, start=start, watchdog_s=options.watchdog_s)
+        if start.complete_move and state in MOTION_STATES:
+            _LOG.info("the %s move completed while the daemon was down: firing its completion", start.state)
+            proc.complete_move()
+        return service, config
+    except BaseException:
+        if bus is not None:
+            bus.close()
+        if journal is not None:
+            journal.close()
+        raise
+
+
+def _digest_view(config: Any) -> dict[str, Any]:
+    """The parts of the config that give the journal's numbers their meaning: the axes (usteps ->
+    mm/deg, limits), the procedure and the camera calibration. Ports, URLs, the socket and the
+    emulator may change between runs."""
+    return {"axes": config.axes, "procedure": config.procedure, "calibration": config.camera.calibration}
+
+
+def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -> int:
+    """Run until SIGTERM/SIGINT (or ``stop``); 0 on a clean stop. Raises DaemonError and the like."""
+    stop = stop or threading.Event()
+    service, config = build_service(options)
+    ctl = config.control
+    socket_path = options.socket_path or ctl.socket_path or DEFAULT_SOCKET_PATH
+    tcp = ("127.0.0.1", ctl.tcp_port) if ctl.tcp_port is not None else None
+    caught: list[int] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        caught.append(signum)
+        stop.set()
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    server = None
+    try:
+        group = ctl.group if ctl.mode_bits == 0o660 else None  # 0660: the group may connect
+        server = ControlServer(service, socket_path, group=group, tcp=tcp, token=ctl.token,
+                               limits=options.limits).start()
+        service.start_watchdog()
+        _LOG.info("serving on %s%s", socket_path, f" and 127.0.0.1:{server.tcp_address[1]}" if tcp else "")
+        sd_notify("READY=1")
+        stop.wait()
+        name = signal.Signals(caught[0]).name if caught else "request"
+        sd_notify("STOPPING=1")
+        shutdown(service, server, reason=f"daemon stopped by {name}")
+        return 0
+    finally:
+        if server is not None:
+            server.stop()
+        service.close()
+        bus = service.bus
+        if bus is not None:
+            bus.close()
+        journal = service.procedure.journal
+        if journal is not None:
+            journal.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def shutdown(service: ProcedureService, server: ControlServer | None, *, reason: str) -> None:
+    """Stop both axes if a motion runs (abort: journaled as the transition to stopping), journal why."""
+    proc = service.procedure
+    state = proc.state.value
+    moving = state in MOTION_STATE_NAMES or bool(server is not None and server.trigger_running)
+    try:
+        rig = proc.rig
+        moving = moving or bool(rig is not None and rig.is_moving())
+    except RigError as exc:
+        _LOG.warning("cannot read whether the axes move: %s", exc)
+        moving = True  # unknown: stop to be safe
+    if moving:
+        _LOG.warning("%s during %s: stopping both axes", reason, state)
+        proc.abort()  # stops both axes and journals their positions once at rest
+        if server is not None:
+            server.wait_trigger_done(SHUTDOWN_WAIT_S)
+    journal = proc.journal
+    if journal is not None:
+        journal.note(reason, state=proc.state.value, stopped_motion=moving)
+    _LOG.info("%s in state %s", reason, proc.state.value)
+
+
+def sd_notify(message: str) -> bool:
+    """Tell systemd (``Type=notify``) e.g. ``READY=1``; False when not run by systemd."""
+    address = os.environ.get("NOTIFY_SOCKET")
+    if not address:
+        return False
+    if address.startswith("@"):
+        address = "\0" + address[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.connect(address)
+            s.sendall(message.encode())
+        return True
+    except OSError:
+        return False

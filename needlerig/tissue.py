@@ -1,0 +1,65 @@
+"""The tissue frame's bounds: the gel phantom, and which targets a procedure can accept.
+
+Tissue frame (DESIGN.md): x (mm) along the surface where the port is, y (mm) into the tissue.
+:class:`PhantomConfig` is one value type for the emulator (``sim.phantom``) and the procedure
+(``procedure.phantom``); :func:`target_problem` is the one check of target bounds, used when a
+config is loaded and when the operator sets targets.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class PhantomConfig:
+    """The gel block in the tissue frame: 0 <= y <= depth_mm, xmin_mm <= x <= xmax_mm."""
+
+    xmin_mm: float = 0.0
+    xmax_mm: float = 250.0
+    depth_mm: float = 150.0
+
+    def __post_init__(self) -> None:
+        if not self.xmax_mm > self.xmin_mm:
+            raise ValueError(f"xmax_mm ({self.xmax_mm}) must be > xmin_mm ({self.xmin_mm})")
+        if not self.depth_mm > 0:
+            raise ValueError(f"depth_mm must be > 0, got {self.depth_mm}")
+
+    def contains(self, x_mm: float, y_mm: float) -> bool:
+        """Inside the block (a target must lie strictly below the surface, y > 0)."""
+        return self.xmin_mm <= x_mm <= self.xmax_mm and 0 < y_mm <= self.depth_mm
+
+
+def target_problem(targets_mm: Any, phantom: PhantomConfig, *, entry_range_mm: tuple[float, float] | None = None,
+                   radius_mm: float | None = None) -> str | None:
+    """Why ``targets_mm`` (``[(x, y), ...]`` in tissue mm, numbered P1, P2, ...) are not acceptable,
+    or None. With ``entry_range_mm`` and ``radius_mm``: also whether a needle of that radius can
+    reach each one from a port in the range (an arc from the surface reaches at most 2 r away)."""
+    try:
+        pts = [(float(x), float(y)) for x, y in _pairs(targets_mm)]
+    except (TypeError, ValueError):
+        return f"targets must be (x, y) pairs in mm, got {targets_mm!r}"
+    if not pts:
+        return "no targets"
+    for i, (x, y) in enumerate(pts, 1):
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return f"P{i} ({x}, {y}) is not finite"
+        if not phantom.contains(x, y):
+            return f"P{i} ({x:g}, {y:g}) mm lies outside the phantom"
+        if entry_range_mm is not None and radius_mm is not None:
+            lo, hi = entry_range_mm
+            reach = 2.0 * radius_mm
+            if not (lo - reach <= x <= hi + reach) or y > reach:
+                return f"P{i} ({x:g}, {y:g}) mm cannot be reached from the entry range {lo:g}..{hi:g} mm"
+    return None
+
+
+def _pairs(targets: Any) -> Iterable[Any]:
+    if targets is None or isinstance(targets, (str, bytes)):
+        raise TypeError("not a sequence of pairs")
+    return list(targets)
+
+
+__all__ = ["PhantomConfig", "target_problem"]
