@@ -91,7 +91,8 @@ class StallError(MoveTimeout):
 
 
 class PositionLost(RigError):
-    """A drive's position can no longer be trusted (it rebooted, or its counter disagrees with the journal)."""
+    """A drive's position can no longer be trusted (it rebooted, or its counter disagrees with the
+    journal)."""
 
 
 # ---------------------------------------------------------------------- the procedure's state machine
@@ -110,7 +111,8 @@ class TriggerError(RigError):
 
 
 class GuardRefused(GuardError):
-    """A guard refused a trigger; ``.guard`` names it and ``.refusal`` is the machine's event (nothing happened)."""
+    """A guard refused a trigger; ``.guard`` names it and ``.refusal`` is the machine's event
+    (nothing happened)."""
 
     def __init__(self, refusal: Any) -> None:
         self.refusal = refusal

@@ -134,7 +134,8 @@ class RotationAxisConfig:
         raise ValueError(f"bevel must be 'left' or 'right', got {bevel!r}")
 
 
-def _check_axis(address: int, motor: int, speed: int, accel: int, run: int, standby: int, microsteps: int) -> None:
+def _check_axis(address: int, motor: int, speed: int, accel: int, run: int, standby: int,
+                microsteps: int) -> None:
     if not 1 <= address <= 255:
         raise ValueError(f"address must be 1..255, got {address}")
     if not 0 <= motor <= 255:
@@ -280,7 +281,8 @@ class ProcedureSection:
         if not 0 < self.radius_tolerance_rel < 1:
             raise ValueError(f"radius_tolerance_rel must be within 0..1, got {self.radius_tolerance_rel}")
         if not 0 < self.calibration_angle_deg < 180:
-            raise ValueError(f"calibration_angle_deg must point into the tissue, got {self.calibration_angle_deg}")
+            raise ValueError(f"calibration_angle_deg must point into the tissue, got "
+                             f"{self.calibration_angle_deg}")
         lo, hi = self.entry_range_mm
         if not lo < hi:
             raise ValueError(f"entry_range_mm must be (low, high) with low < high, got {self.entry_range_mm}")

@@ -86,7 +86,8 @@ def format_status(st: dict[str, Any]) -> str:
 
 
 def describe_step(step: Any) -> str:
-    """A plan step (a dict, or a planner Step) as short text (``insert 13.98 mm to P1``, ``rotate 180 deg``)."""
+    """A plan step (a dict, or a planner Step) as short text (``insert 13.98 mm to P1``,
+    ``rotate 180 deg``)."""
     if hasattr(step, "to_dict"):
         step = step.to_dict()
     if not isinstance(step, dict):

@@ -32,7 +32,8 @@ class PhantomConfig:
         return self.xmin_mm <= x_mm <= self.xmax_mm and 0 < y_mm <= self.depth_mm
 
 
-def target_problem(targets_mm: Any, phantom: PhantomConfig, *, entry_range_mm: tuple[float, float] | None = None,
+def target_problem(targets_mm: Any, phantom: PhantomConfig, *,
+                   entry_range_mm: tuple[float, float] | None = None,
                    radius_mm: float | None = None) -> str | None:
     """Why ``targets_mm`` (``[(x, y), ...]`` in tissue mm, numbered P1, P2, ...) are not acceptable,
     or None. With ``entry_range_mm`` and ``radius_mm``: also whether a needle of that radius can

@@ -58,7 +58,8 @@ def parse_choice(text: str, options: list[str]) -> tuple[str, Any]:
     if head.isdigit():
         n = int(head)
         if not 1 <= n <= len(options):
-            return "error", f"no option {n}: choose 1..{len(options)}" if options else "no trigger is allowed now"
+            return "error", (f"no option {n}: choose 1..{len(options)}" if options
+                             else "no trigger is allowed now")
         name = options[n - 1]
     elif head.isidentifier():
         name = head

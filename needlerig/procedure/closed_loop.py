@@ -83,7 +83,8 @@ def replan_or_extend(args: tuple, remaining: dict[int, tuple[float, float]], con
 def arc_centre(pose: Pose, bevel: Bevel, r: float) -> np.ndarray:
     """Centre (tissue mm) of the circle of radius ``r`` the needle follows from ``pose`` with ``bevel``."""
     s = bevel_sign(bevel)
-    return np.array([pose.x - s * r * math.sin(pose.heading_rad), pose.y + s * r * math.cos(pose.heading_rad)])
+    return np.array([pose.x - s * r * math.sin(pose.heading_rad),
+                     pose.y + s * r * math.cos(pose.heading_rad)])
 
 
 def _along(pose: Pose, bevel: Bevel, r: float, point: np.ndarray) -> float:
@@ -124,18 +125,33 @@ def _polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray:
     return d.min(axis=1)
 
 
+#: fit_body: track points shallower than this (tissue y, mm) are left out (the sheath at the port)
+FIT_SKIP_DEPTH_MM = 1.5
+#: fit_body: at most this many track points are fitted (evenly thinned: the fit's cost is linear in them)
+FIT_MAX_POINTS = 160
+#: fit_body: Levenberg-Marquardt's numeric Jacobian steps (port x mm, angle deg, radius mm), its
+#: damping bounds, tries per iteration, and the step below which it has converged
+FIT_JACOBIAN_STEPS = (1e-4, 1e-4, 1e-3)
+FIT_DAMPING = (1e-3, 1e-9)  # (initial, smallest)
+FIT_TRIES = 8
+FIT_CONVERGED = (1e-5, 1e-5, 1e-4)
+#: fit_body: the smallest radius (mm) a trial step may take
+FIT_MIN_RADIUS_MM = 1.0
+
+
 def fit_body(track_mm: np.ndarray, tip_mm: tuple[float, float], steps: list[Step], bevel: Bevel,
              prior: BodyEstimate, *, radius_prior_mm: float, tip_weight: float = 4.0,
-             prior_sigma: tuple[float, float, float] = (3.0, 3.0, 0.15), iterations: int = 30) -> BodyEstimate:
+             prior_sigma: tuple[float, float, float] = (3.0, 3.0, 0.15),
+             iterations: int = 30) -> BodyEstimate:
     """Least-squares port x, angle and radius of the arc chain ``steps`` through the observed
     track (distances of track points to the model body) and tip (model tip vs measured),
     with weak priors (sigma: mm, deg, relative radius). Levenberg-Marquardt, numeric Jacobian."""
     from needlerig.planner.steps import simulate
 
     pts = np.asarray(track_mm, dtype=float)
-    pts = pts[pts[:, 1] > 1.5]  # the sheath region at the port is unreliable
-    if len(pts) > 160:
-        pts = pts[np.linspace(0, len(pts) - 1, 160).astype(int)]
+    pts = pts[pts[:, 1] > FIT_SKIP_DEPTH_MM]  # the sheath region at the port is unreliable
+    if len(pts) > FIT_MAX_POINTS:
+        pts = pts[np.linspace(0, len(pts) - 1, FIT_MAX_POINTS).astype(int)]
     tip = np.asarray(tip_mm, dtype=float)
     p0 = np.array([prior.entry_x_mm, prior.angle_deg, prior.radius_mm])
     sig = np.array([prior_sigma[0], prior_sigma[1], prior_sigma[2] * radius_prior_mm])
@@ -151,8 +167,8 @@ def fit_body(track_mm: np.ndarray, tip_mm: tuple[float, float], steps: list[Step
     p = p0.copy()
     f = residuals(p)
     cost = float(f @ f)
-    lam = 1e-3
-    steps_h = np.array([1e-4, 1e-4, 1e-3])
+    lam, lam_min = FIT_DAMPING
+    steps_h = np.array(FIT_JACOBIAN_STEPS)
     for _ in range(iterations):
         J = np.empty((len(f), 3))
         for j in range(3):
@@ -161,22 +177,22 @@ def fit_body(track_mm: np.ndarray, tip_mm: tuple[float, float], steps: list[Step
             J[:, j] = (residuals(q) - f) / steps_h[j]
         A, g = J.T @ J, J.T @ f
         improved = False
-        for _ in range(8):
+        for _ in range(FIT_TRIES):
             try:
                 delta = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
             except np.linalg.LinAlgError:
                 break
             q = p + delta
-            if q[2] <= 1.0:
+            if q[2] <= FIT_MIN_RADIUS_MM:
                 lam *= 10
                 continue
             fq = residuals(q)
             cq = float(fq @ fq)
             if cq < cost:
-                p, f, cost, lam, improved = q, fq, cq, max(lam / 10, 1e-9), True
+                p, f, cost, lam, improved = q, fq, cq, max(lam / 10, lam_min), True
                 break
             lam *= 10
-        if not improved or np.all(np.abs(delta) < np.array([1e-5, 1e-5, 1e-4])):
+        if not improved or np.all(np.abs(delta) < np.array(FIT_CONVERGED)):
             break
     d = f[: len(pts)]
     rms = float(math.sqrt(float(d @ d) / max(len(d), 1)))
@@ -270,8 +286,8 @@ def z_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], *
             end = advance(f2, s3, r, bevel)
             dh = (end.heading_rad - h_ref + math.pi) % (2 * math.pi) - math.pi
             steps = ([Step("insert", length_mm=float(s1))] if s1 > 1e-6 else []) + [
-                Step("rotate", angle_deg=180.0), Step("insert", length_mm=s2), Step("rotate", angle_deg=180.0),
-                Step("insert", length_mm=s3)]
+                Step("rotate", angle_deg=180.0), Step("insert", length_mm=s2),
+                Step("rotate", angle_deg=180.0), Step("insert", length_mm=s3)]
             found.append((abs(dh), float(s1), steps))
     if not found:
         return []

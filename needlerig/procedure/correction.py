@@ -85,7 +85,8 @@ class Correction:
                            min_turn_depth_mm=depth)
 
     # ------------------------------------------------------------------ before the needle moves
-    def initial_plan(self, targets_mm: list[tuple[float, float]], radius_mm: float, *, closed_loop: bool) -> Plan:
+    def initial_plan(self, targets_mm: list[tuple[float, float]], radius_mm: float, *,
+                     closed_loop: bool) -> Plan:
         """The plan to execute. In closed loop, turning points are first kept PLAN_TURN_MARGIN_MM
         deeper than the configured ``min_turn_depth_mm``: an optimal plan often turns exactly at
         that limit near the port, and the real body (aimed inside for the correction, placed with
@@ -110,8 +111,8 @@ class Correction:
         corr = self.settings.correction
         if corr.enabled and first.op == "insert" and first.target is not None \
                 and (first.length_mm or 0.0) >= corr.lead_mm + corr.min_first_mm + AIM_EXTRA_MM:
-            angle, length = biased_first_arc(plan.entry_mm, plan.insertion_angle_deg, plan.initial_bevel, radius_mm,
-                                             plan.targets_mm[first.target - 1], corr.margin_mm)
+            angle, length = biased_first_arc(plan.entry_mm, plan.insertion_angle_deg, plan.initial_bevel,
+                                             radius_mm, plan.targets_mm[first.target - 1], corr.margin_mm)
             return angle, replace(first, length_mm=length)
         return plan.insertion_angle_deg, first
 
@@ -140,7 +141,8 @@ class Correction:
                          body.radius_mm)
         return poses[-1]
 
-    def replan(self, body: BodyEstimate, course: Course, remaining: dict[int, tuple[float, float]]) -> list[Step]:
+    def replan(self, body: BodyEstimate, course: Course,
+               remaining: dict[int, tuple[float, float]]) -> list[Step]:
         """The remaining targets re-planned on the body the needle really made."""
         from needlerig.planner.replan import replan
 
@@ -208,8 +210,8 @@ class Correction:
                             f"misses it by {miss:.2f} mm)")
         return steps
 
-    def _rebranch_options(self, body: BodyEstimate, course: Course, target: int, target_mm: tuple[float, float],
-                          tol_mm: float) -> list[tuple[float, list[Step]]]:
+    def _rebranch_options(self, body: BodyEstimate, course: Course, target: int,
+                          target_mm: tuple[float, float], tol_mm: float) -> list[tuple[float, list[Step]]]:
         """When no finish from the tip reaches ``target`` (it lies inside the present arc, where
         no flip can turn), the re-planned way there on the fitted body: retract along the track
         to a branch point, [rotate,] insert to the target. (miss 0, steps) or nothing."""

@@ -66,7 +66,8 @@ class InProcessLink:
 
 
 def sim_link(sim: Any = None, place_url: str | None = None) -> Any:
-    """The link for a procedure: ``sim`` (a SimRig, or a link already), else one to ``place_url``, else None."""
+    """The link for a procedure: ``sim`` (a SimRig, or a link already), else one to ``place_url``,
+    else None."""
     if sim is not None:
         return sim if hasattr(sim, "true_tip_mm") else InProcessLink(sim)
     return HttpSimLink(place_url) if place_url else None
@@ -121,15 +122,17 @@ def start_on_emulator(config: Any, *, transport: str = "pty", out_dir: str | Pat
         if journal_path is not None:
             Path(journal_path).parent.mkdir(parents=True, exist_ok=True)
             config = config.with_journal(str(journal_path))
-        proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, out_dir=out_dir, on_progress=progress)
+        proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, out_dir=out_dir,
+                         on_progress=progress)
     except BaseException:
         sim.stop()
         raise
     return proc, sim
 
 
-def run_on_emulator(config: Any, *, targets_mm: Any, transport: str = "pty", out_dir: str | Path | None = None,
-                    journal_path: str | Path | None = None, progress: Callable[[str], None] | None = None):
+def run_on_emulator(config: Any, *, targets_mm: Any, transport: str = "pty",
+                    out_dir: str | Path | None = None, journal_path: str | Path | None = None,
+                    progress: Callable[[str], None] | None = None):
     """Run the whole procedure on a fresh emulator (see :func:`start_on_emulator`); returns
     (report, procedure, sim), both already closed."""
     proc, sim = start_on_emulator(config, transport=transport, out_dir=out_dir, journal_path=journal_path,
@@ -143,4 +146,5 @@ def run_on_emulator(config: Any, *, targets_mm: Any, transport: str = "pty", out
         sim.stop()
 
 
-__all__ = ["CAMERA_SEED_OFFSET", "Disturbances", "apply_disturbances", "HTTP_TIMEOUT_S", "HttpSimLink", "InProcessLink", "run_on_emulator", "sim_link", "start_on_emulator"]
+__all__ = ["CAMERA_SEED_OFFSET", "Disturbances", "apply_disturbances", "HTTP_TIMEOUT_S", "HttpSimLink",
+           "InProcessLink", "run_on_emulator", "sim_link", "start_on_emulator"]

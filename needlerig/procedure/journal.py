@@ -114,7 +114,8 @@ class Record:
 
     def to_line(self) -> bytes:
         obj = {"seq": self.seq, "wall_time_s": self.wall_time_s, "type": self.type, **self.fields}
-        return (json.dumps(obj, separators=(",", ":"), ensure_ascii=True, allow_nan=False) + "\n").encode("ascii")
+        return (json.dumps(obj, separators=(",", ":"), ensure_ascii=True,
+                           allow_nan=False) + "\n").encode("ascii")
 
     @classmethod
     def from_line(cls, raw: bytes, line: int) -> "Record":
@@ -286,7 +287,8 @@ class Journal:
         with self._lock:
             if self._fd is None:
                 raise JournalError(f"{self.path}: journal is closed")
-            record = Record(self._next_seq, float(self._wall_clock()), record_type, types.MappingProxyType(safe))
+            record = Record(self._next_seq, float(self._wall_clock()), record_type,
+                            types.MappingProxyType(safe))
             line = record.to_line()
             try:
                 view = memoryview(line)
@@ -311,7 +313,8 @@ class Journal:
                    kwargs: Mapping[str, Any] | None = None, internal: bool = False,
                    reason: str | None = None) -> Record:
         extra = {} if reason is None else {"reason": reason}
-        return self.append("transition", trigger=trigger, **{"from": _state_name(source), "to": _state_name(dest)},
+        return self.append("transition", trigger=trigger,
+                           **{"from": _state_name(source), "to": _state_name(dest)},
                            internal=internal, kwargs=dict(kwargs or {}), **extra)
 
     def commanded(self, axis: str, target_usteps: int, target_units: float, unit: str) -> Record:

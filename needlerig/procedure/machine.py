@@ -278,7 +278,8 @@ class ProcedureMachine:
                     if not ok:
                         failed = guard
                         break
-                out.append(TriggerOption(trigger, spec.dest_for(state), spec.by, failed is None, failed, error))
+                out.append(TriggerOption(trigger, spec.dest_for(state), spec.by,
+                                         failed is None, failed, error))
             return tuple(out)
 
     def spec(self, trigger: str, state: State | None = None) -> TransitionSpec | None:
@@ -392,7 +393,8 @@ class ProcedureMachine:
         self._run(firing, spec.action, None)
 
     def _run(self, firing: Firing, method: str, reason: str | None) -> None:
-        change = StateChange(firing.trigger, firing.source, firing.dest, firing.kwargs, firing.internal, reason)
+        change = StateChange(firing.trigger, firing.source, firing.dest,
+                             firing.kwargs, firing.internal, reason)
         errors = []
         for listener in list(self._listeners):
             try:

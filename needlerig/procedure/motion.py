@@ -145,7 +145,8 @@ class Motion:
         return True
 
     def _wait(self, name: str, start_usteps: int, target_usteps: int) -> int | None:
-        """Until the axis is at ``target_usteps`` (its position) or an abort (None); stall and timeout raise."""
+        """Until the axis is at ``target_usteps`` (its position) or an abort (None); stall and
+        timeout raise."""
         rig = self._need_rig()
         cfg = self.axes.insertion if name == INSERTION else self.axes.rotation
         v, a = float(cfg.max_speed_usteps_s), float(cfg.max_accel_usteps_s2)

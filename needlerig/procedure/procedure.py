@@ -6,22 +6,25 @@ Interface (for the daemon, a script, a test or the demo) -- stable::
     from needlerig.rig_config import load_rig_config
 
     proc = Procedure(config,                      # RigConfig (load_rig_config(path))
-                     bus=None,                    # injected TmclBus (tests, the daemon); else opened from config.bus
+                     bus=None,                    # injected TmclBus (tests, the daemon); else opened from
+                                                  # config.bus
                      camera=None,                 # injected FrameSource; else opened from config.camera
                      clock=None,                  # Clock for every wait/poll (default MonotonicClock)
                      journal=None,                # injected Journal; else Journal.open(config.journal.path)
                                                   # (no journal when that path is None)
-                     sim=None,                    # the SimRig (or a link) when emulated: align places the needle
+                     sim=None,                    # the SimRig (or a link) when emulated: align places the
+                                                  # needle
                      out_dir=None,                # where overlays/plots are saved (None: not saved)
                      initial=State.disconnected,  # a restarted daemon passes the recovered state ...
                      fault_reason=None,           # ... and the reason when that is State.fault
                      position_lost=False)         # ... and whether that fault is a lost position
     proc.machine            # the ProcedureMachine (its listeners, options(), to_mermaid())
-    proc.rig                # the Rig (depth_mm / bevel_deg, stop_all, read_usteps, boot markers); None until connect
-    proc.status() -> dict   # JSON-able: {"state", "fault_reason", "depth_mm", "bevel_deg" (read from the drives,
-                            #  None when the bus is closed), "moving", "target" (number of the current/next
-                            #  target or None), "next_trigger", "targets_mm", "plan" (dict or None),
-                            #  "next_steps", "radius_mm", "closed_loop", "measurements" [dicts],
+    proc.rig                # the Rig (depth_mm / bevel_deg, stop_all, read_usteps, boot markers);
+                            # None until connect
+    proc.status() -> dict   # JSON-able: {"state", "fault_reason", "depth_mm", "bevel_deg" (read from the
+                            #  drives, None when the bus is closed), "moving", "target" (number of the
+                            #  current/next target or None), "next_trigger", "targets_mm", "plan" (dict or
+                            #  None), "next_steps", "radius_mm", "closed_loop", "measurements" [dicts],
                             #  "bus" (BusCounters as dict), "last_error", "phases"}
     proc.triggers() -> list[str]   # operator triggers allowed now (guards probed)
     proc.trigger(name, **kwargs) -> State
@@ -166,7 +169,8 @@ class Procedure:
         self._resume: Resume | None = None
         self._position_lost = position_lost and initial is State.fault
         self._closed = False
-        self.machine = ProcedureMachine(self, initial=initial, fault_reason=fault_reason, table=PROCEDURE_TRANSITIONS)
+        self.machine = ProcedureMachine(self, initial=initial, fault_reason=fault_reason,
+                                        table=PROCEDURE_TRANSITIONS)
         if self.journal is not None:
             self.machine.add_listener(self.journal.record_event)
         self.machine.add_listener(self._on_event)
@@ -327,9 +331,9 @@ class Procedure:
             targets=tuple(rows), closed_loop=self.closed_loop, radius_estimate_mm=self.radius_mm,
             tissue_damage_mm=damage, planned_damage_mm=None if plan is None else plan.tissue_damage_mm,
             turns=turns, planned_turns=None if plan is None else plan.turns, extra_turns=self.extra_turns,
-            phases=tuple(self.phase_times), state=self.machine.state.value, fault_reason=self.machine.fault_reason,
-            entry_mm=None if plan is None else plan.entry_mm, true_entry_mm=self._placement_entry(),
-            replans=self.replans)
+            phases=tuple(self.phase_times), state=self.machine.state.value,
+            fault_reason=self.machine.fault_reason, entry_mm=None if plan is None else plan.entry_mm,
+            true_entry_mm=self._placement_entry(), replans=self.replans)
 
     def executed_plan(self) -> Plan:
         """The executed steps as a Plan on the best estimate of the real port, angle and radius
@@ -431,7 +435,8 @@ class Procedure:
         assert seg.step is not None and self.rig is not None
         step = seg.step
         if step.op in ("insert", "retract") and seg.kind == "depth":
-            start = self.rig.insertion.units.from_usteps(start_usteps) if seg.start_mm is None else seg.start_mm
+            start = (self.rig.insertion.units.from_usteps(start_usteps) if seg.start_mm is None
+                     else seg.start_mm)
             step = replace(step, length_mm=abs(pos.depth_mm - start))
         if step.op == "insert" and self.executed_start_bevel is None:
             self.executed_start_bevel = self._current_bevel()
@@ -596,7 +601,8 @@ class Procedure:
         self.sensing.take_reference()
         self._say(f"calibrate: camera mapping ({cal.kind}); calibration insertion to "
                   f"{s.calibration_depth_mm:g} mm at port x {x:g} mm")
-        self.motion.start([Segment("bevel", self._bevel_angle("left")), Segment("depth", s.calibration_depth_mm),
+        self.motion.start([Segment("bevel", self._bevel_angle("left")),
+                           Segment("depth", s.calibration_depth_mm),
                            Segment("measure", label="calibration"), Segment("depth", 0.0)], "reached")
 
     def _calibration_fit(self) -> None:
@@ -620,7 +626,8 @@ class Procedure:
             raise RigError(f"calibration: radius {circle.radius:.1f} mm is more than "
                            f"{100 * self.settings.radius_tolerance_rel:.0f}% from the nominal {r0:g} mm")
         self.radius_mm = float(circle.radius)
-        m = replace(m, fit={"radius_mm": circle.radius, "radius_stderr_mm": circle.radius_stderr, "rms_mm": circle.rms})
+        m = replace(m, fit={"radius_mm": circle.radius, "radius_stderr_mm": circle.radius_stderr,
+                            "rms_mm": circle.rms})
         self._record_measurement(m)
         self._say(f"calibrate: radius {circle.radius:.2f} mm (+- {circle.radius_stderr:.2f}) from "
                   f"{len(pts)} track points; nominal was {r0:g} mm")
@@ -633,7 +640,8 @@ class Procedure:
         chosen = targets if targets is not None else self.settings.targets_mm
         self.targets_mm = tuple((float(x), float(y)) for x, y in chosen)
         self.plan, self.queue, self._resume = None, [], None
-        self._say("targets: " + ", ".join(f"P{i} ({x:g}, {y:g})" for i, (x, y) in enumerate(self.targets_mm, 1)))
+        self._say("targets: " + ", ".join(f"P{i} ({x:g}, {y:g})"
+                                          for i, (x, y) in enumerate(self.targets_mm, 1)))
 
     def on_enter_planned(self, firing: Firing) -> None:
         assert self.targets_mm and self.radius_mm
@@ -665,16 +673,18 @@ class Procedure:
         self._port_mm = (plan.entry_mm[0], 0.0)
         self.sensing.take_reference()
         self.sensing.save_reference(self._reference_path())
-        self.sensing.save_plan(replace(plan, insertion_angle_deg=angle), "align_guide", image=self.sensing.reference,
-                               guide_length_mm=ALIGN_GUIDE_MM)
+        self.sensing.save_plan(replace(plan, insertion_angle_deg=angle), "align_guide",
+                               image=self.sensing.reference, guide_length_mm=ALIGN_GUIDE_MM)
         aimed = angle - plan.insertion_angle_deg
         self._say(f"align: needle at port x {plan.entry_mm[0]:.2f} mm, angle {angle:.2f} deg"
-                  + (f" (aimed {aimed:+.2f} deg for the correction)" if aimed else "") + "; operator confirmed")
+                  + (f" (aimed {aimed:+.2f} deg for the correction)" if aimed else "")
+                  + "; operator confirmed")
 
     def _take_resume(self) -> Resume | None:
         """The rest of an interrupted step if it is the queue's next step (it is used up)."""
         resume, self._resume = self._resume, None
-        if resume is not None and resume.index == self._step_index and self.queue and self.queue[0] == resume.step:
+        if (resume is not None and resume.index == self._step_index and self.queue
+                and self.queue[0] == resume.step):
             return resume
         return None
 
@@ -700,13 +710,16 @@ class Procedure:
             segs.append(Segment("depth", depth + first, step=Step("insert", length_mm=first, target=None)))
             segs.append(Segment("measure", label="midcourse", target=step.target))
         else:
-            segs.append(Segment("depth", depth + length, step=Step("insert", length_mm=length, target=step.target)))
+            segs.append(Segment("depth", depth + length,
+                                step=Step("insert", length_mm=length, target=step.target)))
         # before any move: the absolute targets of this step, so that a restarted controller
         # can finish it with the same absolute moves (procedure.resume)
         self._note(INSERT_NOTE, index=self._active_step, target=step.target, start_depth_mm=depth,
-                   bevel_deg=bevel_deg, first_depth_mm=first_depth, end_depth_mm=depth + length, split=first is not None)
+                   bevel_deg=bevel_deg, first_depth_mm=first_depth, end_depth_mm=depth + length,
+                   split=first is not None)
         lead = self.settings.correction.lead_mm
-        self._say(f"insert: {length:.2f} mm " + (f"towards P{step.target}" if step.target else "past the target, to turn")
+        self._say(f"insert: {length:.2f} mm " + (f"towards P{step.target}" if step.target
+                                                 else "past the target, to turn")
                   + (f" (stopping {lead:g} mm before it to measure)" if first is not None else ""))
         self.motion.start(segs, "reached")
 
@@ -736,7 +749,8 @@ class Procedure:
         self.extra_turns += flips
         self._note(FINISH_NOTE, index=self._active_step, target=target, flips=flips,
                    segments=[sg.to_dict() for sg in segs])
-        self._say(f"  mid-course: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, fit port x {est.entry_x_mm:.2f} "
+        self._say(f"  mid-course: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, "
+                  f"fit port x {est.entry_x_mm:.2f} "
                   f"angle {est.angle_deg:.2f} r {est.radius_mm:.2f} (rms {est.rms_mm:.3f} mm); finish "
                   + ", ".join(describe_step(s) for s in finish) + (f" (+{flips} turn)" if flips else ""))
         assert not self.motion.has_queued
@@ -798,7 +812,8 @@ class Procedure:
         self._resume = None
         self._say("withdraw: back to the port")
         depth = self._depth_now()
-        self.motion.start([Segment("depth", 0.0, step=Step("retract", length_mm=depth) if depth > 0 else None)],
+        self.motion.start([Segment("depth", 0.0,
+                                   step=Step("retract", length_mm=depth) if depth > 0 else None)],
                           "reached")
 
     def on_enter_done(self, firing: Firing) -> None:
@@ -861,7 +876,8 @@ class Procedure:
     def _resuming_next(self) -> Resume | None:
         """The rest of an interrupted step, when it is the plan's next step."""
         r = self._resume
-        return r if r is not None and r.index == self._step_index and self.queue and self.queue[0] == r.step else None
+        return (r if r is not None and r.index == self._step_index and self.queue and self.queue[0] == r.step
+                else None)
 
     def depth_within_limits(self, firing: Firing) -> bool:
         if not self.queue or self.queue[0].op != "insert" or self.rig is None:
@@ -912,7 +928,8 @@ class Procedure:
     # ------------------------------------------------------------------ closed loop
     def _estimate_body(self, track_mm: np.ndarray, tip_mm: tuple[float, float]) -> BodyEstimate:
         assert self.plan is not None and self.radius_mm is not None
-        prior = self.body or BodyEstimate(self.plan.entry_mm[0], self.aim_angle_deg or self.plan.insertion_angle_deg,
+        prior = self.body or BodyEstimate(self.plan.entry_mm[0],
+                                          self.aim_angle_deg or self.plan.insertion_angle_deg,
                                           self.radius_mm, 0.0, 0)
         self.body = self.correction.estimate_body(track_mm, tip_mm, self._course(), prior, self.radius_mm)
         return self.body
@@ -934,7 +951,8 @@ class Procedure:
         self._journal_plan(steps)
         self.radius_mm = est.radius_mm
         self._say("  re-plan on the measured body (port x %.2f, angle %.2f deg, r %.2f mm): %s"
-                  % (est.entry_x_mm, est.angle_deg, est.radius_mm, ", ".join(describe_step(s) for s in steps)))
+                  % (est.entry_x_mm, est.angle_deg, est.radius_mm,
+                     ", ".join(describe_step(s) for s in steps)))
 
 
 __all__ = ["ALIGN_GUIDE_MM", "Procedure"]

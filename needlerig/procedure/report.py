@@ -126,7 +126,8 @@ class ProcedureReport:
         def pt(p: Point | None) -> str:
             return "-" if p is None else f"({p[0]:.2f}, {p[1]:.2f})"
 
-        head = f"{'target':<7}{'planned (mm)':<18}{'measured tip (mm)':<20}{'true tip (mm)':<20}{'error (mm)':>11}{'meas. err':>11}"
+        head = (f"{'target':<7}{'planned (mm)':<18}{'measured tip (mm)':<20}{'true tip (mm)':<20}"
+                f"{'error (mm)':>11}{'meas. err':>11}")
         lines = [f"{'closed' if self.closed_loop else 'open'}-loop procedure: {self.state}"
                  + (f" ({self.fault_reason})" if self.fault_reason else ""), head, "-" * len(head)]
         for t in self.targets:
@@ -137,7 +138,8 @@ class ProcedureReport:
         if errs:
             lines.append(f"true-tip error: max {max(errs):.3f} mm, mean {sum(errs) / len(errs):.3f} mm")
         lines.append(f"tissue damage {self.tissue_damage_mm:.2f} mm (planned {f(self.planned_damage_mm)}), "
-                     f"turns {self.turns} (planned {self.planned_turns if self.planned_turns is not None else '-'}, "
+                     f"turns {self.turns} (planned "
+                     f"{self.planned_turns if self.planned_turns is not None else '-'}, "
                      f"+{self.extra_turns} by mid-course corrections), re-plans {self.replans}")
         lines.append(f"radius estimate {f(self.radius_estimate_mm)} mm; port "
                      f"{pt(self.entry_mm)} planned, {pt(self.true_entry_mm)} true")

@@ -86,7 +86,8 @@ def _to_state(name: Any, record: Record) -> State:
     try:
         return State(name)
     except ValueError:
-        raise JournalError(f"journal record {record.seq} (line {record.line}): unknown state {name!r}") from None
+        raise JournalError(f"journal record {record.seq} (line {record.line}): "
+                           f"unknown state {name!r}") from None
 
 
 def recover(records: Iterable[Record]) -> RecoveredState:
@@ -159,7 +160,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
 def start_of_move(records: list[Record], after_seq: int) -> float | None:
     """Where the insertion axis was (mm, its last confirmed position) when the first insertion
     move commanded after record ``after_seq`` was sent; None if none was commanded."""
-    cmd = next((r for r in records if r.seq > after_seq and r.type == "commanded" and r["axis"] == INSERTION), None)
+    cmd = next((r for r in records if r.seq > after_seq and r.type == "commanded"
+                and r["axis"] == INSERTION), None)
     if cmd is None:
         return None
     conf = [r for r in records if r.seq < cmd.seq and r.type == "confirmed" and r["axis"] == INSERTION]
@@ -321,7 +323,8 @@ def _last_target(steps: list[Step]) -> int | None:
 
 
 def _started(after: list[Record], index: int) -> Record | None:
-    return next((r for r in after if r.type == "step" and r["index"] == index and r["status"] == "started"), None)
+    return next((r for r in after if r.type == "step" and r["index"] == index
+                 and r["status"] == "started"), None)
 
 
 def _rest_of_retract(index: int, step: Step, after: list[Record]) -> Resume | None:
@@ -352,7 +355,8 @@ def _rest_of_insert(index: int, step: Step, after: list[Record], depth_mm: Calla
     if seg is None:
         return None
     depth = depth_mm()
-    done = measured_only or any(r.type == "step" and r["index"] == index and r["status"] == "done" for r in recs)
+    done = measured_only or any(r.type == "step" and r["index"] == index and r["status"] == "done"
+                                for r in recs)
     if done:
         return Resume(index, step, [], depth, "its moves were complete: measure at the target")
     executed = [r for r in recs if r.type == "note" and r.get("text") == EXECUTED_NOTE]
@@ -385,5 +389,5 @@ def _rest_of_insert(index: int, step: Step, after: list[Record], depth_mm: Calla
                   ", then ".join(parts) or "measure at the target")
 
 
-__all__ = ["RESUMABLE_STATES", "AxisState", "Rebuilt", "RecoveredState", "Resume", "interrupted_step", "rebuild",
-           "recover", "start_of_move"]
+__all__ = ["RESUMABLE_STATES", "AxisState", "Rebuilt", "RecoveredState", "Resume", "interrupted_step",
+           "rebuild", "recover", "start_of_move"]

@@ -105,15 +105,16 @@ class Rig:
     def write_boot_markers(self) -> None:
         for name in AXIS_NAMES:
             a = self.axis(name)
-            self.bus.set_global_parameter(a.address, self.config.boot_marker_variable, self.config.boot_marker_value,
-                                          GlobalBank.USER_VARIABLES)
+            self.bus.set_global_parameter(a.address, self.config.boot_marker_variable,
+                                          self.config.boot_marker_value, GlobalBank.USER_VARIABLES)
 
     def boot_markers_present(self) -> dict[str, bool]:
         """Per axis: True while the marker written at setup is still in the drive."""
         out = {}
         for name in AXIS_NAMES:
             a = self.axis(name)
-            got = self.bus.get_global_parameter(a.address, self.config.boot_marker_variable, GlobalBank.USER_VARIABLES)
+            got = self.bus.get_global_parameter(a.address, self.config.boot_marker_variable,
+                                                GlobalBank.USER_VARIABLES)
             out[name] = got == self.config.boot_marker_value
         return out
 
@@ -179,8 +180,8 @@ class Rig:
 
     def position(self) -> RigPosition:
         u = self.read_usteps()
-        return RigPosition(self.insertion.units.from_usteps(u[INSERTION]), self.rotation.units.from_usteps(u[ROTATION]),
-                           u[INSERTION], u[ROTATION])
+        return RigPosition(self.insertion.units.from_usteps(u[INSERTION]),
+                           self.rotation.units.from_usteps(u[ROTATION]), u[INSERTION], u[ROTATION])
 
     def depth_mm(self) -> float:
         return self.insertion.position()
@@ -195,4 +196,5 @@ class Rig:
         return any(self.moving().values())
 
 
-__all__ = ["AXIS_NAMES", "EMULATOR_SCHEME", "INSERTION", "ROTATION", "Rig", "RigPosition", "SetupInfo", "open_bus"]
+__all__ = ["AXIS_NAMES", "EMULATOR_SCHEME", "INSERTION", "ROTATION", "Rig", "RigPosition", "SetupInfo",
+           "open_bus"]

@@ -37,8 +37,8 @@ class Measurement:
     time_s: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "target": self.target, "depth_mm": self.depth_mm, "tip_mm": list(self.tip_mm),
-                "track_points": self.track_points, "confidence": self.confidence,
+        return {"kind": self.kind, "target": self.target, "depth_mm": self.depth_mm,
+                "tip_mm": list(self.tip_mm), "track_points": self.track_points, "confidence": self.confidence,
                 "true_tip_mm": None if self.true_tip_mm is None else list(self.true_tip_mm),
                 "fit": self.fit, "time_s": self.time_s}
 
@@ -48,7 +48,8 @@ class Measurement:
         tip = d.get("tip_mm")
         true = d.get("true_tip_mm")
         return cls(str(d.get("kind", "target")), d.get("target"), float(d.get("depth_mm", 0.0)),
-                   (float(tip[0]), float(tip[1])), int(d.get("track_points", 0)), float(d.get("confidence", 0.0)),
+                   (float(tip[0]), float(tip[1])), int(d.get("track_points", 0)),
+                   float(d.get("confidence", 0.0)),
                    None if true is None else (float(true[0]), float(true[1])), d.get("fit"),
                    float(d.get("time_s", 0.0)))
 
@@ -105,8 +106,8 @@ class Sensing:
 
         c = self.config.camera.calibration
         if c.kind == "scale":
-            cal = CameraCalibration.from_scale(c.mm_per_px, tuple(c.origin_px), x_axis_angle_deg=c.x_axis_angle_deg,
-                                               flip_y=c.flip_y)
+            cal = CameraCalibration.from_scale(c.mm_per_px, tuple(c.origin_px),
+                                               x_axis_angle_deg=c.x_axis_angle_deg, flip_y=c.flip_y)
         elif c.kind == "points":
             cal = CameraCalibration.from_points(np.array(c.px_points), np.array(c.mm_points))
         elif c.kind == "file":
@@ -145,7 +146,8 @@ class Sensing:
             raise VisionError("no reference frame (align first)")
         frame = self.frame()
         cal = self.calibration
-        det = detect_needle(frame, self.reference, cal.port_px(port_x_mm), into_tissue_px=cal.into_tissue_px(port_x_mm))
+        det = detect_needle(frame, self.reference, cal.port_px(port_x_mm),
+                            into_tissue_px=cal.into_tissue_px(port_x_mm))
         track_mm = cal.px_to_mm(np.asarray(det.track_px, dtype=float))
         tip = cal.px_to_mm(np.asarray(det.tip_px, dtype=float))
         m = Measurement(kind, target, depth_mm, (float(tip[0]), float(tip[1])), int(len(track_mm)),

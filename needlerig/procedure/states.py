@@ -86,9 +86,11 @@ TRANSITIONS: tuple[TransitionSpec, ...] = (
     TransitionSpec("calibrate", (State.ready, State.calibrated, State.targeted, State.planned, State.done),
                    State.calibrating, ("at_rest",)),
     TransitionSpec("reached", (State.calibrating,), State.calibrated, ("radius_calibrated",), by="procedure"),
-    TransitionSpec("set_targets", (State.calibrated, State.targeted, State.planned, State.aligned, State.done),
+    TransitionSpec("set_targets",
+                   (State.calibrated, State.targeted, State.planned, State.aligned, State.done),
                    State.targeted, ("targets_valid",)),
-    TransitionSpec("plan", (State.targeted, State.planned), State.planned, ("radius_calibrated", "targets_valid")),
+    TransitionSpec("plan", (State.targeted, State.planned), State.planned,
+                   ("radius_calibrated", "targets_valid")),
     TransitionSpec("align", (State.planned, State.aligned), State.aligned),
     TransitionSpec("insert", (State.aligned, State.aligned_for_next), State.inserting,
                    ("at_rest", "depth_within_limits")),
@@ -104,7 +106,8 @@ TRANSITIONS: tuple[TransitionSpec, ...] = (
     TransitionSpec("release", (State.stopping,), State.idle, ("at_rest",)),
     TransitionSpec("jog", tuple(s for s in _ALL if s in REST_STATES), None,
                    ("at_rest", "jog_within_limits"), action="jog"),
-    TransitionSpec("abort", tuple(s for s in _ALL if s not in (State.disconnected, State.fault)), State.stopping),
+    TransitionSpec("abort", tuple(s for s in _ALL if s not in (State.disconnected, State.fault)),
+                   State.stopping),
     TransitionSpec("abort", (State.disconnected, State.fault), None, action="stop_all"),
     TransitionSpec("fault", tuple(s for s in _ALL if s is not State.fault), State.fault, by="procedure"),
     TransitionSpec("reset", (State.fault,), State.idle, ("at_rest",)),
@@ -177,6 +180,6 @@ PROCEDURE_TRANSITIONS: tuple[TransitionSpec, ...] = _procedure_table()
 
 
 __all__ = [
-    "GUARDS", "MOTION_STATES", "PROCEDURE_TRANSITIONS", "REST_STATES", "SAFETY_STATES", "TRANSITIONS", "State",
-    "TransitionSpec", "Who", "names_in", "to_mermaid", "validate_table",
+    "GUARDS", "MOTION_STATES", "PROCEDURE_TRANSITIONS", "REST_STATES", "SAFETY_STATES", "TRANSITIONS",
+    "State", "TransitionSpec", "Who", "names_in", "to_mermaid", "validate_table",
 ]

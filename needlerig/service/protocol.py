@@ -43,9 +43,9 @@ from needlerig.jsonable import to_jsonable
 from needlerig.procedure.states import MOTION_STATES
 
 __all__ = [
-    "COMMANDS", "CONTROL_COMMANDS", "DEFAULT_SOCKET_PATH", "MAX_LINE_BYTES", "MAX_TARGETS", "MOTION_STATE_NAMES",
-    "ErrorCode", "Request", "check_targets", "encode", "error_response", "event_line", "ok_response",
-    "parse_message", "parse_request", "targets_arg",
+    "COMMANDS", "CONTROL_COMMANDS", "DEFAULT_SOCKET_PATH", "MAX_LINE_BYTES", "MAX_TARGETS",
+    "MOTION_STATE_NAMES", "ErrorCode", "Request", "check_targets", "encode", "error_response", "event_line",
+    "ok_response", "parse_message", "parse_request", "targets_arg",
 ]
 
 #: where the daemon serves and the clients connect unless told otherwise (control.socket_path, --socket)
@@ -124,7 +124,8 @@ def _check_id(obj: Mapping[str, Any]) -> int | str | None:
     if rid is None:
         return None
     if isinstance(rid, bool) or not isinstance(rid, (int, str)):
-        raise ProtocolError(ErrorCode.BAD_REQUEST, f"'id' must be an integer or a string, got {type(rid).__name__}")
+        raise ProtocolError(ErrorCode.BAD_REQUEST,
+                            f"'id' must be an integer or a string, got {type(rid).__name__}")
     if isinstance(rid, str) and len(rid) > MAX_NAME_CHARS:
         raise ProtocolError(ErrorCode.BAD_REQUEST, f"'id' longer than {MAX_NAME_CHARS} characters")
     if isinstance(rid, int) and not -2**63 <= rid < 2**63:
@@ -147,19 +148,22 @@ def _check_arg_value(name: str, value: Any) -> Any:
         return value
     if isinstance(value, str):
         if len(value) > MAX_STRING_CHARS:
-            raise ProtocolError(ErrorCode.BAD_REQUEST, f"argument {name!r} longer than {MAX_STRING_CHARS} characters")
+            raise ProtocolError(ErrorCode.BAD_REQUEST,
+                                f"argument {name!r} longer than {MAX_STRING_CHARS} characters")
         return value
     if isinstance(value, list) and len(value) <= MAX_TARGETS:
         if all(_is_number(v) for v in value):
             return tuple(float(v) for v in value)
         if all(isinstance(v, list) and len(v) == 2 and all(_is_number(c) for c in v) for v in value):
             return tuple((float(v[0]), float(v[1])) for v in value)
-    raise ProtocolError(ErrorCode.BAD_REQUEST, f"argument {name!r} must be a finite number, a string, a boolean, "
+    raise ProtocolError(ErrorCode.BAD_REQUEST,
+                        f"argument {name!r} must be a finite number, a string, a boolean, "
                         f"null or a list of up to {MAX_TARGETS} numbers or [x, y] pairs")
 
 
 def check_targets(value: Any) -> tuple[tuple[float, float], ...]:
-    """``[[x_mm, y_mm], ...]`` (1..MAX_TARGETS finite pairs) -> tuple of float pairs; ProtocolError otherwise."""
+    """``[[x_mm, y_mm], ...]`` (1..MAX_TARGETS finite pairs) -> tuple of float pairs; ProtocolError
+    otherwise."""
     if not isinstance(value, list) or not 1 <= len(value) <= MAX_TARGETS:
         raise ProtocolError(ErrorCode.BAD_REQUEST,
                             f"'targets_mm' must be a list of 1 to {MAX_TARGETS} [x_mm, y_mm] pairs")
@@ -167,7 +171,8 @@ def check_targets(value: Any) -> tuple[tuple[float, float], ...]:
     for i, pair in enumerate(value):
         if not (isinstance(pair, list) and len(pair) == 2 and all(_is_number(c) for c in pair)):
             raise ProtocolError(ErrorCode.BAD_REQUEST,
-                                f"'targets_mm'[{i}] must be [x_mm, y_mm] with finite numbers, got {_short(pair)}")
+                                f"'targets_mm'[{i}] must be [x_mm, y_mm] with finite numbers, "
+                                f"got {_short(pair)}")
         out.append((float(pair[0]), float(pair[1])))
     return tuple(out)
 
@@ -220,7 +225,8 @@ def parse_request(line: bytes | str) -> Request:
             args["name"] = _check_name(obj["name"], "'name'")
             extra = obj.get("args", {})
             if not isinstance(extra, dict):
-                raise ProtocolError(ErrorCode.BAD_REQUEST, f"'args' must be an object, got {type(extra).__name__}")
+                raise ProtocolError(ErrorCode.BAD_REQUEST,
+                                    f"'args' must be an object, got {type(extra).__name__}")
             if len(extra) > MAX_TRIGGER_ARGS:
                 raise ProtocolError(ErrorCode.BAD_REQUEST, f"'args' has more than {MAX_TRIGGER_ARGS} entries")
             args["args"] = {_check_name(k, "argument name"): _check_arg_value(k, v) for k, v in extra.items()}

@@ -112,7 +112,8 @@ class ProcedureService:
         """False (and fault "position lost", axes stopped) if a set-up drive lost its boot marker."""
         proc = self.procedure
         rig = proc.rig
-        if rig is None or not rig.is_set_up or proc.state in _UNWATCHED or self._running in ("setup", "reset"):
+        if (rig is None or not rig.is_set_up or proc.state in _UNWATCHED
+                or self._running in ("setup", "reset")):
             return True
         with self._check_lock:
             try:

@@ -122,7 +122,8 @@ def bind_unix_socket(path: str | os.PathLike[str], *, group: str | int | None = 
             path.unlink(missing_ok=True)  # stale: nobody accepts on it (a killed daemon)
             _LOG.info("removed stale socket %s", path)
         except OSError as exc:
-            raise DaemonError(f"{path}: cannot tell whether the socket is in use ({exc.strerror or exc})") from None
+            raise DaemonError(f"{path}: cannot tell whether the socket is in use "
+                              f"({exc.strerror or exc})") from None
         else:
             raise DaemonError(f"{path}: another daemon is serving on this socket")
         finally:
@@ -412,8 +413,8 @@ class ControlServer:
         self._threads: list[threading.Thread] = []
         self._runner = _TriggerRunner()
         self._unsubscribe: Any = None
-        self.counters: dict[str, int] = {"connections": 0, "requests": 0, "bad_requests": 0, "refused_peers": 0,
-                                         "dropped": 0}
+        self.counters: dict[str, int] = {"connections": 0, "requests": 0, "bad_requests": 0,
+                                         "refused_peers": 0, "dropped": 0}
         self.tcp_address: tuple[str, int] | None = None
 
     # ---------------------------------------------------------------- lifetime
@@ -432,7 +433,8 @@ class ControlServer:
             except OSError as exc:
                 t.close()
                 self._close_listeners()
-                raise DaemonError(f"cannot listen on {self.tcp[0]}:{self.tcp[1]}: {exc.strerror or exc}") from None
+                raise DaemonError(f"cannot listen on {self.tcp[0]}:{self.tcp[1]}: "
+                                  f"{exc.strerror or exc}") from None
             self.tcp_address = t.getsockname()[:2]
             self._listeners.append(t)
         self._unsubscribe = self.service.add_listener(self._on_service_event)
@@ -709,7 +711,8 @@ class ControlServer:
             conn.push(cp.error_response(code, message, rid))
 
     def _publish_done(self, name: str, outcome: Mapping[str, Any]) -> None:
-        event: dict[str, Any] = {"event": "trigger_done", "trigger": name, "succeeded": "error" not in outcome}
+        event: dict[str, Any] = {"event": "trigger_done", "trigger": name,
+                                 "succeeded": "error" not in outcome}
         if "error" in outcome:
             code, message = classify(outcome["error"])
             event["error"] = {"code": code, "message": message}

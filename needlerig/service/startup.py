@@ -73,7 +73,8 @@ def _per_axis(value: Any, axis: str, default: Any) -> Any:
 
 
 def check_against_drives(recovered: RecoveredState, actual_usteps_by_axis: Mapping[str, int],
-                         boot_marker_present: bool | Mapping[str, bool], *, tolerance_usteps: int | Mapping[str, int] = TOLERANCE_USTEPS,
+                         boot_marker_present: bool | Mapping[str, bool], *,
+                         tolerance_usteps: int | Mapping[str, int] = TOLERANCE_USTEPS,
                          moving_by_axis: Mapping[str, bool] | None = None,
                          config_digest: str | None = None) -> RecoveryDecision:
     """Compare the journal's state with the drives and decide (pure; never moves anything).
@@ -148,11 +149,13 @@ def check_against_drives(recovered: RecoveredState, actual_usteps_by_axis: Mappi
                          for n, c in classes.items() if c == kind)
 
     if state is State.fault:
-        return decide("resume", state, recovered.fault_reason or "fault (no reason given)", confirm_usteps=confirm)
+        return decide("resume", state, recovered.fault_reason or "fault (no reason given)",
+                      confirm_usteps=confirm)
     if state is State.stopping:
         return decide("resume", state, "resumed in stopping", confirm_usteps=confirm)
     if "interrupted" in values:
-        return decide("resume", State.stopping, f"step interrupted in {state.value}: {describe('interrupted')}; "
+        return decide("resume", State.stopping,
+                      f"step interrupted in {state.value}: {describe('interrupted')}; "
                       "the operator decides (withdraw, release or jog)", confirm_usteps=confirm)
     if state is State.measuring:
         return decide("resume", State.inserting, "measurement interrupted: measure again",
@@ -164,7 +167,8 @@ def check_against_drives(recovered: RecoveredState, actual_usteps_by_axis: Mappi
 
 def _motion_decision(recovered: RecoveredState, state: State, positions: Mapping[str, int],
                      classes: Mapping[str, str], confirm: Mapping[str, int],
-                     decide: Callable[..., RecoveryDecision], tol_of: Callable[[str], int]) -> RecoveryDecision:
+                     decide: Callable[..., RecoveryDecision],
+                     tol_of: Callable[[str], int]) -> RecoveryDecision:
     """The daemon died in a motion state: did that state's moves complete, not start, or stop short?"""
     outcome: dict[str, str] = {}
     for name in recovered.axes_moved_in_state:
@@ -189,11 +193,13 @@ def _motion_decision(recovered: RecoveredState, state: State, positions: Mapping
     if kinds == {"complete"} and state is not State.calibrating:
         return decide("resume", state, f"the {state.value} move completed while the daemon was down",
                       confirm_usteps=confirm, last_move_complete=True)
-    detail = ", ".join(f"{n} at {positions.get(n)} usteps ({k}, commanded {recovered.axes[n].commanded_usteps})"
+    detail = ", ".join(f"{n} at {positions.get(n)} usteps ({k}, "
+                       f"commanded {recovered.axes[n].commanded_usteps})"
                        for n, k in outcome.items())
     what = "calibration interrupted: withdraw and calibrate again" if state is State.calibrating else (
         f"step interrupted in {state.value}")
-    return decide("resume", State.stopping, f"{what}: {detail}; the operator decides (withdraw, release or jog)",
+    return decide("resume", State.stopping,
+                  f"{what}: {detail}; the operator decides (withdraw, release or jog)",
                   confirm_usteps=confirm)
 
 
@@ -229,7 +235,8 @@ class StartDecision:
 
 
 def decide_start(recovered: RecoveredState, rig: Any, *, config_digest: str | None = None, clock: Any = None,
-                 wait_timeout_s: float = WAIT_TIMEOUT_S, poll_s: float = POLL_S, journal: Any = None) -> StartDecision:
+                 wait_timeout_s: float = WAIT_TIMEOUT_S, poll_s: float = POLL_S,
+                 journal: Any = None) -> StartDecision:
     """Decide the start state from the journal's :class:`RecoveredState` and the drives (``rig``).
 
     Only reads the drives (positions, position-reached, boot markers) - except that axes still
@@ -287,12 +294,14 @@ def decide_start(recovered: RecoveredState, rig: Any, *, config_digest: str | No
     if decision.last_move_complete and target in MOTION_STATES:
         why_not = _completion_unsafe(recovered, target)
         if why_not is not None:
-            return StartDecision("stopping", f"{decision.reason}, but {why_not}: resumed in stopping (the operator "
+            return StartDecision("stopping",
+                                 f"{decision.reason}, but {why_not}: resumed in stopping (the operator "
                                  "decides: withdraw, jog or release)", **trusted)
     return StartDecision(target.value, decision.reason, complete_move=decision.last_move_complete, **trusted)
 
 
-def _resume_at_rest(recovered: RecoveredState, rig: Any, positions: Mapping[str, int]) -> tuple[str, str, int | None] | None:
+def _resume_at_rest(recovered: RecoveredState, rig: Any,
+                    positions: Mapping[str, int]) -> tuple[str, str, int | None] | None:
     """(state, reason, step) to resume at rest a step the daemon's death interrupted, or None.
     Only when every axis is where the journal put it (its confirmed position or its last
     commanded target, i.e. at rest and not stopped half way). An insertion: the machine starts
@@ -308,19 +317,22 @@ def _resume_at_rest(recovered: RecoveredState, rig: Any, positions: Mapping[str,
         if actual is None:
             return None
         if axis.pending_usteps and not (abs(actual - axis.pending_usteps[-1]) <= tol or
-                                        (axis.confirmed_usteps is not None and abs(actual - axis.confirmed_usteps) <= tol)):
+                                        (axis.confirmed_usteps is not None and
+                                         abs(actual - axis.confirmed_usteps) <= tol)):
             return None  # stopped between the confirmed position and the target: the operator decides
     found = interrupted_step(recovered)
     if found is not None and found[1] != "insert":
         index, op = found
-        return ("at_target", f"the daemon stopped while {recovered.state.value} (step {index}: {op}); the drives "
+        return ("at_target",
+                f"the daemon stopped while {recovered.state.value} (step {index}: {op}); the drives "
                 "are at rest where the journal says: resumed in at_target, the operator's "
-                f"{op} continues step {index}" + (" with its journaled absolute target" if op == "retract" else ""),
+                f"{op} continues step {index}" + (" with its journaled absolute target" if op == "retract"
+                                                  else ""),
                 index)
     index = None if found is None else found[0]
     if index is None:
-        if recovered.state is State.measuring and recovered.step_in_progress is None and recovered.next_step == 0 \
-                and recovered.plan is not None:
+        if (recovered.state is State.measuring and recovered.step_in_progress is None
+                and recovered.next_step == 0 and recovered.plan is not None):
             return ("at_target", "the daemon stopped after the measurement at the target and its re-plan: "
                     "resumed in at_target", None)
         return None

@@ -78,7 +78,8 @@ def pt_calls(iface: SerialTmclInterface, params: list[int]) -> list[object]:
 
 def test_echo_ours(echo_peer: FakeTmclPeer) -> None:
     with ours(echo_peer, echo="auto") as bus:
-        got = [bus.get_axis_parameter(1, p) for p in (AP.MICROSTEP_RESOLUTION, AP.ACTUAL_POSITION, AP.MAX_POSITIONING_SPEED)]
+        got = [bus.get_axis_parameter(1, p)
+               for p in (AP.MICROSTEP_RESOLUTION, AP.ACTUAL_POSITION, AP.MAX_POSITIONING_SPEED)]
         assert got == [MICROSTEPS, POSITION, SPEED]
         assert bus.counters.echoes_discarded == 3 and bus.counters.retries == 0
     with ours(echo_peer, echo="on") as bus:
@@ -136,7 +137,8 @@ def test_late_reply_pytrinamic_is_off_by_one_forever(peer: FakeTmclPeer) -> None
     peer.script(Step(delay_s=LATE_S))
     iface = pytrinamic(peer)
     try:
-        got = pt_calls(iface, [AP.ACTUAL_POSITION, AP.MAX_POSITIONING_SPEED, AP.ACTUAL_POSITION, AP.MAX_POSITIONING_SPEED])
+        got = pt_calls(iface, [AP.ACTUAL_POSITION, AP.MAX_POSITIONING_SPEED, AP.ACTUAL_POSITION,
+                               AP.MAX_POSITIONING_SPEED])
         assert got == [RuntimeError, POSITION, SPEED, POSITION]  # each a wrong answer after the timeout
     finally:
         iface.close()
@@ -165,7 +167,8 @@ def test_stray_byte_pytrinamic_breaks_every_later_reply(peer: FakeTmclPeer) -> N
     peer.script(Step(prefix=b"\x00"))
     iface = pytrinamic(peer)
     try:
-        assert pt_calls(iface, [AP.ACTUAL_POSITION] + [AP.MAX_POSITIONING_SPEED] * 3) == [TMCLReplyChecksumError] * 4
+        assert (pt_calls(iface, [AP.ACTUAL_POSITION] + [AP.MAX_POSITIONING_SPEED] * 3)
+                == [TMCLReplyChecksumError] * 4)
     finally:
         iface.close()
 
@@ -271,7 +274,8 @@ def test_garbage_pytrinamic_fails_every_later_call(peer: FakeTmclPeer) -> None:
     peer.script(Step(prefix=GARBAGE[:5]))
     iface = pytrinamic(peer)
     try:
-        assert pt_calls(iface, [AP.ACTUAL_POSITION] + [AP.MAX_POSITIONING_SPEED] * 3) == [TMCLReplyChecksumError] * 4
+        assert (pt_calls(iface, [AP.ACTUAL_POSITION] + [AP.MAX_POSITIONING_SPEED] * 3)
+                == [TMCLReplyChecksumError] * 4)
     finally:
         iface.close()
 

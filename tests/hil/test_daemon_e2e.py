@@ -22,7 +22,7 @@ import pytest
 
 from needlerig.procedure.journal import parse_journal, read_journal
 from needlerig.procedure.resume import recover
-from tests.hil.test_daemon_process import PY, REPO, TARGETS_MM, Rigged, fire, rigged, walk  # noqa: F401
+from tests.hil.test_daemon_process import PY, REPO, TARGETS_MM, Rigged, fire, walk
 
 pytestmark = pytest.mark.hil
 
@@ -37,9 +37,9 @@ class PtyMenu:
     def __init__(self, socket_path: str) -> None:
         master, slave = pty.openpty()
         self.master = master
-        self.proc = subprocess.Popen([PY, "-m", "needlerig", "menu", "--socket", socket_path, "--reconnect", "0.1"],
-                                     cwd=REPO, stdin=slave, stdout=slave, stderr=slave, close_fds=True,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen([PY, "-m", "needlerig", "menu", "--socket", socket_path,
+                                      "--reconnect", "0.1"], cwd=REPO, stdin=slave, stdout=slave,
+                                     stderr=slave, close_fds=True, start_new_session=True)
         os.close(slave)
         self.text = ""
 
@@ -257,7 +257,8 @@ def test_sigterm_during_motion_stops_both_axes_and_exits_0() -> None:
         kinds = [(r.type, r.get("to"), r.get("text")) for r in records]
         assert ("transition", "stopping", None) in kinds
         last = records[-1]
-        assert last.type == "note" and last["text"] == "daemon stopped by SIGTERM" and last["stopped_motion"] is True
+        assert (last.type == "note" and last["text"] == "daemon stopped by SIGTERM"
+                and last["stopped_motion"] is True)
         assert not rig.socket_path.exists()
         st = rig.start_daemon()  # and it comes back in stopping, at the depth where it stopped
         assert st["state"] == "stopping", st["fault_reason"]

@@ -46,7 +46,8 @@ class FakeRigService:
                 "targets_mm": [list(t) for t in (p.targets_mm or ())],
                 "plan": {"steps": [_step_dict(s) for s in p.steps]} if p.steps else None,
                 "next_steps": [_step_dict(s) for s in p.steps[p.next_step:]],
-                "measurements": [{"kind": "target", "target": 1, "tip_mm": [5.0, d]} for d, _ in p.measurements],
+                "measurements": [{"kind": "target", "target": 1, "tip_mm": [5.0, d]}
+                                 for d, _ in p.measurements],
                 "bus": {"transactions": self.transactions, "retries": 0}}
 
     def triggers(self) -> list[str]:

@@ -24,7 +24,7 @@ import pytest
 from needlerig.errors import ControlError
 from needlerig.procedure.journal import read_journal
 from needlerig.service.protocol import MAX_LINE_BYTES, ErrorCode
-from tests.hil.test_daemon_process import PY, REPO, Rigged, fire, rigged, walk  # noqa: F401
+from tests.hil.test_daemon_process import PY, REPO, Rigged, fire, walk
 from tests.hil.test_daemon_socket import _connect_as
 
 pytestmark = pytest.mark.hil
@@ -35,7 +35,8 @@ def _physical(sim_truth: dict) -> list[tuple[float, int]]:
 
 
 def inject_fault(camera_url: str, kind: str, **params: object) -> dict:
-    """``POST /fault`` to an emulator running in another process (``needlerig sim-firmware --camera-http``)."""
+    """``POST /fault`` to an emulator running in another process
+    (``needlerig sim-firmware --camera-http``)."""
     body = json.dumps({"kind": kind, **params}).encode()
     req = urllib.request.Request(f"{camera_url}/fault", body, {"Content-Type": "application/json"})
     with urllib.request.urlopen(req, timeout=5.0) as r:
@@ -76,7 +77,8 @@ def test_module_reboot_mid_procedure_is_position_lost_and_nothing_moves() -> Non
         # a restarted daemon reads the lost boot marker and starts in fault too
         st = rig.start_daemon(watchdog_s=0.1)
         assert st["state"] == "fault" and "position lost" in st["fault_reason"]
-        assert st["recovery"]["position_lost"] is True and "insertion drive rebooted" in st["recovery"]["reason"]
+        assert (st["recovery"]["position_lost"] is True
+                and "insertion drive rebooted" in st["recovery"]["reason"])
         with rig.client(timeout_s=30) as op:
             with pytest.raises(ControlError):
                 op.request("trigger", name="retract")
@@ -117,7 +119,8 @@ def malformed_requests(n: int, seed: int) -> list[bytes]:
         lambda: json.dumps({"id": rng.randint(0, 9)}).encode(),  # no cmd
         lambda: json.dumps({"cmd": rng.choice(["status", "abort", "triggers", "subscribe"]),
                             word(): 1}).encode(),  # valid command, unknown field: refused as a whole
-        lambda: json.dumps({"cmd": "trigger", "name": rng.choice(["in sert", "", 5, None, "-x", "a" * 70])}).encode(),
+        lambda: json.dumps({"cmd": "trigger",
+                            "name": rng.choice(["in sert", "", 5, None, "-x", "a" * 70])}).encode(),
         lambda: json.dumps({"cmd": "trigger", "name": "jog", "args": bad_value()
                             if rng.random() < 0.5 else [1, 2]}).encode(),
         lambda: json.dumps({"cmd": "trigger", "name": "jog",
@@ -174,8 +177,8 @@ def test_permissions_second_client_and_a_fuzzer_on_the_real_daemon(rigged: Rigge
         op.request("subscribe")
         walk(op, until="ready")
         # a second client (ctl) is read-only while the operator holds control
-        r = subprocess.run([PY, "-m", "needlerig", "ctl", "--socket", str(path), "trigger", "calibrate"], cwd=REPO,
-                           capture_output=True, text=True, timeout=30)
+        r = subprocess.run([PY, "-m", "needlerig", "ctl", "--socket", str(path), "trigger", "calibrate"],
+                           cwd=REPO, capture_output=True, text=True, timeout=30)
         assert r.returncode == 1 and "not_controller" in r.stderr, r.stderr
         r = subprocess.run([PY, "-m", "needlerig", "ctl", "--socket", str(path), "status"], cwd=REPO,
                            capture_output=True, text=True, timeout=30)
@@ -187,7 +190,8 @@ def test_permissions_second_client_and_a_fuzzer_on_the_real_daemon(rigged: Rigge
         assert len(replies) == 1000
         assert all(r["ok"] is False for r in replies)
         codes = {r["error"]["code"] for r in replies}
-        assert {ErrorCode.MALFORMED, ErrorCode.BAD_REQUEST, ErrorCode.UNKNOWN_COMMAND, ErrorCode.TOO_LONG} <= codes
+        assert {ErrorCode.MALFORMED, ErrorCode.BAD_REQUEST, ErrorCode.UNKNOWN_COMMAND,
+                ErrorCode.TOO_LONG} <= codes
         # still serving, still in control, nothing moved, nothing journaled but what was there
         st = op.request("status")
         assert st["state"] == "ready" and st["client"]["controller"] is True
@@ -208,8 +212,8 @@ def test_abort_from_a_second_client_during_motion_stops_both_axes() -> None:
             assert op.request("trigger", name="calibrate")["running"] is True
             while rig.sim.axis(1)["counter_usteps"] < 2.0 * 25600:  # 2 mm into the calibration insertion
                 time.sleep(0.01)
-            r = subprocess.run([PY, "-m", "needlerig", "ctl", "--socket", str(rig.socket_path), "abort"], cwd=REPO,
-                               capture_output=True, text=True, timeout=30)
+            r = subprocess.run([PY, "-m", "needlerig", "ctl", "--socket", str(rig.socket_path), "abort"],
+                               cwd=REPO, capture_output=True, text=True, timeout=30)
             assert r.returncode == 0 and "state: stopping" in r.stdout, r.stderr
             msg = op.read_message(10.0)
             while msg is not None and msg.get("event") != "trigger_done":

@@ -2,7 +2,8 @@
 
 The emulator (``needlerig sim-firmware --pty --camera-http``) runs with a scaled clock, so
 the daemon - unchanged, real serial code over the pty, camera over HTTP - sees motions
-``factor`` times faster than real time. The other ``test_daemon_*`` HIL tests import these.
+``factor`` times faster than real time. The other ``test_daemon_*`` HIL tests import these; the
+``rigged`` fixture (a ``Rigged``, closed after the test) is in tests/hil/conftest.py.
 """
 from __future__ import annotations
 
@@ -106,13 +107,14 @@ class SimProcess:
 class DaemonProcess:
     """``needlerig daemon`` in its own process; stderr goes to ``log``."""
 
-    def __init__(self, config: Path, port: str, socket_path: Path, log: Path, *, watchdog_s: float = 0.2) -> None:
+    def __init__(self, config: Path, port: str, socket_path: Path, log: Path, *,
+                 watchdog_s: float = 0.2) -> None:
         self.socket_path = socket_path
         self.log = log
         self._log_file = open(log, "ab")
-        self.proc = subprocess.Popen([PY, "-m", "needlerig", "daemon", "--config", str(config), "--port", port,
-                                      "--watchdog", str(watchdog_s)], cwd=REPO, stdout=subprocess.DEVNULL,
-                                     stderr=self._log_file)
+        self.proc = subprocess.Popen([PY, "-m", "needlerig", "daemon", "--config", str(config),
+                                      "--port", port, "--watchdog", str(watchdog_s)],
+                                     cwd=REPO, stdout=subprocess.DEVNULL, stderr=self._log_file)
 
     def wait_ready(self, timeout_s: float = 30.0) -> dict[str, Any]:
         deadline = time.monotonic() + timeout_s
@@ -148,7 +150,8 @@ class DaemonProcess:
 class Rigged:
     """An emulator process and a daemon process in a short temporary directory."""
 
-    def __init__(self, factor: float = 20.0, *, closed_loop: bool = True, tcp_token: str | None = None) -> None:
+    def __init__(self, factor: float = 20.0, *, closed_loop: bool = True,
+                 tcp_token: str | None = None) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="nrd", dir="/tmp"))  # AF_UNIX path length limit
         self.socket_path = self.dir / "ctl.sock"
         self.journal = self.dir / "journal.jsonl"
@@ -195,29 +198,22 @@ def fire(client: ControlClient, name: str, timeout_s: float = 60.0, **args: Any)
     return client.request("status")
 
 
-def walk(client: ControlClient, *, until: str = "done", targets=TARGETS_MM, max_steps: int = 40) -> dict[str, Any]:
+def walk(client: ControlClient, *, until: str = "done", targets=TARGETS_MM,
+         max_steps: int = 40) -> dict[str, Any]:
     """Fire the procedure's next triggers (status["next_trigger"]) until state ``until``."""
     st = client.request("status")
     for _ in range(max_steps):
         if st["state"] == until:
             return st
         name = st.get("next_trigger")
-        assert name, f"no next trigger in state {st['state']}: {st.get('fault_reason') or st.get('last_error')}"
+        assert name, (f"no next trigger in state {st['state']}: "
+                      f"{st.get('fault_reason') or st.get('last_error')}")
         if name == "set_targets":
             st = fire(client, "set_targets", targets_mm=[list(t) for t in targets])
         else:
             st = fire(client, name)
         assert st["state"] != "fault", st.get("fault_reason")
     raise AssertionError(f"not in {until} after {max_steps} triggers: {st['state']}")
-
-
-@pytest.fixture
-def rigged():
-    r = Rigged()
-    try:
-        yield r
-    finally:
-        r.close()
 
 
 # ------------------------------------------------------------------ the daemon's CLI

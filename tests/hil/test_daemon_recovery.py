@@ -34,8 +34,9 @@ class ScriptedRig:
     """What recover_start reads: counters, boot markers, moving flags; ``moving_reads`` reads
     report motion before the axes rest at ``final``."""
 
-    def __init__(self, usteps: dict[str, int], *, markers: bool | dict[str, bool] = True, moving_reads: int = 0,
-                 final: dict[str, int] | None = None, error: Exception | None = None) -> None:
+    def __init__(self, usteps: dict[str, int], *, markers: bool | dict[str, bool] = True,
+                 moving_reads: int = 0, final: dict[str, int] | None = None,
+                 error: Exception | None = None) -> None:
         self.usteps = dict(usteps)
         self.final = final or dict(usteps)
         self.markers = markers
@@ -193,7 +194,8 @@ def test_a_rotation_not_yet_commanded_is_the_next_step_at_the_target(tmp_path: P
                          ("step", (2, "rotate", "started"))]
     d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(30.0), "rotation": 0}))
     assert (d.state, d.resume_step) == ("at_target", 2) and "operator's rotate continues step 2" in d.reason
-    commanded = steps + [("cmd", ("rotation", 180.0))]  # commanded and completed: its completion moves nothing
+    # commanded and completed: its completion moves nothing
+    commanded = steps + [("cmd", ("rotation", 180.0))]
     other = tmp_path / "commanded"
     other.mkdir()
     d, _ = decide(other, commanded, ScriptedRig({"insertion": mm(30.0), "rotation": ROT.to_usteps(180.0)}))

@@ -255,7 +255,8 @@ def test_refused_and_not_allowed_triggers_are_errors(served) -> None:
     with ControlClient(path) as c:
         with pytest.raises(ControlError) as info:
             c.request("trigger", name="insert")
-        assert info.value.code == ErrorCode.NOT_ALLOWED and "not allowed in state disconnected" in str(info.value)
+        assert (info.value.code == ErrorCode.NOT_ALLOWED
+                and "not allowed in state disconnected" in str(info.value))
         with pytest.raises(ControlError) as info:
             c.request("trigger", name="nonsense")
         assert info.value.code == ErrorCode.NOT_ALLOWED and "unknown trigger" in str(info.value)

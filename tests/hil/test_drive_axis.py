@@ -44,8 +44,8 @@ def test_configure_writes_and_reads_back(rig) -> None:
     axis = Axis(bus, 1, 0, INSERTION)
     axis.configure(max_speed=25600, max_accel=12800, run_current=100, standby_current=20, microsteps=256)
     p = peer.modules[1].params
-    assert [p[(0, k)] for k in (AP.MAX_POSITIONING_SPEED, AP.MAX_ACCELERATION, AP.MAX_CURRENT, AP.STANDBY_CURRENT,
-                                AP.MICROSTEP_RESOLUTION)] == [25600, 12800, 100, 20, 8]
+    assert [p[(0, k)] for k in (AP.MAX_POSITIONING_SPEED, AP.MAX_ACCELERATION, AP.MAX_CURRENT,
+                                AP.STANDBY_CURRENT, AP.MICROSTEP_RESOLUTION)] == [25600, 12800, 100, 20, 8]
     assert peer.request_count(Command.SAP) == 5 and peer.request_count(Command.GAP) == 5
     axis.configure_motion(AxisMotion(1000, 2000, 50, 10, 16))
     assert p[(0, AP.MICROSTEP_RESOLUTION)] == 4

@@ -113,7 +113,8 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
 
     return {
         # while the first part of the first (split) insertion moves
-        "first-part": ("clock", lambda: in_step(_records_of(path), 0, None) and sim.truth().needle.depth_mm > 10.0),
+        "first-part": ("clock", lambda: (in_step(_records_of(path), 0, None)
+                                         and sim.truth().needle.depth_mm > 10.0)),
         # while a finishing move after the mid-course measurement runs
         "finish": ("clock", lambda: in_step(_records_of(path), 0, FINISH_NOTE)),
         # while the last finishing move runs (the earlier ones journaled as executed)
@@ -125,7 +126,8 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
         # while the retraction to the turning point moves
         "retract": ("clock", lambda: moving_in(_records_of(path), "retract")),
         # right after the rotation step was journaled as started, before its move was commanded
-        "rotate": ("journal", lambda r: r.type == "step" and r["op"] == "rotate" and r["status"] == "started"),
+        "rotate": ("journal", lambda r: (r.type == "step" and r["op"] == "rotate"
+                                         and r["status"] == "started")),
     }
 
 
@@ -133,7 +135,8 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
 #: interrupted step, and what the restored procedure has left to do of it (None: a fresh step)
 EXPECT = {
     "first-part": ("aligned_for_next", "insert",
-                   r"^to depth [\d.]+ mm \(the first part\), then the mid-course measurement and finish towards P\d$"),
+                   r"^to depth [\d.]+ mm \(the first part\), then the mid-course measurement "
+                   r"and finish towards P\d$"),
     "finish": ("aligned_for_next", "insert", r"^3 of 3 finishing moves$"),
     "finish-late": ("aligned_for_next", "insert", r"^1 of 3 finishing moves$"),
     "measuring": ("aligned_for_next", "insert", r"^its moves were complete: measure at the target$"),
@@ -195,12 +198,13 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         if left is None:
             assert restarted._resume is None
         else:
-            assert restarted._resume is not None and re.search(left, restarted._resume.what), restarted._resume.what
+            assert (restarted._resume is not None
+                    and re.search(left, restarted._resume.what)), restarted._resume.what
         truth = sim.truth()
         st = restarted.status()
         ins, rot = truth.axes
-        assert st["depth_mm"] == pytest.approx(ins.counter_usteps * config.axes.insertion.units().units_per_ustep,
-                                               abs=1e-9)
+        assert st["depth_mm"] == pytest.approx(ins.counter_usteps
+                                               * config.axes.insertion.units().units_per_ustep, abs=1e-9)
         assert st["bevel_deg"] == pytest.approx(rot.counter_usteps * 0.00703125, abs=1e-9)
         assert st["depth_mm"] == pytest.approx(truth.needle.depth_mm, abs=1e-6)
         assert st["next_trigger"] == trigger and set(restarted.triggers()) == {trigger, "jog", "abort"}
@@ -243,7 +247,8 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
     executed = [r for r in records if r.type == "note" and r.get("text") == "executed"]
     inserts = [r["step"] for r in executed if r["step"]["op"] == "insert"]
     assert {s["target"] for s in inserts if s["target"]} == {1, 2}  # each finish ends at its target
-    assert sum(1 for r in records if r.type == "measurement" and r["kind"] == "target") == 2 + (point == "measuring")
+    assert (sum(1 for r in records if r.type == "measurement" and r["kind"] == "target")
+            == 2 + (point == "measuring"))
 
 
 def _restart(config: Any, sim: SimRig, path: Path, clock: Any = None) -> tuple[Procedure, Any, Any, Any]:
@@ -254,8 +259,8 @@ def _restart(config: Any, sim: SimRig, path: Path, clock: Any = None) -> tuple[P
         journal.session_start("sha256:test")
         bus = TmclBus(sim.url, clock=sim.clock)
         d = decide_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, journal=journal)
-    proc = Procedure(config.with_port(sim.url).with_journal(str(path)), bus=bus, clock=clock or sim.clock, sim=sim,
-                     initial=State(d.state))  # it opens (and owns) the journal, as the daemon's does
+    proc = Procedure(config.with_port(sim.url).with_journal(str(path)), bus=bus, clock=clock or sim.clock,
+                     sim=sim, initial=State(d.state))  # it opens (and owns) the journal, as the daemon's does
     proc.restore(recovered, records)
     return proc, bus, d, recovered
 
@@ -298,7 +303,8 @@ def test_a_second_crash_while_the_step_is_continued_is_continued_too(tmp_path: P
         proc, bus, d, recovered = _restart(config, sim, path)
         assert (d.state, d.resume_step, recovered.step_in_progress) == ("aligned_for_next", 0, 0)
         assert proc._resume is not None and re.search(r"^\d of \d finishing moves$", proc._resume.what)
-        assert not any(r.type == "commanded" for r in read_journal(path).records if r.seq > recovered.last_seq)
+        assert not any(r.type == "commanded" for r in read_journal(path).records
+                       if r.seq > recovered.last_seq)
         proc.trigger("insert")
         assert proc.state is State.at_target, proc.machine.fault_reason
         report = proc.run_all()

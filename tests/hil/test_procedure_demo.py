@@ -19,7 +19,8 @@ def test_demo_default_is_example_1(tmp_path: Path, capsys) -> None:
     out, js = tmp_path / "out", tmp_path / "r.json"
     assert main(["demo", "--seed", "4", "--json", str(js), "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    for phase in ("connect:", "setup:", "calibrate:", "plan:", "align:", "insert:", "measure:", "withdraw:", "done:"):
+    for phase in ("connect:", "setup:", "calibrate:", "plan:", "align:", "insert:", "measure:",
+                  "withdraw:", "done:"):
         assert phase in text
     assert "closed-loop procedure: done" in text and "P1     (89.10, 68.20)" in text
     d = json.loads(js.read_text())
@@ -36,8 +37,8 @@ def test_demo_default_is_example_1(tmp_path: Path, capsys) -> None:
 def test_demo_open_loop_with_disturbances(tmp_path: Path, capsys) -> None:
     js = tmp_path / "r.json"
     argv = ["demo", "--open-loop", "--quiet", "--target", "100,60", "--target", "120,75", "--seed", "2",
-            "--true-radius", "63", "--nominal-radius", "60", "--placement-sigma", "0.5", "--angle-sigma", "0.33",
-            "--curvature-noise", "0.02", "--json", str(js)]
+            "--true-radius", "63", "--nominal-radius", "60", "--placement-sigma", "0.5",
+            "--angle-sigma", "0.33", "--curvature-noise", "0.02", "--json", str(js)]
     assert main(argv) == 0
     d = json.loads(js.read_text())
     assert d["closed_loop"] is False and d["targets_mm"] == [[100.0, 60.0], [120.0, 75.0]]

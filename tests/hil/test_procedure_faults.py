@@ -26,7 +26,8 @@ def emulated(tmp_path: Path):
     started = []
 
     def start(config=None, **kw):
-        proc, sim = start_on_emulator(config or sim_config(), transport="pty", journal_path=tmp_path / "j.jsonl", **kw)
+        proc, sim = start_on_emulator(config or sim_config(), transport="pty",
+                                      journal_path=tmp_path / "j.jsonl", **kw)
         started.append((proc, sim))
         return proc, sim
 

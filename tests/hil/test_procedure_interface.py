@@ -18,8 +18,9 @@ from tests.hil.test_procedure_walk import TARGET_SETS, sim_config
 
 pytestmark = pytest.mark.hil
 
-STATUS_KEYS = {"state", "fault_reason", "depth_mm", "bevel_deg", "moving", "target", "next_trigger", "targets_mm",
-               "plan", "next_steps", "radius_mm", "closed_loop", "measurements", "bus", "last_error", "phases"}
+STATUS_KEYS = {"state", "fault_reason", "depth_mm", "bevel_deg", "moving", "target", "next_trigger",
+               "targets_mm", "plan", "next_steps", "radius_mm", "closed_loop", "measurements", "bus",
+               "last_error", "phases"}
 
 
 @pytest.fixture
@@ -35,7 +36,8 @@ def test_status_triggers_listeners_and_targets(proc_sim, tmp_path: Path) -> None
     events: list = []
     proc.add_listener(events.append)
     s = proc.status()
-    assert set(s) == STATUS_KEYS and s["state"] == "disconnected" and s["depth_mm"] is None and s["bus"] is None
+    assert (set(s) == STATUS_KEYS and s["state"] == "disconnected" and s["depth_mm"] is None
+            and s["bus"] is None)
     assert proc.triggers() == ["connect", "abort"]
     proc.abort()  # nothing to stop: stays disconnected
     assert proc.state is State.disconnected

@@ -39,11 +39,13 @@ def test_restart_at_a_target_resumes_and_completes(closed_loop: bool, tmp_path: 
         records = read_journal(journal_path).records
         recovered = recover(records)
         assert recovered.state is State.at_target
-        restarted = Procedure(config.with_port(sim.url).with_journal(str(journal_path)), clock=sim.clock, sim=sim,
-                              initial=recovered.state)  # it opens (and owns) the journal, as the daemon's does
+        # it opens (and owns) the journal, as the daemon's does
+        restarted = Procedure(config.with_port(sim.url).with_journal(str(journal_path)), clock=sim.clock,
+                              sim=sim, initial=recovered.state)
         commanded_before = sum(1 for r in records if r.type == "commanded")
         restarted.restore(recovered, records)
-        decision = check_against_drives(recovered, restarted.rig.read_usteps(), restarted.rig.boot_markers_present())
+        decision = check_against_drives(recovered, restarted.rig.read_usteps(),
+                                        restarted.rig.boot_markers_present())
         assert decision.action == "resume" and decision.state is State.at_target
         after = read_journal(journal_path).records
         assert sum(1 for r in after if r.type == "commanded") == commanded_before  # nothing re-sent

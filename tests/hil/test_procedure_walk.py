@@ -36,8 +36,9 @@ def sim_config(*, closed_loop: bool = True, seed: int = 5, true_radius_mm: float
 
 PROLOGUE = [("connect", "idle"), ("setup", "ready"), ("calibrate", "calibrating"), ("reached", "calibrated"),
             ("set_targets", "targeted"), ("plan", "planned"), ("align", "aligned")]
-AFTER = {"insert": [("reached", "measuring"), ("measured", "at_target")], "retract": [("reached", "rotating")],
-         "rotate": [("reached", "aligned_for_next")], "withdraw": [("reached", "done")]}
+AFTER = {"insert": [("reached", "measuring"), ("measured", "at_target")],
+         "retract": [("reached", "rotating")], "rotate": [("reached", "aligned_for_next")],
+         "withdraw": [("reached", "done")]}
 
 
 def replay_walk(records) -> int:
@@ -91,10 +92,12 @@ def check_commanded_then_confirmed(records) -> None:
     pending: dict[str, int] = {}
     for r in records:
         if r.type == "commanded":
-            assert r["axis"] not in pending, f"second command to {r['axis']} before a confirmation (seq {r.seq})"
+            assert r["axis"] not in pending, (f"second command to {r['axis']} before a confirmation "
+                                              f"(seq {r.seq})")
             pending[r["axis"]] = r["target_usteps"]
         elif r.type == "confirmed" and r["axis"] in pending:
-            assert r["position_usteps"] == pending.pop(r["axis"]), f"confirmed position differs from target (seq {r.seq})"
+            assert r["position_usteps"] == pending.pop(r["axis"]), ("confirmed position differs from target "
+                                                                    f"(seq {r.seq})")
     assert not pending
 
 
@@ -137,7 +140,8 @@ def test_closed_loop_beats_open_loop_on_the_same_needle() -> None:
     errors = {}
     for closed in (False, True):
         config = sim_config(closed_loop=closed, seed=11, true_radius_mm=64.0, nominal_radius_mm=60.0)
-        config = config.with_sim(replace(config.sim, needle=replace(config.sim.needle, placement_sigma_x_mm=0.5,
+        config = config.with_sim(replace(config.sim, needle=replace(config.sim.needle,
+                                                                    placement_sigma_x_mm=0.5,
                                                                     placement_sigma_angle_deg=0.33)))
         report, _, _ = run_on_emulator(config, targets_mm=TARGET_SETS[3], transport="inprocess")
         assert report.complete

@@ -43,7 +43,8 @@ def test_read_and_write_axis_and_global_parameters(iface):
     assert m.get_axis_parameter(ap.MaxVelocity, 0) == 40000
     assert m.get_axis_parameter(ap.MaxAcceleration, 0) == 80000
     assert m.get_axis_parameter(ap.MaxCurrent, 0) == 100
-    assert m.get_axis_parameter(ap.MicrostepResolution, 0) == m.motors[0].ENUM.MicrostepResolution256Microsteps
+    assert (m.get_axis_parameter(ap.MicrostepResolution, 0)
+            == m.motors[0].ENUM.MicrostepResolution256Microsteps)
     m.set_global_parameter(0, 2, 0x1234ABCD)
     assert m.get_global_parameter(0, 2) == 0x1234ABCD
     assert iface.get_global_parameter(76, 0, module_id=1) == 2  # reply (host) address

@@ -90,7 +90,8 @@ class SocketUsers:
         self.python = python  # an interpreter both users can execute (the client is stdlib only)
 
     def client(self, who: Account, socket_path: Path) -> subprocess.CompletedProcess[str]:
-        return who.run([self.python, "-I", "-c", CLIENT_SNIPPET, str(socket_path), STATUS_LINE.decode().strip()])
+        return who.run([self.python, "-I", "-c", CLIENT_SNIPPET, str(socket_path),
+                        STATUS_LINE.decode().strip()])
 
 
 def _exists(name: str) -> bool:
@@ -269,8 +270,9 @@ def group_daemon(socket_users: SocketUsers) -> Iterator[GroupDaemon]:
         with open(log, "wb") as log_file:
             sim_cfg = _write_config(directory / "sim.yaml", directory, camera=None, control={})
             sim = subprocess.Popen([PY, "-m", "needlerig", "sim-firmware", "--config", str(sim_cfg), "--pty",
-                                    "--camera-http", "127.0.0.1:0"], cwd=TREE, env=_env(), stdout=subprocess.PIPE,
-                                   stderr=subprocess.DEVNULL, bufsize=0)  # unbuffered: select() sees each line
+                                    "--camera-http", "127.0.0.1:0"], cwd=TREE, env=_env(),
+                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                   bufsize=0)  # unbuffered: select() sees each line
             first, second = _read_line(sim, START_TIMEOUT_S), _read_line(sim, START_TIMEOUT_S)
             assert first.startswith("pty: ") and second.startswith("camera: "), (first, second)
             pty_path = first[len("pty: "):]
@@ -279,8 +281,8 @@ def group_daemon(socket_users: SocketUsers) -> Iterator[GroupDaemon]:
                                 control={"socket_path": str(directory / "unused.sock"), "mode": "0660",
                                          "group": socket_users.group})
             daemon = subprocess.Popen([PY, "-m", "needlerig", "daemon", "--config", str(cfg), "--socket",
-                                       str(socket_path), "--port", pty_path, "--watchdog", "0.2"], cwd=TREE, env=_env(),
-                                      stdout=subprocess.DEVNULL, stderr=log_file)
+                                       str(socket_path), "--port", pty_path, "--watchdog", "0.2"],
+                                      cwd=TREE, env=_env(), stdout=subprocess.DEVNULL, stderr=log_file)
             deadline = time.monotonic() + START_TIMEOUT_S
             while _root_status(socket_path) is None:
                 if daemon.poll() is not None:
@@ -301,7 +303,8 @@ def test_mode_0660_with_a_group_gives_a_group_socket_members_can_use(group_daemo
     st = os.stat(group_daemon.socket_path)
     assert stat.S_ISSOCK(st.st_mode)
     assert oct(stat.S_IMODE(st.st_mode)) == oct(0o660), "control.mode \"0660\" must give a 0660 socket"
-    assert st.st_gid == socket_users.gid, f"the socket's group must be {socket_users.group} ({socket_users.gid})"
+    assert st.st_gid == socket_users.gid, (f"the socket's group must be {socket_users.group} "
+                                           f"({socket_users.gid})")
 
     # a member of the group (supplementary group, from the user database) connects and is answered
     r = socket_users.client(socket_users.member, group_daemon.socket_path)

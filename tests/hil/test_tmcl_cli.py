@@ -32,7 +32,8 @@ def test_gap_by_name_prints_one_json_line(peer, capsys) -> None:
     code, out, err = tmcl(peer, capsys, "1", "gap", "actual_position", "0", "0")
     assert code == 0 and err == ""
     assert out.count("\n") == 1
-    assert json.loads(out) == {"reply_address": 2, "module_address": 1, "status": 100, "command": 6, "value": -1234}
+    assert json.loads(out) == {"reply_address": 2, "module_address": 1, "status": 100, "command": 6,
+                               "value": -1234}
 
 
 def test_numbers_and_negative_values(peer, capsys) -> None:

@@ -17,11 +17,13 @@ usteps = st.integers(min_value=-(2**31), max_value=2**31 - 1)
 text = st.text(alphabet=st.characters(codec="utf-8", exclude_categories=("Cs",)), max_size=12)
 json_value = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=False,
                           allow_infinity=False) | text,
-                          lambda inner: st.lists(inner, max_size=3) | st.dictionaries(text, inner, max_size=3),
+                          lambda inner: (st.lists(inner, max_size=3)
+                                         | st.dictionaries(text, inner, max_size=3)),
                           max_leaves=6)
 
 op = st.one_of(
-    st.tuples(st.just("transition"), st.sampled_from(list(State)), st.sampled_from(list(State)), st.booleans()),
+    st.tuples(st.just("transition"), st.sampled_from(list(State)), st.sampled_from(list(State)),
+              st.booleans()),
     st.tuples(st.just("commanded"), st.sampled_from(AXES), usteps, st.none()),
     st.tuples(st.just("confirmed"), st.sampled_from(AXES), usteps, st.none()),
     st.tuples(st.just("measurement"), text, json_value, st.none()),

@@ -26,7 +26,8 @@ class RecordingFake(FakePhases):
 
 
 fire = st.tuples(st.just("fire"), st.sampled_from(TRIGGERS),
-                 st.sampled_from([{}, {"axis": "insertion", "step": 1.0}, {"axis": "insertion", "step": 500.0},
+                 st.sampled_from([{}, {"axis": "insertion", "step": 1.0},
+                                  {"axis": "insertion", "step": 500.0},
                                   {"targets_mm": THREE_TARGETS_MM}, {"reason": "injected"}]))
 set_guard = st.tuples(st.just("guard"), st.sampled_from(sorted(GUARDS)), st.sampled_from([True, False, None]))
 inject = st.tuples(st.just("raise"), st.sampled_from(PHASE_METHODS), st.booleans())

@@ -53,7 +53,8 @@ def shifted_plan(d, dx):
 
 
 @settings(max_examples=20, **SETTINGS)
-@given(st.lists(coord, min_size=1, max_size=3).filter(distinct), st.floats(80.0, 200.0), st.floats(-50.0, 50.0))
+@given(st.lists(coord, min_size=1, max_size=3).filter(distinct), st.floats(80.0, 200.0),
+       st.floats(-50.0, 50.0))
 def test_mirror_and_shift(targets, radius, shift):
     try:
         p = plan(targets, radius, entry_range_mm=(-100.0, 300.0))

@@ -79,13 +79,14 @@ def _feed_all(matcher: ReplyMatcher, parts: list[bytes]) -> Reply | VersionReply
     return None
 
 
-gap_like = st.builds(Request, st.integers(1, 16), st.sampled_from([Command.GAP, Command.SAP, Command.MVP, Command.GGP]),
+gap_like = st.builds(Request, st.integers(1, 16),
+                     st.sampled_from([Command.GAP, Command.SAP, Command.MVP, Command.GGP]),
                      st.integers(0, 15), st.integers(0, 2), int32)
 
 
 @settings(deadline=None, max_examples=400, derandomize=True)
-@given(gap_like, st.binary(max_size=60), st.binary(max_size=20), int32, st.booleans(), st.lists(st.integers(0, 200), max_size=8),
-       st.sampled_from(["auto", "on", "off"]))
+@given(gap_like, st.binary(max_size=60), st.binary(max_size=20), int32, st.booleans(),
+       st.lists(st.integers(0, 200), max_size=8), st.sampled_from(["auto", "on", "off"]))
 def test_resync_finds_the_reply_in_garbage_and_never_returns_a_mismatch(
     req: Request, garbage: bytes, tail: bytes, value: int, with_echo: bool, cuts: list[int], echo: str
 ) -> None:
@@ -133,9 +134,11 @@ def test_random_bytes_never_yield_a_mismatched_reply(req: Request, noise: bytes,
 
 
 @settings(deadline=None, max_examples=200, derandomize=True)
-@given(st.integers(1, 16), st.binary(max_size=40), st.text(alphabet=st.characters(min_codepoint=0x20, max_codepoint=0x7E),
-                                                          min_size=8, max_size=8))
-def test_version_reply_is_found_after_noise_without_printable_runs(address: int, noise: bytes, version: str) -> None:
+@given(st.integers(1, 16), st.binary(max_size=40),
+       st.text(alphabet=st.characters(min_codepoint=0x20, max_codepoint=0x7E), min_size=8, max_size=8))
+def test_version_reply_is_found_after_noise_without_printable_runs(
+    address: int, noise: bytes, version: str
+) -> None:
     req = Request(address, Command.GET_FIRMWARE_VERSION, 0, 0, 0)
     noise = bytes(b for b in noise if b < 0x20)  # control bytes cannot start a false version reply
     m = ReplyMatcher(req, host_address=2)

@@ -73,7 +73,8 @@ class _Motion:
         return int(round(self.start_usteps + (self.target_usteps - self.start_usteps) * frac))
 
     def moving(self, now_s: float) -> bool:
-        return self.duration_s > 0 and now_s < self.t0_s + self.duration_s and self.start_usteps != self.target_usteps
+        return (self.duration_s > 0 and now_s < self.t0_s + self.duration_s
+                and self.start_usteps != self.target_usteps)
 
 
 @dataclass
@@ -125,11 +126,13 @@ class FakeModule:
                 return Status.OK, self._position(motor, now)
             if typ == AP.ACTUAL_SPEED:
                 m = self.motion.get(motor)
-                return Status.OK, (self.params.get((motor, AP.MAX_POSITIONING_SPEED), 0) if m and m.moving(now) else 0)
+                return Status.OK, (self.params.get((motor, AP.MAX_POSITIONING_SPEED), 0)
+                                   if m and m.moving(now) else 0)
             if typ == AP.POSITION_REACHED:
                 m = self.motion.get(motor)
                 moving = bool(m and m.moving(now))
-                reached = not moving and self._position(motor, now) == self.params.get((motor, AP.TARGET_POSITION), 0)
+                reached = (not moving and self._position(motor, now)
+                           == self.params.get((motor, AP.TARGET_POSITION), 0))
                 return Status.OK, int(reached)
             if typ in AP._value2member_map_ or (motor, typ) in self.params:
                 return Status.OK, self.params.get((motor, typ), 0)

@@ -55,7 +55,8 @@ class NeedleIntegrator:
 
 def run_plan(plan_dict: dict) -> tuple[dict[int, complex], NeedleIntegrator]:
     """Run a plan's steps; return where the tip was after each insert, by target number."""
-    n = NeedleIntegrator(plan_dict["entry_mm"], plan_dict["insertion_angle_deg"], plan_dict["initial_bevel"], plan_dict["radius_mm"])
+    n = NeedleIntegrator(plan_dict["entry_mm"], plan_dict["insertion_angle_deg"], plan_dict["initial_bevel"],
+                         plan_dict["radius_mm"])
     reached: dict[int, complex] = {}
     for step in plan_dict["steps"]:
         if step["op"] == "insert":

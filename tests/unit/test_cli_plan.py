@@ -12,7 +12,8 @@ KEYS = ["radius_mm", "targets_mm", "order", "entry_mm", "insertion_angle_deg", "
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "needlerig", "plan", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "needlerig", "plan", *args], capture_output=True, text=True,
+                          timeout=120)
 
 
 def test_json_shape_example_1():
@@ -30,7 +31,8 @@ def test_json_shape_example_1():
 def test_fixed_order_negative_range_and_files(tmp_path):
     cost, overlay = tmp_path / "cost.png", tmp_path / "plan.png"
     r = run("--radius", "124.8", "--target", "102.4,61.0", "--target", "128.8,68.7", "--order", "2,1",
-            "--bevel", "right", "--entry-range", "-50,150", "--json", "--plot", str(cost), "--overlay", str(overlay))
+            "--bevel", "right", "--entry-range", "-50,150", "--json", "--plot", str(cost),
+            "--overlay", str(overlay))
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["order"] == [2, 1]
     assert cost.read_bytes()[:4] == b"\x89PNG" and overlay.read_bytes()[:4] == b"\x89PNG"

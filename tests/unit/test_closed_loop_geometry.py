@@ -36,7 +36,8 @@ def _end(pose: Pose, bevel: str, steps: list[Step]) -> Pose:
 
 
 @settings(deadline=None, max_examples=60)
-@given(h=st.floats(0.0, 2 * math.pi), left=st.booleans(), ahead=st.floats(4.0, 30.0), out=st.floats(-1.0, 3.0))
+@given(h=st.floats(0.0, 2 * math.pi), left=st.booleans(), ahead=st.floats(4.0, 30.0),
+       out=st.floats(-1.0, 3.0))
 def test_finish_options_reach_the_target(h: float, left: bool, ahead: float, out: float) -> None:
     bevel = "left" if left else "right"
     pose = Pose(5.0, 7.0, h)
@@ -99,8 +100,9 @@ def test_first_arc_aims_inside_the_target() -> None:
 
 def test_replan_extends_past_a_target_when_the_turn_lies_beyond_the_tip() -> None:
     targets = {1: (149.84500896925934, 49.75956255722774), 2: (115.08206963808081, 53.711292912462625)}
-    executed = [Step("insert", length_mm=47.98), Step("rotate", angle_deg=180.0), Step("insert", length_mm=1.99),
-                Step("rotate", angle_deg=180.0), Step("insert", length_mm=20.61)]
+    executed = [Step("insert", length_mm=47.98), Step("rotate", angle_deg=180.0),
+                Step("insert", length_mm=1.99), Step("rotate", angle_deg=180.0),
+                Step("insert", length_mm=20.61)]
     cons = Constraints(entry_range_mm=(20.0, 230.0), max_depth_mm=140.0, min_turn_depth_mm=2.0)
     args = ((52.47, 0.0), 82.06, "right", executed, 54.76)
     with pytest.raises(PlanError):

@@ -25,8 +25,10 @@ def code_of(line: bytes | str) -> str:
 def test_each_command_parses() -> None:
     assert parse_request(b'{"cmd": "status"}\n') == cp.Request("status", {}, None)
     assert parse_request('{"cmd": "triggers", "id": 7}').id == 7
-    r = parse_request(b'{"cmd": "trigger", "name": "jog", "args": {"axis": "insertion", "step": -1, "fast": true}}')
-    assert r.cmd == "trigger" and r.args == {"name": "jog", "args": {"axis": "insertion", "step": -1, "fast": True}}
+    r = parse_request(b'{"cmd": "trigger", "name": "jog", '
+                      b'"args": {"axis": "insertion", "step": -1, "fast": true}}')
+    assert r.cmd == "trigger" and r.args == {"name": "jog",
+                                             "args": {"axis": "insertion", "step": -1, "fast": True}}
     r = parse_request(b'{"cmd": "trigger", "name": "insert"}')
     assert r.args == {"name": "insert", "args": {}}
     r = parse_request(b'{"cmd": "set_targets", "targets_mm": [[89.1, 68.2], [102, 64]], "id": "a1"}')

@@ -36,8 +36,9 @@ def test_menu_choices(text: str, want: tuple) -> None:
 
 
 @pytest.mark.parametrize("text, words", [
-    ("4", "no option 4: choose 1..3"), ("0", "no option 0"), ("t", "give targets"), ("t 80", "bad target '80'"),
-    ("t 1,2,3", "bad target"), ("t a,b", "bad target"), ("1 step", "bad argument 'step'"), ("?", "unknown choice"),
+    ("4", "no option 4: choose 1..3"), ("0", "no option 0"), ("t", "give targets"),
+    ("t 80", "bad target '80'"), ("t 1,2,3", "bad target"), ("t a,b", "bad target"),
+    ("1 step", "bad argument 'step'"), ("?", "unknown choice"),
     ("t nan,1", "finite"),
 ])
 def test_menu_bad_choices_say_why(text: str, words: str) -> None:
@@ -60,7 +61,8 @@ STATUS = {
                       "fit": {"radius_mm": 60.07}},
                      {"kind": "target", "target": 2, "tip_mm": [102.46, 63.99]}],
     "bus": {"transactions": 337, "retries": 1}, "last_error": None,
-    "recovery": {"recovered_state": "inserting", "reason": "the inserting move completed while the daemon was down"},
+    "recovery": {"recovered_state": "inserting",
+                 "reason": "the inserting move completed while the daemon was down"},
 }
 
 

@@ -140,7 +140,8 @@ def test_opening_a_torn_journal_cuts_the_tail_and_notes_it(tmp_path: Path) -> No
         assert records[3]["text"] == "after restart"
 
 
-@pytest.mark.parametrize("tail", [b"\x00\x00\x00\x00\n", b"{\"seq\": 3, \"wall\n", b"\xff\xfe\n", b"\n", b"[1,2]\n"])
+@pytest.mark.parametrize("tail", [b"\x00\x00\x00\x00\n", b"{\"seq\": 3, \"wall\n", b"\xff\xfe\n", b"\n",
+                                  b"[1,2]\n"])
 def test_an_undecodable_last_line_is_ignored(tmp_path: Path, tail: bytes) -> None:
     _, data, start = _three_records(tmp_path)
     contents = parse_journal(data[:start] + tail)
@@ -219,7 +220,8 @@ def test_values_are_made_json_safe(tmp_path: Path) -> None:
     with Journal.open(tmp_path / "j.jsonl") as j:
         rec = j.measurement("tip", {"tip_mm": np.array([1.5, 2.5]), "n": np.int64(3), "err": math.nan,
                                     "big": math.inf, "c": Colour.red, "pair": (1, 2)})
-    assert rec["values"] == {"tip_mm": [1.5, 2.5], "n": 3, "err": None, "big": None, "c": "red", "pair": [1, 2]}
+    assert rec["values"] == {"tip_mm": [1.5, 2.5], "n": 3, "err": None, "big": None, "c": "red",
+                             "pair": [1, 2]}
     assert read_journal(tmp_path / "j.jsonl").records[0] == rec
 
 
@@ -258,7 +260,8 @@ def test_the_journal_as_machine_listener_records_transitions_and_refusals(tmp_pa
     records = read_journal(path).records
     transitions = [r for r in records if r.type == "transition"]
     assert transitions[0]["kwargs"] == {}
-    assert [t["trigger"] for t in transitions][:5] == ["connect", "setup", "calibrate", "reached", "set_targets"]
+    assert [t["trigger"] for t in transitions][:5] == ["connect", "setup", "calibrate", "reached",
+                                                       "set_targets"]
     assert transitions[4]["kwargs"] == {"targets_mm": [list(t) for t in THREE_TARGETS_MM]}
     notes = [r for r in records if r.type == "note"]
     assert [(n["trigger"], n["guard"], n["queued"]) for n in notes] == [

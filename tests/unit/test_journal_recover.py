@@ -36,7 +36,8 @@ class Log:
 
     def conf(self, axis: str, usteps: int) -> "Log":
         unit, per = ("mm", MM) if axis == "insertion" else ("deg", HALF_TURN / 180.0)
-        return self.add("confirmed", axis=axis, position_usteps=usteps, position_units=usteps / per, unit=unit)
+        return self.add("confirmed", axis=axis, position_usteps=usteps, position_units=usteps / per,
+                        unit=unit)
 
     def move(self, axis: str, usteps: int) -> "Log":
         return self.cmd(axis, usteps).conf(axis, usteps)
@@ -87,23 +88,26 @@ AT_REST = {"insertion": False, "rotation": False}
 
 def test_recover_after_a_crash_between_commanded_and_confirmed() -> None:
     rec = to_inserting_2().recovered()
-    assert rec.state is S.inserting and rec.previous_state is S.aligned_for_next and rec.last_trigger == "insert"
+    assert (rec.state is S.inserting and rec.previous_state is S.aligned_for_next
+            and rec.last_trigger == "insert")
     ins, rot = rec.axes["insertion"], rec.axes["rotation"]
     assert (ins.confirmed_usteps, ins.confirmed_units, ins.unit) == (30 * MM, 30.0, "mm")
     assert (ins.commanded_usteps, ins.commanded_units) == (45 * MM, 45.0)
     assert not ins.command_confirmed and ins.pending_usteps == (45 * MM,)
     assert ins.possible_range_usteps() == (30 * MM, 45 * MM)  # anywhere between confirmed and commanded
-    assert rot.command_confirmed and (rot.confirmed_usteps, rot.confirmed_units, rot.unit) == (HALF_TURN, 180.0, "deg")
+    assert (rot.command_confirmed
+            and (rot.confirmed_usteps, rot.confirmed_units, rot.unit) == (HALF_TURN, 180.0, "deg"))
     assert rec.unconfirmed_axes == ("insertion",) and rec.axes_moved_in_state == ("insertion",)
     assert rec.plan == PLAN and rec.next_step == 3 and rec.step_in_progress == 3
     assert [m["kind"] for m in rec.measurements] == ["radius", "tip"]
     assert rec.measurements[1]["values"] == {"tip_mm": [5.02, 37.97]}
-    assert rec.config_digest == "sha256:aa" and rec.fault_reason is None and rec.last_seq == len(to_inserting_2().lines)
+    assert (rec.config_digest == "sha256:aa" and rec.fault_reason is None
+            and rec.last_seq == len(to_inserting_2().lines))
 
 
 def test_move_finished_while_the_daemon_was_down_resumes_and_completes() -> None:
-    d = check_against_drives(to_inserting_2().recovered(), {"insertion": 45 * MM, "rotation": HALF_TURN}, True,
-                             moving_by_axis=AT_REST)
+    d = check_against_drives(to_inserting_2().recovered(), {"insertion": 45 * MM, "rotation": HALF_TURN},
+                             True, moving_by_axis=AT_REST)
     assert (d.action, d.state, d.last_move_complete, d.position_lost) == ("resume", S.inserting, True, False)
     assert dict(d.confirm_usteps) == {"insertion": 45 * MM}  # journal it as confirmed, then fire `reached`
 
@@ -111,21 +115,22 @@ def test_move_finished_while_the_daemon_was_down_resumes_and_completes() -> None
 def test_move_still_running_means_wait() -> None:
     rec = to_inserting_2().recovered()
     for moving in ({"insertion": True, "rotation": False}, None):  # moving, or unknown
-        d = check_against_drives(rec, {"insertion": 40 * MM, "rotation": HALF_TURN}, True, moving_by_axis=moving)
+        d = check_against_drives(rec, {"insertion": 40 * MM, "rotation": HALF_TURN}, True,
+                                 moving_by_axis=moving)
         assert (d.action, d.state) == ("wait", S.inserting) and "insertion" in d.reason
         assert not d.confirm_usteps
 
 
 def test_move_stopped_part_way_goes_to_stopping_with_the_position_known() -> None:
-    d = check_against_drives(to_inserting_2().recovered(), {"insertion": 40 * MM, "rotation": HALF_TURN}, True,
-                             moving_by_axis=AT_REST)
+    d = check_against_drives(to_inserting_2().recovered(), {"insertion": 40 * MM, "rotation": HALF_TURN},
+                             True, moving_by_axis=AT_REST)
     assert (d.action, d.state, d.position_lost) == ("resume", S.stopping, False)
     assert dict(d.confirm_usteps) == {"insertion": 40 * MM} and "interrupted" in d.reason
 
 
 def test_move_never_sent_resumes_before_the_step() -> None:
-    d = check_against_drives(to_inserting_2().recovered(), {"insertion": 30 * MM, "rotation": HALF_TURN}, True,
-                             moving_by_axis=AT_REST)
+    d = check_against_drives(to_inserting_2().recovered(), {"insertion": 30 * MM, "rotation": HALF_TURN},
+                             True, moving_by_axis=AT_REST)
     assert (d.action, d.state, d.last_move_complete) == ("resume", S.aligned_for_next, False)
     assert dict(d.confirm_usteps) == {"insertion": 30 * MM} and "had not started" in d.reason
     # the same when the crash came before the commanded record was written
@@ -162,7 +167,8 @@ def test_a_disagreeing_counter_means_position_lost() -> None:
     assert (d.action, d.position_lost) == ("fault", True)
     assert d.reason == f"position lost: insertion counter at 0 usteps, journal confirmed {40 * MM}"
     # outside the range a pending move could explain
-    d = check_against_drives(to_inserting_2().recovered(), {"insertion": 50 * MM, "rotation": HALF_TURN}, True)
+    d = check_against_drives(to_inserting_2().recovered(), {"insertion": 50 * MM, "rotation": HALF_TURN},
+                             True)
     assert d.position_lost and f"between {30 * MM} and {45 * MM}" in d.reason
     # an axis that could not be read
     d = check_against_drives(rec, {"insertion": 40 * MM}, True)
@@ -219,7 +225,8 @@ def test_crash_in_measuring_measures_again() -> None:
 
 def test_crash_on_entering_rotating_resumes_the_completed_retraction() -> None:
     log = to_at_target_1()
-    log.t(S.at_target, S.retracting, "retract").move("insertion", 30 * MM).t(S.retracting, S.rotating, "reached")
+    (log.t(S.at_target, S.retracting, "retract").move("insertion", 30 * MM)
+     .t(S.retracting, S.rotating, "reached"))
     d = check_against_drives(log.recovered(), {"insertion": 30 * MM, "rotation": 0}, True)
     assert (d.action, d.state, d.last_move_complete) == ("resume", S.retracting, True)
 
@@ -244,7 +251,8 @@ def test_crash_during_calibration_goes_to_stopping() -> None:
 def test_stopping_resumes_in_stopping_wherever_the_stop_left_the_needle() -> None:
     log = to_at_target_1()
     log.t(S.at_target, S.retracting, "retract").cmd("insertion", 30 * MM).t(S.retracting, S.stopping, "abort")
-    d = check_against_drives(log.recovered(), {"insertion": 36 * MM, "rotation": 0}, True, moving_by_axis=AT_REST)
+    d = check_against_drives(log.recovered(), {"insertion": 36 * MM, "rotation": 0}, True,
+                             moving_by_axis=AT_REST)
     assert (d.action, d.state, dict(d.confirm_usteps)) == ("resume", S.stopping, {"insertion": 36 * MM})
 
 
@@ -267,7 +275,8 @@ def test_replanning_and_setup_reset_what_they_should() -> None:
 
 
 def test_an_unknown_state_in_the_journal_is_an_error() -> None:
-    log = Log().add("transition", trigger="x", internal=False, kwargs={}, **{"from": "idle", "to": "levitating"})
+    log = Log().add("transition", trigger="x", internal=False, kwargs={},
+                    **{"from": "idle", "to": "levitating"})
     with pytest.raises(JournalError, match="record 1 \\(line 1\\): unknown state 'levitating'"):
         log.recovered()
 
@@ -311,7 +320,8 @@ def test_kill_mid_insertion_then_restart_completes_the_procedure(tmp_path) -> No
 
     journal = Journal.open(path)
     rec = recover(journal.existing.records)
-    decision = check_against_drives(rec, {"insertion": drive_usteps}, True, moving_by_axis={"insertion": False})
+    decision = check_against_drives(rec, {"insertion": drive_usteps}, True,
+                                    moving_by_axis={"insertion": False})
     assert (decision.action, decision.state, decision.last_move_complete) == ("resume", S.inserting, True)
     for axis, usteps in decision.confirm_usteps.items():
         journal.confirmed(axis, usteps, usteps / MM, "mm")

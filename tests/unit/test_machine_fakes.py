@@ -125,7 +125,8 @@ class FakePhases:
         if self.auto_advance:
             assert self.machine is not None
             nxt = self._peek()
-            self.machine.fire("withdraw" if nxt is None else {"retract": "retract", "rotate": "rotate"}[nxt[0]])
+            self.machine.fire("withdraw" if nxt is None
+                              else {"retract": "retract", "rotate": "rotate"}[nxt[0]])
 
     def on_enter_retracting(self, f: Firing) -> None:
         self._call("on_enter_retracting", f)

@@ -15,8 +15,9 @@ GUARDED = [(spec.trigger, source, guard)
 
 
 def test_every_guard_of_the_table_is_exercised_below() -> None:
-    assert {g for _, _, g in GUARDED} == {"at_rest", "radius_calibrated", "targets_valid", "depth_within_limits",
-                                          "retract_not_past_port", "plan_complete", "jog_within_limits"}
+    assert {g for _, _, g in GUARDED} == {"at_rest", "radius_calibrated", "targets_valid",
+                                          "depth_within_limits", "retract_not_past_port", "plan_complete",
+                                          "jog_within_limits"}
 
 
 @pytest.mark.parametrize(("trigger", "source", "guard"), GUARDED,

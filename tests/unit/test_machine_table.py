@@ -77,7 +77,8 @@ def test_insert_enters_only_from_the_aligned_states() -> None:
 
 
 def test_only_reset_leaves_fault() -> None:
-    leaving = [spec for spec in TRANSITIONS if State.fault in spec.sources and spec.dest not in (None, State.fault)]
+    leaving = [spec for spec in TRANSITIONS
+               if State.fault in spec.sources and spec.dest not in (None, State.fault)]
     assert [(s.trigger, s.dest) for s in leaving] == [("reset", State.idle)]
 
 
@@ -111,7 +112,8 @@ def test_phases_missing_methods_are_listed() -> None:
 
 
 @pytest.mark.parametrize(("table", "message"), [
-    ((TransitionSpec("go", (S.idle,), S.ready), TransitionSpec("go", (S.idle,), S.done)), "two rows from state idle"),
+    ((TransitionSpec("go", (S.idle,), S.ready), TransitionSpec("go", (S.idle,), S.done)),
+     "two rows from state idle"),
     ((TransitionSpec("go", (), S.ready),), "no source"),
     ((TransitionSpec("go", (S.idle,), None),), "needs an action"),
     ((TransitionSpec("go-on", (S.idle,), S.ready),), "not an identifier"),
@@ -135,7 +137,8 @@ def test_mermaid_lists_every_edge_of_the_table() -> None:
         assert match, f"not an edge line: {line!r}"
         a, b, trigger, guards = match.groups()
         edges.append((State(a), State(b), trigger, tuple(guards.split(", ")) if guards else ()))
-    expected = [(src, spec.dest_for(src), spec.trigger, spec.guards) for spec in TRANSITIONS for src in spec.sources]
+    expected = [(src, spec.dest_for(src), spec.trigger, spec.guards)
+                for spec in TRANSITIONS for src in spec.sources]
     assert edges == expected
     assert {g for *_, gs in edges for g in gs} == GUARDS
     assert {s for e in edges for s in e[:2]} == set(State)
@@ -150,4 +153,5 @@ def test_states_command_prints_the_diagram(capsys) -> None:
     assert "at_target --> inserting : insert" in out
     assert main(["states", "--markdown", "--no-guards"]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("```mermaid\nstateDiagram-v2\n") and out.endswith("```\n") and "[" not in out.replace("[*]", "")
+    assert (out.startswith("```mermaid\nstateDiagram-v2\n") and out.endswith("```\n")
+            and "[" not in out.replace("[*]", ""))

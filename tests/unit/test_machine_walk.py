@@ -24,7 +24,8 @@ def _setup_to_aligned(m, fake) -> None:
 EXPECTED_PATH = [
     ("connect", S.disconnected, S.idle), ("setup", S.idle, S.ready),
     ("calibrate", S.ready, S.calibrating), ("reached", S.calibrating, S.calibrated),
-    ("set_targets", S.calibrated, S.targeted), ("plan", S.targeted, S.planned), ("align", S.planned, S.aligned),
+    ("set_targets", S.calibrated, S.targeted), ("plan", S.targeted, S.planned),
+    ("align", S.planned, S.aligned),
     # target 1
     ("insert", S.aligned, S.inserting), ("reached", S.inserting, S.measuring),
     ("measured", S.measuring, S.at_target),

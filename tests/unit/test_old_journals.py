@@ -98,7 +98,8 @@ def test_old_journal_recovers_as_before(name: str) -> None:
     records = _records(name)
     assert len(records) == e["journal"]["records"]
     assert sum(1 for r in records if r.type == "commanded") == e["journal"]["commanded"]
-    assert sum(1 for r in records if r.type == "note" and r.get("text") == INSERT_NOTE) == e["journal"]["insert_notes"]
+    assert (sum(1 for r in records if r.type == "note" and r.get("text") == INSERT_NOTE)
+            == e["journal"]["insert_notes"])
 
     recovered = recover(records)
     assert _recovered_summary(recovered) == e["recover"]
@@ -170,17 +171,20 @@ def test_old_journal_restores_a_procedure_on_fresh_drives(name: str, fresh_drive
 
     # the daemon's start decision (reads the drives only; no journal: nothing is written)
     d = decide_start(recovered, rig, clock=sim.clock)
-    assert {"state": d.state, "resume_step": d.resume_step, "positions_trusted": d.positions_trusted,
-            "position_lost": d.position_lost, "complete_move": d.complete_move} == e["recover_start"], d.reason
+    assert ({"state": d.state, "resume_step": d.resume_step, "positions_trusted": d.positions_trusted,
+             "position_lost": d.position_lost, "complete_move": d.complete_move}
+            == e["recover_start"]), d.reason
     assert d.state == FACTS[name][2] == e["restore"]["initial_state"]
 
-    proc = Procedure(config.with_port(sim.url), bus=bus, clock=sim.clock, journal=None, initial=State(d.state))
+    proc = Procedure(config.with_port(sim.url), bus=bus, clock=sim.clock, journal=None,
+                     initial=State(d.state))
     try:
         proc.restore(recovered, records)
         r = e["restore"]
         assert proc.state is State(r["initial_state"])
         assert len(proc.queue) == r["queue_len"] and [s.op for s in proc.queue] == r["queue_ops"]
-        assert len(proc.executed) == r["executed_count"] and [s.op for s in proc.executed] == r["executed_ops"]
+        assert (len(proc.executed) == r["executed_count"]
+                and [s.op for s in proc.executed] == r["executed_ops"])
         assert proc.radius_mm == pytest.approx(r["radius_mm"], rel=1e-12)
         assert sorted(proc.reached) == r["reached"]
         assert proc.extra_turns == r["extra_turns"]

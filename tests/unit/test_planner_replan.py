@@ -32,7 +32,8 @@ def test_replan_from_the_planned_state_keeps_the_plan():
     assert [s.op for s in rp.steps] == [s.op for s in p.steps[1:]]
 
 
-@pytest.mark.parametrize("d_entry, d_angle, radius", [(0.5, 0.3, 150.0), (-0.4, -0.2, 147.0), (0.2, 0.0, 153.0)])
+@pytest.mark.parametrize("d_entry, d_angle, radius", [(0.5, 0.3, 150.0), (-0.4, -0.2, 147.0),
+                                                      (0.2, 0.0, 153.0)])
 def test_replan_on_the_real_body_hits_the_remaining_targets(d_entry, d_angle, radius):
     p = plan(TARGETS, 150.0, entry_range_mm=(0, 200))
     entry = (p.entry_mm[0] + d_entry, 0.0)

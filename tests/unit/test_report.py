@@ -14,9 +14,11 @@ JSON_KEYS = {"targets_mm", "measured_mm", "true_mm", "errors_mm", "tissue_damage
 
 def make(state: str = "done") -> ProcedureReport:
     return ProcedureReport(
-        targets=(TargetResult(1, (10.0, 20.0), (10.3, 20.4), (10.0, 20.5)), TargetResult(2, (30.0, 40.0), None, None)),
+        targets=(TargetResult(1, (10.0, 20.0), (10.3, 20.4), (10.0, 20.5)),
+                 TargetResult(2, (30.0, 40.0), None, None)),
         closed_loop=True, radius_estimate_mm=61.2, tissue_damage_mm=95.5, turns=3,
-        phases=(PhaseTime("inserting", "insert", 1.0, 12.5, 0.2), PhaseTime("measuring", "reached", 13.5, 0.0, 0.05),
+        phases=(PhaseTime("inserting", "insert", 1.0, 12.5, 0.2),
+                PhaseTime("measuring", "reached", 13.5, 0.0, 0.05),
                 PhaseTime("inserting", "insert", 14.0, 2.5, 0.1)),
         planned_damage_mm=92.0, planned_turns=1, extra_turns=2, state=state, entry_mm=(137.0, 0.0))
 
@@ -43,7 +45,8 @@ def test_json_has_exactly_the_issue_keys() -> None:
 
 def test_completeness_and_totals() -> None:
     assert not make().complete  # target 2 not reached
-    full = ProcedureReport((TargetResult(1, (1.0, 2.0), (1.0, 2.1), (1.0, 2.0)),), False, 60.0, 10.0, 0, state="done")
+    full = ProcedureReport((TargetResult(1, (1.0, 2.0), (1.0, 2.1), (1.0, 2.0)),), False, 60.0, 10.0, 0,
+                           state="done")
     assert full.complete and full.max_error_mm == pytest.approx(0.0)
     assert not ProcedureReport(full.targets, False, 60.0, 10.0, 0, state="fault").complete
     assert make().max_error_mm is None  # not every target has a true tip
@@ -58,4 +61,5 @@ def test_table() -> None:
     assert any(line.startswith("P2") and line.count("-") >= 3 for line in lines)
     assert "tissue damage 95.50 mm (planned 92.00)" in text and "+2 by mid-course" in text
     assert "inserting 15.0/0.30" in text
-    assert "fault (stall)" in ProcedureReport((), False, None, 0.0, 0, state="fault", fault_reason="stall").table()
+    assert "fault (stall)" in ProcedureReport((), False, None, 0.0, 0, state="fault",
+                                              fault_reason="stall").table()

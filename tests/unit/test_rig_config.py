@@ -93,5 +93,6 @@ def test_a_short_control_token_is_refused_at_load(control: dict, tmp_path: Path)
 
 
 def test_a_16_character_token_loads() -> None:
-    c = rig_config_from_mapping({"camera": {"source": "device"}, "control": {"tcp_port": 0, "token": "k" * 16}})
+    c = rig_config_from_mapping({"camera": {"source": "device"},
+                                 "control": {"tcp_port": 0, "token": "k" * 16}})
     assert c.control.token == "k" * 16 and c.control.tcp_port == 0

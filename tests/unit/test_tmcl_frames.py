@@ -30,7 +30,8 @@ from needlerig.protocol.tmcl import (
 
 def test_request_known_bytes() -> None:
     # GAP actual position, module 1, motor 0: checksum 1+6+1 = 8
-    assert Request(1, Command.GAP, AxisParameter.ACTUAL_POSITION, 0, 0).to_bytes() == bytes.fromhex("010601000000000008")
+    assert (Request(1, Command.GAP, AxisParameter.ACTUAL_POSITION, 0, 0).to_bytes()
+            == bytes.fromhex("010601000000000008"))
     # MVP ABS -1: value two's complement big-endian
     data = Request(2, Command.MVP, MoveType.ABSOLUTE, 0, -1).to_bytes()
     assert data[:8] == bytes.fromhex("02040000ffffffff")
@@ -71,9 +72,10 @@ def test_header_bytes_outside_0_255_are_refused(field: int) -> None:
 
 
 def test_idempotence_table() -> None:
-    idempotent = {(Command.GAP, 1), (Command.GGP, 0), (Command.SAP, 4), (Command.SGP, 0), (Command.MVP, MoveType.ABSOLUTE),
-                  (Command.MST, 0), (Command.GET_FIRMWARE_VERSION, 0)}
-    not_idempotent = {(Command.MVP, MoveType.RELATIVE), (Command.ROR, 0), (Command.ROL, 0), (Command.RFS, 0), (Command.STAP, 4)}
+    idempotent = {(Command.GAP, 1), (Command.GGP, 0), (Command.SAP, 4), (Command.SGP, 0),
+                  (Command.MVP, MoveType.ABSOLUTE), (Command.MST, 0), (Command.GET_FIRMWARE_VERSION, 0)}
+    not_idempotent = {(Command.MVP, MoveType.RELATIVE), (Command.ROR, 0), (Command.ROL, 0), (Command.RFS, 0),
+                      (Command.STAP, 4)}
     for cmd, typ in idempotent:
         assert Request(1, cmd, typ, 0, 0).is_idempotent, (cmd, typ)
     for cmd, typ in not_idempotent:
@@ -135,10 +137,11 @@ def test_numbers_match_pytrinamic() -> None:
     for st in Status:
         assert getattr(TMCLStatus, names.get(st.name, st.name)) == st.value, st
     ap = TMCM1160._MotorTypeA.AP
-    pt = {"TARGET_POSITION": "TargetPosition", "ACTUAL_POSITION": "ActualPosition", "TARGET_SPEED": "TargetVelocity",
-          "ACTUAL_SPEED": "ActualVelocity", "MAX_POSITIONING_SPEED": "MaxVelocity", "MAX_ACCELERATION": "MaxAcceleration",
-          "MAX_CURRENT": "MaxCurrent", "STANDBY_CURRENT": "StandbyCurrent", "POSITION_REACHED": "PositionReachedFlag",
-          "MICROSTEP_RESOLUTION": "MicrostepResolution"}
+    pt = {"TARGET_POSITION": "TargetPosition", "ACTUAL_POSITION": "ActualPosition",
+          "TARGET_SPEED": "TargetVelocity", "ACTUAL_SPEED": "ActualVelocity",
+          "MAX_POSITIONING_SPEED": "MaxVelocity", "MAX_ACCELERATION": "MaxAcceleration",
+          "MAX_CURRENT": "MaxCurrent", "STANDBY_CURRENT": "StandbyCurrent",
+          "POSITION_REACHED": "PositionReachedFlag", "MICROSTEP_RESOLUTION": "MicrostepResolution"}
     for p in AxisParameter:
         assert getattr(ap, pt[p.name]) == p.value, p
     assert TMCM1160._MotorTypeA.ENUM.MicrostepResolution256Microsteps == 8

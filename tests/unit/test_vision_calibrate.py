@@ -151,7 +151,8 @@ def test_homography_from_points():
     (dict(px_points=[[0, 0], [1, 1]], mm_points=[[0, 0]]), "2 px points but 1 mm points"),
     (dict(px_points=[[0, 0], [1, 1], [2, 0]], mm_points=[[0, 0], [1, 1], [2, 0]], model="homography"),
      "at least 4"),
-    (dict(px_points=[[0, 0], [1, 1]], mm_points=[[0, 0], [1, 1]], model="affine"), "unknown calibration model"),
+    (dict(px_points=[[0, 0], [1, 1]], mm_points=[[0, 0], [1, 1]], model="affine"),
+     "unknown calibration model"),
     (dict(px_points=[[0, 0], [1, 1]], mm_points=[[0, 0], [1, 1]], reflect=None), "at least 3"),
     (dict(px_points=[[1, 1], [1, 1]], mm_points=[[0, 0], [1, 1]]), "identical"),
 ])
@@ -172,7 +173,8 @@ def test_yaml_round_trip_and_errors(tmp_path):
     (tmp_path / "bad.yaml").write_text("camera_calibration: [1, 2\n")
     with pytest.raises(VisionError, match="invalid YAML"):
         CameraCalibration.load_yaml(tmp_path / "bad.yaml")
-    (tmp_path / "typo.yaml").write_text("camera_calibration:\n  px_to_mm_h: [[1,0,0],[0,1,0],[0,0,1]]\n  residul_px: 1\n")
+    (tmp_path / "typo.yaml").write_text("camera_calibration:\n  px_to_mm_h: [[1,0,0],[0,1,0],[0,0,1]]\n"
+                                        "  residul_px: 1\n")
     with pytest.raises(VisionError, match="residul_px: unknown key"):
         CameraCalibration.load_yaml(tmp_path / "typo.yaml")
     (tmp_path / "sing.yaml").write_text("camera_calibration:\n  px_to_mm_h: [[1,0,0],[2,0,0],[0,0,1]]\n")

@@ -92,8 +92,9 @@ def test_calibrate_writes_a_loadable_yaml(tmp_path, capsys):
     h = np.array([[1 / S, 0.0, 150.0], [0.0, 1 / S, 100.0], [0.0, 0.0, 1.0]])
     cv2.imwrite(str(tmp_path / "board.png"), render_checkerboard(h, (9, 6), 10.0, seed=9))
     out_yaml = tmp_path / "camera.yaml"
-    code, out, err = run(capsys, "calibrate", "--checkerboard", str(tmp_path / "board.png"), "--square-mm", "10",
-                         "--pattern", "9x6", "--out", str(out_yaml), "--origin-mm", "-5,2", "--json")
+    code, out, err = run(capsys, "calibrate", "--checkerboard", str(tmp_path / "board.png"),
+                         "--square-mm", "10", "--pattern", "9x6", "--out", str(out_yaml),
+                         "--origin-mm", "-5,2", "--json")
     assert code == 0, err
     data = json.loads(out)
     assert data["points"] == 54 and data["residual_px"] < 0.1
@@ -110,7 +111,8 @@ def test_calibrate_writes_a_loadable_yaml(tmp_path, capsys):
 ])
 def test_calibrate_errors(tmp_path, capsys, extra, code, message):
     cv2.imwrite(str(tmp_path / "grey.png"), np.full((480, 640), 128, np.uint8))
-    base = {"--checkerboard": str(tmp_path / "grey.png"), "--square-mm": "5", "--out": str(tmp_path / "c.yaml")}
+    base = {"--checkerboard": str(tmp_path / "grey.png"), "--square-mm": "5",
+            "--out": str(tmp_path / "c.yaml")}
     for k, v in zip(extra[::2], extra[1::2]):
         base[k] = v.format(d=tmp_path)
     got, _, err = run(capsys, "calibrate", *[x for kv in base.items() for x in kv])

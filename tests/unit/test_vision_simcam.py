@@ -74,7 +74,8 @@ def test_tip_track_radius_on_sim_frames(radius, depth, angle, x, rotation):
     assert frame.timestamp_s == pytest.approx(clock.now()) and frame.timestamp_s > reference.timestamp_s
     truth = needle.truth()
     port = cal.port_px(truth.entry_mm[0])
-    det = NeedleDetector(reference.image, port, into_tissue_px=cal.into_tissue_px(truth.entry_mm[0])).detect(frame.image)
+    det = NeedleDetector(reference.image, port,
+                         into_tissue_px=cal.into_tissue_px(truth.entry_mm[0])).detect(frame.image)
     tip = cam.mm_to_px(truth.tip_mm)
     h = math.radians(truth.heading_deg)
     heading_px = cam.mm_to_px(truth.tip_mm + 1.0 * np.array([math.cos(h), math.sin(h)])) - tip
