@@ -110,6 +110,10 @@ class TriggerError(RigError):
         super().__init__(message)
 
 
+class TriggerArgumentError(ValueError, RigError):
+    """A trigger was given an argument it does not take, or one of the wrong kind (nothing happened)."""
+
+
 class GuardRefused(GuardError):
     """A guard refused a trigger; ``.guard`` names it and ``.refusal`` is the machine's event
     (nothing happened)."""

@@ -246,7 +246,8 @@ class ProcedureSection:
     radius must lie within ``radius_tolerance_rel`` of it). ``calibration_*``: where and how
     deep the calibration insertion goes. ``entry_range_mm``: allowed port x.
     ``max_depth_mm``: the deepest planned insertion (needle length in the tissue).
-    ``tolerance_mm``: a target counts as reached within this distance (report, tests).
+    ``tolerance_mm``: a target counts as reached within this distance; in closed loop a measured
+    tip farther than this from its target is a fault (the next steps would build on a miss).
     ``poll_s``: motion poll period; ``stall_s``: no progress for this long = a stall.
     ``stop_timeout_s``: after a stop (abort, fault), how long to wait for the axes to come to
     rest before their positions are journaled. ``settle_s``: after a move and before its

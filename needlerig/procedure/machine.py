@@ -38,13 +38,14 @@ from typing import Any, Protocol, runtime_checkable
 
 from transitions import Machine, MachineError
 
-from needlerig.errors import GuardRefused, TriggerError
+from needlerig.errors import GuardRefused, TriggerArgumentError, TriggerError
 from needlerig.procedure.states import (
     SAFETY_STATES,
     TRANSITIONS,
     State,
     TransitionSpec,
     Who,
+    argument_problem,
     names_in,
     to_mermaid,
     validate_table,
@@ -212,6 +213,8 @@ class ProcedureMachine:
         self._by_key: dict[tuple[str, State], TransitionSpec] = {
             (spec.trigger, s): spec for spec in self._table for s in spec.sources}
         self._triggers = tuple(dict.fromkeys(spec.trigger for spec in self._table))
+        self._operator_triggers = tuple(dict.fromkeys(spec.trigger for spec in self._table
+                                                      if spec.by == "operator"))
         self._listeners: list[Listener] = []
         self._lock = threading.RLock()
         self._processing = False
@@ -342,6 +345,29 @@ class ProcedureMachine:
                 self._notify_quietly(refusal)
                 raise GuardRefused(refusal)
             return self.state
+
+    def fire_as_operator(self, trigger: str, **kwargs: Any) -> State:
+        """:meth:`fire` for an operator (a client, a menu): only the table's operator triggers
+        exist for them; completion events (``reached``, ``measured``) and ``fault`` are the
+        procedure's own. TriggerError lists what the operator may fire now; arguments are
+        checked against :data:`~needlerig.procedure.states.TRIGGER_ARGUMENTS` first
+        (TriggerArgumentError names the bad one)."""
+        with self._lock:
+            if trigger not in self._operator_triggers:
+                allowed = self.allowed_triggers(by="operator")
+                raise TriggerError(f"unknown trigger {trigger!r} (an operator may fire: "
+                                   f"{', '.join(self._operator_triggers)}; allowed now: "
+                                   f"{', '.join(allowed) or 'none'})", trigger, self.state, allowed)
+            state = self.state
+            spec = self._by_key.get((trigger, state))
+            if spec is None or spec.by != "operator":
+                allowed = self.allowed_triggers(by="operator")
+                raise TriggerError(f"trigger {trigger!r} is not allowed in state {state.value} "
+                                   f"(allowed: {', '.join(allowed) or 'none'})", trigger, state, allowed)
+            problem = argument_problem(trigger, kwargs)
+            if problem is not None:
+                raise TriggerArgumentError(problem)
+            return self.fire(trigger, **kwargs)
 
     # ----------------------------------------------------------------- internals
     def _check_phases(self) -> None:

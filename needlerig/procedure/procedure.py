@@ -220,7 +220,7 @@ class Procedure:
             raise NotReadyError(f"cannot fire {name!r}: a phase is running (abort is always possible)")
         try:
             self.motion.reset_abort()
-            self.machine.fire(name, **kwargs)
+            self.machine.fire_as_operator(name, **kwargs)
             self._drive()
             return self.machine.state
         finally:
@@ -777,6 +777,10 @@ class Procedure:
                 true_txt = f", true tip error {true_err:.3f} mm"
             self._say(f"measure: P{target} tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, measured error "
                       f"{err:.3f} mm" + true_txt)
+            if self.closed_loop and err > self.settings.tolerance_mm:
+                # the closed loop promises the target: a miss beyond the tolerance is not "done"
+                raise RigError(f"P{target} missed: the measured tip is {err:.2f} mm from it (tolerance "
+                               f"{self.settings.tolerance_mm:g} mm): both axes stopped, the operator decides")
         if self.closed_loop:
             self._replan_remaining()
         self.machine.fire("measured")

@@ -159,7 +159,9 @@ def recover(records: Iterable[Record]) -> RecoveredState:
 
 def start_of_move(records: list[Record], after_seq: int) -> float | None:
     """Where the insertion axis was (mm, its last confirmed position) when the first insertion
-    move commanded after record ``after_seq`` was sent; None if none was commanded."""
+    move commanded after record ``after_seq`` was sent; None if none was commanded. ``records``
+    must reach back to that confirmation: the whole journal (a retraction's start was confirmed
+    when the insertion before it ended, before the step and the re-plan were journaled)."""
     cmd = next((r for r in records if r.seq > after_seq and r.type == "commanded"
                 and r["axis"] == INSERTION), None)
     if cmd is None:
@@ -273,6 +275,7 @@ def rebuild(recovered: RecoveredState, records: Iterable[Record] | None, *, stat
     running = recovered.step_in_progress
     first_open = running if running is not None else done_upto
     after: list[Record] | None = None
+    recs: list[Record] = []
     if records is not None:
         recs = list(records)
         last_plan = max((r.seq for r in recs if r.type == "plan"), default=0)
@@ -298,12 +301,12 @@ def rebuild(recovered: RecoveredState, records: Iterable[Record] | None, *, stat
         out.queue = steps[k:]
         out.step_index, out.active_step = k, None
         if op == "insert":
-            out.resume = _rest_of_insert(k, steps[k], after, depth_mm,
+            out.resume = _rest_of_insert(k, steps[k], after, recs, depth_mm,
                                          measured_only=recovered.state is State.measuring)
             out.current_target = steps[k].target
         else:
             if op == "retract":
-                out.resume = _rest_of_retract(k, steps[k], after)
+                out.resume = _rest_of_retract(k, steps[k], after, recs)
             out.current_target = _last_target(steps[:k])
     else:
         nxt = first_open + (1 if running is not None else 0)
@@ -327,9 +330,10 @@ def _started(after: list[Record], index: int) -> Record | None:
                  and r["status"] == "started"), None)
 
 
-def _rest_of_retract(index: int, step: Step, after: list[Record]) -> Resume | None:
+def _rest_of_retract(index: int, step: Step, after: list[Record], history: list[Record]) -> Resume | None:
     """What is left of retraction step ``index``: the move to its journaled absolute target
-    (None if it had not been commanded: it runs as a fresh step)."""
+    (None if it had not been commanded: it runs as a fresh step). Its length counts from where
+    the axis was confirmed before the move (in ``history``, the whole journal)."""
     started = _started(after, index)
     if started is None:
         return None
@@ -338,12 +342,12 @@ def _rest_of_retract(index: int, step: Step, after: list[Record]) -> Resume | No
     if cmd is None:
         return None
     to = float(cmd["target_units"])
-    seg = Segment("depth", to, step=step, start_mm=start_of_move(recs, started.seq))
+    seg = Segment("depth", to, step=step, start_mm=start_of_move(history, started.seq))
     return Resume(index, step, [seg], to, f"to depth {to:.3f} mm")
 
 
-def _rest_of_insert(index: int, step: Step, after: list[Record], depth_mm: Callable[[], float], *,
-                    measured_only: bool) -> Resume | None:
+def _rest_of_insert(index: int, step: Step, after: list[Record], history: list[Record],
+                    depth_mm: Callable[[], float], *, measured_only: bool) -> Resume | None:
     """What is left of insertion step ``index`` after a restart, from the journal records ``after``
     the last plan record (None: nothing of it moved, it runs as a fresh step)."""
     started = _started(after, index)
@@ -381,7 +385,7 @@ def _rest_of_insert(index: int, step: Step, after: list[Record], depth_mm: Calla
             done_notes = [r for r in executed if r.seq > finish.seq]
             rest = [Segment.from_dict(x) for x in finish["segments"][len(done_notes):]]
             if rest and rest[0].kind == "depth":  # it may have moved: its length counts from its start
-                rest[0].start_mm = start_of_move(recs, done_notes[-1].seq if done_notes else finish.seq)
+                rest[0].start_mm = start_of_move(history, done_notes[-1].seq if done_notes else finish.seq)
             segs += rest
             parts.append(f"{len(rest)} of {len(finish['segments'])} finishing moves")
     ends = [sg.value for sg in segs if sg.kind == "depth"]

@@ -13,10 +13,11 @@ re-planning or re-alignment).
 """
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
 from enum import Enum
-from typing import Literal
+from typing import Any, Literal
 
 
 class State(str, Enum):
@@ -114,6 +115,59 @@ TRANSITIONS: tuple[TransitionSpec, ...] = (
 )
 
 
+@dataclass(frozen=True)
+class Argument:
+    """One keyword argument an operator's trigger takes: ``kind`` "number" (finite, not a bool),
+    "text", "pairs" (a list of (x, y) numbers; whether they are good targets is the guard's to
+    say) or a tuple of the accepted values; ``required`` or not."""
+
+    kind: str | tuple[str, ...]
+    required: bool = True
+
+
+#: the keyword arguments each trigger takes (none for a trigger not listed): anything else, or a
+#: value of the wrong kind, is refused before anything happens
+TRIGGER_ARGUMENTS: dict[str, dict[str, Argument]] = {
+    "set_targets": {"targets_mm": Argument("pairs", required=False)},  # default: procedure.targets_mm
+    "jog": {"axis": Argument(("insertion", "rotation")), "step": Argument("number")},
+    "fault": {"reason": Argument("text", required=False)},
+}
+
+
+def argument_problem(trigger: str, kwargs: Mapping[str, Any]) -> str | None:
+    """Why ``kwargs`` are not what ``trigger`` takes (one line naming the argument), or None."""
+    spec = TRIGGER_ARGUMENTS.get(trigger, {})
+    for name, value in kwargs.items():
+        arg = spec.get(name)
+        if arg is None:
+            takes = ", ".join(spec) or "no arguments"
+            return f"trigger {trigger!r} takes no argument {name!r} (it takes: {takes})"
+        if not _is_kind(arg.kind, value):
+            want = f"one of {', '.join(arg.kind)}" if isinstance(arg.kind, tuple) else f"a {arg.kind}"
+            return f"trigger {trigger!r}: argument {name}={value!r} must be {want}"
+    missing = [n for n, a in spec.items() if a.required and n not in kwargs]
+    if missing:
+        return f"trigger {trigger!r} needs argument {missing[0]!r}"
+    return None
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_kind(kind: str | tuple[str, ...], value: Any) -> bool:
+    if isinstance(kind, tuple):
+        return isinstance(value, str) and value in kind
+    if kind == "number":
+        return _is_number(value)
+    if kind == "text":
+        return isinstance(value, str)
+    try:  # pairs
+        return not isinstance(value, str) and all(len(p) == 2 and all(map(_is_number, p)) for p in value)
+    except TypeError:
+        return False
+
+
 def names_in(table: Iterable[TransitionSpec], attr: str) -> frozenset[str]:
     out: set[str] = set()
     for spec in table:
@@ -180,6 +234,7 @@ PROCEDURE_TRANSITIONS: tuple[TransitionSpec, ...] = _procedure_table()
 
 
 __all__ = [
+    "TRIGGER_ARGUMENTS", "Argument", "argument_problem",
     "GUARDS", "MOTION_STATES", "PROCEDURE_TRANSITIONS", "REST_STATES", "SAFETY_STATES", "TRANSITIONS",
     "State", "TransitionSpec", "Who", "names_in", "to_mermaid", "validate_table",
 ]

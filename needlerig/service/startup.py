@@ -254,9 +254,12 @@ def decide_start(recovered: RecoveredState, rig: Any, *, config_digest: str | No
     try:
         deadline = clock.now() + wait_timeout_s
         while True:
+            # the moving flags first: a drive found at rest stays there (nothing commands it while
+            # the daemon starts), so the positions read after them are where it came to rest; read
+            # the other way round, an arrival between the reads looks like a stop half way
+            moving = rig.moving()
             usteps = rig.read_usteps()
             markers = rig.boot_markers_present()
-            moving = rig.moving()
             decision = check_against_drives(recovered, usteps, markers, moving_by_axis=moving,
                                             config_digest=config_digest)
             if decision.action != "wait":

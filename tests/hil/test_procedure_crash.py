@@ -246,6 +246,9 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
     records = read_journal(path).records
     executed = [r for r in records if r.type == "note" and r.get("text") == "executed"]
     inserts = [r["step"] for r in executed if r["step"]["op"] == "insert"]
+    # every executed step has its real length: what went in came out (the withdraw ends at the port)
+    moved = [(r["step"]["op"], r["step"]["length_mm"]) for r in executed if r["step"]["op"] != "rotate"]
+    assert sum(n if op == "insert" else -n for op, n in moved) == pytest.approx(0.0, abs=1e-3), moved
     assert {s["target"] for s in inserts if s["target"]} == {1, 2}  # each finish ends at its target
     assert (sum(1 for r in records if r.type == "measurement" and r["kind"] == "target")
             == 2 + (point == "measuring"))
