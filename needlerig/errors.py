@@ -58,6 +58,10 @@ class TmclStatusError(RigError):
         super().__init__(message)
 
 
+class PortError(ConnectionError, RigError):
+    """The serial port could not be opened, or failed while reading or writing."""
+
+
 class TmclTimeout(TimeoutError, RigError):
     """No valid reply arrived within the bus timeout (after any retries)."""
 

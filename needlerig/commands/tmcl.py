@@ -100,8 +100,8 @@ def parse_request(words: list[str]) -> Any:
 
 
 def _open_bus(args: argparse.Namespace, **overrides: Any) -> Any:
-    from needlerig.errors import CommandError
-    from needlerig.protocol.bus import PortError, TmclBus
+    from needlerig.errors import CommandError, PortError
+    from needlerig.protocol.bus import TmclBus
 
     if not args.timeout > 0:
         raise CommandError(f"bad --timeout {args.timeout!r}: must be > 0")
@@ -130,8 +130,7 @@ def _reply_json(reply: Any) -> str:
 
 
 def _send(args: argparse.Namespace) -> int:
-    from needlerig.errors import CommandError, FrameError, TmclTimeout
-    from needlerig.protocol.bus import PortError
+    from needlerig.errors import CommandError, FrameError, PortError, TmclTimeout
     from needlerig.protocol.tmcl import Reply, Status
 
     request = parse_request(args.words)

@@ -1,5 +1,6 @@
 """TMCL over RS-485: frames (tmcl), bus transactions (bus) and drives (drive)."""
-from needlerig.protocol.bus import BusCounters, PortError, ReplyMatcher, TmclBus
+from needlerig.errors import PortError
+from needlerig.protocol.bus import BusCounters, ReplyMatcher, TmclBus
 from needlerig.protocol.drive import DEG_PER_USTEP, Axis, AxisMotion, AxisUnits
 from needlerig.protocol.tmcl import (
     AxisParameter,

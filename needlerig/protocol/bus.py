@@ -29,8 +29,8 @@ from needlerig.clock import Clock, MonotonicClock
 from needlerig.errors import (
     ChecksumError,
     FrameError,
+    PortError,
     ReplyMismatchError,
-    RigError,
     TmclStatusError,
     TmclTimeout,
     UnknownStatusError,
@@ -53,10 +53,6 @@ ECHO_MODES = ("auto", "on", "off")
 _wall_now = time.monotonic
 #: Default host (reply) address of TMCL modules (global parameter 76 on most modules).
 DEFAULT_HOST_ADDRESS = 2
-
-
-class PortError(ConnectionError, RigError):
-    """The serial port could not be opened, or failed while reading or writing."""
 
 
 def command_name(command: int) -> str:

@@ -16,12 +16,13 @@ from pytrinamic.tmcl import TMCLReplyChecksumError, TMCLReplyStatusError
 
 from needlerig.errors import (
     ChecksumError,
+    PortError,
     ReplyMismatchError,
     TmclStatusError,
     TmclTimeout,
     UnknownStatusError,
 )
-from needlerig.protocol.bus import BusCounters, PortError, TmclBus
+from needlerig.protocol.bus import BusCounters, TmclBus
 from needlerig.protocol.tmcl import AxisParameter as AP
 from needlerig.protocol.tmcl import Command, MoveType, Reply, Request, Status
 from tests.support.fake_tmcl_peer import FakeTmclPeer, Step

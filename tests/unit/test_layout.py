@@ -191,6 +191,22 @@ def test_controller_is_gone() -> None:
     assert not found, _report("needlerig.controller must not exist or be imported", found)
 
 
+def test_every_exception_class_lives_in_errors() -> None:
+    errors_py = PKG / "errors.py"
+    error_like = ("Error", "Exception", "Timeout", "Refused", "Lost", "Corrupt")
+    found = []
+    for path in py_files(PKG):
+        if path == errors_py:
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ClassDef):
+                bases = [ast.unparse(b) for b in node.bases]
+                if any(b.endswith(error_like) for b in bases):
+                    where = f"{path.relative_to(ROOT)}:{node.lineno}"
+                    found.append(f"{where}: class {node.name}({', '.join(bases)})")
+    assert not found, _report("exception classes outside needlerig/errors.py", found)
+
+
 def test_every_init_has_a_docstring() -> None:
     found = [str(p.relative_to(ROOT)) for p in sorted(PKG.rglob("__init__.py"))
              if ast.get_docstring(ast.parse(p.read_text(encoding="utf-8"))) is None]
