@@ -15,6 +15,8 @@ from needlerig.service.protocol import MAX_LINE_BYTES, ErrorCode, encode, parse_
 
 #: a daemon line longer than this many protocol lines' worth of bytes is refused (a broken daemon)
 MAX_BUFFERED_LINES = 16
+#: seconds between connection attempts while the daemon's accept queue is full
+CONNECT_RETRY_S = 0.01
 
 
 class ControlClient:
@@ -37,24 +39,43 @@ class ControlClient:
 
     # ------------------------------------------------------------ connection
     def connect(self) -> "ControlClient":
+        """Connect (and authenticate on TCP). A Unix socket whose accept queue is full (a flood of
+        connections) refuses at once with EAGAIN: that is retried until ``timeout_s``, so that an
+        abort gets to the daemon's own admission, which always serves it."""
         self.close()
-        try:
-            if isinstance(self.address, tuple):
-                sock = socket.create_connection(self.address, timeout=self.timeout_s)
-            else:
-                sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-                sock.settimeout(self.timeout_s)
-                sock.connect(os.fspath(self.address))
-        except OSError as exc:
-            where = self.address if isinstance(self.address, tuple) else os.fspath(self.address)
-            raise ControlError("unreachable", f"cannot connect to the daemon at {where}: "
-                               f"{exc.strerror or exc}") from None
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            try:
+                sock = self._open()
+                break
+            except BlockingIOError as exc:
+                if time.monotonic() >= deadline:
+                    raise self._unreachable(exc) from None
+                time.sleep(CONNECT_RETRY_S)
+            except OSError as exc:
+                raise self._unreachable(exc) from None
         self._sock = sock
         self._buffer = b""
         self._events.clear()
         if self._token is not None:
             self.request("auth", token=self._token)
         return self
+
+    def _open(self) -> socket.socket:
+        if isinstance(self.address, tuple):
+            return socket.create_connection(self.address, timeout=self.timeout_s)
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            sock.settimeout(self.timeout_s)
+            sock.connect(os.fspath(self.address))
+        except BaseException:
+            sock.close()
+            raise
+        return sock
+
+    def _unreachable(self, exc: OSError) -> ControlError:
+        where = self.address if isinstance(self.address, tuple) else os.fspath(self.address)
+        return ControlError("unreachable", f"cannot connect to the daemon at {where}: {exc.strerror or exc}")
 
     @property
     def connected(self) -> bool:

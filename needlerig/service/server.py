@@ -1,7 +1,7 @@
 """The daemon's control socket: serves a :class:`RigService` to clients.
 
 * :class:`ControlServer` - the Unix control socket (mode 0600, or 0660 with a group), JSON
-  lines per :mod:`needlerig.service.protocol`, one thread pair per client.
+  lines per :mod:`needlerig.service.protocol`, one thread pair per admitted client.
   The first client to send ``trigger``/``set_targets`` becomes the *controlling* client until
   it disconnects; every other client is read-only (``status``, ``triggers``, ``subscribe``).
   ``abort`` is served to every client at any time, also while a trigger's motion runs (a
@@ -10,6 +10,17 @@
   client that does not read its responses/events are dropped; the others are served on.
   A loopback TCP listener exists only if configured, and then every connection must send
   ``auth`` with the token first.
+* Admission (:class:`ServerLimits`): at most ``max_clients`` clients, ``max_clients_per_peer``
+  of them from one peer (a Unix peer's uid, a TCP peer's address). A client that sends no
+  request within ``hello_timeout_s`` of connecting is closed. When there is no room, the
+  read-only client idle longest (not the controlling one, not subscribed, quiet for at least
+  ``evict_idle_s``) is told ``too_many_clients`` and closed to make room. Otherwise the new
+  connection is *refused*, but an abort still gets through: a refused connection is held by
+  the accept thread (one ``selectors`` loop for all of them, no thread each) for up to
+  ``refused_wait_s``; if its first request is ``abort`` (on TCP after ``auth``), the abort is
+  served by a small pool of threads and answered with the status; anything else, or
+  nothing, is answered ``too_many_clients``. At most ``max_refused`` are held: a new one
+  pushes out the oldest. No connection limit can block a stop.
 * Triggers run one at a time on a worker thread (``Procedure.trigger`` blocks until the
   phase's motion completes): the response comes when the trigger returns, or as soon as the
   machine enters a motion state (``"running": true``); its end is then published as a
@@ -27,9 +38,11 @@ import errno
 import grp
 import hmac
 import logging
+import math
 import os
 import queue
 import select
+import selectors
 import socket
 import stat
 import struct
@@ -40,13 +53,25 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-from needlerig.errors import DaemonError, GuardError, ProtocolError, RigError, TriggerError
+from needlerig.errors import (
+    DaemonError,
+    GuardError,
+    ProtocolError,
+    RigError,
+    TriggerArgumentError,
+    TriggerError,
+)
 from needlerig.service import protocol as cp
 from needlerig.service.protocol import MOTION_STATE_NAMES, ErrorCode
 
 __all__ = ["ControlServer", "RigService", "ServerLimits", "bind_unix_socket", "classify", "peer_credentials"]
 
 _LOG = logging.getLogger("needlerig.daemon")  # the daemon's log (one name for all its parts)
+
+#: connections the kernel queues until the accept thread takes them (capped by net.core.somaxconn):
+#: a client connecting with a timeout (ControlClient) fails at once (EAGAIN) when this queue is full,
+#: so it is deep enough for a flood of connections to leave room for an abort
+LISTEN_BACKLOG = 4096
 
 
 @runtime_checkable
@@ -78,20 +103,40 @@ class ServerLimits:
     per client before it counts as too slow; ``respond_within_s``: a trigger still running
     after this is answered ``running`` (even if no motion state was entered);
     ``progress_period_s``: status events to subscribers while a motion state lasts.
+
+    Admission (see the module doc): ``max_clients`` in all and ``max_clients_per_peer`` from
+    one uid (Unix) or address (TCP); ``hello_timeout_s``: a client must send its first request
+    within this; ``evict_idle_s``: a read-only, unsubscribed client quiet this long may be
+    closed to make room for a new one (``math.inf``: never); ``refused_wait_s``: how long a
+    connection refused for lack of room may take to send ``abort``; ``max_refused``: refused
+    connections held meanwhile.
     """
 
-    max_clients: int = 16
+    max_clients: int = 32
     line_timeout_s: float = 5.0
     send_timeout_s: float = 2.0
     queue_lines: int = 512
     respond_within_s: float = 5.0
     progress_period_s: float = 0.25
     max_line_bytes: int = cp.MAX_LINE_BYTES
+    max_clients_per_peer: int = 16
+    hello_timeout_s: float = 5.0
+    evict_idle_s: float = 30.0
+    refused_wait_s: float = 1.0
+    max_refused: int = 64
+
+    def __post_init__(self) -> None:
+        for name in ("max_clients", "max_clients_per_peer", "max_refused", "queue_lines"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ServerLimits.{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("hello_timeout_s", "refused_wait_s", "line_timeout_s", "send_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ServerLimits.{name} must be > 0 s, got {getattr(self, name)}")
 
 
 # ====================================================================== socket helpers
 def bind_unix_socket(path: str | os.PathLike[str], *, group: str | int | None = None,
-                     backlog: int = 16) -> socket.socket:
+                     backlog: int | None = None) -> socket.socket:
     """Create, bind and listen on a Unix socket with mode 0600 (0660 and ``group`` if given).
 
     The mode is set by the umask at bind time, so the socket is never reachable with wider
@@ -142,7 +187,7 @@ def bind_unix_socket(path: str | os.PathLike[str], *, group: str | int | None = 
         if gid is not None:
             os.chown(path, -1, gid)
         os.chmod(path, mode)
-        sock.listen(backlog)
+        sock.listen(LISTEN_BACKLOG if backlog is None else backlog)
     except OSError as exc:
         sock.close()
         path.unlink(missing_ok=True)
@@ -172,6 +217,8 @@ def classify(exc: BaseException) -> tuple[str, str]:
         return ErrorCode.REFUSED, str(exc)
     if isinstance(exc, TriggerError):
         return ErrorCode.NOT_ALLOWED, str(exc)
+    if isinstance(exc, TriggerArgumentError):
+        return ErrorCode.BAD_REQUEST, str(exc)
     if isinstance(exc, (RigError, ValueError)):
         return ErrorCode.RIG, f"{name}: {exc}" if not isinstance(exc, RigError) else str(exc)
     _LOG.error("internal error serving a request", exc_info=exc)
@@ -193,13 +240,20 @@ class _Connection:
     """One client: a reader thread (requests) and a writer thread (responses and events)."""
 
     def __init__(self, server: "ControlServer", sock: socket.socket, peer: str, *, needs_auth: bool,
-                 creds: tuple[int, int, int] | None) -> None:
+                 creds: tuple[int, int, int] | None, peer_key: str = "") -> None:
         self.server = server
         self.sock = sock
         self.peer = peer
+        self.peer_key = peer_key  # what the per-peer limit counts: "uid N" or "tcp ADDRESS"
         self.creds = creds
         self.needs_auth = needs_auth
         self.subscribed = False
+        # admission: read by the accept thread (hello timeout, eviction), written by the reader
+        self.connected_at = time.monotonic()
+        self.last_active = self.connected_at  # the last complete request line
+        self.heard = False  # a complete request line came
+        self.partial = False  # a started line is waiting for its end
+        self.in_request = False  # a request is being served
         self.closed = threading.Event()
         self._out: queue.Queue[Any] = queue.Queue(maxsize=server.limits.queue_lines)
         self._close_lock = threading.Lock()
@@ -282,20 +336,40 @@ class _Connection:
         limits = self.server.limits
         buffer = bytearray()
         partial_since: float | None = None
+        poller = select.poll()  # not select(): a daemon holding many sockets has fds >= FD_SETSIZE
+        poller.register(self.sock, select.POLLIN)
         try:
             while not self.closed.is_set():
-                timeout = None
+                deadline = None
                 if buffer:
                     assert partial_since is not None
-                    timeout = max(0.0, partial_since + limits.line_timeout_s - time.monotonic())
+                    deadline = partial_since + limits.line_timeout_s
+                if not self.heard:
+                    hello = self.connected_at + limits.hello_timeout_s
+                    deadline = hello if deadline is None else min(deadline, hello)
+                timeout_ms = None
+                if deadline is not None:
+                    timeout_ms = max(0, math.ceil((deadline - time.monotonic()) * 1000))
                 try:
-                    readable, _, _ = select.select([self.sock], [], [], timeout)
+                    events = poller.poll(timeout_ms)
                 except (OSError, ValueError):
                     break
-                if not readable:
+                if not events:
+                    now = time.monotonic()
+                    if deadline is not None and now < deadline:
+                        continue
+                    slow = partial_since is not None and now >= partial_since + limits.line_timeout_s
+                    if not self.heard and not slow:
+                        self.server.counters["silent_closed"] += 1
+                        self.finish(cp.error_response(ErrorCode.SLOW, f"no request within "
+                                                      f"{limits.hello_timeout_s:g} s of connecting: closing"),
+                                    "sent no request")
+                        return
                     self.finish(cp.error_response(ErrorCode.SLOW, f"incomplete request line for more than "
                                                   f"{limits.line_timeout_s:g} s: closing"), "slow sender")
                     return
+                if any(ev & select.POLLNVAL for _, ev in events):
+                    break
                 try:
                     chunk = self.sock.recv(65536)
                 except (BlockingIOError, socket.timeout):
@@ -317,8 +391,18 @@ class _Connection:
                     if len(line) > limits.max_line_bytes:
                         self._too_long(len(line))
                         return
-                    if not self._handle_line(line):
+                    if not line.strip():
+                        continue  # blank lines are ignored (e.g. a human typing with socat)
+                    self.heard = True
+                    self.in_request = True
+                    try:
+                        served = self._handle_line(line)
+                    finally:
+                        self.in_request = False
+                        self.last_active = time.monotonic()
+                    if not served:
                         return
+                self.partial = bool(buffer)
                 if len(buffer) > limits.max_line_bytes:
                     self._too_long(len(buffer))
                     return
@@ -356,6 +440,47 @@ class _Connection:
             return True
         self.server._serve(self, request)
         return True
+
+
+# ====================================================================== refused connections
+#: longest first line a refused connection may send (an abort, or a TCP auth, is far shorter)
+_REFUSED_LINE_BYTES = 4096
+#: threads serving the aborts of refused connections
+_ABORT_WORKERS = 2
+#: a refusal is logged at most once per this many seconds (a flood would fill the log)
+_REFUSED_LOG_PERIOD_S = 5.0
+_LISTENER = object()
+_WAKE = object()
+
+
+class _Refused:
+    """A connection refused for lack of room, held by the accept thread: it may still send abort."""
+
+    __slots__ = ("sock", "fd", "peer", "needs_auth", "why", "deadline", "buffer")
+
+    def __init__(self, sock: socket.socket, peer: str, *, needs_auth: bool, why: str,
+                 deadline: float) -> None:
+        self.sock = sock
+        self.fd = sock.fileno()
+        self.peer = peer
+        self.needs_auth = needs_auth
+        self.why = why
+        self.deadline = deadline
+        self.buffer = bytearray()
+
+
+def _send_now(sock: socket.socket, line: bytes) -> None:
+    """Send a short line without waiting (a fresh socket's buffer always takes it); errors are ignored."""
+    try:
+        sock.setblocking(False)
+        sock.send(line)
+    except OSError:
+        pass
+
+
+def _is_abort(request: cp.Request) -> bool:
+    return request.cmd == "abort" or (request.cmd == "trigger" and request.args["name"] == "abort"
+                                      and not request.args.get("args"))
 
 
 # ====================================================================== the server
@@ -413,8 +538,16 @@ class ControlServer:
         self._threads: list[threading.Thread] = []
         self._runner = _TriggerRunner()
         self._unsubscribe: Any = None
+        # refused connections: only the accept thread touches these (oldest first)
+        self._refused: dict[int, _Refused] = {}
+        self._selector: selectors.BaseSelector | None = None
+        self._refused_log_at = 0.0
+        self._accept_warned_at = 0.0
+        self._refused_unlogged = 0
+        self._aborts: queue.Queue[tuple[socket.socket, str, Any] | None] = queue.Queue()
         self.counters: dict[str, int] = {"connections": 0, "requests": 0, "bad_requests": 0,
-                                         "refused_peers": 0, "dropped": 0}
+                                         "refused_peers": 0, "dropped": 0, "silent_closed": 0,
+                                         "evicted": 0, "refused_busy": 0, "refused_aborts": 0}
         self.tcp_address: tuple[str, int] | None = None
 
     # ---------------------------------------------------------------- lifetime
@@ -429,7 +562,7 @@ class ControlServer:
             t.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
                 t.bind(self.tcp)
-                t.listen(16)
+                t.listen(LISTEN_BACKLOG)
             except OSError as exc:
                 t.close()
                 self._close_listeners()
@@ -443,7 +576,11 @@ class ControlServer:
             self._last_state = state if isinstance(state, str) else None
         except Exception as exc:  # a status that cannot be read yet is not fatal for serving
             _LOG.warning("initial status failed: %s", exc)
-        for target, name in ((self._accept_loop, "ctl-accept"), (self._progress_loop, "ctl-progress")):
+        for lsock in self._listeners:
+            lsock.setblocking(False)  # the accept loop takes what is there and goes back to its selector
+        workers = [(self._abort_loop, f"ctl-abort {i + 1}") for i in range(_ABORT_WORKERS)]
+        for target, name in ((self._accept_loop, "ctl-accept"), (self._progress_loop, "ctl-progress"),
+                             *workers):
             th = threading.Thread(target=target, name=name, daemon=True)
             th.start()
             self._threads.append(th)
@@ -455,8 +592,17 @@ class ControlServer:
             return
         self._stop.set()
         os.write(self._wake_w, b"x")
+        for _ in range(_ABORT_WORKERS):
+            self._aborts.put(None)
         for th in self._threads:
             th.join(timeout_s)
+        while True:  # aborts still queued (the workers are gone): the connections are closed
+            try:
+                item = self._aborts.get_nowait()
+            except queue.Empty:
+                break
+            if item is not None:
+                item[0].close()
         with self._lock:
             conns = list(self._conns)
         for c in conns:
@@ -512,44 +658,265 @@ class ControlServer:
 
     # ---------------------------------------------------------------- accepting
     def _accept_loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                readable, _, _ = select.select([*self._listeners, self._wake_r], [], [])
-            except (OSError, ValueError):
-                return
-            for lsock in readable:
-                if lsock == self._wake_r or self._stop.is_set():
-                    continue
+        """Accept connections, and hold the refused ones until they send abort or their time is up.
+
+        One selector for the listeners and every refused connection: nothing here waits on a
+        client (sends are short lines on fresh sockets, made without waiting)."""
+        sel = selectors.DefaultSelector()  # epoll: no FD_SETSIZE limit, cheap with many sockets
+        self._selector = sel
+        try:
+            for lsock in self._listeners:
+                sel.register(lsock, selectors.EVENT_READ, _LISTENER)
+            sel.register(self._wake_r, selectors.EVENT_READ, _WAKE)
+            while not self._stop.is_set():
+                timeout = None
+                if self._refused:
+                    oldest = next(iter(self._refused.values()))
+                    timeout = max(0.0, oldest.deadline - time.monotonic())
                 try:
-                    conn_sock, addr = lsock.accept()
-                except OSError as exc:
-                    if exc.errno not in (errno.EAGAIN, errno.ECONNABORTED, errno.EINTR):
+                    events = sel.select(timeout)
+                except (OSError, ValueError):
+                    return
+                if self._stop.is_set():
+                    return
+                try:
+                    ready = []
+                    for key, _ in events:
+                        if key.data is _LISTENER:
+                            ready.append(key.fileobj)
+                        elif isinstance(key.data, _Refused):
+                            self._refused_read(key.data)  # before accepting: a waiting abort goes first
+                    self._refused_expire(time.monotonic())
+                    for lsock in ready:
+                        self._accept_from(lsock)
+                except Exception:  # the accept loop is how an abort gets in: it must go on
+                    _LOG.exception("accept loop error")
+                    time.sleep(0.05)
+        finally:
+            for r in list(self._refused.values()):
+                self._refused_close(r, cp.error_response(ErrorCode.BUSY, "daemon stopping"))
+            self._selector = None
+            sel.close()
+
+    def _accept_from(self, lsock: Any) -> None:
+        for _ in range(64):  # then back to the selector: the refused connections' lines come first
+            try:
+                conn_sock, addr = lsock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                if exc.errno in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM):
+                    if self._refused:  # out of descriptors: the oldest refused connection makes room
+                        oldest = next(iter(self._refused.values()))
+                        self._refused_close(oldest, cp.error_response(ErrorCode.BUSY, oldest.why))
+                        continue
+                    now = time.monotonic()
+                    if now >= self._accept_warned_at:
                         _LOG.warning("accept failed: %s", exc)
-                    continue
+                        self._accept_warned_at = now + _REFUSED_LOG_PERIOD_S
+                    time.sleep(0.05)  # nothing to free: do not spin (the connection waits in the backlog)
+                elif exc.errno not in (errno.EAGAIN, errno.ECONNABORTED, errno.EINTR):
+                    _LOG.warning("accept failed: %s", exc)
+                return
+            try:
                 self._admit(conn_sock, addr, tcp=lsock.family != socket.AF_UNIX)
+            except Exception:  # one connection must not end the accept loop
+                _LOG.exception("admitting a client failed")
+                conn_sock.close()
 
     def _admit(self, sock: socket.socket, addr: Any, *, tcp: bool) -> None:
         creds = None if tcp else peer_credentials(sock)
         peer = f"tcp {addr[0]}:{addr[1]}" if tcp else (f"pid {creds[0]} uid {creds[1]}" if creds else "unix")
+        key = f"tcp {addr[0]}" if tcp else (f"uid {creds[1]}" if creds else "unix")
         if creds is not None and not self._peer_allowed(creds):
             self.counters["refused_peers"] += 1
             _LOG.warning("refused client %s: not the daemon's user, root or group", peer)
             self._reject(sock, ErrorCode.UNAUTHORIZED, "permission denied")
             return
+        victim = None
         with self._lock:
-            if len(self._conns) >= self.limits.max_clients:
-                full = True
-            else:
-                full = False
-                conn = _Connection(self, sock, peer, needs_auth=tcp, creds=creds)
+            why, same_peer = self._no_room(key)
+            if why is not None:
+                victim = self._idlest(key if same_peer else None)
+                if victim is not None:
+                    self._conns.remove(victim)  # its slot is the new client's now; it closes meanwhile
+                    why = None
+            if why is None:
+                conn = _Connection(self, sock, peer, needs_auth=tcp, creds=creds, peer_key=key)
                 self._conns.append(conn)
                 self.counters["connections"] += 1
-        if full:
-            _LOG.warning("refused client %s: %d clients connected", peer, self.limits.max_clients)
-            self._reject(sock, ErrorCode.BUSY, f"too many clients ({self.limits.max_clients})")
+        if victim is not None:
+            self.counters["evicted"] += 1
+            idle = time.monotonic() - victim.last_active
+            _LOG.warning("client %s evicted (idle %.1f s) to admit %s", victim.peer, idle, peer)
+            victim.finish(cp.error_response(ErrorCode.BUSY, f"too many clients: closing this one, idle for "
+                                            f"{idle:.1f} s, to admit another"), "evicted")
+        if why is not None:
+            self._refuse(sock, peer, why, tcp=tcp)
             return
         _LOG.info("client %s connected", peer)
-        conn.start()
+        try:
+            conn.start()
+        except RuntimeError as exc:  # no thread to be had: the client is told so and closed
+            _LOG.error("cannot serve client %s: %s", peer, exc)
+            _send_now(sock, cp.error_response(ErrorCode.BUSY, f"cannot serve another client: {exc}"))
+            conn.close("no thread")
+            sock.close()
+
+    def _no_room(self, key: str) -> tuple[str | None, bool]:
+        """(why a client from ``key`` cannot be admitted, whether its own peer is full); under _lock."""
+        limits = self.limits
+        if sum(1 for c in self._conns if c.peer_key == key) >= limits.max_clients_per_peer:
+            return f"too many clients from {key} ({limits.max_clients_per_peer})", True
+        if len(self._conns) >= limits.max_clients:
+            return f"too many clients ({limits.max_clients})", False
+        return None, False
+
+    def _idlest(self, key: str | None) -> _Connection | None:
+        """The read-only client (of peer ``key`` if given) quiet longest, if quiet for at least
+        evict_idle_s; under _lock."""
+        now = time.monotonic()
+        best, best_idle = None, self.limits.evict_idle_s
+        for c in self._conns:
+            if (c is self._controller or c.subscribed or c.in_request or c.partial or c.closed.is_set()
+                    or (key is not None and c.peer_key != key)):
+                continue
+            idle = now - c.last_active
+            if idle >= best_idle:
+                best, best_idle = c, idle
+        return best
+
+    # ---------------------------------------------------------------- refused connections
+    def _refuse(self, sock: socket.socket, peer: str, why: str, *, tcp: bool) -> None:
+        """No room: hold the connection for refused_wait_s, in case its request is an abort."""
+        self.counters["refused_busy"] += 1
+        self._log_refused(peer, why)
+        sel = self._selector
+        if sel is None:
+            self._reject(sock, ErrorCode.BUSY, why)
+            return
+        if len(self._refused) >= self.limits.max_refused:
+            oldest = next(iter(self._refused.values()))
+            self._refused_close(oldest, cp.error_response(ErrorCode.BUSY, oldest.why))
+        sock.setblocking(False)
+        r = _Refused(sock, peer, needs_auth=tcp, why=why,
+                     deadline=time.monotonic() + self.limits.refused_wait_s)
+        try:
+            sel.register(sock, selectors.EVENT_READ, r)
+        except (OSError, ValueError):
+            self._reject(sock, ErrorCode.BUSY, why)
+            return
+        self._refused[r.fd] = r
+        self._refused_read(r)  # a client that sent at once (ctl abort) is served at once
+
+    def _log_refused(self, peer: str, why: str) -> None:
+        now = time.monotonic()
+        if now < self._refused_log_at:
+            self._refused_unlogged += 1
+            return
+        more = f" ({self._refused_unlogged} more refused before)" if self._refused_unlogged else ""
+        _LOG.warning("refused client %s: %s; only an abort is served to it%s", peer, why, more)
+        self._refused_unlogged = 0
+        self._refused_log_at = now + _REFUSED_LOG_PERIOD_S
+
+    def _refused_close(self, r: _Refused, line: bytes | None) -> None:
+        self._refused.pop(r.fd, None)
+        sel = self._selector
+        if sel is not None:
+            try:
+                sel.unregister(r.sock)
+            except (KeyError, ValueError, OSError):
+                pass
+        if line is not None:
+            _send_now(r.sock, line)
+        r.sock.close()
+
+    def _refused_expire(self, now: float) -> None:
+        while self._refused:
+            oldest = next(iter(self._refused.values()))
+            if oldest.deadline > now:
+                return
+            self._refused_close(oldest, cp.error_response(ErrorCode.BUSY, oldest.why))
+
+    def _refused_read(self, r: _Refused) -> None:
+        try:
+            chunk = r.sock.recv(_REFUSED_LINE_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._refused_close(r, None)
+            return
+        if not chunk:  # the client stopped sending: tell it why it was not served
+            self._refused_close(r, cp.error_response(ErrorCode.BUSY, r.why))
+            return
+        r.buffer += chunk
+        while (nl := r.buffer.find(b"\n")) >= 0:
+            line = bytes(r.buffer[:nl]).strip()
+            del r.buffer[:nl + 1]
+            if line and not self._refused_line(r, line):
+                return
+        if len(r.buffer) > _REFUSED_LINE_BYTES:
+            self._refused_close(r, cp.error_response(ErrorCode.BUSY, r.why))
+
+    def _refused_line(self, r: _Refused, line: bytes) -> bool:
+        """One request of a refused connection; False when it is done with (closed or handed on)."""
+        try:
+            request: cp.Request | None = cp.parse_request(line)
+        except ProtocolError as exc:
+            request, rid = None, exc.request_id
+        else:
+            rid = request.id
+        if r.needs_auth:
+            if request is None or request.cmd != "auth" or not self._token_ok(request.args.get("token", "")):
+                self._refused_close(r, cp.error_response(ErrorCode.UNAUTHORIZED, "bad or missing token", rid))
+                return False
+            r.needs_auth = False
+            _send_now(r.sock, cp.ok_response({"authenticated": True}, rid))
+            return True
+        if request is None or not _is_abort(request):
+            self._refused_close(r, cp.error_response(ErrorCode.BUSY, r.why, rid))
+            return False
+        waiting = self._aborts.qsize()
+        if waiting >= self.limits.max_refused:  # an abort flood: the stops already queued will be made
+            self._refused_close(r, cp.error_response(ErrorCode.BUSY, f"{waiting} aborts are waiting to be "
+                                                     "served: closing", rid))
+            return False
+        self._refused.pop(r.fd, None)
+        sel = self._selector
+        if sel is not None:
+            try:
+                sel.unregister(r.sock)
+            except (KeyError, ValueError, OSError):
+                pass
+        self._aborts.put((r.sock, r.peer, rid))
+        return False
+
+    def _abort_loop(self) -> None:
+        """Serve the aborts of refused connections: stop, answer with the status, close."""
+        while True:
+            item = self._aborts.get()
+            if item is None:
+                return
+            sock, peer, rid = item
+            try:
+                self.counters["requests"] += 1
+                self.counters["refused_aborts"] += 1
+                _LOG.warning("abort from client %s (refused for lack of room)", peer)
+                try:
+                    self.service.abort()
+                    line = cp.ok_response(self._status(None), rid)
+                except Exception as exc:
+                    code, message = classify(exc)
+                    line = cp.error_response(code, message, rid)
+                sock.setblocking(True)
+                sock.settimeout(self.limits.send_timeout_s)
+                sock.sendall(line)
+            except OSError as exc:
+                _LOG.info("client %s gone before its abort was answered: %s", peer, exc)
+            except Exception:  # the worker must keep serving
+                _LOG.exception("serving an abort failed")
+            finally:
+                sock.close()
 
     def _peer_allowed(self, creds: tuple[int, int, int]) -> bool:
         _, uid, gid = creds
@@ -568,13 +935,8 @@ class ControlServer:
 
     @staticmethod
     def _reject(sock: socket.socket, code: str, message: str) -> None:
-        try:
-            sock.settimeout(0.5)
-            sock.sendall(cp.error_response(code, message))
-        except OSError:
-            pass
-        finally:
-            sock.close()
+        _send_now(sock, cp.error_response(code, message))
+        sock.close()
 
     def _forget(self, conn: _Connection) -> None:
         with self._lock:
@@ -639,13 +1001,14 @@ class ControlServer:
         raise ProtocolError(ErrorCode.NOT_CONTROLLER, f"read-only: client {holder.peer} controls the rig "
                             "(abort, status, triggers and subscribe are allowed)")
 
-    def _status(self, conn: _Connection) -> dict[str, Any]:
+    def _status(self, conn: _Connection | None) -> dict[str, Any]:
+        """The service's status and this client's view (``conn`` None: a refused connection's abort)."""
         st = dict(self.service.status())
         with self._lock:
             holder = self._controller
             n = len(self._conns)
-        st["client"] = {"controller": holder is conn, "controlled": holder is not None, "clients": n,
-                        "running": self._runner.busy}
+        st["client"] = {"controller": holder is not None and holder is conn, "controlled": holder is not None,
+                        "clients": n, "running": self._runner.busy}
         return st
 
     def _run_trigger(self, conn: _Connection, rid: Any, name: str, call: Callable[[], Any]) -> None:

@@ -216,7 +216,8 @@ def test_moving_axes_are_waited_for_then_decided(tmp_path: Path) -> None:
     rig = ScriptedRig({"insertion": mm(20.0), "rotation": 0}, moving_reads=3,
                       final={"insertion": mm(40.0), "rotation": 0})
     d, _ = decide(tmp_path, INSERTING, rig)
-    assert d.state == "aligned_for_next" and d.resume_step == 0 and rig.reads == 5 and rig.stops == 0  # flags read first
+    # the moving flags are read before the positions: one more read than moving_reads
+    assert d.state == "aligned_for_next" and d.resume_step == 0 and rig.reads == 5 and rig.stops == 0
 
 
 def test_axes_moving_too_long_are_stopped_and_fault(tmp_path: Path) -> None:

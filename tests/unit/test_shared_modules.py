@@ -22,6 +22,7 @@ from needlerig.errors import (
     ProtocolError,
     RigError,
     StallError,
+    TriggerArgumentError,
     TriggerError,
 )
 from needlerig.jsonable import to_jsonable
@@ -123,4 +124,6 @@ def test_every_error_is_a_rig_error_and_is_told_apart_by_type() -> None:
 
     assert classify(TriggerError("no", "insert", None, ()))[0] == "not_allowed"
     assert classify(PositionLost("position lost: x"))[0] == "rig_error"
+    assert classify(TriggerArgumentError("trigger 'jog' takes no argument 'speed'")) == (
+        "bad_request", "trigger 'jog' takes no argument 'speed'")
     assert classify(ProtocolError("bad_request", "x"))[0] == "bad_request"

@@ -11,7 +11,8 @@ from tests.unit.test_machine_fakes import FakePhases
 
 
 @pytest.mark.parametrize("trigger, kwargs, problem", [
-    ("calibrate", {"depth_mm": "x"}, "trigger 'calibrate' takes no argument 'depth_mm' (it takes: no arguments)"),
+    ("calibrate", {"depth_mm": "x"},
+     "trigger 'calibrate' takes no argument 'depth_mm' (it takes: no arguments)"),
     ("jog", {"axis": "insertion", "step": 1.0, "speed": 99.0},
      "trigger 'jog' takes no argument 'speed' (it takes: axis, step)"),
     ("jog", {"axis": "sideways", "step": 1.0},
@@ -19,7 +20,8 @@ from tests.unit.test_machine_fakes import FakePhases
     ("jog", {"axis": "insertion", "step": True}, "trigger 'jog': argument step=True must be a number"),
     ("jog", {"axis": "insertion", "step": float("inf")}, "trigger 'jog': argument step=inf must be a number"),
     ("jog", {"axis": "insertion"}, "trigger 'jog' needs argument 'step'"),
-    ("set_targets", {"targets_mm": [(1.0, 2.0, 3.0)]}, "argument targets_mm=[(1.0, 2.0, 3.0)] must be a pairs"),
+    ("set_targets", {"targets_mm": [(1.0, 2.0, 3.0)]},
+     "argument targets_mm=[(1.0, 2.0, 3.0)] must be a pairs"),
 ])
 def test_bad_arguments_are_named(trigger, kwargs, problem) -> None:
     assert problem in argument_problem(trigger, kwargs)
@@ -63,4 +65,5 @@ def test_not_allowed_lists_only_operator_triggers() -> None:
     machine = _machine(State.ready)
     with pytest.raises(TriggerError) as info:
         machine.fire_as_operator("insert")
-    assert str(info.value) == "trigger 'insert' is not allowed in state ready (allowed: calibrate, jog, abort)"
+    assert str(info.value) == ("trigger 'insert' is not allowed in state ready "
+                               "(allowed: calibrate, jog, abort)")
