@@ -154,12 +154,13 @@ class Rig:
     def stop_all(self) -> list[str]:
         """MST to both axes (each tried even if the other fails); returns the failures' texts."""
         problems = []
-        for name in AXIS_NAMES:
-            try:
-                self.axis(name).stop()
-            except RigError as exc:
-                problems.append(f"{name}: {exc}")
-                _LOG.error("stop %s failed: %s", name, exc)
+        with self.bus.urgent():  # both stops go before any other transaction waiting for the bus
+            for name in AXIS_NAMES:
+                try:
+                    self.axis(name).stop()
+                except RigError as exc:
+                    problems.append(f"{name}: {exc}")
+                    _LOG.error("stop %s failed: %s", name, exc)
         return problems
 
     def confirm(self, name: str | None = None) -> RigPosition:

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -53,6 +55,48 @@ ECHO_MODES = ("auto", "on", "off")
 _wall_now = time.monotonic
 #: Default host (reply) address of TMCL modules (global parameter 76 on most modules).
 DEFAULT_HOST_ADDRESS = 2
+
+
+class _BusLock:
+    """One transaction on the line at a time, with stops first: a thread waiting to send a stop
+    (MST), or holding :meth:`urgent`, goes before every ordinary transaction that waits (a plain
+    lock is unfair: a flood of status reads could keep an abort's stop waiting behind them)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition(threading.Lock())
+        self._held = False
+        self._urgent = 0  # threads waiting for, or announcing, urgent transactions
+
+    @contextmanager
+    def hold(self, *, urgent: bool = False) -> Iterator[None]:
+        with self._cond:
+            if urgent:
+                self._urgent += 1
+            try:
+                while self._held or (self._urgent and not urgent):
+                    self._cond.wait()
+            finally:
+                if urgent:
+                    self._urgent -= 1
+            self._held = True
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._held = False
+                self._cond.notify_all()
+
+    @contextmanager
+    def urgent(self) -> Iterator[None]:
+        """While inside, ordinary transactions wait: the caller's urgent ones follow each other."""
+        with self._cond:
+            self._urgent += 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._urgent -= 1
+                self._cond.notify_all()
 
 
 def command_name(command: int) -> str:
@@ -262,7 +306,8 @@ class TmclBus:
                                  else max_drain_s)
         self.host_address = host_address
         self.clock: Clock = clock or MonotonicClock()
-        self._lock = threading.Lock()
+        self._lock = _BusLock()
+        self._counts_lock = threading.Lock()
         self._counts = dict(vars(BusCounters()))
         if isinstance(port, str):
             try:
@@ -281,8 +326,13 @@ class TmclBus:
     # -- public API -------------------------------------------------------------------------
     @property
     def counters(self) -> BusCounters:
-        with self._lock:
+        with self._counts_lock:
             return BusCounters(**self._counts)
+
+    def urgent(self):
+        """A context in which this thread's stops (MST) follow each other with no ordinary
+        transaction between them (``Rig.stop_all`` stops both axes so)."""
+        return self._lock.urgent()
 
     def transact(self, request: Request, *, check_status: bool = True) -> Reply | VersionReply:
         """Send ``request`` and return its reply (a VersionReply for the ASCII version request).
@@ -293,7 +343,7 @@ class TmclBus:
         """
         if not isinstance(request, Request):
             raise TypeError(f"expected a Request, got {request!r}")
-        with self._lock:
+        with self._lock.hold(urgent=request.command == Command.MST):
             self._counts["transactions"] += 1
             attempts = 1 + (self.retries if request.is_idempotent else 0)
             last: Exception | None = None
@@ -355,7 +405,7 @@ class TmclBus:
         return reply.version
 
     def close(self) -> None:
-        with self._lock:
+        with self._lock.hold():
             if self._close_port:
                 try:
                     self._port.close()

@@ -1,0 +1,46 @@
+"""The bus lets a stop (MST) go before every ordinary transaction waiting for the line."""
+from __future__ import annotations
+
+import threading
+import time
+
+from needlerig.protocol.bus import _BusLock
+
+
+def _waiting(lock: _BusLock, order: list[str], label: str, *, urgent: bool = False) -> threading.Thread:
+    def run() -> None:
+        with lock.hold(urgent=urgent):
+            order.append(label)
+            time.sleep(0.001)
+
+    t = threading.Thread(target=run)
+    t.start()
+    return t
+
+
+def test_a_stop_overtakes_every_waiting_read() -> None:
+    lock, order = _BusLock(), []
+    with lock.hold():  # a transaction on the line
+        readers = [_waiting(lock, order, "read") for _ in range(8)]
+        time.sleep(0.05)  # they all wait
+        stop = _waiting(lock, order, "stop", urgent=True)
+        time.sleep(0.05)
+    for t in (*readers, stop):
+        t.join(5.0)
+    assert order[0] == "stop" and order.count("read") == 8
+
+
+def test_urgent_stops_follow_each_other() -> None:
+    lock, order = _BusLock(), []
+    readers: list[threading.Thread] = []
+    with lock.urgent():
+        with lock.hold(urgent=True):
+            readers = [_waiting(lock, order, "read") for _ in range(4)]
+            time.sleep(0.05)
+            order.append("stop 1")
+        time.sleep(0.05)  # the readers could take the line here, but the urgent context holds them
+        with lock.hold(urgent=True):
+            order.append("stop 2")
+    for t in readers:
+        t.join(5.0)
+    assert order[:2] == ["stop 1", "stop 2"] and order.count("read") == 4
