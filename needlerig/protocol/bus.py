@@ -58,26 +58,42 @@ DEFAULT_HOST_ADDRESS = 2
 
 
 class _BusLock:
-    """One transaction on the line at a time, with stops first: a thread waiting to send a stop
-    (MST), or holding :meth:`urgent`, goes before every ordinary transaction that waits (a plain
-    lock is unfair: a flood of status reads could keep an abort's stop waiting behind them)."""
+    """One transaction on the line at a time: ordinary transactions in the order they asked (a
+    ticket each), stops first. A thread waiting to send a stop (MST), or holding :meth:`urgent`,
+    goes before every ordinary transaction that waits: with a plain lock a flood of status reads
+    could keep an abort's stop waiting, and a polling thread could keep the others out."""
 
     def __init__(self) -> None:
         self._cond = threading.Condition(threading.Lock())
         self._held = False
         self._urgent = 0  # threads waiting for, or announcing, urgent transactions
+        self._next_ticket = 0  # the ticket the next ordinary waiter takes
+        self._serving = 0  # the ticket whose turn it is
+        self._abandoned: set[int] = set()  # tickets whose waiter gave up (interrupted)
 
     @contextmanager
     def hold(self, *, urgent: bool = False) -> Iterator[None]:
         with self._cond:
+            ticket = None
             if urgent:
                 self._urgent += 1
+            else:
+                ticket = self._next_ticket
+                self._next_ticket += 1
+            acquired = False
             try:
-                while self._held or (self._urgent and not urgent):
+                while self._held or (ticket is not None and (self._urgent or ticket != self._serving)):
                     self._cond.wait()
+                acquired = True
             finally:
                 if urgent:
                     self._urgent -= 1
+                elif acquired:
+                    self._advance()
+                else:
+                    self._abandoned.add(ticket)
+                    self._skip_abandoned()
+                    self._cond.notify_all()
             self._held = True
         try:
             yield
@@ -85,6 +101,15 @@ class _BusLock:
             with self._cond:
                 self._held = False
                 self._cond.notify_all()
+
+    def _advance(self) -> None:
+        self._serving += 1
+        self._skip_abandoned()
+
+    def _skip_abandoned(self) -> None:
+        while self._serving in self._abandoned:
+            self._abandoned.discard(self._serving)
+            self._serving += 1
 
     @contextmanager
     def urgent(self) -> Iterator[None]:

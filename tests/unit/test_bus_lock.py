@@ -44,3 +44,27 @@ def test_urgent_stops_follow_each_other() -> None:
     for t in readers:
         t.join(5.0)
     assert order[:2] == ["stop 1", "stop 2"] and order.count("read") == 4
+
+
+def test_ordinary_transactions_take_turns_with_a_busy_poller() -> None:
+    """A thread that transacts back to back (a motion poll on a fake clock) cannot keep another out."""
+    lock, order = _BusLock(), []
+    stop = threading.Event()
+
+    def poll() -> None:
+        while not stop.is_set():
+            with lock.hold():
+                order.append("poll")
+
+    poller = threading.Thread(target=poll)
+    poller.start()
+    time.sleep(0.01)
+    for _ in range(5):
+        with lock.hold():
+            order.append("status")
+    stop.set()
+    poller.join(5.0)
+    at = [i for i, x in enumerate(order) if x == "status"]
+    gaps = [b - a for a, b in zip(at, at[1:])]
+    # once it asked, each status waits at most for the one poll that asked before it
+    assert len(gaps) == 4 and max(gaps) <= 2, order
