@@ -51,8 +51,8 @@ from needlerig.procedure.machine import Refusal, StateChange
 from needlerig.procedure.states import State
 
 __all__ = [
-    "EXECUTED_NOTE", "FINISH_NOTE", "INSERT_NOTE", "Journal", "JournalContents", "Record", "config_digest",
-    "parse_journal", "read_journal",
+    "EXECUTED_NOTE", "FINISH_NOTE", "INSERT_NOTE", "REFERENCE_NOTE", "Journal", "JournalContents", "Record",
+    "config_digest", "parse_journal", "read_journal",
 ]
 
 
@@ -76,6 +76,8 @@ _STEP_STATUS = ("started", "done")
 INSERT_NOTE = "insert segments"
 FINISH_NOTE = "mid-course finish"
 EXECUTED_NOTE = "executed"
+#: the note that the needle-free reference frame of an alignment was saved next to the journal
+REFERENCE_NOTE = "reference frame saved"
 
 
 def _check_fields(kind: str, fields: Mapping[str, Any]) -> str | None:

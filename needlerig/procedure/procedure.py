@@ -91,7 +91,7 @@ from needlerig.planner.plan import Bevel, flip
 from needlerig.procedure.closed_loop import BodyEstimate
 from needlerig.procedure.correction import Correction, Course
 from needlerig.procedure.emulated import sim_link
-from needlerig.procedure.journal import EXECUTED_NOTE, FINISH_NOTE, INSERT_NOTE, Journal
+from needlerig.procedure.journal import EXECUTED_NOTE, FINISH_NOTE, INSERT_NOTE, REFERENCE_NOTE, Journal
 from needlerig.procedure.machine import Firing, ProcedureMachine, StateChange
 from needlerig.procedure.motion import Motion, Segment
 from needlerig.procedure.report import PhaseTime, ProcedureReport, TargetResult
@@ -114,6 +114,8 @@ CALIBRATION_SKIP_DEPTH_MM = 2.0
 CALIBRATION_MIN_POINTS = 10
 #: a retraction must end at least this deep (mm): never past the port
 PORT_EPSILON_MM = 1e-6
+#: states in which the procedure holds targets (set_targets was fired)
+_HAS_TARGETS = frozenset({State.targeted, State.planned, State.aligned})
 #: the trigger the plan fires next from each rest state (at_target and calibrated depend on the plan)
 _NEXT_TRIGGER = {State.disconnected: "connect", State.idle: "setup", State.ready: "calibrate",
                  State.planned: "align", State.aligned: "insert", State.aligned_for_next: "insert",
@@ -363,6 +365,8 @@ class Procedure:
         found = rebuild(recovered, records, state=state, depth_mm=self._depth_now)
         self.radius_mm = found.radius_mm
         self.measurements = found.measurements
+        if found.plan is None and state in _HAS_TARGETS:
+            self.targets_mm = found.targets_mm or (tuple(self.settings.targets_mm) or None)
         if self.radius_mm is not None or recovered.plan:
             self.sensing.load_calibration()
         if found.plan is None:
@@ -672,7 +676,9 @@ class Procedure:
             self.placement = self.sim.place(plan.entry_mm[0], angle)
         self._port_mm = (plan.entry_mm[0], 0.0)
         self.sensing.take_reference()
-        self.sensing.save_reference(self._reference_path())
+        reference = self._reference_path()
+        self.sensing.save_reference(reference)
+        self._note(REFERENCE_NOTE, path=str(reference))  # a restart may measure against it
         self.sensing.save_plan(replace(plan, insertion_angle_deg=angle), "align_guide",
                                image=self.sensing.reference, guide_length_mm=ALIGN_GUIDE_MM)
         aimed = angle - plan.insertion_angle_deg

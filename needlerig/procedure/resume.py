@@ -25,7 +25,7 @@ from needlerig.errors import JournalError
 from needlerig.planner import Plan, Step
 from needlerig.planner.plan import Bevel
 from needlerig.procedure.closed_loop import BodyEstimate
-from needlerig.procedure.journal import EXECUTED_NOTE, FINISH_NOTE, INSERT_NOTE, Record
+from needlerig.procedure.journal import EXECUTED_NOTE, FINISH_NOTE, INSERT_NOTE, REFERENCE_NOTE, Record
 from needlerig.procedure.motion import Segment
 from needlerig.procedure.rig import INSERTION
 from needlerig.procedure.sensing import Measurement
@@ -76,6 +76,8 @@ class RecoveredState:
     measurements: tuple[Mapping[str, Any], ...] = ()  # since the last setup (entering ready)
     axes_moved_in_state: tuple[str, ...] = ()  # axes commanded since the last transition
     last_seq: int = 0
+    targets_mm: tuple[tuple[float, float], ...] | None = None  # the last set_targets' (None: configured)
+    reference_saved: bool = False  # the last alignment's needle-free frame was saved (REFERENCE_NOTE)
 
     @property
     def unconfirmed_axes(self) -> tuple[str, ...]:
@@ -101,6 +103,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
     measurements: list[Mapping[str, Any]] = []
     moved: list[str] = []
     last_seq = 0
+    targets: tuple[tuple[float, float], ...] | None = None
+    reference_saved = False
     for r in records:
         last_seq = r.seq
         kind = r.type
@@ -119,6 +123,14 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                 fault_reason = None
             if dest is State.ready:
                 measurements = []
+            if dest is State.targeted:  # new targets: any plan before them is void
+                given = (r.get("kwargs") or {}).get("targets_mm")
+                targets = None if given is None else tuple((float(x), float(y)) for x, y in given)
+                plan, next_step, in_progress = None, None, None
+            if dest is State.aligned:
+                reference_saved = False  # every alignment takes (and saves) a new reference frame
+        elif kind == "note" and r.get("text") == REFERENCE_NOTE:
+            reference_saved = True
         elif kind == "fault":
             if state is not State.fault:
                 previous, state = state, State.fault
@@ -153,7 +165,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                           fault_reason=fault_reason if state is State.fault else None, config_digest=digest,
                           axes=types.MappingProxyType(axes), plan=plan, next_step=next_step,
                           step_in_progress=in_progress, measurements=tuple(measurements),
-                          axes_moved_in_state=tuple(moved), last_seq=last_seq)
+                          axes_moved_in_state=tuple(moved), last_seq=last_seq, targets_mm=targets,
+                          reference_saved=reference_saved)
 
 
 
@@ -174,8 +187,10 @@ def interrupted_step(recovered: RecoveredState) -> tuple[int, str] | None:
     """(index into ``recovered.plan["steps"]``, op) of the plan step that a controller restart
     interrupted and the operator may continue: an insertion started and not done while
     ``inserting``, or done and not yet measured (``measuring``); a retraction started while
-    ``retracting``; a rotation started and not yet commanded while ``rotating`` (a commanded
-    one completes on its own: its completion moves nothing). None otherwise."""
+    ``retracting``; a rotation not yet commanded while ``rotating`` (started, or not even that:
+    the retraction before it ended, the machine entered ``rotating``, and the restart came before
+    the rotation step's record; a commanded one completes on its own: its completion moves
+    nothing). None otherwise."""
     state = recovered.state
     plan = recovered.plan
     steps = plan.get("steps") if hasattr(plan, "get") else None
@@ -190,6 +205,10 @@ def interrupted_step(recovered: RecoveredState) -> tuple[int, str] | None:
         op = "retract"
     elif state is State.rotating and "rotation" not in recovered.axes_moved_in_state:
         op = "rotate"
+        if index is None:  # the retraction was journaled done, the rotation not yet started
+            index = recovered.next_step
+        elif 0 <= index < len(steps) and steps[index].get("op") == "retract":
+            index += 1  # the retraction had ended (its completion brought the machine here)
     else:
         return None
     if index is None or not 0 <= index < len(steps):
@@ -216,6 +235,7 @@ class Rebuilt:
 
     radius_mm: float | None = None
     measurements: list[Measurement] = field(default_factory=list)
+    targets_mm: tuple[tuple[float, float], ...] | None = None  # None: procedure.targets_mm (or none set)
     plan: Plan | None = None
     executed: list[Step] = field(default_factory=list)
     executed_start_bevel: Bevel | None = None
@@ -254,6 +274,7 @@ def rebuild(recovered: RecoveredState, records: Iterable[Record] | None, *, stat
             out.measurements.append(Measurement.from_dict(m["values"]))
         except (KeyError, TypeError, ValueError, IndexError):
             _LOG.warning("journal measurement %r not restored", m.get("kind"))
+    out.targets_mm = recovered.targets_mm
     d = recovered.plan
     if d is None:
         return out
@@ -342,6 +363,9 @@ def _rest_of_retract(index: int, step: Step, after: list[Record], history: list[
     if cmd is None:
         return None
     to = float(cmd["target_units"])
+    if any(r.type == "note" and r.get("text") == EXECUTED_NOTE for r in recs):
+        # the move ended and was journaled as executed: nothing is left but its completion
+        return Resume(index, step, [], to, "its move was complete")
     seg = Segment("depth", to, step=step, start_mm=start_of_move(history, started.seq))
     return Resume(index, step, [seg], to, f"to depth {to:.3f} mm")
 

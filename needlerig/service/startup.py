@@ -300,7 +300,21 @@ def decide_start(recovered: RecoveredState, rig: Any, *, config_digest: str | No
             return StartDecision("stopping",
                                  f"{decision.reason}, but {why_not}: resumed in stopping (the operator "
                                  "decides: withdraw, jog or release)", **trusted)
+    back = _unfinished_rest_state(recovered, target)
+    if back is not None:
+        return StartDecision(back[0].value, f"{decision.reason}, but {back[1]}", **trusted)
     return StartDecision(target.value, decision.reason, complete_move=decision.last_move_complete, **trusted)
+
+
+def _unfinished_rest_state(recovered: RecoveredState, state: State) -> tuple[State, str] | None:
+    """The rest state to resume in instead of ``state`` when the phase that entered it had not
+    journaled what it made (the needle is outside in both): a plan, an alignment's reference frame."""
+    if state in (State.planned, State.aligned) and recovered.plan is None:
+        return State.targeted, "the plan was not journaled: resumed in targeted (plan again)"
+    if state is State.aligned and not recovered.reference_saved:
+        return State.planned, ("the alignment had not saved its reference frame: resumed in planned "
+                               "(align again)")
+    return None
 
 
 def _resume_at_rest(recovered: RecoveredState, rig: Any,

@@ -9,7 +9,7 @@ import pytest
 
 from needlerig.clock import FakeClock
 from needlerig.errors import GuardError, TmclTimeout
-from needlerig.procedure.journal import Journal, read_journal
+from needlerig.procedure.journal import REFERENCE_NOTE, Journal, read_journal
 from needlerig.procedure.machine import ProcedureMachine
 from needlerig.procedure.resume import recover
 from needlerig.procedure.states import State
@@ -91,6 +91,8 @@ def write(path: Path, *steps: tuple[str, Any]) -> Journal:
             axis, units = value
             u = INS if axis == "insertion" else ROT
             j.commanded(axis, u.to_usteps(units), units, u.name)
+        elif kind == "note":
+            j.note(value)
         elif kind == "conf":
             axis, units = value
             u = INS if axis == "insertion" else ROT
@@ -133,8 +135,20 @@ def test_at_target_agreeing_resumes_or_degrades(tmp_path: Path) -> None:
 
 
 def test_needle_outside_resumes_in_its_rest_state(tmp_path: Path) -> None:
-    d, _ = decide(tmp_path, TO_ALIGNED, ScriptedRig({"insertion": 0, "rotation": 0}))
+    aligned = TO_ALIGNED + [("note", REFERENCE_NOTE)]
+    d, _ = decide(tmp_path, aligned, ScriptedRig({"insertion": 0, "rotation": 0}))
     assert d.state == "aligned" and d.positions_trusted and not d.to_dict()["degraded"]
+
+
+def test_an_alignment_without_its_reference_frame_is_done_again(tmp_path: Path) -> None:
+    d, _ = decide(tmp_path, TO_ALIGNED, ScriptedRig({"insertion": 0, "rotation": 0}))
+    assert d.state == "planned" and "had not saved its reference frame" in d.reason
+
+
+def test_a_planned_state_without_its_plan_record_plans_again(tmp_path: Path) -> None:
+    planned = [step for step in TO_ALIGNED if step[0] != "plan"][:-1]  # no plan record, not aligned
+    d, _ = decide(tmp_path, planned, ScriptedRig({"insertion": 0, "rotation": 0}))
+    assert d.state == "targeted" and "the plan was not journaled" in d.reason
 
 
 def test_an_insertion_that_completed_while_down_resumes_at_rest_with_its_step_next(tmp_path: Path) -> None:

@@ -15,7 +15,7 @@ import pytest
 from needlerig.clock import FakeClock
 from needlerig.procedure.journal import FINISH_NOTE, INSERT_NOTE, Journal, read_journal
 from needlerig.procedure.procedure import Procedure
-from needlerig.procedure.resume import recover
+from needlerig.procedure.resume import interrupted_step, recover
 from needlerig.procedure.rig import Rig
 from needlerig.procedure.states import State
 from needlerig.protocol.bus import TmclBus
@@ -128,6 +128,11 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
         # right after the rotation step was journaled as started, before its move was commanded
         "rotate": ("journal", lambda r: (r.type == "step" and r["op"] == "rotate"
                                          and r["status"] == "started")),
+        # right after the retraction's move was journaled as executed (its step not yet done)
+        "retract-executed": ("journal", lambda r: (r.type == "note" and r.get("text") == "executed"
+                                                   and r["step"]["op"] == "retract")),
+        # right after the retraction's completion entered rotating (no rotation step record yet)
+        "into-rotating": ("journal", lambda r: r.type == "transition" and r["to"] == "rotating"),
     }
 
 
@@ -143,6 +148,8 @@ EXPECT = {
     "second-target": ("aligned_for_next", "insert", r"^to depth [\d.]+ mm$"),
     "retract": ("at_target", "retract", r"^to depth [\d.]+ mm$"),
     "rotate": ("at_target", "rotate", None),
+    "retract-executed": ("at_target", "retract", r"^its move was complete$"),
+    "into-rotating": ("at_target", "rotate", None),
 }
 
 
@@ -181,8 +188,8 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         recovered = recover(old.records)
         resume_state, trigger, left = EXPECT[point]
         assert recovered.state in (State.inserting, State.measuring, State.retracting, State.rotating)
-        k = recovered.step_in_progress if recovered.step_in_progress is not None else recovered.next_step - 1
-        assert recovered.plan["steps"][k]["op"] == trigger
+        k, op = interrupted_step(recovered)
+        assert recovered.plan["steps"][k]["op"] == op == trigger
 
         # --- the restart, as the daemon does it (build_service)
         journal = Journal.open(path)
@@ -225,7 +232,9 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         sent = [r for r in new if r.type == "commanded"]
         if point == "measuring":
             assert not sent  # the moves were complete: the insert only measured
-        elif point == "rotate":  # a fresh rotation by 180 deg
+        elif point == "retract-executed":  # the retraction is not moved again: the rotation follows
+            assert [r["axis"] for r in sent] == ["rotation"]
+        elif point in ("rotate", "into-rotating"):  # a fresh rotation by 180 deg
             assert sent[0]["axis"] == "rotation"
             assert abs(sent[0]["target_units"] - st["bevel_deg"]) == pytest.approx(180.0)
         else:  # the interrupted move again, with the same absolute target (never a relative one)
