@@ -214,6 +214,8 @@ class Procedure:
             return "plan"
         if s is State.at_target:
             return self.queue[0].op if self.queue else "withdraw"
+        if s is State.done and self.radius_mm is None:
+            return "calibrate"  # withdrawn from an interrupted calibration: calibrate again
         return None
 
     def trigger(self, name: str, **kwargs: Any) -> State:

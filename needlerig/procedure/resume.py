@@ -183,6 +183,18 @@ def start_of_move(records: list[Record], after_seq: int) -> float | None:
     return float(conf[-1]["position_units"]) if conf else None
 
 
+def rotation_step(recovered: RecoveredState) -> int | None:
+    """In ``rotating``: the index of the plan step after the retraction (the rotation, when the
+    plan turns there), whether or not its start was journaled; None if the journal cannot say."""
+    steps = recovered.plan.get("steps") if hasattr(recovered.plan, "get") else None
+    index = recovered.step_in_progress
+    if index is None:  # the retraction was journaled done, the next step not yet started
+        return recovered.next_step
+    if isinstance(steps, list) and 0 <= index < len(steps) and steps[index].get("op") == "retract":
+        return index + 1  # the retraction had ended (its completion brought the machine here)
+    return index
+
+
 def interrupted_step(recovered: RecoveredState) -> tuple[int, str] | None:
     """(index into ``recovered.plan["steps"]``, op) of the plan step that a controller restart
     interrupted and the operator may continue: an insertion started and not done while
@@ -205,10 +217,7 @@ def interrupted_step(recovered: RecoveredState) -> tuple[int, str] | None:
         op = "retract"
     elif state is State.rotating and "rotation" not in recovered.axes_moved_in_state:
         op = "rotate"
-        if index is None:  # the retraction was journaled done, the rotation not yet started
-            index = recovered.next_step
-        elif 0 <= index < len(steps) and steps[index].get("op") == "retract":
-            index += 1  # the retraction had ended (its completion brought the machine here)
+        index = rotation_step(recovered)
     else:
         return None
     if index is None or not 0 <= index < len(steps):
@@ -418,4 +427,4 @@ def _rest_of_insert(index: int, step: Step, after: list[Record], history: list[R
 
 
 __all__ = ["RESUMABLE_STATES", "AxisState", "Rebuilt", "RecoveredState", "Resume", "interrupted_step",
-           "rebuild", "recover", "start_of_move"]
+           "rebuild", "recover", "rotation_step", "start_of_move"]

@@ -29,7 +29,7 @@ from typing import Any, Literal
 
 from needlerig.clock import MonotonicClock
 from needlerig.errors import RigError
-from needlerig.procedure.resume import RecoveredState, interrupted_step
+from needlerig.procedure.resume import RecoveredState, interrupted_step, rotation_step
 from needlerig.procedure.states import MOTION_STATES, REST_STATES, State
 
 __all__ = ["RecoveryDecision", "StartDecision", "check_against_drives", "decide_start"]
@@ -337,6 +337,14 @@ def _resume_at_rest(recovered: RecoveredState, rig: Any,
                                         (axis.confirmed_usteps is not None and
                                          abs(actual - axis.confirmed_usteps) <= tol)):
             return None  # stopped between the confirmed position and the target: the operator decides
+    if recovered.state is State.rotating and "rotation" not in recovered.axes_moved_in_state:
+        index = rotation_step(recovered)
+        steps = recovered.plan.get("steps", []) if recovered.plan is not None else []
+        if index is not None and 0 <= index < len(steps) and steps[index].get("op") != "rotate":
+            # the plan retracts without flipping: what the rotating phase would do is nothing
+            return ("aligned_for_next", f"the daemon stopped after the retraction before step {index}, "
+                    f"with no rotation planned there: resumed in aligned_for_next, step {index} "
+                    f"({steps[index].get('op')}) next", None)
     found = interrupted_step(recovered)
     if found is not None and found[1] != "insert":
         index, op = found

@@ -84,7 +84,7 @@ def write(path: Path, *steps: tuple[str, Any]) -> Journal:
             j.confirmed("insertion", 0, 0.0, "mm")
             j.confirmed("rotation", 0, 0.0, "deg")
         elif kind == "plan":
-            j.plan(PLAN, first_step=0)
+            j.plan(value or PLAN, first_step=0)
         elif kind == "step":
             j.step(value[0], value[1], value[2])
         elif kind == "cmd":
@@ -384,3 +384,22 @@ def test_an_old_fault_with_agreeing_drives_stays_fault_with_trusted_positions(tm
     other.mkdir()
     d, _ = decide(other, steps, ScriptedRig({"insertion": 0, "rotation": 0}, markers=False))
     assert d.state == "fault" and d.position_lost and not d.positions_trusted
+
+
+NO_FLIP = {"steps": [{"op": "insert", "length_mm": 40.0, "target": 1}, {"op": "retract", "length_mm": 10.0},
+                     {"op": "insert", "length_mm": 15.0, "target": 2}]}
+
+
+@pytest.mark.parametrize("retract_done", [False, True])
+def test_after_a_retraction_with_no_flip_planned_the_insert_is_next(tmp_path: Path, retract_done) -> None:
+    steps = [s for s in TO_ALIGNED if s[0] != "plan"] + [("plan", NO_FLIP)]
+    steps += [("to", ("insert", State.inserting)), ("step", (0, "insert", "started")),
+              ("cmd", ("insertion", 40.0)), ("conf", ("insertion", 40.0)),
+              ("to", ("reached", State.measuring)), ("step", (0, "insert", "done")),
+              ("to", ("measured", State.at_target)), ("to", ("retract", State.retracting)),
+              ("step", (1, "retract", "started")), ("cmd", ("insertion", 30.0)),
+              ("conf", ("insertion", 30.0)), ("to", ("reached", State.rotating))]
+    if retract_done:
+        steps.append(("step", (1, "retract", "done")))
+    d, _ = decide(tmp_path, steps, ScriptedRig({"insertion": mm(30.0), "rotation": 0}))
+    assert d.state == "aligned_for_next" and "no rotation planned there" in d.reason, d.reason
