@@ -78,6 +78,7 @@ class RecoveredState:
     last_seq: int = 0
     targets_mm: tuple[tuple[float, float], ...] | None = None  # the last set_targets' (None: configured)
     reference_saved: bool = False  # the last alignment's needle-free frame was saved (REFERENCE_NOTE)
+    radius_mm: float | None = None  # from the last calibration that reached ``calibrated``
 
     @property
     def unconfirmed_axes(self) -> tuple[str, ...]:
@@ -105,6 +106,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
     last_seq = 0
     targets: tuple[tuple[float, float], ...] | None = None
     reference_saved = False
+    radius: float | None = None
+    measured_radius: float | None = None  # of the calibration in progress
     for r in records:
         last_seq = r.seq
         kind = r.type
@@ -129,6 +132,10 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                 plan, next_step, in_progress = None, None, None
             if dest is State.aligned:
                 reference_saved = False  # every alignment takes (and saves) a new reference frame
+            if dest is State.calibrating:  # a new calibration replaces the radius (if it finishes)
+                radius = measured_radius = None
+            elif dest is State.calibrated and source is State.calibrating:
+                radius = measured_radius  # an interrupted calibration's radius is not taken
         elif kind == "note" and r.get("text") == REFERENCE_NOTE:
             reference_saved = True
         elif kind == "fault":
@@ -151,6 +158,9 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                                              confirmed_units=float(r["position_units"]), pending_usteps=())
         elif kind == "measurement":
             measurements.append(types.MappingProxyType(dict(r.fields)))
+            fit = r["values"].get("fit") if r["kind"] == "calibration" else None
+            if isinstance(fit, dict) and "radius_mm" in fit:
+                measured_radius = float(fit["radius_mm"])
         elif kind == "plan":
             plan = r["plan"]
             next_step, in_progress = r["first_step"], None
@@ -166,7 +176,7 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                           axes=types.MappingProxyType(axes), plan=plan, next_step=next_step,
                           step_in_progress=in_progress, measurements=tuple(measurements),
                           axes_moved_in_state=tuple(moved), last_seq=last_seq, targets_mm=targets,
-                          reference_saved=reference_saved)
+                          reference_saved=reference_saved, radius_mm=radius)
 
 
 
@@ -272,12 +282,7 @@ def rebuild(recovered: RecoveredState, records: Iterable[Record] | None, *, stat
     at_target) that step stays at the head of the queue and its trigger runs only what is left of
     it -- the same absolute targets (a move already made is a move to where the axis is), the
     mid-course measurement if it had not been taken, the rest of the finish -- then measures."""
-    out = Rebuilt()
-    for m in recovered.measurements:
-        if m.get("kind") == "calibration" and isinstance(m.get("values"), dict):
-            fit = m["values"].get("fit") or {}
-            if "radius_mm" in fit:
-                out.radius_mm = float(fit["radius_mm"])
+    out = Rebuilt(radius_mm=recovered.radius_mm)
     for m in recovered.measurements:
         try:
             out.measurements.append(Measurement.from_dict(m["values"]))

@@ -620,14 +620,11 @@ def operate(rig: Rigged, result: PointResult, killer: Killer | None) -> dict[str
             for _ in range(MAX_TRIGGERS):
                 observe(rig, st, result)
                 name = st.get("next_trigger")
-                if (result.redo_calibration and st["state"] == "done" and not name
-                        and "calibrate" in op.request("triggers")["triggers"]):
-                    name = "calibrate"  # what the start decision asked for, though not offered
+                if st["state"] == "fault" or not name:
+                    return st  # done offers nothing more (or calibrate, after an interrupted calibration)
+                if st["state"] == "done" and result.redo_calibration:
                     result.redo_calibration = False
-                    result.notes.append("calibrated again in done, as the start decision said "
-                                        "(next_trigger offered nothing)")
-                elif st["state"] in ("done", "fault") or not name:
-                    return st
+                    result.notes.append("calibrated again in done, as the start decision said")
                 result.triggers.append(name)
                 if name == "set_targets":
                     st = fire(op, name, targets_mm=[list(t) for t in SWEEP_TARGETS_MM])
