@@ -33,6 +33,7 @@ from needlerig.errors import ControlError
 from needlerig.service.protocol import ErrorCode
 from needlerig.service.server import ControlServer, ServerLimits
 from tests.hil.test_daemon_fakes import FakeRigService
+from tests.support.as_user import connect_as
 
 TOKEN = "admission-token-0123456789"
 REPO = Path(__file__).resolve().parents[2]
@@ -384,33 +385,8 @@ def test_the_limit_is_counted_per_tcp_address(short_dir: Path) -> None:
 
 
 def _status_as(uid: int, path: Path) -> str:
-    """Fork, drop to ``uid``, send a status request; the child reports the reply."""
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child
-        os.close(r)
-        try:
-            os.setgroups([])
-            os.setgid(uid)
-            os.setuid(uid)
-            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            s.settimeout(2.0)
-            try:
-                s.connect(str(path))
-                s.sendall(b'{"cmd": "status"}\n')
-                result = s.recv(65536).decode(errors="replace")
-            except OSError as exc:
-                result = f"oserror:{exc}"
-            os.write(w, result.encode())
-        finally:
-            os._exit(0)
-    os.close(w)
-    data = b""
-    while chunk := os.read(r, 65536):
-        data += chunk
-    os.close(r)
-    os.waitpid(pid, 0)
-    return data.decode()
+    """As ``uid``, send a status request; the reply."""
+    return connect_as(uid, path, send=b'{"cmd": "status"}\n').removeprefix("reply:")
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to run a child as another uid")

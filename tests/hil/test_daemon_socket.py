@@ -23,6 +23,7 @@ from needlerig.procedure.states import State
 from needlerig.service.protocol import MAX_LINE_BYTES, ErrorCode
 from needlerig.service.server import ControlServer, ServerLimits, bind_unix_socket
 from tests.hil.test_daemon_fakes import FakeRigService, walk_to_aligned
+from tests.support.as_user import connect_as
 
 FAST = ServerLimits(line_timeout_s=0.3, send_timeout_s=0.5, respond_within_s=2.0, progress_period_s=0.05)
 
@@ -116,35 +117,7 @@ def test_stale_socket_is_replaced_live_one_and_plain_file_refused(short_dir: Pat
 
 
 def _connect_as(uid: int, path: Path) -> str:
-    """Fork, drop to ``uid`` (no setuid bit involved), try the socket; the child reports what happened."""
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child
-        os.close(r)
-        try:
-            os.setgroups([])
-            os.setgid(uid)
-            os.setuid(uid)
-            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            s.settimeout(2.0)
-            try:
-                s.connect(str(path))
-                reply = s.recv(65536)  # a refused peer is told why at once, before it sends anything
-                result = "reply:" + reply.decode(errors="replace")
-            except PermissionError:
-                result = "permission-denied"
-            except OSError as exc:
-                result = f"oserror:{exc.errno}"
-            os.write(w, result.encode())
-        finally:
-            os._exit(0)
-    os.close(w)
-    data = b""
-    while chunk := os.read(r, 65536):
-        data += chunk
-    os.close(r)
-    os.waitpid(pid, 0)
-    return data.decode()
+    return connect_as(uid, path)
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to run a child as another uid")
