@@ -78,11 +78,10 @@ class Correction:
         self.settings = settings
         self.say = say
 
-    def constraints(self, min_turn_depth_mm: float | None = ...) -> Constraints:  # type: ignore[assignment]
+    def constraints(self) -> Constraints:
         s = self.settings
-        depth = s.min_turn_depth_mm if min_turn_depth_mm is ... else min_turn_depth_mm
         return Constraints(entry_range_mm=tuple(s.entry_range_mm), max_depth_mm=s.max_depth_mm,
-                           min_turn_depth_mm=depth)
+                           min_turn_depth_mm=s.min_turn_depth_mm)
 
     # ------------------------------------------------------------------ before the needle moves
     def initial_plan(self, targets_mm: list[tuple[float, float]], radius_mm: float, *,
@@ -153,7 +152,8 @@ class Correction:
             except PlanError:
                 # turning points may have moved towards the surface on the real body: allow them
                 # down to RELAXED_TURN_DEPTH_MM (still inside the tissue) before giving up
-                relaxed = self.constraints(min(RELAXED_TURN_DEPTH_MM, self.settings.min_turn_depth_mm or 0.0))
+                shallowest = min(RELAXED_TURN_DEPTH_MM, self.settings.min_turn_depth_mm or 0.0)
+                relaxed = replace(self.constraints(), min_turn_depth_mm=shallowest)
                 steps, _ = replan_or_extend(args, remaining, relaxed)
                 self.say(f"  re-plan: turning point allowed down to y = {relaxed.min_turn_depth_mm:g} mm")
             corr = self.settings.correction

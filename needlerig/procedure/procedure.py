@@ -690,11 +690,8 @@ class Procedure:
 
     def _take_resume(self) -> Resume | None:
         """The rest of an interrupted step if it is the queue's next step (it is used up)."""
-        resume, self._resume = self._resume, None
-        if (resume is not None and resume.index == self._step_index and self.queue
-                and self.queue[0] == resume.step):
-            return resume
-        return None
+        resume, self._resume = self._resuming_next(), None
+        return resume
 
     def on_enter_inserting(self, firing: Firing) -> None:
         assert self.plan is not None

@@ -16,14 +16,11 @@ import json
 import math
 import os
 import resource
-import shutil
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -37,15 +34,6 @@ from tests.support.as_user import connect_as
 
 TOKEN = "admission-token-0123456789"
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture
-def short_dir() -> Iterator[Path]:
-    d = Path(tempfile.mkdtemp(prefix="nradm", dir="/tmp"))  # AF_UNIX paths are limited to 108 bytes
-    try:
-        yield d
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
 
 
 @pytest.fixture

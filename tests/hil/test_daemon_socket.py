@@ -7,10 +7,8 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import socket
 import stat
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,15 +24,6 @@ from tests.hil.test_daemon_fakes import FakeRigService, walk_to_aligned
 from tests.support.as_user import connect_as
 
 FAST = ServerLimits(line_timeout_s=0.3, send_timeout_s=0.5, respond_within_s=2.0, progress_period_s=0.05)
-
-
-@pytest.fixture
-def short_dir() -> Iterator[Path]:
-    d = Path(tempfile.mkdtemp(prefix="nrsock", dir="/tmp"))  # AF_UNIX paths are limited to 108 bytes
-    try:
-        yield d
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
 
 
 @pytest.fixture
