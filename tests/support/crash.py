@@ -574,6 +574,8 @@ def plan_problem(recovered: RecoveredState, records: list[Record], st: dict[str,
     starts = set()
     if recovered.step_in_progress is not None:
         starts.add(recovered.step_in_progress)
+        if recovered.state is State.rotating:
+            starts.add(recovered.step_in_progress + 1)  # the retraction had ended: the next step is next
     if recovered.next_step is not None:
         starts.add(recovered.next_step)
         if recovered.state is State.measuring and recovered.step_in_progress is None:
