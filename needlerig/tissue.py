@@ -57,10 +57,48 @@ def target_problem(targets_mm: Any, phantom: PhantomConfig, *,
     return None
 
 
+@dataclass(frozen=True)
+class ObstacleConfig:
+    """One region of the tissue a needle must not touch, in the tissue frame (mm): a ``circle``
+    ``(x, y, r)`` or a simple ``polygon`` ``((x1, y1), (x2, y2), ...)`` (>= 3 vertices), exactly
+    one of them. The YAML form is ``{circle: [x, y, r]}`` or ``{polygon: [[x, y], ...]}``: the same
+    for the procedure's obstacles (``procedure.obstacles``) and the emulator's inclusions
+    (``sim.inclusions``)."""
+
+    circle: tuple[float, float, float] | None = None
+    polygon: tuple[tuple[float, float], ...] | None = None
+
+    def __post_init__(self) -> None:
+        if (self.circle is None) == (self.polygon is None):
+            raise ValueError("an obstacle is either {circle: [x, y, r]} or {polygon: [[x, y], ...]}")
+        if self.circle is not None:
+            x, y, r = self.circle
+            if not all(math.isfinite(v) for v in (x, y, r)) or not r > 0:
+                raise ValueError(f"circle {list(self.circle)}: the centre must be finite and r > 0")
+        else:
+            pts = self.polygon or ()
+            if len(pts) < 3:
+                raise ValueError(f"a polygon needs at least 3 vertices, got {len(pts)}")
+            if not all(math.isfinite(v) for p in pts for v in p):
+                raise ValueError(f"polygon {[list(p) for p in pts]}: vertices must be finite")
+
+    def to_dict(self) -> dict[str, Any]:
+        if self.circle is not None:
+            return {"circle": list(self.circle)}
+        return {"polygon": [list(p) for p in self.polygon or ()]}
+
+    def describe(self) -> str:
+        """Short text: ``circle (x, y) r R`` or ``polygon of N vertices``."""
+        if self.circle is not None:
+            x, y, r = self.circle
+            return f"circle ({x:g}, {y:g}) r {r:g} mm"
+        return f"polygon of {len(self.polygon or ())} vertices"
+
+
 def _pairs(targets: Any) -> Iterable[Any]:
     if targets is None or isinstance(targets, (str, bytes)):
         raise TypeError("not a sequence of pairs")
     return list(targets)
 
 
-__all__ = ["PhantomConfig", "target_problem"]
+__all__ = ["ObstacleConfig", "PhantomConfig", "target_problem"]

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from needlerig.config import from_mapping, load_yaml
-from needlerig.tissue import PhantomConfig
+from needlerig.tissue import ObstacleConfig, PhantomConfig
 
 _FIRMWARE = re.compile(r"^\d{4}V\d{3}$")
 
@@ -169,6 +169,7 @@ class NeedleConfig:
     initial_angle_deg: float = 90.0
     sample_step_mm: float = 0.25
     sample_step_deg: float = 2.0
+    diameter_mm: float = 0.71  # a contact with an inclusion is the centre line within half of it
     seed: int = 7
 
     def __post_init__(self) -> None:
@@ -177,7 +178,7 @@ class NeedleConfig:
         if self.insertion_sign not in (1, -1):
             raise ValueError(f"insertion_sign must be 1 or -1, got {self.insertion_sign}")
         for name in ("insertion_mm_per_ustep", "rotation_deg_per_ustep", "noise_bin_mm",
-                     "sample_step_mm", "sample_step_deg"):
+                     "sample_step_mm", "sample_step_deg", "diameter_mm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("placement_sigma_x_mm", "placement_sigma_angle_deg", "curvature_noise_rel"):
@@ -239,6 +240,9 @@ class SimConfig:
     phantom: PhantomConfig = field(default_factory=PhantomConfig)
     needle: NeedleConfig = field(default_factory=NeedleConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
+    #: inclusions in the gel that the needle must not touch (the camera shows them; the needle
+    #: records every contact, see NeedleSim.contacts); same form as procedure.obstacles
+    inclusions: tuple[ObstacleConfig, ...] = ()
 
     def __post_init__(self) -> None:
         addresses = {m.address for m in self.bus.modules}

@@ -28,6 +28,7 @@ import numpy as np
 from needlerig.clock import Clock
 from needlerig.errors import NotReadyError
 from needlerig.sim_firmware.config import NeedleConfig, PhantomConfig
+from needlerig.tissue import ObstacleConfig
 
 _EPS = 1e-9
 _NOISE_BINS = 4096
@@ -73,6 +74,7 @@ class NeedleTruth:
     blocked_mm: float = 0.0  # axis travel not turned into insertion (needle against the wall)
     cut_mm: float = 0.0  # total length of tissue cut (damage)
     branches_mm: tuple[np.ndarray, ...] = field(default=(), repr=False)  # abandoned channels
+    contacts: tuple["Contact", ...] = ()  # every time the needle touched an inclusion
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -84,7 +86,49 @@ class NeedleTruth:
             "curvature_per_mm": self.curvature_per_mm, "at_boundary": self.at_boundary,
             "blocked_mm": self.blocked_mm, "cut_mm": self.cut_mm,
             "branches_mm": [b.tolist() for b in self.branches_mm],
+            "contacts": [c.to_dict() for c in self.contacts],
         }
+
+
+@dataclass(frozen=True)
+class Contact:
+    """The needle touched inclusion ``inclusion`` (index in ``sim.inclusions``): the first point of
+    its centre line within half its diameter of the inclusion, at insertion depth ``depth_mm``."""
+
+    inclusion: int
+    point_mm: tuple[float, float]
+    depth_mm: float
+    time_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"inclusion": self.inclusion, "point_mm": list(self.point_mm), "depth_mm": self.depth_mm,
+                "time_s": self.time_s}
+
+
+#: arc length between the points where a newly cut piece of track is checked against inclusions
+CONTACT_STEP_MM = 0.02
+
+
+def inclusion_distance_mm(inclusion: ObstacleConfig, points_mm: np.ndarray) -> np.ndarray:
+    """Signed distance (mm) from each point (N, 2) to the inclusion: negative inside."""
+    p = np.asarray(points_mm, dtype=float).reshape(-1, 2)
+    if inclusion.circle is not None:
+        cx, cy, r = inclusion.circle
+        return np.hypot(p[:, 0] - cx, p[:, 1] - cy) - r
+    v = np.asarray(inclusion.polygon, dtype=float)
+    a, b = v, np.roll(v, -1, axis=0)
+    ab = b - a  # (M, 2)
+    ap = p[:, None, :] - a[None, :, :]  # (N, M, 2)
+    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-300), 0.0, 1.0)
+    d = np.hypot(*(ap - t[..., None] * ab).transpose(2, 0, 1)).min(axis=1)
+    # even-odd rule: a ray towards +x crosses the edges whose y span holds the point
+    ya, yb = a[None, :, 1], b[None, :, 1]
+    py = p[:, None, 1]
+    spans = (ya > py) != (yb > py)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = a[None, :, 0] + (py - ya) * ab[None, :, 0] / (yb - ya)
+    inside = (spans & (p[:, None, 0] < x_cross)).sum(axis=1) % 2 == 1
+    return np.where(inside, -d, d)
 
 
 def arc_point(x: float, y: float, heading_rad: float, kappa: float, ds: float) -> tuple[float, float, float]:
@@ -164,8 +208,11 @@ class NeedleSim:
     """The simulated needle; thread-safe through ``lock`` (share the bus lock)."""
 
     def __init__(self, config: NeedleConfig, phantom: PhantomConfig, insertion_axis: AxisSource,
-                 rotation_axis: AxisSource, clock: Clock, lock: threading.RLock | None = None) -> None:
+                 rotation_axis: AxisSource, clock: Clock, lock: threading.RLock | None = None,
+                 inclusions: tuple[ObstacleConfig, ...] = ()) -> None:
         self.config = config
+        self.inclusions = tuple(inclusions)
+        self.contacts: list[Contact] = []  # over the whole run, across placements
         self.phantom = phantom
         self.insertion_axis = insertion_axis
         self.rotation_axis = rotation_axis
@@ -208,6 +255,7 @@ class NeedleSim:
             self._cut_mm = 0.0
             self._s_tip = 0.0
             self._wall = False
+            self._touching: set[int] = set()  # inclusions the tip is within reach of now
             self._depth_ref = self.insertion_axis.physical_usteps(now)
             self._t = now
             self._depth = 0.0
@@ -285,11 +333,40 @@ class NeedleSim:
                 seg_end = self._boundary_length(x0, y0, h0, k, self._s_tip, seg_end)
                 self._wall = True
             if seg_end > self._s_tip:
+                if self.inclusions:
+                    self._check_contacts(x0, y0, h0, k, self._s_tip, seg_end)
                 tr.extend(seg_end, k_nom, k, b, bin_mm)
                 self._cut_mm += seg_end - self._s_tip
                 self._s_tip = seg_end
             if self._wall:
                 return
+
+    def _check_contacts(self, x0: float, y0: float, h0: float, k: float, s0: float, s1: float) -> None:
+        """Record a :class:`Contact` for each inclusion the newly cut track ``s0..s1`` comes within
+        half the needle's diameter of, once per approach (leaving and touching again is a new one)."""
+        n = max(1, int(math.ceil((s1 - s0) / CONTACT_STEP_MM)))
+        ds = np.linspace(0.0, s1 - s0, n + 1)[1:]
+        if abs(k) < 1e-12:
+            pts = np.column_stack([x0 + ds * math.cos(h0), y0 + ds * math.sin(h0)])
+        else:
+            h1 = h0 + k * ds
+            pts = np.column_stack([x0 + (np.sin(h1) - math.sin(h0)) / k,
+                                   y0 + (math.cos(h0) - np.cos(h1)) / k])
+        reach = 0.5 * self.config.diameter_mm
+        for i, inc in enumerate(self.inclusions):
+            near = inclusion_distance_mm(inc, pts) <= reach
+            if not near.any():
+                self._touching.discard(i)
+                continue
+            was = i in self._touching
+            starts = np.flatnonzero(near & ~np.concatenate([[was], near[:-1]]))
+            for j in starts:
+                self.contacts.append(Contact(i, (float(pts[j, 0]), float(pts[j, 1])), float(s0 + ds[j]),
+                                             self.clock.now()))
+            if near[-1]:
+                self._touching.add(i)
+            else:
+                self._touching.discard(i)
 
     def _inside(self, x: float, y: float) -> bool:
         p = self.phantom
@@ -322,7 +399,7 @@ class NeedleSim:
                 planned_angle_deg=pl.planned_angle_deg, depth_mm=self._depth, inserted_mm=self._s_tip,
                 bevel_deg=self._bevel_deg, curvature_per_mm=self.nominal_curvature(self._bevel_deg),
                 at_boundary=at_wall, blocked_mm=blocked, cut_mm=self._cut_mm,
-                branches_mm=tuple(self._branches),
+                branches_mm=tuple(self._branches), contacts=tuple(self.contacts),
             )
 
     def body_mm(self) -> np.ndarray:

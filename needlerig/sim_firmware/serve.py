@@ -136,7 +136,8 @@ class SimRig:
         self.bus = EmulatedBus(self.modules, self.config.bus, self.config.faults, lock=self.lock)
         nc = self.config.needle
         self.needle = NeedleSim(nc, self.config.phantom, self.bus.module(nc.insertion_address),
-                                self.bus.module(nc.rotation_address), self.clock, lock=self.lock)
+                                self.bus.module(nc.rotation_address), self.clock, lock=self.lock,
+                                inclusions=self.config.inclusions)
         self.bus.add_observer(self.needle.update)
         self._camera = None
         self.url = ""
