@@ -28,7 +28,7 @@ from typing import Any, Literal
 from needlerig.config import from_mapping, load_yaml
 from needlerig.errors import ConfigError
 from needlerig.protocol.drive import AxisMotion, AxisUnits
-from needlerig.tissue import PhantomConfig, target_problem
+from needlerig.tissue import ObstacleConfig, PhantomConfig, target_problem
 
 Point = tuple[float, float]
 
@@ -272,6 +272,9 @@ class ProcedureSection:
     stop_timeout_s: float = 5.0
     settle_s: float = 0.0
     correction: CorrectionSection = field(default_factory=CorrectionSection)
+    obstacles: tuple[ObstacleConfig, ...] = ()
+    clearance_mm: float = 1.0
+    plan_radius_tolerance_pct: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("nominal_radius_mm", "calibration_depth_mm", "max_depth_mm", "tolerance_mm", "poll_s",
@@ -289,6 +292,11 @@ class ProcedureSection:
             raise ValueError(f"entry_range_mm must be (low, high) with low < high, got {self.entry_range_mm}")
         if self.settle_s < 0:
             raise ValueError(f"settle_s must be >= 0, got {self.settle_s}")
+        if not (math.isfinite(self.clearance_mm) and self.clearance_mm >= 0):
+            raise ValueError(f"clearance_mm must be >= 0, got {self.clearance_mm}")
+        if not (math.isfinite(self.plan_radius_tolerance_pct) and 0 <= self.plan_radius_tolerance_pct < 50):
+            raise ValueError(f"plan_radius_tolerance_pct must be within 0..50, got "
+                             f"{self.plan_radius_tolerance_pct}")
 
 
 @dataclass(frozen=True)
