@@ -1,17 +1,58 @@
-"""Simulated camera: 640x480 BGR uint8 frames of the phantom seen from above.
+"""Simulated camera: 640x480 BGR uint8 frames of the phantom as a real camera sees it.
 
-Pose (tissue mm -> image px): u = u0 + (x cos r - y sin r) / s, v = v0 + (x sin r + y cos r) / s
-with s = ``mm_per_px`` (0.4265 by default), (u0, v0) = ``origin_px`` (20, 40) and r =
-``rotation_deg``. The picture: gel with texture and an illumination gradient, the air
-above the surface and the container walls darker, the needle body as a dark anti-aliased
-line ``needle_width_mm`` wide, the sheath at the port, optional target markers, and seeded
-Gaussian sensor noise per frame.
+The picture: gel with texture and an illumination gradient, the air above the surface and the
+container walls darker, coloured beads in the gel at the targets, the needle body as a dark
+anti-aliased line ``needle_width_mm`` wide, the sheath at the port, optionally a calibration
+checkerboard on top, a slow illumination drift and a per-frame flicker, and seeded Gaussian
+sensor noise per frame. Everything is rendered directly in the true image through the true
+projection (no resampling): regions and beads by back-projecting pixels (supersampled for the
+beads and the board), lines by projecting their points.
+
+3D conventions (all truth; the controller is never told any of it):
+
+* Tissue frame (x, y, z) mm: x along the surface, y into the tissue (DESIGN.md), z the height
+  above the phantom plane towards the camera (the phantom plane is z = 0). This frame is
+  left-handed; OpenCV's right-handed *world* frame is W = (x, y, -z).
+* Camera frame (OpenCV): X along image u, Y along image v, Z forward (the optical axis, away
+  from the camera). Image px: u right, v down, pixel centres at integers.
+* Nominal pose (``CameraConfig``): s = ``mm_per_px``, r = ``rotation_deg``, (u0, v0) =
+  ``origin_px``: u = u0 + (x cos r - y sin r) / s, v = v0 + (x sin r + y cos r) / s on the
+  plane. With no tilt and no distortion (``config.ideal``) this affine map is the projection,
+  exactly (the old ideal camera).
+* The pinhole camera otherwise: principal point c = ((W-1)/2, (H-1)/2) (the image centre, as
+  OpenCV's calibrateCamera assumes by default), focal length f = ``distance_mm`` / s px (square
+  pixels, no skew). The optical axis meets the plane at Q = s Rot(-r) (c - origin_px), the plane
+  point the nominal pose puts at the image centre, and the camera centre is at ``distance_mm``
+  from Q along it. World -> camera: P_c = R (W - C) with R = Rz(r) T^T, T = Rx(tilt_x) Ry(tilt_y)
+  (right-handed rotations about W's x and y axes: the optical axis in W is T e3, so tilt_x > 0
+  puts the camera on the +y side of Q looking back towards -y, tilt_y > 0 on the -x side), and
+  C = Q - distance_mm T e3. Then x' = X/Z, y' = Y/Z, r2 = x'^2 + y'^2,
+  d = 1 + k1 r2 + k2 r2^2, u = f x' d + c_u, v = f y' d + c_v: exactly cv2.projectPoints with
+  :meth:`SimCamera.opencv_model` (dist = (k1, k2, 0, 0)). ``mm_per_px`` is the true scale at
+  the image centre across the tilt (along the tilt it is mm_per_px / cos(tilt), +0.06% at 2 deg).
+* Beads: a bead is a sphere of ``bead_diameter_mm`` embedded in the gel, seen as a disc on the
+  plane about its true centre (tissue mm, in ``targets_mm``) with radially symmetric shading
+  (a darker rim, a soft highlight in the middle). The truth is the centre in tissue mm; its image
+  is ``mm_to_px(centre)``. (Under the homography a circle images as an ellipse whose centre is
+  not exactly the projected centre; for a 0.75 mm radius at 500 mm the difference is ~1e-5 px.)
+* The board (``place_board``): inner corner (column i, row j) is at board-frame point
+  b = (i square_mm, j square_mm, 0). Pose {"x_mm", "y_mm", "z_mm" (0), "angle_deg" (0),
+  "tilt_x_deg" (0), "tilt_y_deg" (0)}: q = Ry(tilt_y) Rx(tilt_x) b with Rx(t) (bx, by, bz) =
+  (bx, by cos t - bz sin t, by sin t + bz cos t) (tilt_x > 0 lifts the board's +y side
+  towards the camera) and Ry(t) (bx, by, bz) = (bx cos t - bz sin t, by, bx sin t + bz cos t)
+  (tilt_y > 0 lifts its +x side); then tissue (x, y) = (x_mm, y_mm) + Rot(angle_deg) (q_x, q_y)
+  (Rot counter-clockwise, x -> y) and z = z_mm + q_z. For z = 0 and no tilt: tissue (x, y) =
+  (x_mm, y_mm) + Rot(angle_deg) (b_x, b_y). The board is 10 x 7 squares for (9, 6) inner
+  corners (dark where floor(bx/s) + floor(by/s) is even, so the square at b in (-s, 0)^2 is
+  dark) plus a white margin of one square, opaque, drawn over everything (dark ~40, light ~220
+  grey before the illumination).
 """
 from __future__ import annotations
 
 import math
 import threading
 from dataclasses import replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -24,7 +65,50 @@ AIR_BGR = np.array([70.0, 72.0, 76.0], dtype=np.float32)
 WALL_BGR = np.array([120.0, 128.0, 132.0], dtype=np.float32)
 NEEDLE_BGR = np.array([38.0, 36.0, 34.0], dtype=np.float32)
 SHEATH_BGR = np.array([150.0, 150.0, 156.0], dtype=np.float32)
-TARGET_BGR = np.array([40.0, 40.0, 190.0], dtype=np.float32)
+BEAD_BGR = np.array([40.0, 40.0, 190.0], dtype=np.float32)
+TARGET_BGR = BEAD_BGR  # the old name
+BOARD_DARK = 40.0
+BOARD_LIGHT = 220.0
+#: the keys of a board pose and their defaults (None: required)
+BOARD_POSE_KEYS: dict[str, float | None] = {"x_mm": None, "y_mm": None, "z_mm": 0.0, "angle_deg": 0.0,
+                                            "tilt_x_deg": 0.0, "tilt_y_deg": 0.0}
+_UNDISTORT_ITERATIONS = 60
+
+
+def board_pose(pose: dict[str, Any]) -> dict[str, float]:
+    """A board pose with its defaults filled in; ValueError names a missing, unknown or bad value."""
+    if not isinstance(pose, dict):
+        raise ValueError(f"a board pose must be a JSON object, got {pose!r}")
+    unknown = sorted(set(pose) - set(BOARD_POSE_KEYS))
+    if unknown:
+        raise ValueError(f"unknown board pose key {unknown[0]!r} (known: {', '.join(BOARD_POSE_KEYS)})")
+    out: dict[str, float] = {}
+    for key, default in BOARD_POSE_KEYS.items():
+        v = pose.get(key, default)
+        if v is None:
+            raise ValueError(f"board pose needs {key!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"board pose {key} must be a finite number, got {v!r}")
+        out[key] = float(v)
+    for key in ("tilt_x_deg", "tilt_y_deg"):
+        if abs(out[key]) > 60.0:
+            raise ValueError(f"board pose {key} must be within -60..60, got {out[key]}")
+    return out
+
+
+def _rx(t: float) -> np.ndarray:
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(t: float) -> np.ndarray:
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rz(t: float) -> np.ndarray:
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class SimCamera:
@@ -35,37 +119,211 @@ class SimCamera:
         self.needle = needle
         self.phantom = phantom or needle.phantom
         self.clock = needle.clock
-        r = math.radians(config.rotation_deg)
-        s = config.mm_per_px
-        #: 2x3 affine tissue mm -> px
-        self.affine = np.array([[math.cos(r) / s, -math.sin(r) / s, config.origin_px[0]],
-                                [math.sin(r) / s, math.cos(r) / s, config.origin_px[1]]])
-        self._inverse = cv2.invertAffineTransform(self.affine)
+        self._set_projection(config)
         self._rng = np.random.default_rng(config.seed)
+        self._flicker_rng = np.random.default_rng([config.seed, 1])
+        phases = np.random.default_rng([config.seed, 2]).uniform(0.0, 2.0 * math.pi, size=2)
+        self._drift_phases = (float(phases[0]), float(phases[1]))
+        h, w = config.height_px, config.width_px
+        vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+        gx, gy = uu / w - 0.5, vv / h - 0.5
+        g = config.illumination_gradient
+        #: the static illumination (gradient and vignette), multiplies the scene
+        self._light = (1.0 + g * (0.7 * gx - 0.5 * gy) - 0.25 * g * (gx**2 + gy**2) * 4).astype(np.float32)
+        self._drift_x = (2.0 * gx).astype(np.float32)  # -1..1 across the image
+        self._tissue_grid: np.ndarray | None = None
+        self._board_pose: dict[str, float] | None = None
+        self._board_layer: tuple[np.ndarray, np.ndarray, int, int] | None = None
         self._background = self._render_background()
         self._sheath_key: object = None
         self._render_lock = threading.Lock()
         self._with_sheath = self._background
         self.frames = 0
+        self.last_gain = 1.0  # the flicker gain of the last frame (1 without flicker)
 
     # ------------------------------------------------------------------ pose
+    def _set_projection(self, c: CameraConfig) -> None:
+        r = math.radians(c.rotation_deg)
+        s = c.mm_per_px
+        #: 2x3 affine tissue mm -> px of the nominal pose (the whole projection when ``ideal``)
+        self.affine = np.array([[math.cos(r) / s, -math.sin(r) / s, c.origin_px[0]],
+                                [math.sin(r) / s, math.cos(r) / s, c.origin_px[1]]])
+        self._inverse = cv2.invertAffineTransform(self.affine)
+        self.ideal = c.ideal
+        self.principal_px = np.array([(c.width_px - 1) / 2.0, (c.height_px - 1) / 2.0])
+        self.focal_px = c.distance_mm / s
+        q = self._inverse[:, :2] @ self.principal_px + self._inverse[:, 2]
+        tilt = _rx(math.radians(c.tilt_x_deg)) @ _ry(math.radians(c.tilt_y_deg))
+        #: world (x, y, -z) -> camera rotation, the camera centre in world, and t = -R C
+        self.rotation = _rz(r) @ tilt.T
+        self.centre_w = np.array([q[0], q[1], 0.0]) - c.distance_mm * tilt[:, 2]
+        self.translation = -self.rotation @ self.centre_w
+        self.look_at_mm = q
+
+    def opencv_model(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(camera matrix K 3x3, dist (k1, k2, 0, 0), rvec 3, tvec 3) of the true camera, with
+        object points in the world frame (x, y, -z): cv2.projectPoints reproduces ``world_to_px``
+        (truth, for tests)."""
+        c = self.config
+        k = np.array([[self.focal_px, 0.0, self.principal_px[0]], [0.0, self.focal_px, self.principal_px[1]],
+                      [0.0, 0.0, 1.0]])
+        rvec, _ = cv2.Rodrigues(self.rotation)
+        return k, np.array([c.k1, c.k2, 0.0, 0.0]), rvec.ravel(), self.translation.copy()
+
+    def world_to_px(self, points_xyz: np.ndarray) -> np.ndarray:
+        """Tissue (x, y, z) mm (z towards the camera) -> image (u, v) px through the true camera
+        (pinhole and lens, even when ``ideal``); accepts (3,) or (N, 3)."""
+        p = np.asarray(points_xyz, dtype=float)
+        flat = p.reshape(-1, 3) * np.array([1.0, 1.0, -1.0])
+        pc = flat @ self.rotation.T + self.translation
+        xn = pc[:, :2] / pc[:, 2:3]
+        r2 = (xn * xn).sum(axis=1, keepdims=True)
+        d = 1.0 + self.config.k1 * r2 + self.config.k2 * r2 * r2
+        uv = self.focal_px * xn * d + self.principal_px
+        return uv.reshape(p.shape[:-1] + (2,))
+
+    def _rays(self, points_px: np.ndarray) -> np.ndarray:
+        """Image px (N, 2) -> unit-z ray directions in the world frame (N, 3) (lens undone by iteration)."""
+        c = self.config
+        xd = (points_px - self.principal_px) / self.focal_px
+        xn = xd.copy()
+        for _ in range(_UNDISTORT_ITERATIONS):
+            r2 = (xn * xn).sum(axis=1, keepdims=True)
+            new = xd / (1.0 + c.k1 * r2 + c.k2 * r2 * r2)
+            done = float(np.abs(new - xn).max(initial=0.0)) < 1e-15
+            xn = new
+            if done:
+                break
+        return np.hstack([xn, np.ones((len(xn), 1))]) @ self.rotation  # R^T (x', y', 1)
+
+    def _hit_plane(self, points_px: np.ndarray, origin_w: np.ndarray, normal_w: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """World points where the rays through ``points_px`` meet a plane, and whether in front."""
+        d = self._rays(points_px)
+        denom = d @ normal_w
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = ((origin_w - self.centre_w) @ normal_w) / denom
+        return self.centre_w + lam[:, None] * d, lam > 0
+
     def mm_to_px(self, points_mm: np.ndarray | tuple[float, float]) -> np.ndarray:
-        """Tissue (x, y) mm -> image (u, v) px; accepts (2,) or (N, 2)."""
+        """Tissue (x, y) mm on the phantom plane -> image (u, v) px (true); accepts (2,) or (N, 2)."""
         p = np.asarray(points_mm, dtype=float)
-        return p @ self.affine[:, :2].T + self.affine[:, 2]
+        if self.ideal:
+            return p @ self.affine[:, :2].T + self.affine[:, 2]
+        return self.world_to_px(np.concatenate([p, np.zeros(p.shape[:-1] + (1,))], axis=-1))
 
     def px_to_mm(self, points_px: np.ndarray | tuple[float, float]) -> np.ndarray:
-        """Image (u, v) px -> tissue (x, y) mm; accepts (2,) or (N, 2)."""
+        """Image (u, v) px -> tissue (x, y) mm on the phantom plane (true); accepts (2,) or (N, 2)."""
         p = np.asarray(points_px, dtype=float)
-        return p @ self._inverse[:, :2].T + self._inverse[:, 2]
+        if self.ideal:
+            return p @ self._inverse[:, :2].T + self._inverse[:, 2]
+        hit, _ = self._hit_plane(p.reshape(-1, 2), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+        return hit[:, :2].reshape(p.shape)
+
+    # ----------------------------------------------------------------- board
+    @property
+    def board_pose(self) -> dict[str, float] | None:
+        """The calibration board's pose (all six keys), or None when no board is in the scene."""
+        return None if self._board_pose is None else dict(self._board_pose)
+
+    def board_frame(self, pose: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """(origin (3,), axes 3x3 with columns e_x, e_y, e_z) of a board pose in tissue (x, y, z) mm."""
+        q = board_pose(pose)
+        a = math.radians(q["angle_deg"])
+        tx, ty = math.radians(q["tilt_x_deg"]), math.radians(q["tilt_y_deg"])
+        # in the tissue frame (z towards the camera): Rx lifts +y, Ry lifts +x (see the module doc)
+        rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(tx), -math.sin(tx)], [0.0, math.sin(tx), math.cos(tx)]])
+        ry = np.array([[math.cos(ty), 0.0, -math.sin(ty)], [0.0, 1.0, 0.0], [math.sin(ty), 0.0, math.cos(ty)]])
+        rot = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        return np.array([q["x_mm"], q["y_mm"], q["z_mm"]]), rot @ ry @ rx
+
+    def board_points_xyz(self, pose: dict[str, Any], board_xy: np.ndarray) -> np.ndarray:
+        """Board-frame points (N, 2) mm -> tissue (x, y, z) mm for a board pose."""
+        origin, axes = self.board_frame(pose)
+        b = np.asarray(board_xy, dtype=float).reshape(-1, 2)
+        return origin + b @ axes[:, :2].T
+
+    def board_corners_mm(self, pose: dict[str, Any] | None = None) -> np.ndarray:
+        """The inner corners in tissue (x, y, z) mm, (cols*rows, 3), row j major then column i
+        (corner (i, j) at index j * cols + i: the order of ``np.mgrid`` object points)."""
+        pose = pose if pose is not None else self._board_pose
+        if pose is None:
+            raise ValueError("no board in the scene")
+        nx, ny = self.config.board.inner_corners
+        jj, ii = np.mgrid[0:ny, 0:nx]
+        b = np.stack([ii.ravel(), jj.ravel()], axis=1) * self.config.board.square_mm
+        return self.board_points_xyz(pose, b)
+
+    def board_corners_px(self, pose: dict[str, Any] | None = None) -> np.ndarray:
+        """The inner corners' true image positions (cols*rows, 2), in :meth:`board_corners_mm`'s order."""
+        return self.world_to_px(self.board_corners_mm(pose))
+
+    def place_board(self, pose: dict[str, Any] | None) -> dict[str, float] | None:
+        """Lay the calibration board in the scene at ``pose`` (None removes it); returns the pose
+        with its defaults. ValueError names a bad pose (nothing changes then)."""
+        if pose is None:
+            with self._render_lock:
+                self._board_pose, self._board_layer = None, None
+            return None
+        q = board_pose(pose)
+        layer = self._render_board(q)
+        with self._render_lock:
+            self._board_pose, self._board_layer = q, layer
+        return dict(q)
+
+    def _render_board(self, pose: dict[str, float]) -> tuple[np.ndarray, np.ndarray, int, int] | None:
+        """(coverage HxW, premultiplied lit grey HxW, u0, v0) of the board over its bounding box."""
+        c = self.config
+        nx, ny = c.board.inner_corners
+        sq = c.board.square_mm
+        lo_x, hi_x, lo_y, hi_y = -2.0 * sq, (nx + 1) * sq, -2.0 * sq, (ny + 1) * sq
+        origin, axes = self.board_frame(pose)
+        if self.config.distance_mm - (origin[2] + np.abs(axes[2, :2]).sum() * max(hi_x - lo_x, hi_y - lo_y)) < 1.0:
+            raise ValueError(f"board pose z_mm {pose['z_mm']} puts the board at or behind the camera")
+        t = np.linspace(0.0, 1.0, 41)
+        edge = np.concatenate([np.stack([lo_x + t * (hi_x - lo_x), np.full_like(t, lo_y)], 1),
+                               np.stack([lo_x + t * (hi_x - lo_x), np.full_like(t, hi_y)], 1),
+                               np.stack([np.full_like(t, lo_x), lo_y + t * (hi_y - lo_y)], 1),
+                               np.stack([np.full_like(t, hi_x), lo_y + t * (hi_y - lo_y)], 1)])
+        outline = self.world_to_px(self.board_points_xyz(pose, edge))
+        u0 = int(max(0, math.floor(outline[:, 0].min()) - 2))
+        v0 = int(max(0, math.floor(outline[:, 1].min()) - 2))
+        u1 = int(min(c.width_px, math.ceil(outline[:, 0].max()) + 3))
+        v1 = int(min(c.height_px, math.ceil(outline[:, 1].max()) + 3))
+        if u1 <= u0 or v1 <= v0:
+            return None  # entirely out of view
+        ss = c.supersample
+        offs = (np.arange(ss) + 0.5) / ss - 0.5
+        vs = (np.arange(v0, v1)[:, None] + offs[None, :]).ravel()
+        us = (np.arange(u0, u1)[:, None] + offs[None, :]).ravel()
+        vv, uu = np.meshgrid(vs, us, indexing="ij")
+        flip = np.array([1.0, 1.0, -1.0])
+        hit, front = self._hit_plane(np.stack([uu.ravel(), vv.ravel()], 1), origin * flip, axes[:, 2] * flip)
+        rel = (hit - origin * flip) * flip  # back to tissue (x, y, z)
+        bx, by = rel @ axes[:, 0], rel @ axes[:, 1]
+        on = front & (bx >= lo_x) & (bx <= hi_x) & (by >= lo_y) & (by <= hi_y)
+        squares = (bx >= -sq) & (bx <= nx * sq) & (by >= -sq) & (by <= ny * sq)
+        dark = squares & ((np.floor(bx / sq) + np.floor(by / sq)) % 2 == 0)
+        grey = np.where(dark, BOARD_DARK, BOARD_LIGHT) * on
+        shape = (v1 - v0, ss, u1 - u0, ss)
+        cov = on.reshape(shape).mean(axis=(1, 3)).astype(np.float32)
+        value = grey.reshape(shape).mean(axis=(1, 3)).astype(np.float32) * self._light[v0:v1, u0:u1]
+        return cov, value, u0, v0
 
     # ------------------------------------------------------------- rendering
+    def _tissue_of_pixels(self) -> np.ndarray:
+        """Tissue (x, y) mm of every pixel centre, HxWx2 (cached)."""
+        if self._tissue_grid is None:
+            c = self.config
+            vv, uu = np.mgrid[0:c.height_px, 0:c.width_px].astype(np.float32)
+            pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
+            self._tissue_grid = self.px_to_mm(pts).reshape(c.height_px, c.width_px, 2)
+        return self._tissue_grid
+
     def _render_background(self) -> np.ndarray:
         c, ph = self.config, self.phantom
         h, w = c.height_px, c.width_px
-        vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
-        pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
-        xy = self.px_to_mm(pts).reshape(h, w, 2)
+        xy = self._tissue_of_pixels()
         x, y = xy[..., 0], xy[..., 1]
         inside = (y >= 0) & (y <= ph.depth_mm) & (x >= ph.xmin_mm) & (x <= ph.xmax_mm)
         below = y > ph.depth_mm
@@ -82,16 +340,47 @@ class SimCamera:
         fine /= max(float(fine.std()), 1e-6)
         texture = (0.8 * coarse + 0.4 * fine) * c.texture_sigma
         img += (texture * inside)[..., None]
-        # illumination: a linear gradient across the image and a soft vignette
-        gx = (uu / w - 0.5)
-        gy = (vv / h - 0.5)
-        light = (1.0 + c.illumination_gradient * (0.7 * gx - 0.5 * gy)
-                 - 0.25 * c.illumination_gradient * (gx**2 + gy**2) * 4)
-        img *= light[..., None]
         if c.show_targets:
-            for tx, ty in c.targets_mm:
-                self._draw_disc(img, (tx, ty), c.target_radius_mm, TARGET_BGR)
+            for bead in c.targets_mm:
+                self._draw_bead(img, bead)
+        img *= self._light[..., None]
         return img
+
+    def beads_mm(self) -> list[tuple[float, float]]:
+        """The true bead centres (tissue mm) in the scene (none when ``show_targets`` is off)."""
+        c = self.config
+        return [(float(x), float(y)) for x, y in c.targets_mm] if c.show_targets else []
+
+    def _draw_bead(self, img: np.ndarray, center_mm: tuple[float, float]) -> None:
+        """A bead: a disc about ``center_mm`` with a darker rim and a soft central highlight,
+        rendered by back-projecting 8x8 samples per pixel (radially symmetric about the centre)."""
+        c = self.config
+        radius = 0.5 * c.bead_diameter_mm
+        centre = np.asarray(center_mm, dtype=float)
+        uv = self.mm_to_px(centre)
+        reach = 1.3 * radius / c.mm_per_px + 2.0
+        u0, v0 = int(math.floor(uv[0] - reach)), int(math.floor(uv[1] - reach))
+        u1, v1 = int(math.ceil(uv[0] + reach)) + 1, int(math.ceil(uv[1] + reach)) + 1
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, c.width_px), min(v1, c.height_px)
+        if u1 <= u0 or v1 <= v0:
+            return
+        ss = 8
+        offs = (np.arange(ss) + 0.5) / ss - 0.5
+        vs = (np.arange(v0, v1)[:, None] + offs[None, :]).ravel()
+        us = (np.arange(u0, u1)[:, None] + offs[None, :]).ravel()
+        vv, uu = np.meshgrid(vs, us, indexing="ij")
+        mm = self.px_to_mm(np.stack([uu.ravel(), vv.ravel()], 1))
+        rho2 = ((mm - centre) ** 2).sum(axis=1) / radius**2
+        on = rho2 < 1.0
+        shade = 0.6 + 0.4 * np.sqrt(np.clip(1.0 - rho2, 0.0, 1.0))
+        highlight = 45.0 * np.exp(-rho2 / 0.12)
+        colour = (shade[:, None] * BEAD_BGR[None, :] + highlight[:, None]) * on[:, None]
+        shape = (v1 - v0, ss, u1 - u0, ss)
+        cov = on.reshape(shape).mean(axis=(1, 3)).astype(np.float32)
+        col = colour.reshape(shape + (3,)).mean(axis=(1, 3)).astype(np.float32)
+        region = img[v0:v1, u0:u1]
+        region *= (1.0 - cov)[..., None]
+        region += col
 
     def _mask(self, draw, bbox_px: tuple[float, float, float, float]) -> tuple[np.ndarray, int, int] | None:
         """Anti-aliased coverage in [0, 1] of shapes drawn by ``draw(canvas, to_canvas)``."""
@@ -122,19 +411,6 @@ class SimCamera:
         region *= (1.0 - cov)[..., None]
         region += cov[..., None] * color
 
-    def _draw_disc(self, img: np.ndarray, center_mm: tuple[float, float], radius_mm: float,
-                   color: np.ndarray) -> None:
-        c = self.config
-        uv = self.mm_to_px(center_mm)
-        r_px = radius_mm / c.mm_per_px
-        ss = c.supersample
-
-        def draw(canvas, to_canvas):
-            cc = to_canvas(uv[None, :])[0]
-            cv2.circle(canvas, (int(cc[0]), int(cc[1])), int(round(r_px * ss * 16)), 255, -1, cv2.LINE_8, 4)
-
-        self._blend(img, self._mask(draw, (uv[0] - r_px, uv[1] - r_px, uv[0] + r_px, uv[1] + r_px)), color)
-
     def _draw_polyline(self, img: np.ndarray, pts_mm: np.ndarray, width_mm: float, color: np.ndarray) -> None:
         if len(pts_mm) < 2:
             return
@@ -150,7 +426,7 @@ class SimCamera:
         self._blend(img, self._mask(draw, bbox), color)
 
     def set_targets(self, targets_mm: list[tuple[float, float]] | tuple[tuple[float, float], ...]) -> None:
-        """Replace the target markers drawn in the gel (tissue mm); re-renders the background."""
+        """Replace the beads in the gel (tissue mm); re-renders the background."""
         pts = tuple((float(x), float(y)) for x, y in targets_mm)
         with self._render_lock:
             self.config = replace(self.config, targets_mm=pts)
@@ -165,19 +441,47 @@ class SimCamera:
             direction = np.array([math.cos(a), math.sin(a)])
             entry = np.array([entry_x_mm, 0.0])
             back = entry - self.config.sheath_length_mm * direction
-            self._draw_polyline(img, np.stack([back, entry - 0.3 * direction]), self.config.sheath_width_mm,
-                                SHEATH_BGR)
+            sheath = np.linspace(back, entry - 0.3 * direction, 2 if self.ideal else 25)
+            self._draw_polyline(img, sheath, self.config.sheath_width_mm, SHEATH_BGR)
             self._with_sheath = img
             self._sheath_key = key
         return self._with_sheath
 
-    def render(self, body_mm: np.ndarray, entry_x_mm: float, angle_deg: float) -> np.ndarray:
-        """One frame (BGR uint8) with the needle body ``body_mm`` (N, 2) and the port's sheath."""
+    def illumination(self, time_s: float) -> np.ndarray | None:
+        """The slow drift's gain (HxW float32) at ``time_s`` on the simulation clock, None without drift.
+        |gain - 1| <= ``illumination_drift`` everywhere: a global part and a part across the image."""
+        a = self.config.illumination_drift
+        if a == 0:
+            return None
+        w = 2.0 * math.pi * time_s / self.config.illumination_drift_period_s
+        p1, p2 = self._drift_phases
+        glob = 0.6 * a * math.sin(w + p1)
+        across = 0.4 * a * math.sin(0.61 * w + p2)
+        return (1.0 + glob) + across * self._drift_x
+
+    def render(self, body_mm: np.ndarray, entry_x_mm: float, angle_deg: float, time_s: float = 0.0) -> np.ndarray:
+        """One frame (BGR uint8) with the needle body ``body_mm`` (N, 2), the port's sheath, the
+        board if placed and the light at ``time_s``."""
         c = self.config
         img = self._sheath_background(entry_x_mm, angle_deg).copy()
         # thick lines get round caps: end the drawn centre line half a width short of the
         # tip so that the visible needle ends at the true tip
         self._draw_polyline(img, _trim_end(body_mm, 0.5 * c.needle_width_mm), c.needle_width_mm, NEEDLE_BGR)
+        if self._board_layer is not None:
+            cov, value, u0, v0 = self._board_layer
+            h, w = cov.shape
+            region = img[v0:v0 + h, u0:u0 + w]
+            region *= (1.0 - cov)[..., None]
+            region += value[..., None]
+        gain = self.illumination(time_s)
+        flick = 1.0
+        if c.flicker > 0:
+            flick = 1.0 + float(self._flicker_rng.uniform(-c.flicker, c.flicker))
+        self.last_gain = flick
+        if gain is not None:
+            img *= (gain * np.float32(flick))[..., None]
+        elif flick != 1.0:
+            img *= np.float32(flick)
         if c.noise_sigma > 0:
             img += self._rng.standard_normal(img.shape, dtype=np.float32) * np.float32(c.noise_sigma)
         np.clip(img, 0.0, 255.0, out=img)
@@ -192,7 +496,7 @@ class SimCamera:
             body = self.needle.body_mm()
             placement = self.needle.placement
         with self._render_lock:
-            return self.render(body, placement.entry_x_mm, placement.angle_deg), t
+            return self.render(body, placement.entry_x_mm, placement.angle_deg, t), t
 
 
 def _trim_end(pts_mm: np.ndarray, length_mm: float) -> np.ndarray:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -189,12 +189,51 @@ class NeedleConfig:
 
 
 @dataclass(frozen=True)
-class CameraConfig:
-    """The simulated camera looking down on the phantom.
+class BoardConfig:
+    """The calibration checkerboard the operator can lay in the scene (``POST /board``).
 
-    Pose: tissue point (0, 0) is at pixel ``origin_px`` (u, v); x maps to +u and y to +v,
-    then rotated by ``rotation_deg`` (counter-clockwise in the image as seen on screen is
-    negative here: u = u0 + (x cos r - y sin r) / s, v = v0 + (x sin r + y cos r) / s).
+    ``inner_corners`` (columns, rows) of inner corners, ``square_mm`` the side of a square: (9, 6)
+    inner corners = 10 x 7 squares, with a white margin of one square all round. Its pose is
+    given at run time (see :mod:`needlerig.sim_firmware.camera`).
+    """
+
+    inner_corners: tuple[int, int] = (9, 6)
+    square_mm: float = 10.0
+
+    def __post_init__(self) -> None:
+        if len(self.inner_corners) != 2 or min(self.inner_corners) < 2:
+            raise ValueError(f"inner_corners must be two counts >= 2, got {list(self.inner_corners)}")
+        if not (math.isfinite(self.square_mm) and self.square_mm > 0):
+            raise ValueError(f"square_mm must be > 0, got {self.square_mm}")
+
+
+#: the realistic, imperfect camera of the demo's defaults (issue 11); see camera_with_errors
+REALISTIC_TILT_DEG = 2.0
+REALISTIC_ROTATION_DEG = 0.7
+REALISTIC_K1 = -0.05
+REALISTIC_SCALE_ERROR_PCT = 1.5
+REALISTIC_ILLUMINATION_DRIFT = 0.03
+REALISTIC_FLICKER = 0.004
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The simulated camera looking down on the phantom (its true projection: the controller
+    never reads it).
+
+    The nominal pose: tissue point (0, 0) is at pixel ``origin_px`` (u, v); x maps to +u and y to
+    +v, then rotated by ``rotation_deg`` (u = u0 + (x cos r - y sin r) / s, v = v0 + (x sin r +
+    y cos r) / s, s = ``mm_per_px``). With ``tilt_x_deg`` = ``tilt_y_deg`` = ``k1`` = ``k2`` = 0
+    this is the whole projection (an exact affine map). Otherwise the camera is a pinhole at
+    ``distance_mm`` from the phantom plane along its optical axis, looking at the plane point that
+    the nominal pose puts at the image centre, tilted about the tissue x and y axes, with focal
+    length ``distance_mm / mm_per_px`` px and OpenCV's radial distortion (k1, k2) about the image
+    centre; see :mod:`needlerig.sim_firmware.camera` for the exact model.
+
+    Beads: ``targets_mm`` are coloured beads of ``bead_diameter_mm`` in the gel, drawn when
+    ``show_targets``. Light: ``illumination_drift`` is the relative amplitude of a slow gain
+    drift (period ``illumination_drift_period_s`` on the simulation clock), ``flicker`` the
+    relative amplitude of a per-frame gain (uniform in 1 +- flicker), both seeded by ``seed``.
     """
 
     width_px: int = 640
@@ -202,15 +241,24 @@ class CameraConfig:
     mm_per_px: float = 0.4265
     origin_px: tuple[float, float] = (20.0, 40.0)
     rotation_deg: float = 0.0
+    tilt_x_deg: float = 0.0
+    tilt_y_deg: float = 0.0
+    k1: float = 0.0
+    k2: float = 0.0
+    distance_mm: float = 500.0
     needle_width_mm: float = 0.71
     sheath_length_mm: float = 12.0
     sheath_width_mm: float = 2.4
     noise_sigma: float = 2.0
     texture_sigma: float = 6.0
     illumination_gradient: float = 0.18
+    illumination_drift: float = 0.0
+    illumination_drift_period_s: float = 240.0
+    flicker: float = 0.0
     show_targets: bool = True
     targets_mm: tuple[tuple[float, float], ...] = ()
-    target_radius_mm: float = 1.0
+    bead_diameter_mm: float = 1.5
+    board: BoardConfig = field(default_factory=BoardConfig)
     supersample: int = 4
     seed: int = 3
 
@@ -218,15 +266,69 @@ class CameraConfig:
         if self.width_px < 16 or self.height_px < 16:
             raise ValueError(f"image size must be at least 16x16 px, got {self.width_px}x{self.height_px}")
         for name in ("mm_per_px", "needle_width_mm", "sheath_length_mm", "sheath_width_mm",
-                     "target_radius_mm"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                     "bead_diameter_mm", "distance_mm", "illumination_drift_period_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v}")
         if self.noise_sigma < 0 or self.texture_sigma < 0:
             raise ValueError("noise_sigma and texture_sigma must be >= 0")
+        for name in ("illumination_drift", "flicker"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 0.3):
+                raise ValueError(f"{name} must be within 0..0.3, got {v}")
         if not 1 <= self.supersample <= 8:
             raise ValueError(f"supersample must be 1..8, got {self.supersample}")
         if not math.isfinite(self.rotation_deg) or abs(self.rotation_deg) > 45:
             raise ValueError(f"rotation_deg must be within -45..45, got {self.rotation_deg}")
+        for name in ("tilt_x_deg", "tilt_y_deg"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or abs(v) > 30:
+                raise ValueError(f"{name} must be within -30..30, got {v}")
+        for name in ("k1", "k2"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or abs(v) > 1.0:
+                raise ValueError(f"{name} must be within -1..1, got {v}")
+
+    @property
+    def ideal(self) -> bool:
+        """True when the projection is the exact affine map (no tilt, no lens distortion)."""
+        return self.tilt_x_deg == 0 and self.tilt_y_deg == 0 and self.k1 == 0 and self.k2 == 0
+
+
+def camera_with_errors(camera: CameraConfig, tilt_deg: float = REALISTIC_TILT_DEG,
+                       rotation_deg: float = REALISTIC_ROTATION_DEG, k1: float = REALISTIC_K1,
+                       scale_error_pct: float = REALISTIC_SCALE_ERROR_PCT, *,
+                       illumination_drift: float | None = None, flicker: float | None = None) -> CameraConfig:
+    """``camera`` made imperfect as the demo's ``--camera-*`` flags ask (defaults: the realistic camera).
+
+    ``tilt_deg`` (``--camera-tilt-deg``): the camera's tilt from overhead, split over the two
+    axes as tilt_x = tilt_deg * cos 30 deg, tilt_y = tilt_deg * sin 30 deg (a tilt about a
+    skew axis, so that both axes are exercised; the total tilt is ``tilt_deg``).
+    ``rotation_deg`` (``--camera-rotation-deg``): added to the camera's ``rotation_deg``.
+    ``k1`` (``--camera-k1``): replaces the radial distortion k1 (k2 is kept). ``scale_error_pct``
+    (``--camera-scale-error``): the true mm/px is this many percent above ``camera.mm_per_px``
+    (the nominal). ``illumination_drift``/``flicker``: None keeps the camera's. All zero on the
+    ideal camera of sim.yaml = that camera unchanged. ValueError names a value out of range.
+    """
+    for name, v in (("tilt_deg", tilt_deg), ("rotation_deg", rotation_deg), ("k1", k1),
+                    ("scale_error_pct", scale_error_pct)):
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be a finite number, got {v}")
+    if not -50.0 < scale_error_pct < 100.0:
+        raise ValueError(f"scale_error_pct must be within -50..100, got {scale_error_pct}")
+    skew = math.radians(30.0)
+    changes: dict[str, Any] = {
+        "tilt_x_deg": camera.tilt_x_deg + tilt_deg * math.cos(skew),
+        "tilt_y_deg": camera.tilt_y_deg + tilt_deg * math.sin(skew),
+        "rotation_deg": camera.rotation_deg + rotation_deg,
+        "k1": k1,
+        "mm_per_px": camera.mm_per_px * (1.0 + scale_error_pct / 100.0),
+    }
+    if illumination_drift is not None:
+        changes["illumination_drift"] = illumination_drift
+    if flicker is not None:
+        changes["flicker"] = flicker
+    return replace(camera, **changes)
 
 
 @dataclass(frozen=True)
