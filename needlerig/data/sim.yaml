@@ -48,16 +48,39 @@ sim:
     initial_entry_x_mm: 100.0
     initial_angle_deg: 90.0
     seed: 7
-  camera:
+  camera:                  # the TRUE camera (the controller never reads it); model: sim_firmware/camera.py
     width_px: 640
     height_px: 480
-    mm_per_px: 0.4265
-    origin_px: [20.0, 40.0]
+    # The projection below is the IDEAL camera (an exact affine map), which the controller's
+    # camera.calibration copies until its camera-calibration phase lands. The realistic camera
+    # of `needlerig demo`'s defaults is sim_firmware.config.camera_with_errors(camera, 2.0, 0.7,
+    # -0.05, 1.5), i.e.:
+    #   mm_per_px: 0.43289750    # +1.5% above the nominal 0.4265
+    #   rotation_deg: 0.7
+    #   tilt_x_deg: 1.7320508    # 2.0 deg about a skew axis (2 cos 30, 2 sin 30)
+    #   tilt_y_deg: 1.0
+    #   k1: -0.05
+    #   illumination_drift: 0.03 # realistic light; 0 = steady
+    #   flicker: 0.004
+    mm_per_px: 0.4265        # true scale at the image centre
+    origin_px: [20.0, 40.0]  # where the nominal pose puts tissue (0, 0)
     rotation_deg: 0.0
+    tilt_x_deg: 0.0          # camera tilt about the tissue x axis (about y: tilt_y_deg)
+    tilt_y_deg: 0.0
+    k1: 0.0                  # OpenCV radial distortion about the image centre
+    k2: 0.0
+    distance_mm: 500.0       # camera to phantom plane along the optical axis
     needle_width_mm: 0.71
     noise_sigma: 2.0
-    show_targets: true
+    illumination_drift: 0.0  # relative amplitude of a slow drift over illumination_drift_period_s
+    illumination_drift_period_s: 240.0
+    flicker: 0.0             # per-frame gain within 1 +- flicker
+    show_targets: true       # beads in the gel at targets_mm
     targets_mm: [[80.0, 40.0], [120.0, 60.0]]
+    bead_diameter_mm: 1.5
+    board:                   # the calibration checkerboard (POST /board places it)
+      inner_corners: [9, 6]  # columns, rows of inner corners: 10 x 7 squares + a one-square margin
+      square_mm: 10.0
     seed: 3
 
 # ---- the rig sections (controller): the same rig as examples/rig.yaml, on the emulator ----

@@ -2,7 +2,10 @@
 
 The emulated rig stands in for the operator's hands (placing the needle at the port at align)
 and knows the truth (where the tip really is, for reports). A procedure talks to it through a
-*link* with ``place(entry_x_mm, angle_deg) -> dict`` and ``true_tip_mm() -> (x, y)``:
+*link* with ``place(entry_x_mm, angle_deg) -> dict``, ``place_board(pose | None) -> dict | None``
+(the operator lays the calibration checkerboard in the scene at a pose, or takes it away; the
+pose's keys and meaning: :mod:`needlerig.sim_firmware.camera`; ValueError names a bad pose),
+and for reports and tests only ``true_tip_mm() -> (x, y)`` and ``true_beads_mm() -> [(x, y)]``:
 :class:`InProcessLink` around a :class:`needlerig.sim_firmware.SimRig` in this process (it
 also offers its ``camera``), :class:`HttpSimLink` for one in another process (``needlerig
 sim-firmware --camera-http``; config ``camera.place_url``). :func:`start_on_emulator` starts the
@@ -12,6 +15,7 @@ package is imported only here, and only when one is started.
 from __future__ import annotations
 
 import json
+import urllib.error
 import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -35,20 +39,45 @@ class HttpSimLink:
             self.base = self.base[: -len("/place")]
         self.timeout_s = timeout_s
 
-    def place(self, entry_x_mm: float, angle_deg: float) -> dict[str, Any]:
-        body = json.dumps({"entry_x_mm": entry_x_mm, "angle_deg": angle_deg}).encode()
-        req = urllib.request.Request(self.base + "/place", body, {"Content-Type": "application/json"})
+    def _post(self, path: str, obj: Any) -> Any:
+        req = urllib.request.Request(self.base + path, json.dumps(obj).encode(),
+                                     {"Content-Type": "application/json"})
         with urllib.request.urlopen(req, timeout=self.timeout_s) as r:
             return json.loads(r.read())
 
-    def true_tip_mm(self) -> tuple[float, float]:
+    def _truth(self) -> dict[str, Any]:
         with urllib.request.urlopen(self.base + "/truth", timeout=self.timeout_s) as r:
-            tip = json.loads(r.read())["needle"]["tip_mm"]
+            return json.loads(r.read())
+
+    def place(self, entry_x_mm: float, angle_deg: float) -> dict[str, Any]:
+        return self._post("/place", {"entry_x_mm": entry_x_mm, "angle_deg": angle_deg})
+
+    def place_board(self, pose: dict[str, Any] | None) -> dict[str, float] | None:
+        """POST /board; a pose the emulator refuses (400) is a ValueError with its message, as in process."""
+        try:
+            return self._post("/board", {"pose": pose})["pose"]
+        except urllib.error.HTTPError as exc:
+            if exc.code != 400:
+                raise
+            try:
+                message = json.loads(exc.read()).get("error", str(exc))
+            except ValueError:
+                message = str(exc)
+            raise ValueError(message.removeprefix("bad board request: ")) from None
+
+    def true_tip_mm(self) -> tuple[float, float]:
+        tip = self._truth()["needle"]["tip_mm"]
         return float(tip[0]), float(tip[1])
+
+    def true_beads_mm(self) -> list[tuple[float, float]]:
+        return [(float(x), float(y)) for x, y in self._truth().get("beads_mm", [])]
+
+    def true_board(self) -> dict[str, float] | None:
+        return self._truth().get("board")
 
 
 class InProcessLink:
-    """The same two endpoints on a SimRig in this process, and its camera."""
+    """The same endpoints on a SimRig in this process, and its camera."""
 
     def __init__(self, rig: Any) -> None:
         self.rig = rig
@@ -60,9 +89,18 @@ class InProcessLink:
     def place(self, entry_x_mm: float, angle_deg: float) -> dict[str, Any]:
         return dict(vars(self.rig.place(entry_x_mm, angle_deg)))
 
+    def place_board(self, pose: dict[str, Any] | None) -> dict[str, float] | None:
+        return self.rig.place_board(pose)
+
     def true_tip_mm(self) -> tuple[float, float]:
         t = self.rig.truth().needle.tip_mm
         return float(t[0]), float(t[1])
+
+    def true_beads_mm(self) -> list[tuple[float, float]]:
+        return list(self.rig.beads_mm())
+
+    def true_board(self) -> dict[str, float] | None:
+        return self.rig.truth().board
 
 
 def sim_link(sim: Any = None, place_url: str | None = None) -> Any:

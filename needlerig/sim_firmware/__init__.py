@@ -9,6 +9,7 @@ import serial
 
 from needlerig.sim_firmware.bus import FAULT_KINDS, BusStats, EmulatedBus, FaultInjector
 from needlerig.sim_firmware.config import (
+    BoardConfig,
     BusConfig,
     CameraConfig,
     ClockConfig,
@@ -17,6 +18,7 @@ from needlerig.sim_firmware.config import (
     NeedleConfig,
     PhantomConfig,
     SimConfig,
+    camera_with_errors,
     load_sim_config,
     sim_config_from_mapping,
 )
@@ -29,10 +31,11 @@ if "needlerig.sim_firmware" not in serial.protocol_handler_packages:
 
 __all__ = [
     "ACCEL_MAX_USTEPS_S2", "SPEED_MAX_USTEPS_S", "FAULT_KINDS",
-    "AxisTruth", "BusConfig", "BusStats", "CameraConfig", "ClockConfig", "EmulatedBus", "EmulatedModule",
+    "AxisTruth", "BoardConfig", "BusConfig", "BusStats", "CameraConfig", "ClockConfig", "EmulatedBus",
+    "EmulatedModule",
     "FaultConfig", "FaultInjector", "ModuleConfig", "NeedleConfig", "NeedleSim", "NeedleTruth",
     "PhantomConfig", "Placement", "RigTruth", "SimCamera", "SimConfig", "SimRig", "arc_point",
-    "load_sim_config", "make_clock", "sim_config_from_mapping",
+    "camera_with_errors", "load_sim_config", "make_clock", "sim_config_from_mapping",
 ]
 
 

@@ -232,10 +232,10 @@ class SimCamera:
         a = math.radians(q["angle_deg"])
         tx, ty = math.radians(q["tilt_x_deg"]), math.radians(q["tilt_y_deg"])
         # in the tissue frame (z towards the camera): Rx lifts +y, Ry lifts +x (see the module doc)
-        rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(tx), -math.sin(tx)], [0.0, math.sin(tx), math.cos(tx)]])
-        ry = np.array([[math.cos(ty), 0.0, -math.sin(ty)], [0.0, 1.0, 0.0], [math.sin(ty), 0.0, math.cos(ty)]])
-        rot = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        return np.array([q["x_mm"], q["y_mm"], q["z_mm"]]), rot @ ry @ rx
+        cx, sx, cy, sy = math.cos(tx), math.sin(tx), math.cos(ty), math.sin(ty)
+        rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+        ry = np.array([[cy, 0.0, -sy], [0.0, 1.0, 0.0], [sy, 0.0, cy]])
+        return np.array([q["x_mm"], q["y_mm"], q["z_mm"]]), _rz(a) @ ry @ rx
 
     def board_points_xyz(self, pose: dict[str, Any], board_xy: np.ndarray) -> np.ndarray:
         """Board-frame points (N, 2) mm -> tissue (x, y, z) mm for a board pose."""
@@ -278,14 +278,17 @@ class SimCamera:
         sq = c.board.square_mm
         lo_x, hi_x, lo_y, hi_y = -2.0 * sq, (nx + 1) * sq, -2.0 * sq, (ny + 1) * sq
         origin, axes = self.board_frame(pose)
-        if self.config.distance_mm - (origin[2] + np.abs(axes[2, :2]).sum() * max(hi_x - lo_x, hi_y - lo_y)) < 1.0:
-            raise ValueError(f"board pose z_mm {pose['z_mm']} puts the board at or behind the camera")
         t = np.linspace(0.0, 1.0, 41)
         edge = np.concatenate([np.stack([lo_x + t * (hi_x - lo_x), np.full_like(t, lo_y)], 1),
                                np.stack([lo_x + t * (hi_x - lo_x), np.full_like(t, hi_y)], 1),
                                np.stack([np.full_like(t, lo_x), lo_y + t * (hi_y - lo_y)], 1),
                                np.stack([np.full_like(t, hi_x), lo_y + t * (hi_y - lo_y)], 1)])
-        outline = self.world_to_px(self.board_points_xyz(pose, edge))
+        outline_xyz = self.board_points_xyz(pose, edge)
+        depth = (outline_xyz * np.array([1.0, 1.0, -1.0])) @ self.rotation[2] + self.translation[2]
+        if float(depth.min()) < 0.1 * c.distance_mm:
+            raise ValueError(f"board pose z_mm {pose['z_mm']}, tilt_x_deg {pose['tilt_x_deg']}, "
+                             f"tilt_y_deg {pose['tilt_y_deg']} put part of the board behind the camera")
+        outline = self.world_to_px(outline_xyz)
         u0 = int(max(0, math.floor(outline[:, 0].min()) - 2))
         v0 = int(max(0, math.floor(outline[:, 1].min()) - 2))
         u1 = int(min(c.width_px, math.ceil(outline[:, 0].max()) + 3))
@@ -459,7 +462,8 @@ class SimCamera:
         across = 0.4 * a * math.sin(0.61 * w + p2)
         return (1.0 + glob) + across * self._drift_x
 
-    def render(self, body_mm: np.ndarray, entry_x_mm: float, angle_deg: float, time_s: float = 0.0) -> np.ndarray:
+    def render(self, body_mm: np.ndarray, entry_x_mm: float, angle_deg: float,
+               time_s: float = 0.0) -> np.ndarray:
         """One frame (BGR uint8) with the needle body ``body_mm`` (N, 2), the port's sheath, the
         board if placed and the light at ``time_s``."""
         c = self.config

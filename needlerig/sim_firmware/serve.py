@@ -8,8 +8,11 @@ In process (tests, demo)::
     rig.inject("drop", nth=1); rig.truth(); rig.stop()
 
 The camera server answers ``GET /snapshot.png`` (header ``X-Timestamp-S``: simulation time),
-``GET /truth`` (JSON), ``POST /place`` with ``{"entry_x_mm": .., "angle_deg": ..}`` (the
-align step of a controller in another process; 409 while the needle is in the tissue) and
+``GET /truth`` (JSON: the needle, the axes, the beads ``beads_mm`` and the board's pose ``board``),
+``POST /place`` with ``{"entry_x_mm": .., "angle_deg": ..}`` (the align step of a controller in
+another process; 409 while the needle is in the tissue), ``POST /board`` with ``{"pose": {...}}``
+(lay the calibration board in the scene, see :mod:`needlerig.sim_firmware.camera`) or
+``{"pose": null}`` (take it away); it answers ``{"pose": ...}`` with the defaults filled in, and
 ``POST /fault`` with ``{"kind": "drop", "nth": 1}`` (any :meth:`SimRig.inject` fault, for
 tests of a controller running in another process). 400 for a malformed request.
 """
@@ -69,10 +72,13 @@ class RigTruth:
     time_s: float
     needle: NeedleTruth
     axes: tuple[AxisTruth, ...]
+    beads_mm: tuple[tuple[float, float], ...] = ()  # true bead centres, tissue mm
+    board: dict[str, float] | None = None  # the calibration board's pose, None when not in the scene
 
     def to_dict(self) -> dict[str, Any]:
         return {"time_s": self.time_s, "needle": self.needle.to_dict(),
-                "axes": [a.__dict__ for a in self.axes]}
+                "axes": [a.__dict__ for a in self.axes], "beads_mm": [list(b) for b in self.beads_mm],
+                "board": None if self.board is None else dict(self.board)}
 
 
 class TimedWriter:
@@ -284,7 +290,22 @@ class SimRig:
         """The align step: put the needle at the port (plus the true placement error)."""
         return self.needle.place(entry_x_mm, angle_deg)
 
+    def place_board(self, pose: dict[str, Any] | None) -> dict[str, float] | None:
+        """Lay the calibration board in the camera's scene at ``pose`` (None: take it away); returns
+        the pose with its defaults. ValueError names a bad pose."""
+        return self.camera.place_board(pose)
+
+    def beads_mm(self) -> tuple[tuple[float, float], ...]:
+        """The true bead centres in the gel (tissue mm)."""
+        if self._camera is not None:
+            return tuple(self._camera.beads_mm())
+        c = self.config.camera
+        return tuple((float(x), float(y)) for x, y in c.targets_mm) if c.show_targets else ()
+
     def truth(self) -> RigTruth:
+        camera = self._camera
+        beads = self.beads_mm()
+        board = camera.board_pose if camera is not None else None
         with self.lock:
             now = self.clock.now()
             needle = self.needle.truth()
@@ -292,7 +313,7 @@ class SimRig:
                                    m.target_position(), m.physical_speed(now), m.position_reached(now),
                                    m.stalled, m.reboots)
                          for m in self.modules)
-            return RigTruth(now, needle, axes)
+            return RigTruth(now, needle, axes, beads, board)
 
     def stop(self) -> None:
         """Stop serving (idempotent)."""
@@ -367,7 +388,7 @@ def _make_handler(rig: SimRig) -> type[BaseHTTPRequestHandler]:
 
         def do_POST(self) -> None:
             path = self.path.split("?", 1)[0]
-            if path not in ("/place", "/fault"):
+            if path not in ("/place", "/fault", "/board"):
                 self._json(404, {"error": f"unknown path {path}"})
                 return
             try:
@@ -375,6 +396,14 @@ def _make_handler(rig: SimRig) -> type[BaseHTTPRequestHandler]:
                 body = json.loads(self.rfile.read(length) or b"{}")
                 if not isinstance(body, dict):
                     raise ValueError("the body must be a JSON object")
+                if path == "/board":
+                    if "pose" not in body:
+                        raise ValueError('the body must be {"pose": {...}} or {"pose": null}')
+                    unknown = sorted(set(body) - {"pose"})
+                    if unknown:
+                        raise ValueError(f"unknown key {unknown[0]!r}")
+                    self._json(200, {"pose": rig.place_board(body["pose"])})
+                    return
                 if path == "/fault":
                     params = dict(body)
                     kind = params.pop("kind")
