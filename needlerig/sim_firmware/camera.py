@@ -73,6 +73,8 @@ BOARD_LIGHT = 220.0
 BOARD_POSE_KEYS: dict[str, float | None] = {"x_mm": None, "y_mm": None, "z_mm": 0.0, "angle_deg": 0.0,
                                             "tilt_x_deg": 0.0, "tilt_y_deg": 0.0}
 _UNDISTORT_ITERATIONS = 60
+#: samples per pixel and axis of the board's rendering (0.15 px corner accuracy; 4 gives 0.25 px)
+BOARD_SUPERSAMPLE = 8
 
 
 def board_pose(pose: dict[str, Any]) -> dict[str, float]:
@@ -295,23 +297,31 @@ class SimCamera:
         v1 = int(min(c.height_px, math.ceil(outline[:, 1].max()) + 3))
         if u1 <= u0 or v1 <= v0:
             return None  # entirely out of view
-        ss = c.supersample
-        offs = (np.arange(ss) + 0.5) / ss - 0.5
-        vs = (np.arange(v0, v1)[:, None] + offs[None, :]).ravel()
-        us = (np.arange(u0, u1)[:, None] + offs[None, :]).ravel()
+        # exact board coordinates at the pixel corners, bilinear within a pixel (the map is smooth:
+        # the error is ~1e-6 px), then BOARD_SUPERSAMPLE^2 samples per pixel, one offset at a time
+        vs, us = np.arange(v0, v1 + 1) - 0.5, np.arange(u0, u1 + 1) - 0.5
         vv, uu = np.meshgrid(vs, us, indexing="ij")
         flip = np.array([1.0, 1.0, -1.0])
-        hit, front = self._hit_plane(np.stack([uu.ravel(), vv.ravel()], 1), origin * flip, axes[:, 2] * flip)
+        hit, _ = self._hit_plane(np.stack([uu.ravel(), vv.ravel()], 1), origin * flip, axes[:, 2] * flip)
         rel = (hit - origin * flip) * flip  # back to tissue (x, y, z)
-        bx, by = rel @ axes[:, 0], rel @ axes[:, 1]
-        on = front & (bx >= lo_x) & (bx <= hi_x) & (by >= lo_y) & (by <= hi_y)
-        squares = (bx >= -sq) & (bx <= nx * sq) & (by >= -sq) & (by <= ny * sq)
-        dark = squares & ((np.floor(bx / sq) + np.floor(by / sq)) % 2 == 0)
-        grey = np.where(dark, BOARD_DARK, BOARD_LIGHT) * on
-        shape = (v1 - v0, ss, u1 - u0, ss)
-        cov = on.reshape(shape).mean(axis=(1, 3)).astype(np.float32)
-        value = grey.reshape(shape).mean(axis=(1, 3)).astype(np.float32) * self._light[v0:v1, u0:u1]
-        return cov, value, u0, v0
+        grid = np.stack([rel @ axes[:, 0], rel @ axes[:, 1]], axis=-1).reshape(len(vs), len(us), 2)
+        g00, g01, g10, g11 = grid[:-1, :-1], grid[:-1, 1:], grid[1:, :-1], grid[1:, 1:]
+        ss = BOARD_SUPERSAMPLE
+        cov = np.zeros((v1 - v0, u1 - u0))
+        value = np.zeros((v1 - v0, u1 - u0))
+        for fy in (np.arange(ss) + 0.5) / ss:
+            left, right = g00 + fy * (g10 - g00), g01 + fy * (g11 - g01)
+            for fx in (np.arange(ss) + 0.5) / ss:
+                b = left + fx * (right - left)
+                bx, by = b[..., 0], b[..., 1]
+                on = (bx >= lo_x) & (bx <= hi_x) & (by >= lo_y) & (by <= hi_y)
+                squares = (bx >= -sq) & (bx <= nx * sq) & (by >= -sq) & (by <= ny * sq)
+                dark = squares & ((np.floor(bx / sq) + np.floor(by / sq)) % 2 == 0)
+                cov += on
+                value += np.where(dark, BOARD_DARK, BOARD_LIGHT) * on
+        cov = (cov / ss**2).astype(np.float32)
+        value = (value / ss**2).astype(np.float32)
+        return cov, value * self._light[v0:v1, u0:u1], u0, v0
 
     # ------------------------------------------------------------- rendering
     def _tissue_of_pixels(self) -> np.ndarray:
