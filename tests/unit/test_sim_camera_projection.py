@@ -9,7 +9,13 @@ import pytest
 
 from needlerig.clock import FakeClock
 from needlerig.errors import ConfigError
-from needlerig.sim_firmware import CameraConfig, SimConfig, SimRig, camera_with_errors, sim_config_from_mapping
+from needlerig.sim_firmware import (
+    CameraConfig,
+    SimConfig,
+    SimRig,
+    camera_with_errors,
+    sim_config_from_mapping,
+)
 
 REALISTIC = camera_with_errors(CameraConfig())
 

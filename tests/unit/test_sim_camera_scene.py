@@ -137,13 +137,15 @@ def test_board_pose_semantics():
     a = math.radians(30.0)
     i, j = 4, 3
     b = np.array([i * 10.0, j * 10.0])
-    expected = np.array([30.0, 20.0]) + np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]) @ b
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    expected = np.array([30.0, 20.0]) + rot @ b
     assert flat[j * 9 + i] == pytest.approx([*expected, 0.0])
     assert flat.shape == (54, 3) and np.all(flat[:, 2] == 0.0)
     tx = cam.board_corners_mm({"x_mm": 0.0, "y_mm": 0.0, "tilt_x_deg": 10.0})
-    assert tx[5 * 9 + 0] == pytest.approx([0.0, 50.0 * math.cos(math.radians(10)), 50.0 * math.sin(math.radians(10))])
+    c10, s10 = math.cos(math.radians(10)), math.sin(math.radians(10))
+    assert tx[5 * 9 + 0] == pytest.approx([0.0, 50.0 * c10, 50.0 * s10])
     ty = cam.board_corners_mm({"x_mm": 0.0, "y_mm": 0.0, "tilt_y_deg": 10.0, "z_mm": 2.0})
-    assert ty[8] == pytest.approx([80.0 * math.cos(math.radians(10)), 0.0, 2.0 + 80.0 * math.sin(math.radians(10))])
+    assert ty[8] == pytest.approx([80.0 * c10, 0.0, 2.0 + 80.0 * s10])
     # the corners are an orthonormal grid of 10 mm squares, tilted or not
     for pose in POSES:
         c = cam.board_corners_mm(pose).reshape(6, 9, 3)
@@ -215,7 +217,8 @@ def test_cv2_calibratecamera_over_tilted_boards_recovers_the_true_lens():
     true_k, true_dist, _, _ = cam.opencv_model()
     assert rms < 0.15
     assert dist.ravel()[0] == pytest.approx(REALISTIC.k1, abs=0.01)
-    assert k[0, 0] == pytest.approx(true_k[0, 0], rel=0.01) and k[1, 1] == pytest.approx(true_k[1, 1], rel=0.01)
+    assert k[0, 0] == pytest.approx(true_k[0, 0], rel=0.01)
+    assert k[1, 1] == pytest.approx(true_k[1, 1], rel=0.01)
     assert k[0, 2] == pytest.approx(true_k[0, 2], abs=5.0) and k[1, 2] == pytest.approx(true_k[1, 2], abs=5.0)
 
 
@@ -223,7 +226,7 @@ def test_cv2_calibratecamera_over_tilted_boards_recovers_the_true_lens():
     ({"y_mm": 1.0}, "board pose needs 'x_mm'"),
     ({"x_mm": 1.0, "y_mm": 2.0, "roll_deg": 3.0}, "unknown board pose key 'roll_deg'"),
     ({"x_mm": "near", "y_mm": 2.0}, "board pose x_mm must be a finite number, got 'near'"),
-    ({"x_mm": 1.0, "y_mm": 2.0, "tilt_x_deg": 75.0}, "board pose tilt_x_deg must be within -60..60, got 75.0"),
+    ({"x_mm": 1.0, "y_mm": 2.0, "tilt_x_deg": 75.0}, "tilt_x_deg must be within -60..60, got 75.0"),
     ({"x_mm": 1.0, "y_mm": 2.0, "z_mm": 480.0}, "put part of the board behind the camera"),
     ([1.0, 2.0], "a board pose must be a JSON object"),
 ])
