@@ -45,7 +45,8 @@ beads and the board), lines by projecting their points.
   (x_mm, y_mm) + Rot(angle_deg) (b_x, b_y). The board is 10 x 7 squares for (9, 6) inner
   corners (dark where floor(bx/s) + floor(by/s) is even, so the square at b in (-s, 0)^2 is
   dark) plus a white margin of one square, opaque, drawn over everything (dark ~40, light ~220
-  grey before the illumination).
+  grey before the illumination). For OpenCV's object points (i s, j s, 0) the board frame is
+  (e_x, e_y, -e_z), right-handed: :meth:`SimCamera.board_extrinsics` gives its rvec, tvec.
 """
 from __future__ import annotations
 
@@ -255,6 +256,19 @@ class SimCamera:
         jj, ii = np.mgrid[0:ny, 0:nx]
         b = np.stack([ii.ravel(), jj.ravel()], axis=1) * self.config.board.square_mm
         return self.board_points_xyz(pose, b)
+
+    def board_extrinsics(self, pose: dict[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(rvec, tvec) of the board in the true camera, for OpenCV object points (i s, j s, 0):
+        the board frame as OpenCV sees it is (e_x, e_y, -e_z) (right-handed, z away from the
+        camera), so cv2.projectPoints(objp, rvec, tvec, *opencv_model()[:2]) = board_corners_px."""
+        pose = pose if pose is not None else self._board_pose
+        if pose is None:
+            raise ValueError("no board in the scene")
+        origin, axes = self.board_frame(pose)
+        flip = np.diag([1.0, 1.0, -1.0])
+        rotation = self.rotation @ flip @ axes @ flip
+        rvec, _ = cv2.Rodrigues(rotation)
+        return rvec.ravel(), self.rotation @ (flip @ origin) + self.translation
 
     def board_corners_px(self, pose: dict[str, Any] | None = None) -> np.ndarray:
         """The inner corners' true image positions (cols*rows, 2), in :meth:`board_corners_mm`'s order."""

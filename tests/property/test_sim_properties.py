@@ -134,3 +134,41 @@ def test_camera_pose_round_trip(x, y, rot, mpp):
     back = rig.camera.px_to_mm(uv)
     assert np.allclose(back, (x, y), atol=1e-9 * max(1.0, abs(x), abs(y)) + 1e-9)
     assert math.hypot(*(rig.camera.mm_to_px((x + 1.0, y)) - uv)) == __import__("pytest").approx(1.0 / mpp)
+
+
+@settings(deadline=None, max_examples=30)
+@given(u=st.floats(0, 63), v=st.floats(0, 47), tx=st.floats(-6, 6), ty=st.floats(-6, 6),
+       rot=st.floats(-10, 10), k1=st.floats(-0.2, 0.2), k2=st.floats(-0.1, 0.1), mpp=st.floats(0.3, 0.6),
+       board=st.tuples(st.floats(0, 200), st.floats(0, 100), st.floats(0, 20), st.floats(-180, 180),
+                       st.floats(-40, 40), st.floats(-40, 40)))
+def test_true_camera_round_trips_and_agrees_with_opencv(u, v, tx, ty, rot, k1, k2, mpp, board):
+    """The lensed, tilted camera (64x48 px at 50 mm: the field of view of 640x480 at 500 mm)."""
+    import cv2
+
+    from needlerig.sim_firmware import CameraConfig, SimConfig, SimRig
+
+    config = CameraConfig(width_px=64, height_px=48, origin_px=(2.0, 4.0), distance_mm=50.0, rotation_deg=rot,
+                          tilt_x_deg=tx, tilt_y_deg=ty, k1=k1, k2=k2, mm_per_px=mpp)
+    cam = SimRig(SimConfig(camera=config), clock=FakeClock()).camera
+    mm = cam.px_to_mm((u, v))
+    assert np.allclose(cam.mm_to_px(mm), (u, v), atol=1e-7)
+    k, dist, rvec, tvec = cam.opencv_model()
+    got, _ = cv2.projectPoints(np.array([[mm[0], mm[1], 0.0]]), rvec, tvec, k, dist)
+    assert np.allclose(got.reshape(2), (u, v), atol=1e-7)
+    # a board's own frame (the object points of cv2.calibrateCamera) composed with the camera; the
+    # board's z is flipped too (away from the camera) to make a right-handed frame for OpenCV
+    pose = dict(zip(("x_mm", "y_mm", "z_mm", "angle_deg", "tilt_x_deg", "tilt_y_deg"), board))
+    origin, axes = cam.board_frame(pose)
+    flip = np.diag([1.0, 1.0, -1.0])
+    r = cv2.Rodrigues(rvec)[0]
+    r_board = r @ flip @ axes @ flip  # board frame (x, y, away from the camera) -> camera
+    t_board = r @ (flip @ origin) + tvec
+    assert np.allclose(r_board.T @ r_board, np.eye(3), atol=1e-12) and np.linalg.det(r_board) > 0
+    objp = np.zeros((54, 3))
+    objp[:, :2] = np.mgrid[0:9, 0:6].T.reshape(-1, 2) * 10.0
+    depth = (objp @ r_board.T + t_board)[:, 2]
+    assume(depth.min() > 5.0)
+    board_uv, _ = cv2.projectPoints(objp, cv2.Rodrigues(r_board)[0], t_board, k, dist)
+    assert np.allclose(board_uv.reshape(-1, 2), cam.board_corners_px(pose), atol=1e-6)
+    rvec_b, tvec_b = cam.board_extrinsics(pose)
+    assert np.allclose(cv2.Rodrigues(rvec_b)[0], r_board, atol=1e-9) and np.allclose(tvec_b, t_board)

@@ -88,3 +88,43 @@ def test_camera_http_place_conflict_and_unknown_paths():
             assert r.headers["Content-Type"] == "image/jpeg" and float(r.headers["X-Timestamp-S"]) == 30.0
     finally:
         rig.stop()
+
+
+def test_camera_http_board_and_truth():
+    from dataclasses import replace
+
+    from needlerig.sim_firmware import CameraConfig
+
+    config = SimConfig(camera=replace(CameraConfig(), targets_mm=((80.0, 40.0), (120.0, 60.0)), noise_sigma=0.0))
+    rig = SimRig.start(config, transport="inprocess", clock=FakeClock(), camera_http=("127.0.0.1", 0))
+    try:
+        base = rig.camera_url
+        with urllib.request.urlopen(base + "/truth", timeout=5) as r:
+            truth = json.load(r)
+        assert truth["beads_mm"] == [[80.0, 40.0], [120.0, 60.0]] and truth["board"] is None
+        code, placed = _post(base + "/board", {"pose": {"x_mm": 30.0, "y_mm": 20.0, "angle_deg": -3.0}})
+        assert code == 200 and placed == {"pose": {"x_mm": 30.0, "y_mm": 20.0, "z_mm": 0.0, "angle_deg": -3.0,
+                                                   "tilt_x_deg": 0.0, "tilt_y_deg": 0.0}}
+        with urllib.request.urlopen(base + "/truth", timeout=5) as r:
+            assert json.load(r)["board"] == placed["pose"]
+        # the snapshot shows it: the first square dark, its neighbour light
+        import cv2
+        import numpy as np
+
+        with urllib.request.urlopen(base + "/snapshot.png", timeout=5) as r:
+            image = cv2.imdecode(np.frombuffer(r.read(), np.uint8), cv2.IMREAD_COLOR)
+        cam = rig.camera
+        dark = np.round(cam.world_to_px(cam.board_points_xyz(placed["pose"], np.array([[-5.0, -5.0]]))[0]))
+        light = np.round(cam.world_to_px(cam.board_points_xyz(placed["pose"], np.array([[5.0, -5.0]]))[0]))
+        assert image[int(dark[1]), int(dark[0])].mean() < 70 < 170 < image[int(light[1]), int(light[0])].mean()
+        code, err = _post(base + "/board", {"pose": {"y_mm": 20.0}})
+        assert code == 400 and err["error"] == "bad board request: board pose needs 'x_mm'"
+        code, err = _post(base + "/board", {"x_mm": 1.0, "y_mm": 2.0})
+        assert code == 400 and '{"pose": {...}}' in err["error"]
+        code, err = _post(base + "/board", {"pose": None, "colour": "red"})
+        assert code == 400 and "unknown key 'colour'" in err["error"]
+        assert rig.truth().board == placed["pose"]  # a refused pose changes nothing
+        code, removed = _post(base + "/board", {"pose": None})
+        assert code == 200 and removed == {"pose": None} and rig.truth().board is None
+    finally:
+        rig.stop()
