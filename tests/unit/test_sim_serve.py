@@ -95,7 +95,8 @@ def test_camera_http_board_and_truth():
 
     from needlerig.sim_firmware import CameraConfig
 
-    config = SimConfig(camera=replace(CameraConfig(), targets_mm=((80.0, 40.0), (120.0, 60.0)), noise_sigma=0.0))
+    beads = ((80.0, 40.0), (120.0, 60.0))
+    config = SimConfig(camera=replace(CameraConfig(), targets_mm=beads, noise_sigma=0.0))
     rig = SimRig.start(config, transport="inprocess", clock=FakeClock(), camera_http=("127.0.0.1", 0))
     try:
         base = rig.camera_url
@@ -114,9 +115,9 @@ def test_camera_http_board_and_truth():
         with urllib.request.urlopen(base + "/snapshot.png", timeout=5) as r:
             image = cv2.imdecode(np.frombuffer(r.read(), np.uint8), cv2.IMREAD_COLOR)
         cam = rig.camera
-        dark = np.round(cam.world_to_px(cam.board_points_xyz(placed["pose"], np.array([[-5.0, -5.0]]))[0]))
-        light = np.round(cam.world_to_px(cam.board_points_xyz(placed["pose"], np.array([[5.0, -5.0]]))[0]))
-        assert image[int(dark[1]), int(dark[0])].mean() < 70 < 170 < image[int(light[1]), int(light[0])].mean()
+        du, dv = np.round(cam.world_to_px(cam.board_points_xyz(placed["pose"], [[-5.0, -5.0]])[0])).astype(int)
+        lu, lv = np.round(cam.world_to_px(cam.board_points_xyz(placed["pose"], [[5.0, -5.0]])[0])).astype(int)
+        assert image[dv, du].mean() < 70 < 170 < image[lv, lu].mean()
         code, err = _post(base + "/board", {"pose": {"y_mm": 20.0}})
         assert code == 400 and err["error"] == "bad board request: board pose needs 'x_mm'"
         code, err = _post(base + "/board", {"x_mm": 1.0, "y_mm": 2.0})
