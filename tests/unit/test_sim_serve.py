@@ -115,8 +115,9 @@ def test_camera_http_board_and_truth():
         with urllib.request.urlopen(base + "/snapshot.png", timeout=5) as r:
             image = cv2.imdecode(np.frombuffer(r.read(), np.uint8), cv2.IMREAD_COLOR)
         cam = rig.camera
-        du, dv = np.round(cam.world_to_px(cam.board_points_xyz(placed["pose"], [[-5.0, -5.0]])[0])).astype(int)
-        lu, lv = np.round(cam.world_to_px(cam.board_points_xyz(placed["pose"], [[5.0, -5.0]])[0])).astype(int)
+        pose = placed["pose"]
+        du, dv = np.round(cam.world_to_px(cam.board_points_xyz(pose, [[-5.0, -5.0]])[0])).astype(int)
+        lu, lv = np.round(cam.world_to_px(cam.board_points_xyz(pose, [[5.0, -5.0]])[0])).astype(int)
         assert image[dv, du].mean() < 70 < 170 < image[lv, lu].mean()
         code, err = _post(base + "/board", {"pose": {"y_mm": 20.0}})
         assert code == 400 and err["error"] == "bad board request: board pose needs 'x_mm'"
