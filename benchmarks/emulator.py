@@ -1,5 +1,6 @@
 """Emulator benchmark: TMCL requests/s over a pty (wire timing off), in process, and through
-TmclBus; the needle physics' real-time factor; camera frames per second.
+TmclBus; the needle physics' real-time factor; camera frames per second (ideal and realistic
+camera, with and without the calibration board).
 
     .venv/bin/python benchmarks/emulator.py [--quick]
 """
@@ -12,7 +13,8 @@ import serial
 
 from needlerig.clock import FakeClock
 from needlerig.protocol.tmcl import FRAME_LENGTH, AxisParameter, Command, Request
-from needlerig.sim_firmware import BusConfig, SimConfig, SimRig
+from needlerig.sim_firmware import BusConfig, CameraConfig, SimConfig, SimRig, camera_with_errors
+from needlerig.sim_firmware.config import REALISTIC_FLICKER, REALISTIC_ILLUMINATION_DRIFT
 
 
 def raw_pty_rate(n: int) -> float:
@@ -91,10 +93,13 @@ def physics_rtf(depth_mm: float, poll_hz: float) -> tuple[float, float]:
     return clock.now() / wall, clock.now()
 
 
-def camera_fps(n: int) -> float:
-    rig = SimRig(SimConfig(), clock=FakeClock())
+def camera_fps(n: int, camera: CameraConfig | None = None, board: dict | None = None) -> float:
+    """Frames/s of the emulated camera with the needle 60 mm in (and the calibration board if given)."""
+    rig = SimRig(SimConfig(camera=camera or CameraConfig()), clock=FakeClock())
     rig.bus.feed(Request(1, Command.MVP, 0, 0, 60 * 25600).to_bytes())
     cam = rig.camera
+    if board is not None:
+        cam.place_board(board)
     cam.frame()
     t0 = time.perf_counter()
     for _ in range(n):
@@ -115,7 +120,14 @@ def main() -> None:
     print(f"bus model alone (feed)           : {feed_rate(n * 4):9.0f} requests/s")
     rtf, sim_s = physics_rtf(40.0 if args.quick else 100.0, 100.0)
     print(f"needle physics, polled at 100 Hz : {rtf:9.1f} x real time  ({sim_s:.1f} simulated s)")
-    print(f"camera 640x480 frames            : {camera_fps(30 if args.quick else 200):9.1f} frames/s")
+    frames = 30 if args.quick else 200
+    print(f"camera 640x480 frames            : {camera_fps(frames):9.1f} frames/s  (ideal camera)")
+    real = camera_with_errors(CameraConfig(targets_mm=((80.0, 40.0), (120.0, 60.0))),
+                              illumination_drift=REALISTIC_ILLUMINATION_DRIFT, flicker=REALISTIC_FLICKER)
+    print(f"  realistic camera (lens, tilt)  : {camera_fps(frames, real):9.1f} frames/s  "
+          f"(tilt 2 deg, rotation 0.7 deg, k1 -0.05, scale +1.5%, drift, flicker, 2 beads)")
+    print(f"  realistic camera with the board: "
+          f"{camera_fps(frames, real, {'x_mm': 60.0, 'y_mm': 30.0, 'tilt_x_deg': 20.0}):9.1f} frames/s")
 
 
 if __name__ == "__main__":
