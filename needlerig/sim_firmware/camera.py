@@ -312,7 +312,8 @@ class SimCamera:
         if u1 <= u0 or v1 <= v0:
             return None  # entirely out of view
         # exact board coordinates at the pixel corners, bilinear within a pixel (the map is smooth:
-        # the error is ~1e-6 px), then BOARD_SUPERSAMPLE^2 samples per pixel, one offset at a time
+        # < 0.001 px off, measured with 30 deg and 20 deg board tilts), then BOARD_SUPERSAMPLE^2
+        # samples per pixel, one offset at a time
         vs, us = np.arange(v0, v1 + 1) - 0.5, np.arange(u0, u1 + 1) - 0.5
         vv, uu = np.meshgrid(vs, us, indexing="ij")
         flip = np.array([1.0, 1.0, -1.0])
