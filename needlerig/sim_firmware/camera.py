@@ -186,7 +186,8 @@ class SimCamera:
         return uv.reshape(p.shape[:-1] + (2,))
 
     def _rays(self, points_px: np.ndarray) -> np.ndarray:
-        """Image px (N, 2) -> unit-z ray directions in the world frame (N, 3) (lens undone by iteration)."""
+        """Image px (N, 2) -> ray directions in the world frame (N, 3) (camera z = 1; the lens undone by
+        fixed-point iteration, which converges while 3 |k1| r2 < 1: everywhere in the image here)."""
         c = self.config
         xd = (points_px - self.principal_px) / self.focal_px
         xn = xd.copy()
