@@ -61,6 +61,7 @@ import numpy as np
 from needlerig.sim_firmware.config import CameraConfig, PhantomConfig
 from needlerig.sim_firmware.needle import NeedleSim
 
+INCLUSION_BGR = np.array([214.0, 222.0, 226.0], dtype=np.float32)
 GEL_BGR = np.array([178.0, 196.0, 204.0], dtype=np.float32)
 AIR_BGR = np.array([70.0, 72.0, 76.0], dtype=np.float32)
 WALL_BGR = np.array([120.0, 128.0, 132.0], dtype=np.float32)
@@ -369,11 +370,32 @@ class SimCamera:
         fine /= max(float(fine.std()), 1e-6)
         texture = (0.8 * coarse + 0.4 * fine) * c.texture_sigma
         img += (texture * inside)[..., None]
+        self._draw_inclusions(img, xy)
         if c.show_targets:
             for bead in c.targets_mm:
                 self._draw_bead(img, bead)
         img *= self._light[..., None]
         return img
+
+    def _draw_inclusions(self, img: np.ndarray, xy: np.ndarray) -> None:
+        """The inclusions (``sim.inclusions``) as paler, smoother regions of the gel with a
+        slightly darker rim, anti-aliased over one pixel of their boundary."""
+        inclusions = getattr(self.needle, "inclusions", ())
+        if not inclusions:
+            return
+        from needlerig.sim_firmware.needle import inclusion_distance_mm
+
+        h, w = img.shape[:2]
+        px_mm = self.config.mm_per_px
+        for inc in inclusions:
+            d = inclusion_distance_mm(inc, xy.reshape(-1, 2)).reshape(h, w).astype(np.float32)
+            cover = np.clip(0.5 - d / px_mm, 0.0, 1.0)
+            if not cover.any():
+                continue
+            rim = np.clip(1.0 - np.abs(d + 0.4) / 0.4, 0.0, 1.0)  # a band 0.8 mm wide inside the edge
+            colour = INCLUSION_BGR[None, None, :] * (1.0 - 0.12 * rim[..., None])
+            img *= (1.0 - cover)[..., None]
+            img += cover[..., None] * colour
 
     def beads_mm(self) -> list[tuple[float, float]]:
         """The true bead centres (tissue mm) in the scene (none when ``show_targets`` is off)."""

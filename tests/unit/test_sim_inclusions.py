@@ -97,3 +97,25 @@ def test_a_track_that_passes_clear_records_nothing():
     _push(n, ins, clock, cfg, 10.0)
     _push(n, ins, clock, cfg, 39.0)
     assert n.contacts == []
+
+
+def test_the_camera_shows_each_inclusion_paler_than_the_gel():
+    from needlerig.sim_firmware import SimRig
+
+    cfg = sim_config_from_mapping({
+        "inclusions": [{"circle": [90, 40, 4]}, {"polygon": [[120, 50], [140, 50], [130, 70]]}],
+        "camera": {"noise_sigma": 0.0}})
+    plain = SimRig(sim_config_from_mapping({"camera": {"noise_sigma": 0.0}}))
+    rig = SimRig(cfg)
+    try:
+        with_inc, _ = rig.camera.frame()
+        without, _ = plain.camera.frame()
+        cam = rig.camera
+        for centre in ((90.0, 40.0), (130.0, 56.0)):
+            u, v = np.round(cam.mm_to_px(centre)).astype(int)
+            assert with_inc[v, u].astype(float).mean() > without[v, u].astype(float).mean() + 10
+        u, v = np.round(cam.mm_to_px((60.0, 100.0))).astype(int)  # far from both: unchanged
+        assert np.array_equal(with_inc[v, u], without[v, u])
+    finally:
+        rig.stop()
+        plain.stop()
