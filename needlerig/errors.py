@@ -82,6 +82,14 @@ class CameraTimeout(TimeoutError, VisionError):
     """A camera stopped delivering frames."""
 
 
+class BoardNotFound(VisionError):
+    """A calibration board pose whose checkerboard is not seen (the message names the pose)."""
+
+
+class CalibrationRefused(VisionError):
+    """A camera calibration that does not meet its limit (the message gives the figure)."""
+
+
 class GuardError(RigError):
     """A state-machine trigger was refused by a guard; the message names the guard."""
 

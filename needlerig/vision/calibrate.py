@@ -272,7 +272,20 @@ class CameraCalibration:
             raise VisionError(f"{path}: invalid YAML: {str(exc).splitlines()[0]}") from None
         if not isinstance(data, dict) or "camera_calibration" not in data:
             raise VisionError(f"{path}: no camera_calibration mapping")
-        return cls.from_dict(data["camera_calibration"], f"{path}: camera_calibration")
+        d = data["camera_calibration"]
+        if isinstance(d, dict) and d.get("kind") == "lens":
+            # a measured lens + plane (vision.lens.CameraModel): same mapping interface
+            from needlerig.vision.lens import CameraModel
+
+            return CameraModel.from_dict(d, f"{path}: camera_calibration")  # type: ignore[return-value]
+        return cls.from_dict(d, f"{path}: camera_calibration")
+
+
+def load_calibration(path: str | Path) -> Any:
+    """The calibration a ``camera.yaml`` holds: a :class:`CameraCalibration` (kinds
+    homography, similarity, checkerboard, scale, ...) or, for ``kind: lens``, a
+    :class:`needlerig.vision.lens.CameraModel`; both map with ``px_to_mm`` / ``mm_to_px``."""
+    return CameraCalibration.load_yaml(path)
 
 
 def _rms(d: np.ndarray) -> float:
