@@ -230,9 +230,15 @@ def render_phantom(cam: TrueCamera, scene: PhantomScene, *, ss: int = 4) -> np.n
     xy, _ = _supersampled(cam.px_to_tissue, cam.size, ss)  # (h, w, ss*ss, 2)
     col = np.where((xy[..., 1] >= 0.0)[..., None], GEL, AIR)
     for c in scene.beads_mm:
-        r = np.hypot(xy[..., 0] - c[0], xy[..., 1] - c[1])
-        inside = (r <= 0.5 * scene.bead_diameter_mm)[..., None]
-        col = np.where(inside, np.array(scene.bead_bgr), col)
+        cu, cv = cam.tissue_to_px(np.array(c, dtype=float))
+        reach = 0.5 * scene.bead_diameter_mm / cam.mm_per_px * 1.3 + 3
+        u0, u1 = max(int(cu - reach), 0), min(int(cu + reach) + 1, w)
+        v0, v1 = max(int(cv - reach), 0), min(int(cv + reach) + 1, h)
+        if u1 <= u0 or v1 <= v0:
+            continue
+        sub = xy[v0:v1, u0:u1]
+        inside = np.hypot(sub[..., 0] - c[0], sub[..., 1] - c[1]) <= 0.5 * scene.bead_diameter_mm
+        col[v0:v1, u0:u1][inside] = np.array(scene.bead_bgr)
     if scene.needle_from_mm is not None and scene.needle_to_mm is not None:
         a = np.array(scene.needle_from_mm, dtype=float)
         b = np.array(scene.needle_to_mm, dtype=float)
