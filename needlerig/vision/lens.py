@@ -18,10 +18,11 @@ axes are more than 45 deg from the expected ones (a 180 deg mistake cannot pass 
 Lens (:func:`calibrate_camera`): ``cv2.calibrateCamera`` over every pose with the pinhole K
 (fx, fy, cx, cy) and the radial k1, k2 of OpenCV's model; the tangential p1, p2 and k3 are
 fixed at 0 (a handful of poses cannot separate them from k1, k2 and the principal point, and
-the emulated lens has none). Plane: the corners of the pose(s) lying on the phantom,
-undistorted (``cv2.undistortPoints`` with P = K, so "undistorted px" keep the image's scale
-and centre), against their tissue positions ``(x_mm, y_mm) + Rot(angle_deg) @ (b_x, b_y)``
-give the homography undistorted px -> tissue mm.
+the emulated lens has none). Plane: the homography undistorted px -> tissue mm
+("undistorted px": ``cv2.undistortPoints`` with P = K, the image's scale and centre kept),
+from the pose lying on the phantom: its board pose from the joint fit, H = K [r1 r2 t],
+composed with its placement, tissue = ``(x_mm, y_mm) + Rot(angle_deg) @ (b_x, b_y)``; with
+several poses on the phantom, one homography fitted to all their undistorted corners.
 
 A :class:`CameraModel` maps like :class:`~needlerig.vision.calibrate.CameraCalibration`
 (``px_to_mm``, ``mm_to_px`` on (2,) and (N, 2) arrays, ``port_px``, ``into_tissue_px``,
@@ -400,19 +401,27 @@ def calibrate_camera(views: Sequence[BoardView], *, inner_corners: tuple[int, in
         per_pose.append(PoseResult(v.name, _rms(d), v.placement is not None))
     rms_px = float(math.sqrt(float(np.mean(np.concatenate(sq)))))
     del rms  # cv2's figure is the same RMS; recomputed above per pose
-    # the plane: undistorted corners of the pose(s) on the phantom -> tissue mm
+    # the plane. One pose on the phantom: its extrinsics from the joint fit, H = K [r1 r2 t]
+    # (board -> undistorted px), composed with the placement (board -> tissue): 6 numbers
+    # fitted with the lens rather than a free 8-parameter homography, which extrapolates
+    # less badly away from the board. Several: one homography over all their undistorted
+    # corners.
     tmp = CameraModel(k, dist, np.eye(3), rms_px, 0.0, len(views), size)
-    und, mm, raw = [], [], []
-    for v, p in zip(views, img_pts):
-        if v.placement is None:
-            continue
-        und.append(tmp.undistort_px(p))
-        raw.append(p)
-        mm.append(placement_to_tissue_mm(board, v.placement))
-    und_a, mm_a, raw_a = np.vstack(und), np.vstack(mm), np.vstack(raw)
-    hmat, _ = cv2.findHomography(und_a, mm_a, 0)
-    if hmat is None:
-        raise VisionError("the phantom pose's corners gave no homography")
+    on = [i for i, v in enumerate(views) if v.placement is not None]
+    mm_a = np.vstack([placement_to_tissue_mm(board, views[i].placement) for i in on])
+    raw_a = np.vstack([img_pts[i] for i in on])
+    if len(on) == 1:
+        i = on[0]
+        rot, _ = cv2.Rodrigues(np.asarray(rvecs[i], dtype=float))
+        board_to_und = k @ np.column_stack([rot[:, 0], rot[:, 1], np.asarray(tvecs[i], dtype=float).ravel()])
+        x, y, a_deg = (float(c) for c in views[i].placement)
+        a = math.radians(a_deg)
+        board_to_mm = np.array([[math.cos(a), -math.sin(a), x], [math.sin(a), math.cos(a), y], [0, 0, 1]])
+        hmat = board_to_mm @ np.linalg.inv(board_to_und)
+    else:
+        hmat, _ = cv2.findHomography(tmp.undistort_px(raw_a), mm_a, 0)
+        if hmat is None:
+            raise VisionError("the phantom poses' corners gave no homography")
     model = tmp.with_plane(hmat)
     rms_mm = _rms(model.px_to_mm(raw_a) - mm_a)
     model = CameraModel(model.camera_matrix, model.dist, model.undist_to_mm_h, rms_px, rms_mm, len(views), size)

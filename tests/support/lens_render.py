@@ -196,7 +196,7 @@ BEAD = np.array([40.0, 40.0, 190.0])
 class PhantomScene:
     """The phantom plane: gel at y >= 0, air above; beads (tissue mm centres, diameter
     ``bead_diameter_mm``); optionally a straight needle from ``needle_from_mm`` to
-    ``needle_to_mm`` (its tip) and the sheath behind the port; a texture, an illumination
+    ``needle_to_mm`` (its tip; from the port at y = 0) and the sheath behind the port; a texture, an illumination
     gradient (``gradient``), a global gain (``gain``: flicker / drift)."""
 
     beads_mm: tuple[tuple[float, float], ...] = ()
@@ -206,6 +206,7 @@ class PhantomScene:
     needle_to_mm: tuple[float, float] | None = None
     needle_width_mm: float = 0.71
     sheath: bool = True
+    needle_inserted: bool = True  # False: only the sheath (a reference frame)
     texture: float = 0.08
     gradient: float = 0.2
     gain: float = 1.0
@@ -244,6 +245,7 @@ def render_phantom(cam: TrueCamera, scene: PhantomScene, *, ss: int = 4) -> np.n
         b = np.array(scene.needle_to_mm, dtype=float)
         dist, t = _seg_dist(xy, a, b)
         body = (dist <= 0.5 * scene.needle_width_mm) & (t >= 0.0) & (t <= 1.0)  # butt-ended at the tip
+        body &= scene.needle_inserted
         col = np.where(body[..., None], NEEDLE, col)
         if scene.sheath:
             u = (b - a) / np.linalg.norm(b - a)
