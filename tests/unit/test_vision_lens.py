@@ -105,7 +105,7 @@ def test_calibration_recovers_the_lens_and_the_plane(calibrated, boards):
     gap = np.hypot(*(d_true - d_model).T)
     print(f"\ndistortion field: true up to {np.hypot(*d_true.T).max():.2f} px, "
           f"model error max {gap.max():.3f} px, median {np.median(gap):.3f} px")
-    assert np.median(gap) < 0.3 and gap.max() < 1.5
+    assert np.median(gap) < 0.15 and gap.max() < 0.4
     # px -> mm across the whole field against the true ray/plane intersection
     err = np.hypot(*(model.px_to_mm(p) - CAM.px_to_tissue(p)).T)
     allc = np.vstack([board_corners_px(CAM, pose) for _, pose, _, _ in boards]).astype(np.float32)
