@@ -10,7 +10,12 @@ it exists, from the emulator's SimCamera (needlerig.sim_firmware.camera); 640x48
 - radius error (%) of the circle fit to the detected track for arcs of 40..120 mm length at
   several radii, and the headline 70 mm arc of radius 150 mm (aim: <= 0.5 %);
 - frames per second of NeedleDetector.detect (reference prepared once) and of
-  detect_needle (reference prepared per call) with cv2.setNumThreads(1) (aim: >= 100).
+  detect_needle (reference prepared per call) with cv2.setNumThreads(1) (aim: >= 100);
+- with a lens (tests/support/lens_render.py: tilted pinhole, k1 -0.05, k2 0.01): bead
+  detection error (px) over random phantoms with the needle's tip on one bead (aim: every
+  bead within 0.3 px, none false), its time per frame, and the undistort path: the tip
+  detector with the track and tip mapped through CameraModel.px_to_mm (luma and max-channel
+  grey), and CameraModel.undistort of a whole frame (frames per second).
 """
 from __future__ import annotations
 
@@ -148,6 +153,92 @@ def frames_per_second(duration_s: float) -> tuple[float, float]:
     return rates[0], rates[1]
 
 
+def lens_model_and_camera():
+    """The renderer's true camera and a CameraModel built from its true K, k1, k2 (the speed
+    figures do not depend on how well it was calibrated; tests/unit/test_vision_lens.py
+    measures that)."""
+    from needlerig.vision.lens import CameraModel
+    from tests.support.lens_render import TrueCamera
+
+    cam = TrueCamera()
+    px = np.array([[20.0, 40.0], [620.0, 40.0], [20.0, 460.0], [620.0, 460.0]])
+    und = cam.K[:2, :2].diagonal() * cam.undistort((px - [cam.cx, cam.cy]) / cam.K[:2, :2].diagonal()) \
+        + [cam.cx, cam.cy]
+    h, _ = cv2.findHomography(und, cam.px_to_tissue(px), 0)
+    return cam, CameraModel(cam.K, (cam.k1, cam.k2, 0.0, 0.0, 0.0), h, 0.0, 0.0, 0, cam.size)
+
+
+def bead_errors(n: int, seed: int) -> tuple[np.ndarray, int, int, float]:
+    from needlerig.vision.beads import detect_beads
+    from tests.support.lens_render import PhantomScene, render_phantom
+
+    cam, _ = lens_model_and_camera()
+    rng = np.random.default_rng(seed + 77)
+    errs, false, missed, times = [], 0, 0, []
+    for i in range(n):
+        beads: list[tuple[float, float]] = []
+        while len(beads) < 8:
+            b = (float(rng.uniform(15, 250)), float(rng.uniform(8, 175)))
+            if all(math.hypot(b[0] - c[0], b[1] - c[1]) > 8 for c in beads):
+                beads.append(b)
+        tip = beads[0]
+        scene = PhantomScene(beads_mm=tuple(beads), needle_from_mm=(tip[0] + float(rng.uniform(-40, 40)), 0.0),
+                             needle_to_mm=tip, seed=seed * 1000 + i, texture_seed=i,
+                             gain=float(rng.uniform(0.85, 1.1)), gradient=float(rng.uniform(0.1, 0.35)),
+                             noise_sigma=float(rng.uniform(1.5, 4.0)))
+        img = render_phantom(cam, scene, ss=3)
+        truth = cam.tissue_to_px(np.array(beads))
+        t0 = time.perf_counter()
+        found = detect_beads(img)
+        times.append(time.perf_counter() - t0)
+        got = np.array([b.px for b in found]).reshape(-1, 2)
+        for g in got:
+            if np.hypot(*(truth - g).T).min() > 2.0:
+                false += 1
+        for t in truth:
+            d = np.hypot(*(got - t).T).min() if len(got) else np.inf
+            if d > 2.0:
+                missed += 1
+            else:
+                errs.append(float(d))
+    return np.array(errs), false, missed, float(np.median(times))
+
+
+def undistort_path_rates(duration_s: float) -> dict[str, float]:
+    from needlerig.vision.needle import DetectorParams
+    from tests.support.lens_render import PhantomScene, render_phantom
+
+    cam, model = lens_model_and_camera()
+    port, tip = (90.0, 0.0), (150.0, 110.0)
+    scene = PhantomScene(beads_mm=(tip,), needle_from_mm=port, needle_to_mm=tip, seed=1, needle_inserted=False)
+    ref = render_phantom(cam, scene, ss=2)
+    cur = render_phantom(cam, PhantomScene(beads_mm=(tip,), needle_from_mm=port, needle_to_mm=tip, seed=2), ss=2)
+    rates = {}
+    for grey in ("luma", "max"):
+        det = NeedleDetector(ref, model.port_px(port[0]), into_tissue_px=model.into_tissue_px(port[0]),
+                             params=DetectorParams(grey=grey))
+
+        def step():
+            d = det.detect(cur)
+            model.px_to_mm(np.asarray(d.track_px))
+            return model.px_to_mm(np.asarray(d.tip_px))
+
+        t_mm = step()
+        rates[f"tip_err_mm_{grey}"] = math.hypot(t_mm[0] - tip[0], t_mm[1] - tip[1])
+        count, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < duration_s:
+            step()
+            count += 1
+        rates[grey] = count / (time.perf_counter() - t0)
+    model.undistort(cur)
+    count, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < duration_s:
+        model.undistort(cur)
+        count += 1
+    rates["undistort"] = count / (time.perf_counter() - t0)
+    return rates
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a few seconds: fewer frames")
@@ -193,6 +284,17 @@ def main(argv: list[str] | None = None) -> int:
     fps_prepared, fps_each = frames_per_second(1.0 if args.quick else 4.0)
     print(f"frames per second, one core: {fps_prepared:.0f} (NeedleDetector.detect, reference prepared), "
           f"{fps_each:.0f} (detect_needle, reference each call)   [aim >= 100]")
+
+    n_beads = 4 if args.quick else 40
+    berr, false, missed, t_bead = bead_errors(n_beads, args.seed)
+    print(f"beads (lens renderer, {n_beads} phantoms x 8 beads, the needle's tip on one): median "
+          f"{np.median(berr):.3f} px, p95 {np.percentile(berr, 95):.3f} px, max {berr.max():.3f} px, "
+          f"{false} false, {missed} missed; {1000 * t_bead:.1f} ms per frame   [aim max <= 0.3, 0 false]")
+    rates = undistort_path_rates(1.0 if args.quick else 3.0)
+    print(f"lens path, one core: tip + track through CameraModel.px_to_mm {rates['luma']:.0f} frames/s (luma), "
+          f"{rates['max']:.0f} (max-channel grey); tip error with its tip on a bead "
+          f"{rates['tip_err_mm_luma']:.3f} mm (luma), {rates['tip_err_mm_max']:.3f} mm (max); "
+          f"CameraModel.undistort of a frame {rates['undistort']:.0f} frames/s   [aim >= 100]")
     return 0
 
 

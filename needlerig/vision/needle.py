@@ -38,6 +38,9 @@ class DetectorParams:
     the mask bridged along the track; min_length_px: shorter tracks are "no needle";
     sample_spacing_px: spacing of the refined track samples; centroid_sigma_px /
     centroid_passes: Gaussian window and iterations of the cross-track centroid.
+    grey: how a colour frame becomes grey: "luma" (OpenCV's BGR2GRAY) or "max" (the
+    brightest channel: a dark neutral needle stays as dark against a red bead as against
+    the gel, so the tip is not lost where the needle covers a bead; the noise is ~1.5x luma's).
     """
 
     smooth_sigma_px: float = 0.7
@@ -53,6 +56,7 @@ class DetectorParams:
     sample_spacing_px: float = 1.0
     centroid_sigma_px: float = 1.0
     centroid_passes: int = 3
+    grey: str = "luma"
 
 
 @dataclass(frozen=True)
@@ -102,7 +106,9 @@ class NeedleDetector:
                  into_tissue_px: tuple[float, float] = (0.0, 1.0),
                  params: DetectorParams = DetectorParams()) -> None:
         self.params = params
-        self.ref = to_gray(reference, "reference")
+        if params.grey not in ("luma", "max"):
+            raise VisionError(f"DetectorParams.grey must be 'luma' or 'max', got {params.grey!r}")
+        self.ref = self._grey(reference, "reference")
         h, w = self.ref.shape
         u, v = float(port_px[0]), float(port_px[1])
         if not (math.isfinite(u) and math.isfinite(v)) or not (0 <= u <= w - 1 and 0 <= v <= h - 1):
@@ -117,10 +123,15 @@ class NeedleDetector:
         self._ref_small = np.maximum(cv2.resize(self.ref, self._small_size,
                                                 interpolation=cv2.INTER_AREA), 1.0)
 
+    def _grey(self, image: np.ndarray, what: str) -> np.ndarray:
+        if self.params.grey == "max" and isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[2] >= 3:
+            return cv2.max(cv2.max(image[:, :, 0], image[:, :, 1]), image[:, :, 2]).astype(np.float32)
+        return to_gray(image, what)
+
     # -- segmentation -------------------------------------------------------------------
     def difference(self, frame: np.ndarray) -> np.ndarray:
         """Smoothed, illumination-compensated darkening ``gain * ref - cur`` (float32 grey levels)."""
-        cur = to_gray(frame)
+        cur = self._grey(frame, "frame")
         if cur.shape != self.ref.shape:
             raise VisionError(f"frame size {cur.shape[1]}x{cur.shape[0]} differs from the reference "
                               f"{self.ref.shape[1]}x{self.ref.shape[0]}")

@@ -23,7 +23,7 @@ from needlerig.vision.lens import (
     find_board_corners,
     placement_to_tissue_mm,
 )
-from needlerig.vision.needle import detect_needle
+from needlerig.vision.needle import DetectorParams, detect_needle
 from needlerig.vision.surface import detect_port_line
 from tests.support.lens_render import (
     BoardPose,
@@ -282,3 +282,23 @@ def test_undistort_matches_opencv_and_the_image_remap(params):
     vv, uu = np.mgrid[0:480, 0:640]
     c = np.array([(und * uu).sum(), (und * vv).sum()]) / und.sum()
     assert np.hypot(*(c - m.undistort_px(q))) < 0.3
+
+
+def test_the_tip_on_a_bead_with_the_max_channel_grey(calibrated):
+    """The needle ends at a bead's centre (the closed loop's last frame): with luma grey the
+    red bead is dark too and the tip is lost at the bead's edge; grey "max" keeps it."""
+    model, _ = calibrated
+    port, tip = (120.0, 0.0), (140.0, 70.0)
+    scene = PhantomScene(beads_mm=(tip,), needle_from_mm=port, needle_to_mm=tip, seed=11, needle_inserted=False)
+    ref = render_phantom(CAM, scene)
+    cur = render_phantom(CAM, replace(scene, needle_inserted=True, seed=12, gain=0.98))
+    errs = {}
+    for grey in ("luma", "max"):
+        det = detect_needle(cur, ref, model.port_px(port[0]), into_tissue_px=model.into_tissue_px(port[0]),
+                            params=DetectorParams(grey=grey))
+        t = model.px_to_mm(np.asarray(det.tip_px))
+        errs[grey] = math.hypot(t[0] - tip[0], t[1] - tip[1])
+    print(f"\ntip on a bead: error {errs['luma']:.3f} mm (luma), {errs['max']:.3f} mm (max channel)")
+    assert errs["max"] < 0.2
+    with pytest.raises(VisionError, match="grey must be"):
+        detect_needle(cur, ref, model.port_px(port[0]), params=DetectorParams(grey="red"))
