@@ -182,7 +182,8 @@ def bead_errors(n: int, seed: int) -> tuple[np.ndarray, int, int, float]:
             if all(math.hypot(b[0] - c[0], b[1] - c[1]) > 8 for c in beads):
                 beads.append(b)
         tip = beads[0]
-        scene = PhantomScene(beads_mm=tuple(beads), needle_from_mm=(tip[0] + float(rng.uniform(-40, 40)), 0.0),
+        scene = PhantomScene(beads_mm=tuple(beads),
+                             needle_from_mm=(tip[0] + float(rng.uniform(-40, 40)), 0.0),
                              needle_to_mm=tip, seed=seed * 1000 + i, texture_seed=i,
                              gain=float(rng.uniform(0.85, 1.1)), gradient=float(rng.uniform(0.1, 0.35)),
                              noise_sigma=float(rng.uniform(1.5, 4.0)))
@@ -210,9 +211,11 @@ def undistort_path_rates(duration_s: float) -> dict[str, float]:
 
     cam, model = lens_model_and_camera()
     port, tip = (90.0, 0.0), (150.0, 110.0)
-    scene = PhantomScene(beads_mm=(tip,), needle_from_mm=port, needle_to_mm=tip, seed=1, needle_inserted=False)
+    scene = PhantomScene(beads_mm=(tip,), needle_from_mm=port, needle_to_mm=tip, seed=1,
+                         needle_inserted=False)
     ref = render_phantom(cam, scene, ss=2)
-    cur = render_phantom(cam, PhantomScene(beads_mm=(tip,), needle_from_mm=port, needle_to_mm=tip, seed=2), ss=2)
+    cur = render_phantom(cam, PhantomScene(beads_mm=(tip,), needle_from_mm=port, needle_to_mm=tip, seed=2),
+                         ss=2)
     rates = {}
     for grey in ("luma", "max"):
         det = NeedleDetector(ref, model.port_px(port[0]), into_tissue_px=model.into_tissue_px(port[0]),
@@ -291,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{np.median(berr):.3f} px, p95 {np.percentile(berr, 95):.3f} px, max {berr.max():.3f} px, "
           f"{false} false, {missed} missed; {1000 * t_bead:.1f} ms per frame   [aim max <= 0.3, 0 false]")
     rates = undistort_path_rates(1.0 if args.quick else 3.0)
-    print(f"lens path, one core: tip + track through CameraModel.px_to_mm {rates['luma']:.0f} frames/s (luma), "
+    print(f"lens path, one core: tip + track through CameraModel.px_to_mm {rates['luma']:.0f} frames/s "
+          "(luma), "
           f"{rates['max']:.0f} (max-channel grey); tip error with its tip on a bead "
           f"{rates['tip_err_mm_luma']:.3f} mm (luma), {rates['tip_err_mm_max']:.3f} mm (max); "
           f"CameraModel.undistort of a frame {rates['undistort']:.0f} frames/s   [aim >= 100]")

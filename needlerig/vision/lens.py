@@ -69,7 +69,8 @@ class BoardView:
         return float(self.placement[2]) if self.placement is not None else 0.0
 
 
-def board_points_mm(inner_corners: tuple[int, int] = INNER_CORNERS, square_mm: float = SQUARE_MM) -> np.ndarray:
+def board_points_mm(inner_corners: tuple[int, int] = INNER_CORNERS,
+                    square_mm: float = SQUARE_MM) -> np.ndarray:
     """(cols * rows, 2) board-frame corners in the order :func:`find_board_corners` returns:
     row j major, column i minor, b = (i * square_mm, j * square_mm)."""
     cols, rows = int(inner_corners[0]), int(inner_corners[1])
@@ -128,7 +129,8 @@ def _orient(grid: np.ndarray, expected_angle_deg: float, name: str) -> np.ndarra
     assert best is not None
     worst = math.degrees(math.acos(max(-1.0, min(1.0, min(best[0], best[1])))))
     if worst > 45.0:
-        raise VisionError(f"pose {name!r}: the board's axes are {worst:.0f} deg from the expected orientation "
+        raise VisionError(f"pose {name!r}: the board's axes are {worst:.0f} deg from the expected "
+                          "orientation "
                           f"(x axis at {expected_angle_deg:g} deg in the image); check the placement angle")
     return np.ascontiguousarray(best[3])
 
@@ -176,7 +178,8 @@ class CameraModel:
         d = np.zeros(5)
         given = np.asarray(self.dist, dtype=float).ravel()
         if given.size > 5 or not np.all(np.isfinite(given)):
-            raise VisionError(f"dist must be up to 5 finite numbers (k1, k2, p1, p2, k3), got {given.tolist()}")
+            raise VisionError(f"dist must be up to 5 finite numbers (k1, k2, p1, p2, k3), "
+                              f"got {given.tolist()}")
         d[:given.size] = given
         object.__setattr__(self, "dist", tuple(float(v) for v in d))
         object.__setattr__(self, "undist_to_mm_h", _as_matrix3(self.undist_to_mm_h))
@@ -364,7 +367,8 @@ class PoseResult:
 
 
 def calibrate_camera(views: Sequence[BoardView], *, inner_corners: tuple[int, int] = INNER_CORNERS,
-                     square_mm: float = SQUARE_MM, min_poses: int = 3) -> tuple[CameraModel, list[PoseResult]]:
+                     square_mm: float = SQUARE_MM, min_poses: int = 3
+                     ) -> tuple[CameraModel, list[PoseResult]]:
     """Estimate the lens over all ``views`` and the plane from those with a placement.
 
     Needs ``min_poses`` views (3 by default: with fewer the focal length and k1 are not
@@ -374,9 +378,11 @@ def calibrate_camera(views: Sequence[BoardView], *, inner_corners: tuple[int, in
     if not (square_mm > 0 and math.isfinite(square_mm)):
         raise VisionError(f"square_mm must be a positive number, got {square_mm!r}")
     if len(views) < min_poses:
-        raise CalibrationRefused(f"camera calibration needs at least {min_poses} board poses, got {len(views)}")
+        raise CalibrationRefused(f"camera calibration needs at least {min_poses} board poses, "
+                                 f"got {len(views)}")
     if not any(v.placement is not None for v in views):
-        raise CalibrationRefused("camera calibration needs a board pose lying on the phantom (with a placement)")
+        raise CalibrationRefused("camera calibration needs a board pose lying on the phantom "
+                                 "(with a placement)")
     sizes = {(int(v.image.shape[1]), int(v.image.shape[0])) for v in views}
     if len(sizes) != 1:
         raise VisionError(f"board images of different sizes: {sorted(sizes)}")
@@ -424,7 +430,8 @@ def calibrate_camera(views: Sequence[BoardView], *, inner_corners: tuple[int, in
             raise VisionError("the phantom poses' corners gave no homography")
     model = tmp.with_plane(hmat)
     rms_mm = _rms(model.px_to_mm(raw_a) - mm_a)
-    model = CameraModel(model.camera_matrix, model.dist, model.undist_to_mm_h, rms_px, rms_mm, len(views), size)
+    model = CameraModel(model.camera_matrix, model.dist, model.undist_to_mm_h, rms_px, rms_mm, len(views),
+                        size)
     return model, per_pose
 
 
@@ -433,6 +440,7 @@ def check_rms(model: CameraModel, max_rms_px: float) -> CameraModel:
     if not (max_rms_px > 0 and math.isfinite(max_rms_px)):
         raise VisionError(f"max_rms_px must be a positive number, got {max_rms_px!r}")
     if not model.rms_px <= max_rms_px:
-        raise CalibrationRefused(f"camera calibration refused: reprojection RMS {model.rms_px:.3f} px exceeds "
+        raise CalibrationRefused(f"camera calibration refused: reprojection RMS {model.rms_px:.3f} px "
+                                 "exceeds "
                                  f"the limit {max_rms_px:.3f} px ({model.poses} poses)")
     return model

@@ -124,7 +124,8 @@ class NeedleDetector:
                                                 interpolation=cv2.INTER_AREA), 1.0)
 
     def _grey(self, image: np.ndarray, what: str) -> np.ndarray:
-        if self.params.grey == "max" and isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[2] >= 3:
+        if (self.params.grey == "max" and isinstance(image, np.ndarray) and image.ndim == 3
+                and image.shape[2] >= 3):
             return cv2.max(cv2.max(image[:, :, 0], image[:, :, 1]), image[:, :, 2]).astype(np.float32)
         return to_gray(image, what)
 

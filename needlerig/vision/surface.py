@@ -87,7 +87,8 @@ def detect_port_line(image: np.ndarray, model: Any, *, x_range_mm: tuple[float, 
     ys = np.arange(-search_mm, search_mm + 1e-9, sample_mm)
     grid = np.stack(np.broadcast_arrays(xs[:, None], ys[None, :]), axis=-1)  # (nx, ny, 2)
     px = model.mm_to_px(grid.reshape(-1, 2)).reshape(len(xs), len(ys), 2)
-    inside = np.all((px[..., 0] >= 1) & (px[..., 0] <= w - 2) & (px[..., 1] >= 1) & (px[..., 1] <= h - 2), axis=1)
+    inside = np.all((px[..., 0] >= 1) & (px[..., 0] <= w - 2) & (px[..., 1] >= 1) & (px[..., 1] <= h - 2),
+                    axis=1)
     xs, px = xs[inside], px[inside]
     if len(xs) < min_points:
         raise VisionError(f"the port line y = 0 crosses the image over {len(xs)} samples only "

@@ -150,13 +150,14 @@ def _supersampled(fn, size: tuple[int, int], ss: int) -> tuple[np.ndarray, np.nd
     return q, q0
 
 
-def _finish(gray_or_bgr: np.ndarray, psf_sigma: float, noise_sigma: float, rng: np.random.Generator) -> np.ndarray:
-    img = cv2.GaussianBlur(gray_or_bgr.astype(np.float32), (0, 0), psf_sigma) if psf_sigma > 0 else gray_or_bgr
+def _finish(img: np.ndarray, psf_sigma: float, noise_sigma: float, rng: np.random.Generator) -> np.ndarray:
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), psf_sigma) if psf_sigma > 0 else img
     img = img + rng.normal(0.0, noise_sigma, img.shape).astype(np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
-def render_board(cam: TrueCamera, pose: BoardPose, *, inner: tuple[int, int] = (9, 6), square_mm: float = 10.0,
+def render_board(cam: TrueCamera, pose: BoardPose, *, inner: tuple[int, int] = (9, 6),
+                 square_mm: float = 10.0,
                  ss: int = 4, psf_sigma: float = 0.5, noise_sigma: float = 2.0, seed: int = 0,
                  background: float = 120.0) -> np.ndarray:
     """A board (black and white squares, one square of white margin) seen by ``cam``; BGR."""
@@ -196,7 +197,8 @@ BEAD = np.array([40.0, 40.0, 190.0])
 class PhantomScene:
     """The phantom plane: gel at y >= 0, air above; beads (tissue mm centres, diameter
     ``bead_diameter_mm``); optionally a straight needle from ``needle_from_mm`` to
-    ``needle_to_mm`` (its tip; from the port at y = 0) and the sheath behind the port; a texture, an illumination
+    ``needle_to_mm`` (its tip; from the port at y = 0) and the sheath behind the port; a
+    texture, an illumination
     gradient (``gradient``), a global gain (``gain``: flicker / drift)."""
 
     beads_mm: tuple[tuple[float, float], ...] = ()
@@ -260,7 +262,8 @@ def render_phantom(cam: TrueCamera, scene: PhantomScene, *, ss: int = 4) -> np.n
     tex = 1.0 + scene.texture * (0.7 * coarse + 0.6 * fine)
     uu = np.linspace(-1, 1, w)[None, :]
     vv = np.linspace(-1, 1, h)[:, None]
-    light = scene.gain * (1.0 + scene.gradient * (0.6 * uu - 0.4 * vv) - 0.1 * scene.gradient * (uu ** 2 + vv ** 2))
+    g = scene.gradient
+    light = scene.gain * (1.0 + g * (0.6 * uu - 0.4 * vv) - 0.1 * g * (uu ** 2 + vv ** 2))
     img = img * (tex * light)[..., None]
     return _finish(img, scene.psf_sigma, scene.noise_sigma, np.random.default_rng(scene.seed))
 
@@ -275,7 +278,9 @@ def lens_poses() -> list[tuple[str, BoardPose, tuple[float, float, float] | None
         ("tilt-top", BoardPose((60.0, 5.0, -30.0), angle_deg=2.0, tilt_x_deg=-28.0), None),
         ("tilt-bottom", BoardPose((75.0, 100.0, -25.0), angle_deg=-3.0, tilt_x_deg=26.0), None),
         ("corner-tl", BoardPose((20.0, 22.0, -40.0), angle_deg=10.0, tilt_x_deg=15.0, tilt_y_deg=15.0), None),
-        ("corner-br", BoardPose((140.0, 95.0, -35.0), angle_deg=-8.0, tilt_x_deg=-15.0, tilt_y_deg=-18.0), None),
-        ("corner-tr", BoardPose((150.0, 5.0, -35.0), angle_deg=6.0, tilt_x_deg=-15.0, tilt_y_deg=-15.0), None),
+        ("corner-br", BoardPose((140.0, 95.0, -35.0), angle_deg=-8.0, tilt_x_deg=-15.0, tilt_y_deg=-18.0),
+         None),
+        ("corner-tr", BoardPose((150.0, 5.0, -35.0), angle_deg=6.0, tilt_x_deg=-15.0, tilt_y_deg=-15.0),
+         None),
         ("corner-bl", BoardPose((10.0, 90.0, -35.0), angle_deg=-6.0, tilt_x_deg=15.0, tilt_y_deg=15.0), None),
     ]

@@ -82,8 +82,8 @@ def test_no_beads_in_a_scene_without_any():
 def test_beads_in_mm_through_a_model_and_a_mask():
     beads = ((40.0, 30.0), (200.0, 150.0))
     img = render_phantom(CAM, PhantomScene(beads_mm=beads, seed=9))
-    cal = CameraCalibration.from_points(CAM.tissue_to_px(np.array([[0, 0], [250, 0], [0, 180], [250, 180.0]])),
-                                        [[0, 0], [250, 0], [0, 180], [250, 180.0]], model="homography")
+    corners_mm = np.array([[0, 0], [250, 0], [0, 180], [250, 180.0]])
+    cal = CameraCalibration.from_points(CAM.tissue_to_px(corners_mm), corners_mm, model="homography")
     found = detect_beads(img, cal)
     assert len(found) == 2 and all(b.mm is not None for b in found)
     for b, t in zip(found, beads):

@@ -52,7 +52,8 @@ def calibrated(boards):
 @pytest.fixture(scope="module")
 def phantom_pair():
     port, tip, bead = (130.0, 0.0), (150.0, 60.0), (150.3, 61.0)
-    scene = PhantomScene(beads_mm=(bead,), needle_from_mm=port, needle_to_mm=tip, seed=1, needle_inserted=False)
+    scene = PhantomScene(beads_mm=(bead,), needle_from_mm=port, needle_to_mm=tip, seed=1,
+                         needle_inserted=False)
     ref = render_phantom(CAM, scene)
     cur = render_phantom(CAM, replace(scene, needle_inserted=True, seed=2, gain=1.02))
     return ref, cur, port, tip
@@ -167,13 +168,15 @@ def test_old_calibration_kinds_still_load(tmp_path):
     loaded = load_calibration(path)
     assert isinstance(loaded, CameraCalibration) and loaded.kind == "similarity"
     assert np.allclose(loaded.px_to_mm([20.0, 40.0]), [0.0, 0.0])
-    path.write_text("camera_calibration:\n  kind: scale\n  px_to_mm_h: [[0.5, 0, 0], [0, 0.5, 0], [0, 0, 1]]\n")
+    path.write_text("camera_calibration:\n  kind: scale\n"
+                    "  px_to_mm_h: [[0.5, 0, 0], [0, 0.5, 0], [0, 0, 1]]\n")
     assert load_calibration(path).kind == "scale"
     with pytest.raises(CalibrationRefused):
         check_rms(CameraModel(np.eye(3), (0.0,), np.eye(3), 0.5, 0.0, 3, (640, 480)), 0.3)
     with pytest.raises(VisionError, match="not a lens model"):
         CameraModel.load_yaml(path)
-    path.write_text("camera_calibration:\n  kind: lens\n  camera_matrix: [[800, 0, 320], [0, 800, 240], [0, 0, 1]]\n"
+    path.write_text("camera_calibration:\n  kind: lens\n"
+                    "  camera_matrix: [[800, 0, 320], [0, 800, 240], [0, 0, 1]]\n"
                     "  dist: {k1: -0.05, kk: 1}\n  undist_to_mm_h: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\n"
                     "  image_size: [640, 480]\n")
     with pytest.raises(VisionError, match=r"dist\.kk: unknown key"):
@@ -289,7 +292,8 @@ def test_the_tip_on_a_bead_with_the_max_channel_grey(calibrated):
     red bead is dark too and the tip is lost at the bead's edge; grey "max" keeps it."""
     model, _ = calibrated
     port, tip = (120.0, 0.0), (140.0, 70.0)
-    scene = PhantomScene(beads_mm=(tip,), needle_from_mm=port, needle_to_mm=tip, seed=11, needle_inserted=False)
+    scene = PhantomScene(beads_mm=(tip,), needle_from_mm=port, needle_to_mm=tip, seed=11,
+                         needle_inserted=False)
     ref = render_phantom(CAM, scene)
     cur = render_phantom(CAM, replace(scene, needle_inserted=True, seed=12, gain=0.98))
     errs = {}
