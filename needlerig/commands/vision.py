@@ -3,9 +3,15 @@
     needlerig vision tip --frame F.png --reference R.png --port U,V [--json]
     needlerig vision radius --frame F.png --reference R.png --port U,V --mm-per-px S [--json]
     needlerig vision calibrate --checkerboard IMG --square-mm 5 --pattern 9x6 --out camera.yaml
+    needlerig vision calibrate-camera POSE.png... --phantom IMG --placement X,Y,ANGLE_DEG
+        [--square-mm 10] [--pattern 9x6] [--max-rms-px 0.5] --out camera.yaml [--json]
+    needlerig vision beads --frame F.png [--calibration camera.yaml] [--json]
+    needlerig vision port-line --frame F.png --calibration camera.yaml [--json]
 
 Exit codes: 0 ok; 2 bad input (unreadable image, images of different sizes, bad option
-values, port outside the image); 3 nothing found (no needle at the port, no checkerboard).
+values, port outside the image); 3 nothing found (no needle at the port, no checkerboard,
+a board pose whose board is not seen, no phantom edge); 4 a camera calibration refused
+(reprojection RMS above --max-rms-px, too few poses).
 """
 from __future__ import annotations
 
@@ -19,6 +25,7 @@ from needlerig.errors import CommandError
 
 EXIT_BAD_INPUT = 2
 EXIT_NOT_FOUND = 3
+EXIT_REFUSED = 4
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,6 +59,140 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="direction of the board's x axis in the tissue frame, deg")
     cal.add_argument("--flip-y", action="store_true", help="the camera sees the tissue frame mirrored")
     cal.add_argument("--json", action="store_true", help="print JSON")
+    cc = sub.add_parser("calibrate-camera", help="lens + phantom plane from checkerboard poses (camera.yaml)")
+    cc.add_argument("poses", nargs="*", metavar="POSE",
+                    help="images of the board in other (tilted, raised) poses")
+    cc.add_argument("--phantom", required=True, help="image of the board lying on the phantom")
+    cc.add_argument("--placement", required=True,
+                    help="X,Y,ANGLE_DEG: tissue mm of the board's first inner corner and its x axis "
+                         "direction")
+    cc.add_argument("--square-mm", default="10", help="checkerboard square, mm (default 10)")
+    cc.add_argument("--pattern", default="9x6", help="inner corners COLSxROWS (default 9x6)")
+    cc.add_argument("--max-rms-px", default="0.5",
+                    help="refuse a reprojection RMS above this, px (default 0.5)")
+    cc.add_argument("--out", required=True, help="YAML file to write (kind: lens)")
+    cc.add_argument("--json", action="store_true", help="print JSON")
+    bd = sub.add_parser("beads", help="coloured beads (targets): centres in px, and mm with a calibration")
+    bd.add_argument("--frame", required=True, help="image of the phantom")
+    bd.add_argument("--calibration", help="camera.yaml (any kind) for mm and the expected bead size")
+    bd.add_argument("--diameter-mm", default="1.5", help="bead diameter, mm (default 1.5)")
+    bd.add_argument("--json", action="store_true", help="print JSON")
+    pl = sub.add_parser("port-line", help="the phantom's edge against the calibration's y = 0")
+    pl.add_argument("--frame", required=True, help="image of the phantom without the board")
+    pl.add_argument("--calibration", required=True, help="camera.yaml of kind lens")
+    pl.add_argument("--json", action="store_true", help="print JSON")
+
+
+def _pattern(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m or int(m.group(1)) < 2 or int(m.group(2)) < 2:
+        raise CommandError(f"bad --pattern {text!r}: expected COLSxROWS inner corners, e.g. 9x6",
+                           EXIT_BAD_INPUT)
+    return int(m.group(1)), int(m.group(2))
+
+
+def _load_calibration(path: str) -> Any:
+    from needlerig.errors import VisionError
+    from needlerig.vision.calibrate import load_calibration
+
+    try:
+        return load_calibration(path)
+    except VisionError as exc:
+        raise CommandError(str(exc), EXIT_BAD_INPUT) from None
+
+
+def _calibrate_camera(args: argparse.Namespace) -> int:
+    from needlerig.errors import BoardNotFound, CalibrationRefused, VisionError
+    from needlerig.vision.lens import BoardView, calibrate_camera, check_rms
+
+    pattern = _pattern(args.pattern)
+    if pattern[0] == pattern[1]:
+        raise CommandError(f"bad --pattern {args.pattern!r}: a square board's orientation is ambiguous",
+                           EXIT_BAD_INPUT)
+    square = _positive(args.square_mm, "--square-mm")
+    limit = _positive(args.max_rms_px, "--max-rms-px")
+    x, y, a = parse_numbers(args.placement, count=3, name="--placement")
+    views = [BoardView(args.phantom, _load(args.phantom), (x, y, a))]
+    views += [BoardView(path, _load(path)) for path in args.poses]
+    try:
+        model, per_pose = calibrate_camera(views, inner_corners=pattern, square_mm=square)
+        check_rms(model, limit)
+    except BoardNotFound as exc:
+        raise CommandError(str(exc), EXIT_NOT_FOUND) from None
+    except CalibrationRefused as exc:
+        raise CommandError(str(exc), EXIT_REFUSED) from None
+    except VisionError as exc:
+        raise CommandError(str(exc), EXIT_BAD_INPUT) from None
+    try:
+        model.save_yaml(args.out)
+    except OSError as exc:
+        raise CommandError(f"cannot write {args.out!r}: {exc.strerror or exc}", EXIT_BAD_INPUT) from None
+    k = model.K
+    out = {"out": args.out, "rms_px": _r(model.rms_px, 4), "rms_mm": _r(model.rms_mm, 4),
+           "poses": model.poses,
+           "fx_px": _r(k[0, 0], 2), "fy_px": _r(k[1, 1], 2), "cx_px": _r(k[0, 2], 2), "cy_px": _r(k[1, 2], 2),
+           "k1": _r(model.dist[0], 5), "k2": _r(model.dist[1], 5),
+           "per_pose": [{"pose": r.name, "rms_px": _r(r.rms_px, 4), "on_phantom": r.on_phantom}
+                        for r in per_pose]}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"wrote {args.out}: {model.poses} poses, reprojection RMS {out['rms_px']:.3f} px, "
+              f"{out['rms_mm']:.3f} mm on the phantom; f {out['fx_px']:.1f}/{out['fy_px']:.1f} px, "
+              f"k1 {out['k1']:+.4f}, k2 {out['k2']:+.4f}")
+    return 0
+
+
+def _beads(args: argparse.Namespace) -> int:
+    from needlerig.errors import VisionError
+    from needlerig.vision.beads import BeadParams, detect_beads
+
+    diameter = _positive(args.diameter_mm, "--diameter-mm")
+    image = _load(args.frame)
+    model = _load_calibration(args.calibration) if args.calibration else None
+    try:
+        beads = detect_beads(image, model, params=BeadParams(diameter_mm=diameter))
+    except VisionError as exc:
+        raise CommandError(f"{args.frame!r}: {exc}", EXIT_BAD_INPUT) from None
+    out = {"beads": [{"px": [_r(b.px[0]), _r(b.px[1])],
+                      "mm": None if b.mm is None else [_r(b.mm[0]), _r(b.mm[1])],
+                      "radius_px": _r(b.radius_px), "visible": _r(b.visible, 2)} for b in beads]}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{len(beads)} beads")
+        for i, b in enumerate(out["beads"], 1):
+            mm = "" if b["mm"] is None else f"  mm {b['mm'][0]:.3f},{b['mm'][1]:.3f}"
+            print(f"  {i}: px {b['px'][0]:.3f},{b['px'][1]:.3f}{mm}  visible {b['visible']:.2f}")
+    return 0
+
+
+def _port_line(args: argparse.Namespace) -> int:
+    from needlerig.errors import VisionError
+    from needlerig.vision.lens import CameraModel
+    from needlerig.vision.surface import detect_port_line
+
+    image = _load(args.frame)
+    model = _load_calibration(args.calibration)
+    if not isinstance(model, CameraModel):
+        raise CommandError(f"{args.calibration!r}: kind {model.kind!r}, the port line needs kind lens",
+                           EXIT_BAD_INPUT)
+    try:
+        line = detect_port_line(image, model)
+    except VisionError as exc:
+        raise CommandError(f"{args.frame!r}: {exc}", EXIT_NOT_FOUND) from None
+    out = {"offset_mm": _r(line.offset_mm, 4), "angle_deg": _r(line.angle_deg, 4),
+           "x_ref_mm": _r(line.x_ref_mm),
+           "offset_sigma_mm": _r(line.offset_sigma_mm, 4), "angle_sigma_deg": _r(line.angle_sigma_deg, 4),
+           "rms_mm": _r(line.rms_mm, 4), "points": line.points}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"phantom edge at y = {out['offset_mm']:+.3f} mm (+- {out['offset_sigma_mm']:.3f}) at x "
+              f"{out['x_ref_mm']:.1f} mm, angle {out['angle_deg']:+.3f} deg "
+              f"(+- {out['angle_sigma_deg']:.3f}), "
+              f"{line.points} points")
+    return 0
 
 
 def _positive(text: str, name: str) -> float:
@@ -176,4 +317,10 @@ def run(args: argparse.Namespace) -> int:
         return _radius(args)
     if action == "calibrate":
         return _calibrate(args)
+    if action == "calibrate-camera":
+        return _calibrate_camera(args)
+    if action == "beads":
+        return _beads(args)
+    if action == "port-line":
+        return _port_line(args)
     raise CommandError(f"unknown vision action {action!r}", EXIT_BAD_INPUT)
