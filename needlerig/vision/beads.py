@@ -10,7 +10,9 @@ gel colour g (median of a ring around the bead) and the bead colour b (the redde
 p ~ a g + beta b. Then alpha = a + beta is how much light reaches the pixel (1 on gel and
 bead; low under the needle, which is dark and neutral) and c = beta / alpha the bead's
 coverage of the pixel, whatever the illumination. The coverage is fitted by a blurred disc
-``A * Phi((R - r) / s)`` (centre, radius R, edge width s, amplitude A; Gauss-Newton),
+``A * Phi((R - r) / s)`` (centre, radius R, edge width s, amplitude A; Levenberg-Marquardt
+with weak priors on R, the expected radius, and s, so that a bead seen only in slivers keeps
+a sensible radius),
 weighting each pixel by how unoccluded it is ((alpha - alpha_min) / (1 - alpha_min), 0 under
 the needle), so a bead partly covered by the needle is fitted on its visible part. A
 candidate is kept only if its radius is within ``radius_tolerance`` of the expected one,
@@ -42,7 +44,7 @@ class BeadParams:
     min_redness: float = 40.0
     noise_k: float = 8.0
     radius_tolerance: float = 0.4
-    min_visible: float = 0.4
+    min_visible: float = 0.25
     alpha_min: float = 0.75
     max_beads: int = 200
 
@@ -189,23 +191,31 @@ def _fit_bead(f: np.ndarray, q: np.ndarray, peak_px: tuple[int, int], r_exp: flo
     x = np.array([float((cpos * uu).sum() / cpos.sum()), float((cpos * vv).sum() / cpos.sum()),
                   r_exp, max(float(cov[top].mean()), 0.3), 0.5])
     sw = np.sqrt(wgt)
+    # weak priors on the radius and the edge width: a bead seen only in slivers (the needle
+    # across its middle) still has a well-defined centre but not a radius of its own
+    prior_x = np.array([r_exp, 0.5])
+    prior_w = np.array([1.0 / (0.25 * r_exp), 1.0 / 0.3])
 
-    def cost_of(xv: np.ndarray) -> float:
-        r = (cov - _disc_model(xv, uu, vv)[0]) * sw
-        return float(r @ r)
+    def residuals(xv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        mdl, jac = _disc_model(xv, uu, vv)
+        r = np.concatenate([(cov - mdl) * sw, (prior_x - xv[[2, 4]]) * prior_w])
+        jp = np.zeros((2, 5))
+        jp[0, 2], jp[1, 4] = prior_w
+        return r, np.vstack([jac * sw[:, None], jp])
 
-    lam, cost = 1e-3, cost_of(x)
+    res, jw = residuals(x)
+    lam, cost = 1e-3, float(res @ res)
     for _ in range(40):  # Levenberg-Marquardt
-        model, jac = _disc_model(x, uu, vv)
-        jw = jac * sw[:, None]
         a = jw.T @ jw
-        step = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-9), jw.T @ ((cov - model) * sw))
+        step = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-9), jw.T @ res)
         x_new = x + step
         x_new[2] = min(max(x_new[2], 0.3), 3.0 * r_exp)
+        x_new[3] = min(max(x_new[3], 0.05), 5.0)
         x_new[4] = min(max(x_new[4], 0.15), 2.0)
-        c_new = cost_of(x_new)
+        res_new, jw_new = residuals(x_new)
+        c_new = float(res_new @ res_new)
         if c_new <= cost:
-            x, cost, lam = x_new, c_new, lam * 0.3
+            x, cost, lam, res, jw = x_new, c_new, lam * 0.3, res_new, jw_new
             if float(np.max(np.abs(step[:2]))) < 1e-6:
                 break
         else:

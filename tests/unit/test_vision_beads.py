@@ -131,3 +131,16 @@ def test_beads_in_the_emulators_frames():
     truth = cam.mm_to_px(np.array(targets))
     err = match(detect_beads(img, params=BeadParams(diameter_mm=2 * base.target_radius_mm)), truth)
     assert err.max() <= 0.3, err
+
+
+@pytest.mark.parametrize("start,end", [((80.0, 0.0), (80.0, 60.0)), ((50.0, 0.0), (95.0, 75.0)),
+                                       ((120.0, 0.0), (70.0, 55.0))])
+def test_a_bead_with_the_needle_across_its_middle(start, end):
+    """The needle passes through the bead (it is cut into two slivers): still one bead, within 0.3 px."""
+    d = np.array(end) - np.array(start)
+    bead = tuple(np.array(start) + d * (50.0 / d[1]))  # on the needle, at y = 50
+    img = render_phantom(CAM, PhantomScene(beads_mm=(bead,), needle_from_mm=start, needle_to_mm=end, seed=3))
+    found = detect_beads(img)
+    assert len(found) == 1, found
+    assert math.hypot(*(np.array(found[0].px) - CAM.tissue_to_px(np.array(bead)))) <= 0.3
+    assert found[0].visible < 0.6
