@@ -264,6 +264,9 @@ class CameraCalibration:
 
     @classmethod
     def load_yaml(cls, path: str | Path) -> "CameraCalibration":
+        """The calibration in ``path``; a file of ``kind: lens`` gives a
+        :class:`needlerig.vision.lens.CameraModel` (same mapping methods), so a controller
+        config naming a file keeps working whichever kind it holds."""
         try:
             data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
         except OSError as exc:

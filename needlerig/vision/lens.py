@@ -391,11 +391,9 @@ def calibrate_camera(views: Sequence[BoardView], *, inner_corners: tuple[int, in
     obj = np.column_stack([board, np.zeros(len(board))]).astype(np.float32)
     img_pts = [find_board_corners(v.image, inner_corners, expected_angle_deg=v.angle_for_order(), name=v.name)
                for v in views]
-    w, h = size
-    k0 = np.array([[w, 0, (w - 1) / 2], [0, w, (h - 1) / 2], [0, 0, 1]], dtype=float)
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    rms, k, dist, rvecs, tvecs = cv2.calibrateCamera(
-        [obj] * len(views), [p.astype(np.float32).reshape(-1, 1, 2) for p in img_pts], size, k0,
+    _, k, dist, rvecs, tvecs = cv2.calibrateCamera(
+        [obj] * len(views), [p.astype(np.float32).reshape(-1, 1, 2) for p in img_pts], size, None,
         np.zeros(5), flags=_CAL_FLAGS, criteria=criteria)
     dist = np.asarray(dist, dtype=float).ravel()[:5]
     per_pose = []
@@ -406,7 +404,6 @@ def calibrate_camera(views: Sequence[BoardView], *, inner_corners: tuple[int, in
         sq.append(np.sum(d * d, axis=1))
         per_pose.append(PoseResult(v.name, _rms(d), v.placement is not None))
     rms_px = float(math.sqrt(float(np.mean(np.concatenate(sq)))))
-    del rms  # cv2's figure is the same RMS; recomputed above per pose
     # the plane. One pose on the phantom: its extrinsics from the joint fit, H = K [r1 r2 t]
     # (board -> undistorted px), composed with the placement (board -> tissue): 6 numbers
     # fitted with the lens rather than a free 8-parameter homography, which extrapolates
