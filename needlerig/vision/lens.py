@@ -13,7 +13,12 @@ have in the image: the board's x axis along the image direction at ``expected_an
 the phantom that angle is the confirmed placement's ``angle_deg``, because the camera looks
 roughly down with tissue +x ~ image +u and tissue +y ~ image +v (a camera that is rotated
 by less than 45 deg in the image, not mirrored). The orientation is refused when the board's
-axes are more than 45 deg from the expected ones (a 180 deg mistake cannot pass silently).
+axes are more than 45 deg from the expected ones, so a placement angle 90 deg off is caught.
+One 180 deg off cannot be (the board looks the same): the corners are then ordered as the
+placement says and the frame comes out wrong by that turn; the phantom-edge check
+(:func:`needlerig.vision.surface.detect_port_line`) then finds no edge near y = 0. Poses off
+the phantom need no expected angle: any consistent order is the board in some rigid pose,
+which is all the lens fit needs.
 
 Lens (:func:`calibrate_camera`): ``cv2.calibrateCamera`` over every pose with the pinhole K
 (fx, fy, cx, cy) and the radial k1, k2 of OpenCV's model; the tangential p1, p2 and k3 are
@@ -63,10 +68,13 @@ class BoardView:
     placement: tuple[float, float, float] | None = None
     expected_angle_deg: float | None = None
 
-    def angle_for_order(self) -> float:
+    def angle_for_order(self) -> float | None:
+        """The expected image angle of the board's x axis; None (any orientation) for a pose
+        off the phantom without one: its corner order does not matter to the lens fit, every
+        re-indexing being the board in another rigid pose."""
         if self.expected_angle_deg is not None:
             return float(self.expected_angle_deg)
-        return float(self.placement[2]) if self.placement is not None else 0.0
+        return float(self.placement[2]) if self.placement is not None else None
 
 
 def board_points_mm(inner_corners: tuple[int, int] = INNER_CORNERS,
@@ -87,11 +95,12 @@ def placement_to_tissue_mm(board_mm: np.ndarray, placement: tuple[float, float, 
 
 
 def find_board_corners(image: np.ndarray, inner_corners: tuple[int, int] = INNER_CORNERS, *,
-                       expected_angle_deg: float = 0.0, name: str = "board") -> np.ndarray:
+                       expected_angle_deg: float | None = 0.0, name: str = "board") -> np.ndarray:
     """Sub-pixel inner corners (cols * rows, 2) px, ordered as :func:`board_points_mm`.
 
     Raises :class:`BoardNotFound` naming ``name`` when the board is not seen, and
-    :class:`VisionError` when its orientation is more than 45 deg from the expected one."""
+    :class:`VisionError` when its orientation is more than 45 deg from ``expected_angle_deg``
+    (None: no expectation; the order closest to x along +u is taken, never refused)."""
     cols, rows = int(inner_corners[0]), int(inner_corners[1])
     if cols < 3 or rows < 3 or cols == rows:
         raise VisionError(f"inner_corners must be two different counts >= 3, got {inner_corners!r}")
@@ -113,26 +122,26 @@ def find_board_corners(image: np.ndarray, inner_corners: tuple[int, int] = INNER
     return grid.reshape(-1, 2)
 
 
-def _orient(grid: np.ndarray, expected_angle_deg: float, name: str) -> np.ndarray:
+def _orient(grid: np.ndarray, expected_angle_deg: float | None, name: str) -> np.ndarray:
     """The one of the four re-indexings of a (rows, cols, 2) grid whose x and y steps point
     closest to the expected image directions (see the module doc)."""
-    a = math.radians(expected_angle_deg)
+    a = math.radians(expected_angle_deg or 0.0)
     want_x = np.array([math.cos(a), math.sin(a)])
     want_y = np.array([-math.sin(a), math.cos(a)])
-    best: tuple[float, float, float, np.ndarray] | None = None
+    best: tuple[float, float, np.ndarray] | None = None
     for g in (grid, grid[:, ::-1], grid[::-1, :], grid[::-1, ::-1]):
         ex = np.mean(np.diff(g, axis=1).reshape(-1, 2), axis=0)
         ey = np.mean(np.diff(g, axis=0).reshape(-1, 2), axis=0)
         cx, cy = float(ex @ want_x / np.hypot(*ex)), float(ey @ want_y / np.hypot(*ey))
         if best is None or cx + cy > best[0] + best[1]:
-            best = (cx, cy, 0.0, g)
+            best = (cx, cy, g)
     assert best is not None
     worst = math.degrees(math.acos(max(-1.0, min(1.0, min(best[0], best[1])))))
-    if worst > 45.0:
+    if expected_angle_deg is not None and worst > 45.0:
         raise VisionError(f"pose {name!r}: the board's axes are {worst:.0f} deg from the expected "
                           "orientation "
                           f"(x axis at {expected_angle_deg:g} deg in the image); check the placement angle")
-    return np.ascontiguousarray(best[3])
+    return np.ascontiguousarray(best[2])
 
 
 # ----------------------------------------------------------------------------- the lens model
