@@ -306,3 +306,14 @@ def test_the_tip_on_a_bead_with_the_max_channel_grey(calibrated):
     assert errs["max"] < 0.2
     with pytest.raises(VisionError, match="grey must be"):
         detect_needle(cur, ref, model.port_px(port[0]), params=DetectorParams(grey="red"))
+
+
+def test_a_pose_off_the_phantom_may_lie_at_any_angle():
+    pose = BoardPose((150.0, 20.0, -30.0), angle_deg=100.0, tilt_x_deg=10.0)
+    img = render_board(CAM, pose, seed=21)
+    truth = board_corners_px(CAM, pose).reshape(6, 9, 2)
+    found = find_board_corners(img, expected_angle_deg=None, name="turned").reshape(6, 9, 2)
+    views = [truth, truth[:, ::-1], truth[::-1, :], truth[::-1, ::-1]]
+    assert min(np.hypot(*(found - v).reshape(-1, 2).T).max() for v in views) < 0.3
+    with pytest.raises(VisionError, match="'turned'"):
+        find_board_corners(img, expected_angle_deg=0.0, name="turned")
