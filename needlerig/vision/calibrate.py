@@ -264,6 +264,9 @@ class CameraCalibration:
 
     @classmethod
     def load_yaml(cls, path: str | Path) -> "CameraCalibration":
+        """The calibration in ``path``; a file of ``kind: lens`` gives a
+        :class:`needlerig.vision.lens.CameraModel` (same mapping methods), so a controller
+        config naming a file keeps working whichever kind it holds."""
         try:
             data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
         except OSError as exc:
@@ -272,7 +275,20 @@ class CameraCalibration:
             raise VisionError(f"{path}: invalid YAML: {str(exc).splitlines()[0]}") from None
         if not isinstance(data, dict) or "camera_calibration" not in data:
             raise VisionError(f"{path}: no camera_calibration mapping")
-        return cls.from_dict(data["camera_calibration"], f"{path}: camera_calibration")
+        d = data["camera_calibration"]
+        if isinstance(d, dict) and d.get("kind") == "lens":
+            # a measured lens + plane (vision.lens.CameraModel): same mapping interface
+            from needlerig.vision.lens import CameraModel
+
+            return CameraModel.from_dict(d, f"{path}: camera_calibration")  # type: ignore[return-value]
+        return cls.from_dict(d, f"{path}: camera_calibration")
+
+
+def load_calibration(path: str | Path) -> Any:
+    """The calibration a ``camera.yaml`` holds: a :class:`CameraCalibration` (kinds
+    homography, similarity, checkerboard, scale, ...) or, for ``kind: lens``, a
+    :class:`needlerig.vision.lens.CameraModel`; both map with ``px_to_mm`` / ``mm_to_px``."""
+    return CameraCalibration.load_yaml(path)
 
 
 def _rms(d: np.ndarray) -> float:
