@@ -104,10 +104,11 @@ def test_bad_input_is_refused():
     assert redness(np.array([[[40, 40, 190]]], np.uint8))[0, 0] == 150.0
 
 
-def test_beads_in_the_emulators_frames():
+@pytest.mark.parametrize("realistic", [False, True], ids=["ideal", "realistic"])
+def test_beads_in_the_emulators_frames(realistic):
     camera = pytest.importorskip("needlerig.sim_firmware.camera")
     from needlerig.clock import FakeClock
-    from needlerig.sim_firmware.config import CameraConfig, NeedleConfig, PhantomConfig
+    from needlerig.sim_firmware.config import CameraConfig, NeedleConfig, PhantomConfig, camera_with_errors
     from needlerig.sim_firmware.needle import NeedleSim
 
     class Still:
@@ -126,10 +127,12 @@ def test_beads_in_the_emulators_frames():
     cfg = NeedleConfig(curvature_noise_rel=0.0, placement_sigma_x_mm=0.0, placement_sigma_angle_deg=0.0)
     needle = NeedleSim(cfg, PhantomConfig(), Still(), Still(), FakeClock())
     base = CameraConfig()
+    if realistic:  # the demo's default camera: tilt, rotation, lens, scale error, drift and flicker
+        base = camera_with_errors(base, illumination_drift=0.03, flicker=0.004)
     cam = camera.SimCamera(replace(base, targets_mm=targets, show_targets=True, seed=4), needle)
     img, _ = cam.frame()
     truth = cam.mm_to_px(np.array(targets))
-    err = match(detect_beads(img, params=BeadParams(diameter_mm=2 * base.target_radius_mm)), truth)
+    err = match(detect_beads(img, params=BeadParams(diameter_mm=base.bead_diameter_mm)), truth)
     assert err.max() <= 0.3, err
 
 
