@@ -90,6 +90,16 @@ class InfeasiblePlanError(PlanError):
     """The input is valid but no plan reaches every target under the constraints."""
 
 
+class ObstacleBlockedError(InfeasiblePlanError):
+    """No plan keeps the clearance: ``.target`` (1-based) cannot be reached because of obstacle
+    ``.obstacle`` (1-based, in the order given); the message names both."""
+
+    def __init__(self, message: str, target: int, obstacle: int) -> None:
+        self.target = target
+        self.obstacle = obstacle
+        super().__init__(message)
+
+
 class StallError(MoveTimeout):
     """An axis made no progress towards its target for the stall time (it is stalled)."""
 

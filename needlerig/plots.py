@@ -22,10 +22,75 @@ def _pyplot():
     return plt
 
 
-def plot_costs(grid_x: np.ndarray, curves: dict, plan: Plan | None, path: str | Path) -> None:
-    """Damage against port x for every order and bevel side, minima marked (like the paper's Fig. 7)."""
+def draw_obstacles(ax, obstacles, clearance_mm: float) -> None:
+    """Obstacles filled (grey) and their clearance boundary (dashed: points clearance_mm away)."""
+    from matplotlib.patches import Circle as CirclePatch
+    from matplotlib.patches import Polygon as PolygonPatch
+
+    from needlerig.planner.obstacles import Circle
+
+    for i, ob in enumerate(obstacles):
+        label = "obstacles" if i == 0 else None
+        if isinstance(ob, Circle):
+            ax.add_patch(CirclePatch(ob.center_mm, ob.radius_mm, fc="0.6", ec="0.3", alpha=0.8, label=label))
+            if clearance_mm > 0:
+                ring = f"clearance {clearance_mm:g} mm" if i == 0 else None
+                ax.add_patch(CirclePatch(ob.center_mm, ob.radius_mm + clearance_mm, fill=False, ec="0.3",
+                                         ls="--", lw=0.9, label=ring))
+            cx, cy = ob.center_mm
+            ax.annotate(f"O{i + 1}", (cx, cy), ha="center", va="center", fontsize=7)
+            continue
+        v = np.array(ob.vertices_mm)
+        ax.add_patch(PolygonPatch(v, closed=True, fc="0.6", ec="0.3", alpha=0.8, label=label))
+        if clearance_mm > 0:
+            # the clearance boundary of a polygon (rounded at convex corners): the level set of the
+            # exact distance
+            lo, hi = v.min(axis=0) - 2 * clearance_mm - 1, v.max(axis=0) + 2 * clearance_mm + 1
+            gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 240), np.linspace(lo[1], hi[1], 240))
+            dist = ob.point_distance(gx, gy)
+            ax.contour(gx, gy, dist, levels=[clearance_mm], colors="0.3", linestyles="--", linewidths=0.9)
+        ax.annotate(f"O{i + 1}", tuple(v.mean(axis=0)), ha="center", va="center", fontsize=7)
+
+
+def _obstacle_points(obstacles, clearance_mm: float) -> list[tuple[float, float]]:
+    from needlerig.planner.obstacles import Circle
+
+    pts = []
+    for ob in obstacles:
+        if isinstance(ob, Circle):
+            (x, y), r = ob.center_mm, ob.radius_mm + clearance_mm
+            pts += [(x - r, y - r), (x + r, y + r)]
+        else:
+            pts += [(x, y) for x, y in ob.vertices_mm]
+    return pts
+
+
+def plot_costs(grid_x: np.ndarray, curves: dict, plan: Plan | None, path: str | Path, *,
+               obstacles=(), clearance_mm: float = 0.0) -> None:
+    """Damage against port x for every order and bevel side, minima marked (like the paper's Fig. 7).
+    With obstacles a second panel shows the scene: obstacles, their clearance and the optimum's track
+    (the curves count only plans that keep the clearance)."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    if obstacles:
+        fig, (ax, scene) = plt.subplots(1, 2, figsize=(11, 4.5), dpi=110,
+                                        gridspec_kw={"width_ratios": [3, 2]})
+        draw_obstacles(scene, obstacles, clearance_mm)
+        if plan is not None:
+            for arc in plan.arcs():
+                s = np.linspace(0.0, arc.length_mm, max(int(arc.length_mm / 0.5), 2))
+                pts = np.array([arc.point_at(v) for v in s])
+                scene.plot(pts[:, 0], pts[:, 1], "-", color="C0", lw=1.5)
+            t = np.array(plan.targets_mm)
+            scene.plot(t[:, 0], t[:, 1], "rx", ms=7, mew=2)
+        scene.axhline(0.0, color="k", lw=0.8)
+        scene.set_aspect("equal")
+        scene.autoscale_view()
+        scene.invert_yaxis()
+        scene.set_title("obstacles, clearance and the optimum", fontsize=9)
+        scene.set_xlabel("x (mm)")
+        scene.set_ylabel("y (mm, depth)")
+    else:
+        fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
     styles = ["-", "--", ":", "-."]
     for i, ((order, bevel), cost) in enumerate(sorted(curves.items(), key=lambda kv: float(np.min(kv[1])))):
         if not np.any(np.isfinite(cost)):
@@ -49,11 +114,14 @@ def plot_costs(grid_x: np.ndarray, curves: dict, plan: Plan | None, path: str | 
 
 
 def plot_plan(plan: Plan, path: str | Path, *, measured_mm: list | None = None,
-              title: str | None = None) -> None:
+              title: str | None = None, obstacles=(), clearance_mm: float = 0.0) -> None:
     """The plan in the tissue frame: port, insertion arcs (solid), retractions (dashed),
-    turning points, targets and a 10 mm scale bar; y grows downwards as in the camera view."""
+    turning points, targets, obstacles with their clearance and a 10 mm scale bar; y grows
+    downwards as in the camera view."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 5), dpi=110)
+    if obstacles:
+        draw_obstacles(ax, obstacles, clearance_mm)
     arcs = plan.arcs()
     for i, arc in enumerate(arcs):
         s = np.linspace(0.0, arc.length_mm, max(int(arc.length_mm / 0.5), 2))
@@ -95,7 +163,7 @@ def plot_plan(plan: Plan, path: str | Path, *, measured_mm: list | None = None,
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_aspect("equal")
     pts_all = np.array([p for a in arcs for p in (a.start_mm, a.end_mm)] + list(plan.targets_mm)
-                       + [(plan.entry_mm[0], -15.0)])
+                       + [(plan.entry_mm[0], -15.0)] + _obstacle_points(obstacles, clearance_mm))
     (x_lo, y_lo), (x_hi, y_hi) = pts_all.min(axis=0), pts_all.max(axis=0)
     span = max(x_hi - x_lo, y_hi - y_lo) * 1.15 + 10.0
     cx, cy = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
@@ -109,7 +177,8 @@ def plot_plan(plan: Plan, path: str | Path, *, measured_mm: list | None = None,
     x0, y0 = xmin + 0.05 * (xmax - xmin), ymin - 0.06 * (ymin - ymax)
     ax.plot([x0, x0 + 10], [y0, y0], "k-", lw=3)
     ax.text(x0 + 5, y0, "10 mm", ha="center", va="bottom", fontsize=8)
-    ax.set_title(title or f"plan: damage {plan.tissue_damage_mm:.2f} mm, {plan.turns} turn(s)")
+    clear = "" if plan.min_clearance_mm is None else f", clearance {plan.min_clearance_mm:.2f} mm"
+    ax.set_title(title or f"plan: damage {plan.tissue_damage_mm:.2f} mm, {plan.turns} turn(s){clear}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()

@@ -8,6 +8,7 @@ import argparse
 import json
 import sys
 from dataclasses import dataclass
+from typing import Any
 
 from needlerig.cli import parse_numbers
 from needlerig.errors import CommandError
@@ -17,7 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--radius", type=float, metavar="MM", help="needle radius of curvature (mm)")
     p.add_argument("--target", action="append", metavar="X,Y", help="target in mm (repeat; numbered from 1)")
     p.add_argument("--targets-file", metavar="YAML",
-                   help="targets_mm (and optionally radius_mm, entry_range_mm) from a file")
+                   help="targets_mm (and optionally radius_mm, entry_range_mm, obstacles, clearance_mm) "
+                        "from a file")
     p.add_argument("--entry-range", metavar="MIN,MAX", help="allowed port x range (mm)")
     p.add_argument("--order", default="best", help="'best' or a visiting order such as 2,1")
     p.add_argument("--bevel", default="any", choices=["any", "left", "right"], help="initial curving side")
@@ -25,6 +27,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-depth", type=float, metavar="MM", help="maximum needle length in the tissue (mm)")
     p.add_argument("--min-turn-depth", type=float, metavar="MM",
                    help="minimum depth y of turning points (mm)")
+    p.add_argument("--obstacle", action="append", metavar="SPEC",
+                   help="obstacle in tissue mm: circle:X,Y,R or polygon:X1,Y1,X2,Y2,X3,Y3[,...] (repeat)")
+    p.add_argument("--clearance", type=float, metavar="MM",
+                   help="smallest distance from the track to any obstacle (mm, default 1.0)")
+    p.add_argument("--radius-tolerance", type=float, default=0.0, metavar="PCT",
+                   help="the plan stays clear and in the tissue for radii within +-PCT %% (default 0)")
     p.add_argument("--json", action="store_true", help="print the plan as JSON")
     p.add_argument("--plot", metavar="PNG", help="write the cost against port position")
     p.add_argument("--overlay", metavar="PNG", help="write the plan drawn in the tissue frame")
@@ -37,6 +45,8 @@ class TargetsFile:
     targets_mm: list[list[float]]
     radius_mm: float | None = None
     entry_range_mm: list[float] | None = None
+    obstacles: list[Any] | None = None  # [{circle: [x, y, r]}, {polygon: [[x, y], ...]}]
+    clearance_mm: float | None = None
 
 
 def load_targets_file(path: str) -> TargetsFile:
@@ -53,6 +63,39 @@ def load_targets_file(path: str) -> TargetsFile:
     if spec.entry_range_mm is not None and len(spec.entry_range_mm) != 2:
         raise CommandError(f"bad targets file {path}: entry_range_mm must be [min, max]")
     return spec
+
+
+def file_obstacles(spec: TargetsFile, path: str) -> list:
+    from needlerig.errors import PlanError
+    from needlerig.planner.obstacles import parse_obstacle
+
+    out = []
+    for i, item in enumerate(spec.obstacles or []):
+        try:
+            out.append(parse_obstacle(item))
+        except PlanError as exc:
+            raise CommandError(f"bad targets file {path}: obstacles[{i}]: {exc}") from None
+    return out
+
+
+def parse_obstacle_arg(text: str):
+    """``circle:X,Y,R`` or ``polygon:X1,Y1,X2,Y2,X3,Y3[,...]`` -> an obstacle (CommandError, exit 2)."""
+    from needlerig.errors import PlanError
+    from needlerig.planner.obstacles import Circle, Polygon
+
+    kind, sep, rest = text.partition(":")
+    if not sep or kind not in ("circle", "polygon"):
+        raise CommandError(f"bad --obstacle {text!r}: expected circle:X,Y,R or "
+                           "polygon:X1,Y1,X2,Y2,X3,Y3[,...]")
+    values = parse_numbers(rest, 3 if kind == "circle" else None, "--obstacle")
+    try:
+        if kind == "circle":
+            return Circle((values[0], values[1]), values[2])
+        if len(values) < 6 or len(values) % 2:
+            raise CommandError(f"bad --obstacle {text!r}: a polygon needs 3 or more X,Y pairs")
+        return Polygon(tuple(zip(values[::2], values[1::2])))
+    except PlanError as exc:
+        raise CommandError(f"bad --obstacle {text!r}: {exc}") from None
 
 
 def format_table(plan) -> str:
@@ -79,6 +122,9 @@ def format_table(plan) -> str:
             n_rot += 1
             rows.append((f"turning angle {n_rot}", f"{s.angle_deg:g} deg"))
     rows.append(("total tissue damage", f"{plan.tissue_damage_mm:.3f} mm"))
+    if plan.min_clearance_mm is not None:
+        rows.append(("clearance to obstacles", f"{plan.min_clearance_mm:.3f} mm"))
+        rows.append(("worst over the radius band", f"{plan.worst_clearance_mm:.3f} mm"))
     width = max(len(a) for a, _ in rows)
     return "\n".join(f"{a:<{width}}  {b}" for a, b in rows)
 
@@ -91,11 +137,21 @@ def run(args: argparse.Namespace) -> int:
     targets = [parse_numbers(t, 2, "--target") for t in args.target or []]
     radius = args.radius
     entry = parse_numbers(args.entry_range, 2, "--entry-range") if args.entry_range else None
+    obstacles = [parse_obstacle_arg(o) for o in args.obstacle or []]
+    clearance = args.clearance
     if args.targets_file:
         spec = load_targets_file(args.targets_file)
         targets = targets or spec.targets_mm
         radius = radius if radius is not None else spec.radius_mm
         entry = entry or spec.entry_range_mm
+        obstacles = file_obstacles(spec, args.targets_file) + obstacles
+        clearance = clearance if clearance is not None else spec.clearance_mm
+    clearance = 1.0 if clearance is None else clearance
+    if not clearance >= 0 or clearance == float("inf"):
+        raise CommandError(f"bad clearance {clearance!r}: must be a finite number of mm >= 0")
+    tol_pct = args.radius_tolerance
+    if not 0 <= tol_pct < 50:
+        raise CommandError(f"bad --radius-tolerance {tol_pct!r}: must be a percentage in [0, 50)")
     if not targets:
         raise CommandError("no targets: give --target X,Y (repeatable) or --targets-file")
     if radius is None:
@@ -113,6 +169,9 @@ def run(args: argparse.Namespace) -> int:
         angle_range_deg=tuple(angle) if angle else None,
         max_depth_mm=args.max_depth,
         min_turn_depth_mm=args.min_turn_depth,
+        obstacles=tuple(obstacles),
+        clearance_mm=clearance,
+        radius_tolerance=tol_pct / 100.0,
     )
     kwargs = dict(order=order, bevel=args.bevel, constraints=constraints)
     try:
@@ -122,7 +181,10 @@ def run(args: argparse.Namespace) -> int:
     except PlanError as exc:
         raise CommandError(str(exc), 2) from None
     if args.json:
-        json.dump(result.to_dict(), sys.stdout)
+        out = result.to_dict()
+        out["min_clearance_mm"] = result.min_clearance_mm
+        out["worst_clearance_mm"] = result.worst_clearance_mm
+        json.dump(out, sys.stdout)
         sys.stdout.write("\n")
     else:
         print(format_table(result))
@@ -131,11 +193,11 @@ def run(args: argparse.Namespace) -> int:
             from needlerig.plots import plot_costs
 
             grid, curves = cost_curves(make_problem(targets, radius, **kwargs))
-            plot_costs(grid, curves, result, args.plot)
+            plot_costs(grid, curves, result, args.plot, obstacles=obstacles, clearance_mm=clearance)
         if args.overlay:
             from needlerig.plots import plot_plan
 
-            plot_plan(result, args.overlay)
+            plot_plan(result, args.overlay, obstacles=obstacles, clearance_mm=clearance)
     except OSError as exc:
         raise CommandError(f"cannot write plot: {exc}", 2) from None
     return 0

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from needlerig.planner.obstacles import arc_clearance, arc_min_y, keeps_clearance
+
 TWO_PI = 2.0 * math.pi
 #: reasons a lane is dropped, used to explain infeasible problems
 REASONS = {
@@ -35,6 +37,14 @@ REASONS = {
     "depth": "the insertion depth would exceed the maximum",
     "turn_depth": "the turning point would be shallower than the minimum turning depth",
 }
+#: reasons with an obstacle index: "obstacle:i" (nominal track) and "band:i" (at some radius in the
+#: tolerance band); "band_tissue": the track would leave the tissue at some radius in the band
+BAND_TISSUE = "band_tissue"
+#: a track point may lie this far above y = 0 at a radius in the band (the port itself is at y = 0)
+TISSUE_EPS_MM = 1e-9
+#: radius-band samples (u in [-1, 1], radius r (1 + tol u)), then zoom rounds around the worst one
+BAND_SAMPLES = 9
+BAND_ZOOM_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -45,6 +55,14 @@ class Limits:
     angle_max_rad: float = math.pi
     max_depth_mm: float = math.inf
     min_turn_y_mm: float = -math.inf
+    obstacles: tuple = ()  # needlerig.planner.obstacles.Circle / Polygon, tissue frame
+    clearance_mm: float = 0.0
+    radius_tolerance: float = 0.0  # fraction: the track must stay safe for r (1 +- tol)
+    band_samples: int = BAND_SAMPLES
+
+    @property
+    def checks_track(self) -> bool:
+        return bool(self.obstacles) or self.radius_tolerance > 0
 
 
 @dataclass
@@ -73,6 +91,8 @@ class Chain:
     damage: np.ndarray  # total inserted length so far (mm)
     visited: tuple[int, ...]  # 0-based target indices in visiting order
     choices: tuple[tuple[int, int], ...] = field(default=())  # per step: (arc j, centre sign)
+    #: leading body arcs whose geometry is measured (re-planning): a wrong radius does not move them
+    fixed: int = 0
 
     @property
     def size(self) -> int:
@@ -102,6 +122,125 @@ class Rejections:
 
 def _wrap(angle: np.ndarray) -> np.ndarray:
     return np.mod(angle, TWO_PI)
+
+
+def band_last_arc(arcs: list[BodyArc], fixed: int, x: np.ndarray, heading0: np.ndarray, radius_mm: float,
+                  radius2_mm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The body's last arc when the steps are run by a needle of radius ``radius2_mm`` (per lane):
+    same port, insertion angle, lengths and bevels; the first ``fixed`` arcs (measured) stay as
+    they are. Returns its centre, start polar angle and sweep (cx, cy, phi0, sweep)."""
+    r = radius_mm
+    if fixed == 0:
+        px, py, h = np.asarray(x, float), np.zeros(np.shape(x)), np.asarray(heading0, float)
+    else:
+        a = arcs[fixed - 1]
+        phi = a.phi0 + a.sign * a.sweep
+        px, py, h = a.cx + r * np.cos(phi), a.cy + r * np.sin(phi), phi + a.sign * 0.5 * math.pi
+    for a in arcs[fixed:-1]:
+        k = a.sign / radius2_mm
+        h2 = h + k * (r * a.sweep)
+        px = px + (np.sin(h2) - np.sin(h)) / k
+        py = py - (np.cos(h2) - np.cos(h)) / k
+        h = h2
+    last = arcs[-1]
+    cx = px - last.sign * radius2_mm * np.sin(h)
+    cy = py + last.sign * radius2_mm * np.cos(h)
+    return cx, cy, np.arctan2(py - cy, px - cx), r * last.sweep / radius2_mm
+
+
+def _band_worst(arcs, fixed, x, heading0, r, limits: Limits, u):
+    """(g, min distance, cause) of the last arc at radius r (1 + tol u): g = min(distance to the
+    nearest obstacle - clearance, lowest y); cause = obstacle index, or -1 for the tissue surface."""
+    r2 = r * (1.0 + limits.radius_tolerance * u)
+    cx, cy, phi0, sweep = band_last_arc(arcs, fixed, x, heading0, r, r2)
+    sign = arcs[-1].sign
+    d, which = arc_clearance(limits.obstacles, cx, cy, r2, phi0, sweep, sign, 2.0 * limits.clearance_mm + 1.0)
+    low = arc_min_y(cx, cy, r2, phi0, sweep, sign) + TISSUE_EPS_MM
+    g = np.minimum(d - limits.clearance_mm, low)
+    return g, d, np.where(d - limits.clearance_mm < low, which, -1)
+
+
+def track_keep(arcs: list[BodyArc], fixed: int, x: np.ndarray, heading0: np.ndarray, radius_mm: float,
+               limits: Limits, target_index: int, rejections: Rejections | None) -> np.ndarray:
+    """Which lanes' newest arc (``arcs[-1]``, just inserted) keeps the clearance from every obstacle,
+    and, with a radius tolerance, keeps it and stays in the tissue for every radius in the band.
+
+    Earlier arcs were checked when they were inserted, and retractions run back along them, so
+    checking each new arc once covers the whole track. Nominal distances are exact (closed form).
+    The band: the clearance is not monotonic in the radius (an obstacle can sit where only
+    mid-band tracks pass), so it is checked densely, then refined: BAND_SAMPLES radii across the band
+    (ends and nominal included), then BAND_ZOOM_ROUNDS rounds of BAND_SAMPLES points around the
+    worst one (the bracket shrinks by (BAND_SAMPLES - 1) / 2 per round), each point exact. A track
+    point moves at most S^2 / (2 r'^2) mm per mm of radius (S its depth along the body: the heading
+    error after arc length s is at most s |d(1/r)|), which bounds what lies between samples; the
+    plan's reported worst clearance is re-checked more densely (``clearance.band_clearance``).
+    """
+    last = arcs[-1]
+    keep = np.ones(np.shape(x), bool)
+    r = radius_mm
+    d = np.full(np.shape(x), np.inf)
+    if limits.obstacles:
+        d, which = arc_clearance(limits.obstacles, last.cx, last.cy, r, last.phi0, last.sweep, last.sign,
+                                 2.0 * limits.clearance_mm + 1.0)
+        bad = ~keeps_clearance(d, limits.clearance_mm)
+        if rejections is not None:
+            for i in np.unique(which[bad]):
+                rejections.add(target_index, f"obstacle:{int(i)}", int(np.count_nonzero(bad & (which == i))))
+        keep &= ~bad
+    tol = limits.radius_tolerance
+    if tol > 0 and np.any(keep):
+        # a track point at arc length S from the port (or from the measured body) moves at most
+        # S^2 / 2 |d(1/r)| over the band: lanes whose nominal margins exceed that are certified
+        depth = r * sum(a.sweep for a in arcs)
+        moved = 0.5 * depth * depth * tol / (r * (1.0 - tol))
+        certain = d - limits.clearance_mm - moved >= 0
+        if fixed == 0 and len(arcs) == 1:
+            # the first arc leaves the surface at angle a and re-crosses it after turning 2 a: it stays
+            # in the tissue for every radius iff it does at the smallest (exact, monotonic)
+            heading = np.asarray(heading0, float)
+            surface = 2.0 * (math.pi - heading) if last.sign > 0 else 2.0 * heading
+            out = keep & (r * last.sweep / (r * (1.0 - tol)) > surface + 1e-12)
+            if rejections is not None:
+                rejections.add(target_index, BAND_TISSUE, int(np.count_nonzero(out)))
+            keep &= ~out
+        else:
+            low = arc_min_y(last.cx, last.cy, r, last.phi0, last.sweep, last.sign)
+            certain &= low - moved >= 0
+        idx = np.flatnonzero(keep & ~certain)
+        if idx.size:
+            ok = _band_sampled([a.take(idx) for a in arcs], fixed, x[idx], heading0[idx], r, limits,
+                               target_index, rejections)
+            keep[idx[~ok]] = False
+    return keep
+
+
+def _band_sampled(sub, fixed, xs, hs, radius_mm, limits, target_index, rejections) -> np.ndarray:
+    """The band checked densely (BAND_SAMPLES radii) and refined (zoom rounds) per lane."""
+    m = max(int(limits.band_samples), 3)
+    us = np.linspace(-1.0, 1.0, m)
+    cols = [_band_worst(sub, fixed, xs, hs, radius_mm, limits, u) for u in us]
+    g = np.array([c[0] for c in cols])
+    dmin = np.min([c[1] for c in cols], axis=0)
+    k = np.argmin(g, axis=0)
+    lanes = np.arange(xs.size)
+    worst, cause = g[k, lanes], np.array([c[2] for c in cols])[k, lanes]
+    lo, hi = us[np.maximum(k - 1, 0)], us[np.minimum(k + 1, m - 1)]
+    for _ in range(BAND_ZOOM_ROUNDS):
+        grid = lo[None, :] + (hi - lo)[None, :] * np.linspace(0.0, 1.0, m)[:, None]
+        cols = [_band_worst(sub, fixed, xs, hs, radius_mm, limits, grid[i]) for i in range(m)]
+        g = np.array([c[0] for c in cols])
+        dmin = np.minimum(dmin, np.min([c[1] for c in cols], axis=0))
+        k = np.argmin(g, axis=0)
+        better = g[k, lanes] < worst
+        worst = np.where(better, g[k, lanes], worst)
+        cause = np.where(better, np.array([c[2] for c in cols])[k, lanes], cause)
+        lo, hi = grid[np.maximum(k - 1, 0), lanes], grid[np.minimum(k + 1, m - 1), lanes]
+    bad = (worst < 0) | (dmin <= 0)
+    if rejections is not None:
+        for i in np.unique(cause[bad]):
+            reason = BAND_TISSUE if i < 0 else f"band:{int(i)}"
+            rejections.add(target_index, reason, int(np.count_nonzero(bad & (cause == i))))
+    return ~bad
 
 
 def first_arcs(
@@ -152,6 +291,11 @@ def first_arcs(
                 rejections.add(target_index, "first_angle", int(np.count_nonzero(ok_side & ~ok_angle)))
                 rejections.add(target_index, "first_depth",
                                int(np.count_nonzero(ok_side & ok_angle & ~ok_depth)))
+            if limits.checks_track and np.any(keep):
+                idx = np.flatnonzero(keep)
+                arc = BodyArc(ox[idx], oy[idx], phi0[idx], sweep[idx], s)
+                ok = track_keep([arc], 0, x_i[idx], heading[idx], r, limits, target_index, rejections)
+                keep[idx[~ok]] = False
             if not np.any(keep):
                 continue
             arc = BodyArc(ox[keep], oy[keep], phi0[keep], sweep[keep], s)
@@ -241,6 +385,15 @@ def next_arcs(
                 rejections.add(target_index, "depth", int(np.count_nonzero(base & ~ok_depth)))
                 base = base & ok_depth
                 rejections.add(target_index, "turn_depth", int(np.count_nonzero(base & ~ok_turn)))
+            fixed = min(chain.fixed, j + 1)
+            if limits.checks_track and np.any(keep):
+                idx = np.flatnonzero(keep)
+                trial = [a_.take(idx) for a_ in chain.arcs[:j]]
+                trial.append(BodyArc(arc_j.cx[idx], arc_j.cy[idx], arc_j.phi0[idx], pos[idx], arc_j.sign))
+                trial.append(BodyArc(ox[idx], oy[idx], phi0_new[idx], sweep_new[idx], new_sign))
+                ok = track_keep(trial, fixed, chain.x[idx], chain.heading0[idx], r, limits, target_index,
+                                rejections)
+                keep[idx[~ok]] = False
             if not np.any(keep):
                 continue
             body = [a_.take(keep) for a_ in chain.arcs[:j]]
@@ -256,6 +409,7 @@ def next_arcs(
                     damage=chain.damage[keep] + r * sweep_new[keep],
                     visited=chain.visited + (target_index,),
                     choices=chain.choices + ((j, c),),
+                    fixed=fixed,
                 )
             )
     return out

@@ -109,6 +109,10 @@ class Plan:
     steps: tuple[Step, ...]
     tissue_damage_mm: float
     extras: dict[str, Any] = field(default_factory=dict, compare=False)
+    #: distance from the nominal track to the nearest obstacle (None without obstacles)
+    min_clearance_mm: float | None = field(default=None, compare=False)
+    #: the smallest such distance over the radius tolerance band (= min_clearance_mm at tolerance 0)
+    worst_clearance_mm: float | None = field(default=None, compare=False)
 
     @property
     def turns(self) -> int:
@@ -166,9 +170,16 @@ class Constraints:
     ``entry_range_mm``: allowed port x; ``angle_range_deg``: allowed insertion angle (CCW from
     +x, inside (0, 180)); ``max_depth_mm``: maximum needle length inside the tissue, measured
     from the port along the track; ``min_turn_depth_mm``: minimum y of every turning point.
+    ``obstacles``: ``planner.obstacles.Circle`` / ``Polygon`` (or their file form, e.g.
+    ``{"circle": [x, y, r]}``) the track must keep ``clearance_mm`` from; ``radius_tolerance``:
+    a fraction (0.05 = 5 %): the steps run as they are by a needle of any radius within +- that
+    of the nominal keep the clearance, stay in the tissue (y >= 0) and within ``max_depth_mm``.
     """
 
     entry_range_mm: tuple[float, float] | None = None
     angle_range_deg: tuple[float, float] | None = None
     max_depth_mm: float | None = None
     min_turn_depth_mm: float | None = None
+    obstacles: tuple = ()
+    clearance_mm: float = 1.0
+    radius_tolerance: float = 0.0

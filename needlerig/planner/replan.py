@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needlerig.errors import InfeasiblePlanError, PlanError
-from needlerig.planner.chains import BodyArc, Chain, Limits, next_arcs
+from needlerig.errors import InfeasiblePlanError, ObstacleBlockedError, PlanError
+from needlerig.planner.chains import BodyArc, Chain, Limits, Rejections, next_arcs, track_keep
 from needlerig.planner.geometry import Pose, run_steps
 from needlerig.planner.plan import Bevel, Constraints, Step, bevel_sign
 from needlerig.planner.steps import arc_position, normalise, simulate, transition_steps
@@ -69,6 +69,7 @@ def _chain_of(body, bevel: Bevel, entry_mm, angle_deg: float, radius_mm: float) 
         damage=np.array([0.0]),
         visited=(),
         choices=(),
+        fixed=len(arcs),  # the body the needle made is measured: a wrong radius does not move it
     )
 
 
@@ -106,14 +107,20 @@ def replan(
     body, bevel = body_after(entry_mm, angle_deg, initial_bevel, executed, radius_mm)
     if not body:
         raise PlanError("replan needs a needle in the tissue (no executed insertion)")
+    from needlerig.planner.search import check_targets_clear, obstacles_of
+
+    obstacles, clearance, tol = obstacles_of(constraints)
+    check_targets_clear(pts, obstacles, clearance)
     limits = Limits(
         max_depth_mm=(math.inf if constraints is None or constraints.max_depth_mm is None
                       else constraints.max_depth_mm),
         min_turn_y_mm=(-math.inf if constraints is None or constraints.min_turn_depth_mm is None
                        else constraints.min_turn_depth_mm),
+        obstacles=obstacles, clearance_mm=clearance, radius_tolerance=tol,
     )
     root = _chain_of(body, bevel, entry_mm, angle_deg, radius_mm)
     best: tuple[float, list[Chain]] | None = None
+    rej = Rejections() if obstacles else None
 
     def dfs(path: list[Chain]) -> None:
         nonlocal best
@@ -126,15 +133,24 @@ def replan(
         children = []
         for t in range(len(numbers)):
             if t not in chain.visited:
-                children.extend(next_arcs(chain, tuple(pts[t]), t, radius_mm, limits))
-                children.extend(next_arcs(chain, tuple(pts[t]), t, radius_mm, limits, rotate=False))
-                ahead = _continue_to(chain, tuple(pts[t]), t, radius_mm, limits, approach_tol_mm)
+                children.extend(next_arcs(chain, tuple(pts[t]), t, radius_mm, limits, rej))
+                children.extend(next_arcs(chain, tuple(pts[t]), t, radius_mm, limits, rej, rotate=False))
+                ahead = _continue_to(chain, tuple(pts[t]), t, radius_mm, limits, approach_tol_mm, rej)
                 if ahead is not None:
                     children.append(ahead)
         for child in sorted(children, key=lambda c: float(c.damage[0])):
             dfs(path + [child])
 
     dfs([root])
+    if best is None and rej is not None:
+        blocked = {key: c for key, c in rej.counts.items() if key[1].startswith(("obstacle:", "band:"))}
+        if blocked:
+            (t, reason) = max(blocked, key=blocked.get)
+            k = int(reason.split(":")[1])
+            raise ObstacleBlockedError(
+                f"no remaining plan reaches target P{numbers[t]} from the needle's real track: obstacle "
+                f"O{k + 1} ({obstacles[k].describe()}) is in the way (every track comes within "
+                f"{clearance:g} mm of it)", numbers[t], k + 1)
     if best is None:
         raise InfeasiblePlanError(
             "no remaining plan reaches targets "
@@ -170,7 +186,7 @@ CONTINUE = -2
 
 
 def _continue_to(chain: Chain, target, t: int, radius_mm: float, limits: Limits,
-                 tol_mm: float) -> Chain | None:
+                 tol_mm: float, rejections: Rejections | None = None) -> Chain | None:
     """The chain that inserts further on the current arc to its closest point to ``target``."""
     r = radius_mm
     last = chain.arcs[-1]
@@ -189,9 +205,16 @@ def _continue_to(chain: Chain, target, t: int, radius_mm: float, limits: Limits,
     depth = sum(float(a.sweep[0]) for a in chain.arcs) * r + extra * r
     if depth > limits.max_depth_mm:
         return None
+    if limits.checks_track:
+        piece = BodyArc(last.cx, last.cy, last.phi0 + last.sign * last.sweep, np.array([extra]), last.sign)
+        if not track_keep(chain.arcs + [piece], chain.fixed, chain.x, chain.heading0, r, limits, t,
+                          rejections)[0]:
+            return None
     arcs = chain.arcs[:-1] + [BodyArc(last.cx, last.cy, last.phi0, last.sweep + extra, last.sign)]
+    # a measured arc extended stays fixed (the extension, checked above, is short and on its circle)
+    fixed = chain.fixed
     return Chain(chain.lane, chain.x, chain.heading0, arcs, chain.bevel, chain.damage + extra * r,
-                 chain.visited + (t,), chain.choices + ((CONTINUE, 0),))
+                 chain.visited + (t,), chain.choices + ((CONTINUE, 0),), fixed)
 
 
 def _normalise_after(executed: list[Step], steps: list[Step], locate) -> list[Step]:

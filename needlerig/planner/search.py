@@ -12,12 +12,22 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from needlerig.errors import InfeasiblePlanError, PlanError
-from needlerig.planner.chains import REASONS, Chain, Limits, Rejections, first_arcs, follow, next_arcs
+from needlerig.errors import InfeasiblePlanError, ObstacleBlockedError, PlanError
+from needlerig.planner.chains import (
+    BAND_TISSUE,
+    REASONS,
+    Chain,
+    Limits,
+    Rejections,
+    first_arcs,
+    follow,
+    next_arcs,
+)
+from needlerig.planner.obstacles import parse_obstacle
 
 X_TOL_MM = 1e-7
 
@@ -271,8 +281,9 @@ def refine(
     return Optimum(fun.branch, best[0], best[1], best[2])
 
 
-def explain_infeasible(result: SearchResult, radius_mm: float) -> str:
-    """A one-line reason why no plan exists, naming the target that fails."""
+def explain_infeasible(result: SearchResult, radius_mm: float, limits: Limits | None = None) -> str:
+    """A one-line reason why no plan exists, naming the target that fails (raises
+    ObstacleBlockedError, naming the obstacle too, when obstacles removed some of its tracks)."""
     counts = result.rejections.counts
     if not result.deepest:
         # no first arc at all: report the first target (fixed order) or every target
@@ -287,6 +298,22 @@ def explain_infeasible(result: SearchResult, radius_mm: float) -> str:
                    if t == target and not reason.startswith("first_")}
         if not reasons:
             reasons = {reason: c for (t, reason), c in counts.items() if t == target}
+    blocked = {reason: c for reason, c in reasons.items() if reason.startswith(("obstacle:", "band:"))}
+    if blocked and limits is not None:
+        reason = max(blocked, key=blocked.get)
+        k = int(reason.split(":")[1])
+        ob = limits.obstacles[k]
+        where = ("first" if not result.deepest
+                 else "after " + ", ".join(f"P{t + 1}" for t in result.deepest))
+        band = (f" for every radius within {100 * limits.radius_tolerance:g} % of {radius_mm:g} mm"
+                if reason.startswith("band:") else "")
+        raise ObstacleBlockedError(
+            f"target P{target + 1} cannot be reached {where}: obstacle O{k + 1} ({ob.describe()}) is in the "
+            f"way (every track comes within {limits.clearance_mm:g} mm of it{band})", target + 1, k + 1)
+    if BAND_TISSUE in reasons and limits is not None:
+        return (f"target P{target + 1} cannot be reached: with a radius {100 * limits.radius_tolerance:g} % "
+                "off the nominal every track would leave the tissue (y < 0)")
+    reasons = {k: v for k, v in reasons.items() if k in REASONS} or {"first_far": 1}
     reason = max(reasons, key=reasons.get) if reasons else "first_far"
     text = (REASONS[reason].replace("2r", f"2r = {2 * radius_mm:g} mm")
             .replace("3r", f"3r = {3 * radius_mm:g} mm"))
@@ -333,6 +360,39 @@ def _range(name: str, value, default: tuple[float, float]) -> tuple[float, float
     return lo, hi
 
 
+def obstacles_of(constraints) -> tuple:
+    """The validated obstacles, clearance and radius tolerance of ``constraints``."""
+    if constraints is None:
+        return (), 0.0, 0.0
+    try:
+        obstacles = tuple(parse_obstacle(o) for o in (constraints.obstacles or ()))
+    except TypeError:
+        raise PlanError(f"obstacles must be a list, got {constraints.obstacles!r}") from None
+    try:
+        clearance = float(constraints.clearance_mm)
+        tol = float(constraints.radius_tolerance)
+    except (TypeError, ValueError):
+        raise PlanError(f"clearance and radius tolerance must be numbers, got {constraints.clearance_mm!r}, "
+                        f"{constraints.radius_tolerance!r}") from None
+    if not math.isfinite(clearance) or clearance < 0:
+        raise PlanError(f"clearance must be a finite number >= 0 mm, got {constraints.clearance_mm!r}")
+    if not math.isfinite(tol) or not 0 <= tol < 0.5:
+        raise PlanError("radius tolerance must be a fraction in [0, 0.5), "
+                        f"got {constraints.radius_tolerance!r}")
+    return obstacles, clearance, tol
+
+
+def check_targets_clear(targets: np.ndarray, obstacles: tuple, clearance_mm: float) -> None:
+    """PlanError when a target lies inside an obstacle or within its clearance."""
+    for i, (x, y) in enumerate(targets):
+        for k, ob in enumerate(obstacles):
+            d = float(ob.point_distance(x, y))
+            if d <= 0 or d < clearance_mm:
+                where = "inside" if d <= 0 else f"within the {clearance_mm:g} mm clearance of"
+                raise PlanError(f"target P{i + 1} = ({x:g}, {y:g}) lies {where} obstacle O{k + 1} "
+                                f"({ob.describe()})")
+
+
 def _limits(constraints, angle_range) -> Limits:
     lo_deg, hi_deg = angle_range
     max_depth = (math.inf if constraints is None or constraints.max_depth_mm is None
@@ -341,7 +401,8 @@ def _limits(constraints, angle_range) -> Limits:
                 else float(constraints.min_turn_depth_mm))
     if not max_depth > 0:
         raise PlanError(f"max depth must be > 0 mm, got {max_depth!r}")
-    return Limits(math.radians(lo_deg), math.radians(hi_deg), max_depth, min_turn)
+    obstacles, clearance, tol = obstacles_of(constraints)
+    return Limits(math.radians(lo_deg), math.radians(hi_deg), max_depth, min_turn, obstacles, clearance, tol)
 
 
 def _orders(order, n: int) -> list[tuple[int, ...]] | None:
@@ -391,8 +452,9 @@ def make_problem(targets_mm, radius_mm, *, entry_range_mm=None, order="best", be
         entry_range_mm = constraints.entry_range_mm
     entry = _range("entry range", entry_range_mm, default_range)
     angle = _range("angle range", None if constraints is None else constraints.angle_range_deg, (0.0, 180.0))
-    return Problem(targets, r, entry, _limits(constraints, angle), _orders(order, len(targets)),
-                   _bevels(bevel))
+    limits = _limits(constraints, angle)
+    check_targets_clear(targets, limits.obstacles, limits.clearance_mm)
+    return Problem(targets, r, entry, limits, _orders(order, len(targets)), _bevels(bevel))
 
 
 def solve(problem: Problem, *, margin_mm: float | None = None) -> tuple[SearchResult, Optimum | None]:
@@ -431,17 +493,54 @@ def plan(targets_mm, radius_mm, *, entry_range_mm=None, order="best", bevel="any
 
     problem = make_problem(targets_mm, radius_mm, entry_range_mm=entry_range_mm, order=order, bevel=bevel,
                            constraints=constraints)
-    result, best = solve(problem)
-    if best is None:
-        why = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, problem.grid(),
-                               problem.orders, problem.bevels, math.inf, explain=True)
-        raise InfeasiblePlanError(explain_infeasible(why, problem.radius_mm))
-    b = best.branch
-    built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel,
-                       b.choices, best.x_mm, reorder=problem.orders is None)
+    lim = problem.limits
+    # with a radius tolerance the search checks the band at BAND_SAMPLES radii (+ zoom); the plan
+    # found is re-checked densely (clearance.band_clearance) and, should that find a violation the
+    # search missed, searched again with a denser band
+    for samples in ((lim.band_samples,) if lim.radius_tolerance <= 0 else (lim.band_samples, 33, 129)):
+        problem = replace(problem, limits=replace(lim, band_samples=samples))
+        result, best = solve(problem)
+        if best is None:
+            why = branch_and_bound(problem.targets, problem.radius_mm, problem.limits, problem.grid(),
+                                   problem.orders, problem.bevels, math.inf, explain=True)
+            raise InfeasiblePlanError(explain_infeasible(why, problem.radius_mm, problem.limits))
+        b = best.branch
+        built = build_plan(problem.targets, problem.radius_mm, problem.limits, b.visited, b.first_bevel,
+                           b.choices, best.x_mm, reorder=problem.orders is None)
+        built = with_clearance(built, lim)
+        if lim.radius_tolerance <= 0 or band_ok(built, lim):
+            break
+    else:
+        raise InfeasiblePlanError("no plan found whose track stays clear over the whole radius band "
+                                  "(the dense re-check rejected the search's best)")
     built.extras.update({"x_precision_mm": float(best.x_bracket_mm), "grid_points": int(result.grid_x.size),
-                         "nodes": result.evaluated_nodes})
+                         "nodes": result.evaluated_nodes, "band_samples": problem.limits.band_samples})
     return built
+
+
+#: how far (mm) the dense re-check may find a track inside the clearance or above y = 0 before the
+#: plan is searched again with a denser band
+BAND_SLACK_MM = 1e-6
+
+
+def with_clearance(built, limits: Limits):
+    """``built`` with min_clearance_mm / worst_clearance_mm filled in (None without obstacles);
+    ``extras["band_min_y_mm"]``: the lowest track point over the radius band."""
+    from needlerig.planner.clearance import band_clearance, track_clearance
+
+    args = (built.entry_mm, built.insertion_angle_deg, built.initial_bevel, built.steps, built.radius_mm)
+    nominal, _k, _low = track_clearance(limits.obstacles, *args)
+    worst, _r, low = band_clearance(limits.obstacles, *args, limits.radius_tolerance)
+    built.extras["band_min_y_mm"] = low
+    if not limits.obstacles:
+        return built
+    return replace(built, min_clearance_mm=nominal, worst_clearance_mm=min(worst, nominal))
+
+
+def band_ok(built, limits: Limits) -> bool:
+    low_ok = built.extras["band_min_y_mm"] >= -BAND_SLACK_MM
+    return low_ok and (built.worst_clearance_mm is None
+                       or built.worst_clearance_mm >= limits.clearance_mm - BAND_SLACK_MM)
 
 
 def cost_curves(problem: Problem,

@@ -8,7 +8,7 @@ import pytest
 from tests.support.needle_model import assert_plan_hits
 
 KEYS = ["radius_mm", "targets_mm", "order", "entry_mm", "insertion_angle_deg", "initial_bevel",
-        "turning_points_mm", "steps", "tissue_damage_mm"]
+        "turning_points_mm", "steps", "tissue_damage_mm", "min_clearance_mm", "worst_clearance_mm"]
 
 
 def run(*args):
@@ -21,6 +21,7 @@ def test_json_shape_example_1():
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert list(d) == KEYS
+    assert d["min_clearance_mm"] is None and d["worst_clearance_mm"] is None  # no obstacles
     assert d["order"] == [1, 2] and d["initial_bevel"] == "left"
     assert round(d["entry_mm"][0], 2) == 109.41 and d["entry_mm"][1] == 0.0
     assert [s["op"] for s in d["steps"]] == ["insert", "retract", "rotate", "insert"]

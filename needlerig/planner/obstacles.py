@@ -1,0 +1,310 @@
+"""Obstacles in the tissue frame and exact distances from needle arcs to them (closed form).
+
+An obstacle is a :class:`Circle` (a disc) or a simple :class:`Polygon` (convex or not; its
+interior counts). The distance between a track arc and an obstacle is the Euclidean distance
+between the two closed sets: 0 when they touch or overlap. Every function here is vectorised:
+arcs are given as arrays (centre, radius, start polar angle ``phi0``, swept angle ``sweep``
+>= 0, turning sign +1 CCW / -1 CW) that broadcast against each other.
+
+Exactness: the distance between an arc and a segment is the minimum of a continuous function on
+[0, sweep] x [0, 1]. Its minimum lies (a) where they intersect (distance 0), (b) on the rectangle's
+boundary: an arc end to the segment or a segment end to the arc, each closed form, or (c) at an
+interior critical point, where the connecting vector is normal to the segment and radial to the
+circle: the arc point c +- r n (n the segment's unit normal) paired with the foot f of the centre on
+the segment's line. Every candidate is a real pair of points, so the minimum over the candidates is
+the exact distance (no sampling).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from needlerig.errors import PlanError
+
+TWO_PI = 2.0 * math.pi
+#: angular slack (rad) when deciding whether a polar angle lies on an arc
+ANGLE_EPS = 1e-12
+
+
+def _finite_pair(value, what: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise PlanError(f"{what} must be a pair of numbers (mm), got {value!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise PlanError(f"{what} must be finite, got {value!r}")
+    return x, y
+
+
+@dataclass(frozen=True)
+class Circle:
+    """A disc obstacle: centre and radius in tissue mm."""
+
+    center_mm: tuple[float, float]
+    radius_mm: float
+
+    def __post_init__(self) -> None:
+        c = _finite_pair(self.center_mm, "circle centre")
+        try:
+            r = float(self.radius_mm)
+        except (TypeError, ValueError):
+            raise PlanError(f"circle radius must be a number (mm), got {self.radius_mm!r}") from None
+        if not math.isfinite(r) or r <= 0:
+            raise PlanError(f"circle radius must be a finite number > 0 mm, got {self.radius_mm!r}")
+        object.__setattr__(self, "center_mm", c)
+        object.__setattr__(self, "radius_mm", r)
+
+    def describe(self) -> str:
+        (x, y), r = self.center_mm, self.radius_mm
+        return f"circle ({x:g}, {y:g}) r {r:g}"
+
+    def point_distance(self, x, y) -> np.ndarray:
+        """Distance (mm) from points to the disc (0 inside)."""
+        cx, cy = self.center_mm
+        dist = np.hypot(np.asarray(x, float) - cx, np.asarray(y, float) - cy)
+        return np.maximum(dist - self.radius_mm, 0.0)
+
+    def arc_distance(self, cx, cy, r, phi0, sweep, sign, within: float = math.inf) -> np.ndarray:
+        """Exact distance from arcs to the disc (``within`` is for the polygon's interface)."""
+        qx, qy = self.center_mm
+        return np.maximum(arc_point_distance(qx, qy, cx, cy, r, phi0, sweep, sign) - self.radius_mm, 0.0)
+
+    def mirrored(self, c_mm: float) -> "Circle":
+        return Circle((2 * c_mm - self.center_mm[0], self.center_mm[1]), self.radius_mm)
+
+
+def _segments_cross(p1, p2, q1, q2) -> bool:
+    """Whether closed segments p1p2 and q1q2 share a point (collinear overlaps included)."""
+
+    def orient(a, b, c) -> float:
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+    def on(a, b, c) -> bool:
+        return min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= c[1] <= max(a[1], b[1])
+
+    d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
+    d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
+    if ((d1 > 0) != (d2 > 0)) and d1 != 0 and d2 != 0 and ((d3 > 0) != (d4 > 0)) and d3 != 0 and d4 != 0:
+        return True
+    return ((d1 == 0 and on(q1, q2, p1)) or (d2 == 0 and on(q1, q2, p2))
+            or (d3 == 0 and on(p1, p2, q1)) or (d4 == 0 and on(p1, p2, q2)))
+
+
+@dataclass(frozen=True)
+class Polygon:
+    """A simple polygon obstacle (convex or not), vertices in tissue mm in either winding."""
+
+    vertices_mm: tuple[tuple[float, float], ...]
+
+    def __post_init__(self) -> None:
+        try:
+            raw = list(self.vertices_mm)
+        except TypeError:
+            raise PlanError(f"polygon vertices must be a list of (x, y), got {self.vertices_mm!r}") from None
+        vs = tuple(_finite_pair(v, f"polygon vertex {i + 1}") for i, v in enumerate(raw))
+        if len(vs) < 3:
+            raise PlanError(f"a polygon needs at least 3 vertices, got {len(vs)}")
+        n = len(vs)
+        for i in range(n):
+            if math.dist(vs[i], vs[(i + 1) % n]) < 1e-9:
+                raise PlanError(f"polygon vertices {i + 1} and {(i + 1) % n + 1} coincide")
+        area2 = sum(vs[i][0] * vs[(i + 1) % n][1] - vs[(i + 1) % n][0] * vs[i][1] for i in range(n))
+        if abs(area2) < 1e-12:
+            raise PlanError("polygon has zero area")
+        for i in range(n):
+            a, b = vs[i], vs[(i + 1) % n]
+            for j in range(i + 1, n):
+                c, d = vs[j], vs[(j + 1) % n]
+                if j == i + 1 or (i == 0 and j == n - 1):
+                    # neighbours share a vertex: they must not fold back onto each other
+                    shared = b if j == i + 1 else a
+                    other_p = a if j == i + 1 else b
+                    other_q = d if j == i + 1 else c
+                    cross = ((other_p[0] - shared[0]) * (other_q[1] - shared[1])
+                             - (other_p[1] - shared[1]) * (other_q[0] - shared[0]))
+                    dot = ((other_p[0] - shared[0]) * (other_q[0] - shared[0])
+                           + (other_p[1] - shared[1]) * (other_q[1] - shared[1]))
+                    if cross == 0 and dot > 0:
+                        raise PlanError(f"polygon edges {i + 1} and {j + 1} overlap (self-intersecting)")
+                    continue
+                if _segments_cross(a, b, c, d):
+                    raise PlanError(f"polygon edges {i + 1} and {j + 1} cross (the polygon must be simple)")
+        object.__setattr__(self, "vertices_mm", vs)
+
+    def describe(self) -> str:
+        return "polygon " + " ".join(f"({x:g}, {y:g})" for x, y in self.vertices_mm)
+
+    def _edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        v = np.array(self.vertices_mm, dtype=float)
+        w = np.roll(v, -1, axis=0)
+        return v[:, 0], v[:, 1], w[:, 0], w[:, 1]
+
+    def contains(self, x, y) -> np.ndarray:
+        """Whether points lie strictly inside (even-odd rule; points on an edge may go either way)."""
+        x = np.asarray(x, float)[..., None]
+        y = np.asarray(y, float)[..., None]
+        ax, ay, bx, by = self._edges()
+        straddle = (ay > y) != (by > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xi = ax + (y - ay) * (bx - ax) / (by - ay)
+        crossings = np.count_nonzero(straddle & (x < xi), axis=-1)
+        return crossings % 2 == 1
+
+    def point_distance(self, x, y) -> np.ndarray:
+        """Distance (mm) from points to the polygon (0 inside)."""
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        ax, ay, bx, by = self._edges()
+        d = point_segment_distance(x[..., None], y[..., None], ax, ay, bx, by).min(axis=-1)
+        return np.where(self.contains(x, y), 0.0, d)
+
+    def bounding_circle(self) -> tuple[float, float, float]:
+        """(x, y, radius) of a circle holding every vertex (centre: the vertices' box centre)."""
+        v = np.array(self.vertices_mm)
+        c = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        return float(c[0]), float(c[1]), float(np.hypot(*(v - c).T).max())
+
+    def arc_distance(self, cx, cy, r, phi0, sweep, sign, within: float = math.inf) -> np.ndarray:
+        """Exact distance from arcs to the polygon. Where the distance to the bounding circle is at
+        least ``within``, that lower bound is returned instead (it decides a clearance test the same)."""
+        cx, cy, r, phi0, sweep, sign = np.broadcast_arrays(*(np.asarray(a, float)
+                                                             for a in (cx, cy, r, phi0, sweep, sign)))
+        bx_, by_, br = self.bounding_circle()
+        lower = np.maximum(arc_point_distance(bx_, by_, cx, cy, r, phi0, sweep, sign) - br, 0.0)
+        near = lower < within
+        out = np.array(lower, dtype=float)
+        if not np.any(near):
+            return out
+        cx, cy, r, phi0, sweep, sign = (a[near] for a in (cx, cy, r, phi0, sweep, sign))
+        ax, ay, bx, by = self._edges()
+        e = (...,) + (None,)
+        d = arc_segment_distance(cx[e], cy[e], r[e], phi0[e], sweep[e], sign[e], ax, ay, bx, by).min(axis=-1)
+        # no edge touched: the arc lies wholly inside or wholly outside; its start point tells
+        sx, sy = cx + r * np.cos(phi0), cy + r * np.sin(phi0)
+        out[near] = np.where(self.contains(sx, sy), 0.0, d)
+        return out
+
+    def mirrored(self, c_mm: float) -> "Polygon":
+        return Polygon(tuple((2 * c_mm - x, y) for x, y in reversed(self.vertices_mm)))
+
+
+Obstacle = Circle | Polygon
+
+
+def on_arc(phi, phi0, sweep, sign) -> np.ndarray:
+    """Whether polar angle ``phi`` lies on the arc from ``phi0`` sweeping ``sweep`` in ``sign``."""
+    pos = np.mod(sign * (phi - phi0), TWO_PI)
+    return (pos <= sweep + ANGLE_EPS) | (pos >= TWO_PI - ANGLE_EPS)
+
+
+def arc_ends(cx, cy, r, phi0, sweep, sign):
+    """Start and end points (sx, sy, ex, ey) of arcs."""
+    phi1 = phi0 + sign * sweep
+    return cx + r * np.cos(phi0), cy + r * np.sin(phi0), cx + r * np.cos(phi1), cy + r * np.sin(phi1)
+
+
+def arc_point_distance(qx, qy, cx, cy, r, phi0, sweep, sign) -> np.ndarray:
+    """Exact distance from points q to arcs: the radial projection when it lies on the arc, else
+    the nearer end."""
+    dx, dy = qx - cx, qy - cy
+    rho = np.hypot(dx, dy)
+    phi = np.arctan2(dy, dx)
+    radial = np.abs(rho - r)
+    sx, sy, ex, ey = arc_ends(cx, cy, r, phi0, sweep, sign)
+    ends = np.minimum(np.hypot(qx - sx, qy - sy), np.hypot(qx - ex, qy - ey))
+    # a point at the centre is r from every arc point
+    return np.where(on_arc(phi, phi0, sweep, sign) | (rho == 0), np.minimum(radial, ends), ends)
+
+
+def point_segment_distance(px, py, ax, ay, bx, by) -> np.ndarray:
+    ux, uy = bx - ax, by - ay
+    t = np.clip(((px - ax) * ux + (py - ay) * uy) / (ux * ux + uy * uy), 0.0, 1.0)
+    return np.hypot(px - (ax + t * ux), py - (ay + t * uy))
+
+
+def arc_segment_distance(cx, cy, r, phi0, sweep, sign, ax, ay, bx, by) -> np.ndarray:
+    """Exact distance between arcs and segments (broadcast); see the module doc for the cases."""
+    sx, sy, ex, ey = arc_ends(cx, cy, r, phi0, sweep, sign)
+    d = np.minimum(point_segment_distance(sx, sy, ax, ay, bx, by),
+                   point_segment_distance(ex, ey, ax, ay, bx, by))
+    d = np.minimum(d, arc_point_distance(ax, ay, cx, cy, r, phi0, sweep, sign))
+    d = np.minimum(d, arc_point_distance(bx, by, cx, cy, r, phi0, sweep, sign))
+    ux, uy = bx - ax, by - ay
+    ll = ux * ux + uy * uy
+    length = np.sqrt(ll)
+    nx, ny = -uy / length, ux / length
+    # interior critical points: the foot f of the centre on the line, paired with c +- r n
+    t = ((cx - ax) * ux + (cy - ay) * uy) / ll
+    fx, fy = ax + t * ux, ay + t * uy
+    on_seg = (t >= 0.0) & (t <= 1.0)
+    for k in (1.0, -1.0):
+        px, py = cx + k * r * nx, cy + k * r * ny
+        ok = on_seg & on_arc(np.arctan2(k * ny, k * nx), phi0, sweep, sign)
+        d = np.where(ok, np.minimum(d, np.hypot(px - fx, py - fy)), d)
+    # intersections of the segment's line with the circle: |a + u (b - a) - c|^2 = r^2
+    wx, wy = ax - cx, ay - cy
+    bq = 2.0 * (wx * ux + wy * uy)
+    cq = wx * wx + wy * wy - r * r
+    disc = bq * bq - 4.0 * ll * cq
+    root = np.sqrt(np.maximum(disc, 0.0))
+    for k in (1.0, -1.0):
+        u = (-bq + k * root) / (2.0 * ll)
+        ix, iy = ax + u * ux - cx, ay + u * uy - cy
+        hit = (disc >= 0) & (u >= 0.0) & (u <= 1.0) & on_arc(np.arctan2(iy, ix), phi0, sweep, sign)
+        d = np.where(hit, 0.0, d)
+    return d
+
+
+def arc_min_y(cx, cy, r, phi0, sweep, sign) -> np.ndarray:
+    """Exact lowest y over arcs: the circle's lowest point when it lies on the arc, else an end."""
+    sx, sy, ex, ey = arc_ends(cx, cy, r, phi0, sweep, sign)
+    ends = np.minimum(sy, ey)
+    return np.where(on_arc(-0.5 * math.pi, phi0, sweep, sign), np.minimum(ends, cy - r), ends)
+
+
+def arc_clearance(obstacles, cx, cy, r, phi0, sweep, sign,
+                  within: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
+    """(distance to the nearest obstacle, its index) per arc; (inf, -1) with no obstacles. Distances
+    of ``within`` or more may be lower bounds (exact below it)."""
+    shape = np.broadcast(np.asarray(cx), np.asarray(cy), np.asarray(r), np.asarray(phi0),
+                         np.asarray(sweep), np.asarray(sign)).shape
+    best = np.full(shape, np.inf)
+    which = np.full(shape, -1)
+    for i, ob in enumerate(obstacles):
+        d = ob.arc_distance(cx, cy, r, phi0, sweep, sign, within)
+        closer = d < best
+        best = np.where(closer, d, best)
+        which = np.where(closer, i, which)
+    return best, which
+
+
+def keeps_clearance(distance: np.ndarray, clearance_mm: float) -> np.ndarray:
+    """The clearance rule: at least ``clearance_mm`` away and never touching (distance > 0)."""
+    return (distance >= clearance_mm) & (distance > 0.0)
+
+
+def parse_obstacle(spec) -> Obstacle:
+    """An obstacle from its file form: ``{"circle": [x, y, r]}`` or ``{"polygon": [[x, y], ...]}``."""
+    if isinstance(spec, Circle | Polygon):
+        return spec
+    if not isinstance(spec, dict) or len(spec) != 1:
+        raise PlanError("an obstacle must be {circle: [x, y, r]} or {polygon: [[x, y], ...]}, "
+                        f"got {spec!r}")
+    (kind, value), = spec.items()
+    if kind == "circle":
+        try:
+            x, y, r = value
+        except (TypeError, ValueError):
+            raise PlanError(f"circle must be [x, y, r], got {value!r}") from None
+        return Circle((x, y), r)
+    if kind == "polygon":
+        if not isinstance(value, list | tuple):
+            raise PlanError(f"polygon must be [[x, y], ...], got {value!r}")
+        return Polygon(tuple(value))
+    raise PlanError(f"unknown obstacle kind {kind!r} (circle or polygon)")
+
+
+__all__ = ["Circle", "Obstacle", "Polygon", "arc_clearance", "arc_min_y", "arc_point_distance",
+           "arc_segment_distance", "keeps_clearance", "on_arc", "parse_obstacle", "point_segment_distance"]
