@@ -253,8 +253,10 @@ def first_arcs(
     bevels: tuple[int, ...] = (1, -1),
     rejections: Rejections | None = None,
     centres: tuple[int, ...] = (1, -1),
+    check_track: bool = True,
 ) -> list[Chain]:
-    """All chains of one arc from ports ``x`` to ``target`` (one per centre choice and bevel)."""
+    """All chains of one arc from ports ``x`` to ``target`` (one per centre choice and bevel).
+    With ``check_track=False`` the obstacle / radius-band check is left to ``apply_track``."""
     r = radius_mm
     px, py = target
     dx = px - x
@@ -291,7 +293,7 @@ def first_arcs(
                 rejections.add(target_index, "first_angle", int(np.count_nonzero(ok_side & ~ok_angle)))
                 rejections.add(target_index, "first_depth",
                                int(np.count_nonzero(ok_side & ok_angle & ~ok_depth)))
-            if limits.checks_track and np.any(keep):
+            if check_track and limits.checks_track and np.any(keep):
                 idx = np.flatnonzero(keep)
                 arc = BodyArc(ox[idx], oy[idx], phi0[idx], sweep[idx], s)
                 ok = track_keep([arc], 0, x_i[idx], heading[idx], r, limits, target_index, rejections)
@@ -323,6 +325,7 @@ def next_arcs(
     rejections: Rejections | None = None,
     choice: tuple[int, int] | None = None,
     rotate: bool = True,
+    check_track: bool = True,
 ) -> list[Chain]:
     """All chains that extend ``chain`` to ``target`` by retract, rotate 180 and insert.
 
@@ -386,7 +389,7 @@ def next_arcs(
                 base = base & ok_depth
                 rejections.add(target_index, "turn_depth", int(np.count_nonzero(base & ~ok_turn)))
             fixed = min(chain.fixed, j + 1)
-            if limits.checks_track and np.any(keep):
+            if check_track and limits.checks_track and np.any(keep):
                 idx = np.flatnonzero(keep)
                 trial = [a_.take(idx) for a_ in chain.arcs[:j]]
                 trial.append(BodyArc(arc_j.cx[idx], arc_j.cy[idx], arc_j.phi0[idx], pos[idx], arc_j.sign))
@@ -415,6 +418,19 @@ def next_arcs(
     return out
 
 
+def apply_track(chain: Chain, radius_mm: float, limits: Limits,
+                rejections: Rejections | None = None) -> Chain | None:
+    """``chain`` without the lanes whose newest arc fails ``track_keep`` (None when none is left): the
+    deferred form of the check, run by branch and bound after the damage bound has pruned lanes."""
+    if not limits.checks_track:
+        return chain
+    keep = track_keep(chain.arcs, chain.fixed, chain.x, chain.heading0, radius_mm, limits, chain.visited[-1],
+                      rejections)
+    if not np.any(keep):
+        return None
+    return chain if np.all(keep) else chain.take(keep)
+
+
 def follow(
     x: np.ndarray,
     targets: np.ndarray,
@@ -423,8 +439,10 @@ def follow(
     visited: tuple[int, ...],
     first_bevel: int,
     choices: tuple[tuple[int, int], ...],
+    check_track: bool = True,
 ) -> list[Chain]:
-    """Chains along one fixed branch (order, first bevel, choices), vectorised over ``x``.
+    """Chains along one fixed branch (order, first bevel, choices), vectorised over ``x``
+    (``check_track=False``: without the obstacle / radius-band check).
 
     Returns the chain after each target (empty list where the branch dies entirely);
     lanes where the branch is invalid are missing from the chains.
@@ -432,14 +450,14 @@ def follow(
     lane = np.arange(x.size)
     first = first_arcs(
         x, lane, tuple(targets[visited[0]]), visited[0], radius_mm, limits,
-        bevels=(first_bevel,), centres=(choices[0][1],),
+        bevels=(first_bevel,), centres=(choices[0][1],), check_track=check_track,
     )
     if not first:
         return []
     chain = first[0]
     history = [chain]
     for t, choice in zip(visited[1:], choices[1:]):
-        nxt = next_arcs(chain, tuple(targets[t]), t, radius_mm, limits, choice=choice)
+        nxt = next_arcs(chain, tuple(targets[t]), t, radius_mm, limits, choice=choice, check_track=check_track)
         if not nxt:
             return []
         chain = nxt[0]

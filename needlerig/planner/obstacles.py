@@ -16,6 +16,7 @@ the exact distance (no sampling).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -70,6 +71,9 @@ class Circle:
         """Exact distance from arcs to the disc (``within`` is for the polygon's interface)."""
         qx, qy = self.center_mm
         return np.maximum(arc_point_distance(qx, qy, cx, cy, r, phi0, sweep, sign) - self.radius_mm, 0.0)
+
+    def bounding_circle(self) -> tuple[float, float, float]:
+        return self.center_mm[0], self.center_mm[1], self.radius_mm
 
     def mirrored(self, c_mm: float) -> "Circle":
         return Circle((2 * c_mm - self.center_mm[0], self.center_mm[1]), self.radius_mm)
@@ -132,14 +136,17 @@ class Polygon:
                 if _segments_cross(a, b, c, d):
                     raise PlanError(f"polygon edges {i + 1} and {j + 1} cross (the polygon must be simple)")
         object.__setattr__(self, "vertices_mm", vs)
+        v = np.array(vs, dtype=float)
+        c = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        object.__setattr__(self, "_bound", (float(c[0]), float(c[1]), float(np.hypot(*(v - c).T).max())))
+        w = np.roll(v, -1, axis=0)
+        object.__setattr__(self, "_edge_arrays", (v[:, 0], v[:, 1], w[:, 0], w[:, 1]))
 
     def describe(self) -> str:
         return "polygon " + " ".join(f"({x:g}, {y:g})" for x, y in self.vertices_mm)
 
     def _edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        v = np.array(self.vertices_mm, dtype=float)
-        w = np.roll(v, -1, axis=0)
-        return v[:, 0], v[:, 1], w[:, 0], w[:, 1]
+        return self._edge_arrays
 
     def contains(self, x, y) -> np.ndarray:
         """Whether points lie strictly inside (even-odd rule; points on an edge may go either way)."""
@@ -162,9 +169,7 @@ class Polygon:
 
     def bounding_circle(self) -> tuple[float, float, float]:
         """(x, y, radius) of a circle holding every vertex (centre: the vertices' box centre)."""
-        v = np.array(self.vertices_mm)
-        c = 0.5 * (v.min(axis=0) + v.max(axis=0))
-        return float(c[0]), float(c[1]), float(np.hypot(*(v - c).T).max())
+        return self._bound
 
     def arc_distance(self, cx, cy, r, phi0, sweep, sign, within: float = math.inf) -> np.ndarray:
         """Exact distance from arcs to the polygon. Where the distance to the bounding circle is at
@@ -205,14 +210,14 @@ def arc_ends(cx, cy, r, phi0, sweep, sign):
     return cx + r * np.cos(phi0), cy + r * np.sin(phi0), cx + r * np.cos(phi1), cy + r * np.sin(phi1)
 
 
-def arc_point_distance(qx, qy, cx, cy, r, phi0, sweep, sign) -> np.ndarray:
+def arc_point_distance(qx, qy, cx, cy, r, phi0, sweep, sign, ends=None) -> np.ndarray:
     """Exact distance from points q to arcs: the radial projection when it lies on the arc, else
-    the nearer end."""
+    the nearer end (``ends``: the arcs' ``arc_ends`` when already known)."""
     dx, dy = qx - cx, qy - cy
     rho = np.hypot(dx, dy)
     phi = np.arctan2(dy, dx)
     radial = np.abs(rho - r)
-    sx, sy, ex, ey = arc_ends(cx, cy, r, phi0, sweep, sign)
+    sx, sy, ex, ey = arc_ends(cx, cy, r, phi0, sweep, sign) if ends is None else ends
     ends = np.minimum(np.hypot(qx - sx, qy - sy), np.hypot(qx - ex, qy - ey))
     # a point at the centre is r from every arc point
     return np.where(on_arc(phi, phi0, sweep, sign) | (rho == 0), np.minimum(radial, ends), ends)
@@ -226,11 +231,12 @@ def point_segment_distance(px, py, ax, ay, bx, by) -> np.ndarray:
 
 def arc_segment_distance(cx, cy, r, phi0, sweep, sign, ax, ay, bx, by) -> np.ndarray:
     """Exact distance between arcs and segments (broadcast); see the module doc for the cases."""
-    sx, sy, ex, ey = arc_ends(cx, cy, r, phi0, sweep, sign)
+    ends = arc_ends(cx, cy, r, phi0, sweep, sign)
+    sx, sy, ex, ey = ends
     d = np.minimum(point_segment_distance(sx, sy, ax, ay, bx, by),
                    point_segment_distance(ex, ey, ax, ay, bx, by))
-    d = np.minimum(d, arc_point_distance(ax, ay, cx, cy, r, phi0, sweep, sign))
-    d = np.minimum(d, arc_point_distance(bx, by, cx, cy, r, phi0, sweep, sign))
+    d = np.minimum(d, arc_point_distance(ax, ay, cx, cy, r, phi0, sweep, sign, ends))
+    d = np.minimum(d, arc_point_distance(bx, by, cx, cy, r, phi0, sweep, sign, ends))
     ux, uy = bx - ax, by - ay
     ll = ux * ux + uy * uy
     length = np.sqrt(ll)
@@ -264,20 +270,85 @@ def arc_min_y(cx, cy, r, phi0, sweep, sign) -> np.ndarray:
     return np.where(on_arc(-0.5 * math.pi, phi0, sweep, sign), np.minimum(ends, cy - r), ends)
 
 
+@dataclass(frozen=True)
+class _Scene:
+    """Obstacles stacked for one vectorised pass (built once per obstacle tuple)."""
+
+    bound: np.ndarray  # (m, 3) bounding circles x, y, radius
+    circles: np.ndarray  # obstacle indices of the circles
+    circle_xyr: np.ndarray  # (k, 3)
+    polygons: np.ndarray  # obstacle indices of the polygons
+    edges: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # every polygon edge, polygon by polygon
+    starts: np.ndarray  # first edge of each polygon
+
+
+@functools.lru_cache(maxsize=32)
+def _scene(obstacles: tuple) -> _Scene:
+    circles = [i for i, ob in enumerate(obstacles) if isinstance(ob, Circle)]
+    polygons = [i for i, ob in enumerate(obstacles) if not isinstance(ob, Circle)]
+    cxyr = np.array([[*obstacles[i].center_mm, obstacles[i].radius_mm] for i in circles]).reshape(-1, 3)
+    parts = [obstacles[i]._edges() for i in polygons]
+    edges = tuple(np.concatenate([p[k] for p in parts]) if parts else np.zeros(0) for k in range(4))
+    starts = np.cumsum([0] + [p[0].size for p in parts[:-1]]) if parts else np.zeros(0, int)
+    return _Scene(np.array([ob.bounding_circle() for ob in obstacles]).reshape(-1, 3), np.array(circles, int),
+                  cxyr, np.array(polygons, int), edges, np.asarray(starts, int))
+
+
 def arc_clearance(obstacles, cx, cy, r, phi0, sweep, sign,
                   within: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
-    """(distance to the nearest obstacle, its index) per arc; (inf, -1) with no obstacles. Distances
-    of ``within`` or more may be lower bounds (exact below it)."""
-    shape = np.broadcast(np.asarray(cx), np.asarray(cy), np.asarray(r), np.asarray(phi0),
-                         np.asarray(sweep), np.asarray(sign)).shape
-    best = np.full(shape, np.inf)
-    which = np.full(shape, -1)
-    for i, ob in enumerate(obstacles):
-        d = ob.arc_distance(cx, cy, r, phi0, sweep, sign, within)
-        closer = d < best
-        best = np.where(closer, d, best)
-        which = np.where(closer, i, which)
-    return best, which
+    """(distance to the nearest obstacle, its index) per arc; (inf, -1) with no obstacles.
+
+    Distances of ``within`` or more may be lower bounds (exact below it): an arc is never nearer to
+    an obstacle than its whole circle is to the obstacle's bounding circle, nor (an arc of at most
+    half a turn) than the circle on its chord as diameter is (every point of a minor arc sees its
+    chord at an angle >= 90 deg), so only arc-obstacle pairs that pass both tests within ``within``
+    are measured exactly. All obstacles are handled in one vectorised pass."""
+    arrays = np.broadcast_arrays(*(np.asarray(v, float) for v in (cx, cy, r, phi0, sweep, sign)))
+    shape = arrays[0].shape
+    if not obstacles:
+        return np.full(shape, np.inf), np.full(shape, -1)
+    cx, cy, r, phi0, sweep, sign = (v.ravel()[:, None] for v in arrays)
+    sc = _scene(tuple(obstacles))
+    sx, sy, ex, ey = arc_ends(cx, cy, r, phi0, sweep, sign)
+    half = np.where(sweep <= math.pi, 0.5 * np.hypot(ex - sx, ey - sy), np.inf)
+    qx, qy, rad = sc.bound[:, 0], sc.bound[:, 1], sc.bound[:, 2]
+    lower = np.maximum(np.abs(np.hypot(cx - qx, cy - qy) - r),
+                       np.hypot(0.5 * (sx + ex) - qx, 0.5 * (sy + ey) - qy) - half) - rad
+    dist = np.maximum(lower, 0.0)
+    near = lower < within
+    if sc.circles.size:
+        rows = np.flatnonzero(near[:, sc.circles].any(axis=1))
+        if rows.size:
+            c = sc.circle_xyr
+            exact = np.maximum(arc_point_distance(c[:, 0], c[:, 1], cx[rows], cy[rows], r[rows], phi0[rows],
+                                                  sweep[rows], sign[rows]) - c[:, 2], 0.0)
+            dist[np.ix_(rows, sc.circles)] = exact
+    for j in sc.polygons:
+        rows = np.flatnonzero(near[:, j])
+        if not rows.size:
+            continue
+        ob = obstacles[j]
+        a_ = [v[rows] for v in (cx, cy, r, phi0, sweep, sign)]
+        # tighter, still cheap: the exact distance from the arc to the bounding circle
+        bound = np.maximum(arc_point_distance(qx[j], qy[j], *a_) - rad[j], 0.0)[:, 0]
+        dist[rows, j] = np.maximum(dist[rows, j], bound)
+        keep = bound < within
+        rows = rows[keep]
+        if not rows.size:
+            continue
+        a_ = [v[rows] for v in (cx, cy, r, phi0, sweep, sign)]
+        ax, ay, bx, by = ob._edges()
+        per = arc_segment_distance(*a_, ax, ay, bx, by).min(axis=1)
+        # an arc that touches no edge lies wholly inside or outside: its start point tells
+        px, py = sx[rows], sy[rows]
+        straddle = (ay > py) != (by > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xi = ax + (py - ay) * (bx - ax) / (by - ay)
+        inside = np.count_nonzero(straddle & (px < xi), axis=1) % 2 == 1
+        dist[rows, j] = np.where(inside, 0.0, per)
+    which = np.argmin(dist, axis=1)
+    best = dist[np.arange(dist.shape[0]), which]
+    return best.reshape(shape), which.reshape(shape)
 
 
 def keeps_clearance(distance: np.ndarray, clearance_mm: float) -> np.ndarray:

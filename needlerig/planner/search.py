@@ -19,6 +19,7 @@ import numpy as np
 from needlerig.errors import InfeasiblePlanError, ObstacleBlockedError, PlanError
 from needlerig.planner.chains import (
     BAND_TISSUE,
+    apply_track,
     REASONS,
     Chain,
     Limits,
@@ -70,12 +71,12 @@ class BranchFunction:
         self.radius_mm = radius_mm
         self.limits = limits
 
-    def __call__(self, x: np.ndarray | float) -> np.ndarray:
+    def __call__(self, x: np.ndarray | float, check_track: bool = True) -> np.ndarray:
         xs = np.atleast_1d(np.asarray(x, dtype=float))
         out = np.full(xs.shape, np.inf)
         history = follow(
             xs, self.targets, self.radius_mm, self.limits,
-            self.branch.visited, self.branch.first_bevel, self.branch.choices,
+            self.branch.visited, self.branch.first_bevel, self.branch.choices, check_track,
         )
         if history and len(history) == len(self.branch.visited):
             last = history[-1]
@@ -123,10 +124,13 @@ def branch_and_bound(
             state["deepest"] = chain.visited
 
     def prune(chain: Chain) -> Chain | None:
+        """Drop lanes beyond the bound, then (obstacles, radius band) lanes whose newest arc fails
+        the track check: it runs only on what the bound leaves, which is most of its saving."""
         keep = chain.damage <= state["best"] + margin_mm
         if not np.any(keep):
             return None
-        return chain if np.all(keep) else chain.take(keep)
+        chain = chain if np.all(keep) else chain.take(keep)
+        return apply_track(chain, radius_mm, limits, rej)
 
     def dfs(chain: Chain, first_bevel: int) -> None:
         state["nodes"] += 1
@@ -140,7 +144,7 @@ def branch_and_bound(
         for t in range(n):
             if t in chain.visited or not allowed(chain.visited + (t,)):
                 continue
-            children.extend(next_arcs(chain, tuple(targets[t]), t, radius_mm, limits, rej))
+            children.extend(next_arcs(chain, tuple(targets[t]), t, radius_mm, limits, rej, check_track=False))
         children.sort(key=lambda c: float(c.damage.min()))
         for child in children:
             pruned = prune(child)
@@ -152,7 +156,8 @@ def branch_and_bound(
     for t in range(n):
         if not allowed((t,)):
             continue
-        for chain in first_arcs(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels, rej):
+        for chain in first_arcs(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels, rej,
+                                check_track=False):
             roots.append((chain, chain.bevel))
     roots.sort(key=lambda cb: float(cb[0].damage.min()))
     for chain, bevel in roots:
@@ -166,21 +171,31 @@ def branch_and_bound(
 ZOOM_POINTS = 17
 
 
+#: with obstacles or a radius band each evaluation costs more per call than per point: more points,
+#: fewer rounds (32-fold per round)
+ZOOM_POINTS_TRACK = 65
+
+
+def _points(fun: "BranchFunction") -> int:
+    return ZOOM_POINTS_TRACK if fun.limits.checks_track else ZOOM_POINTS
+
+
 def _zoom(fun: "BranchFunction", a: float, b: float, tol: float) -> tuple[float, float, float]:
     """Minimise ``fun`` on [a, b] by vectorised zooming: evaluate 17 points, keep the
     neighbours of the best, repeat until the bracket is below ``tol``; returns (x, f, width).
     Each round shrinks the bracket 8-fold in one vectorised call (golden section: 1.6-fold
     per scalar call)."""
     best_x, best_f = a, math.inf
+    m = _points(fun)
     while True:
-        xs = np.linspace(a, b, ZOOM_POINTS)
+        xs = np.linspace(a, b, m)
         ys = fun(xs)
         i = int(np.argmin(ys))
         if ys[i] < best_f:
             best_x, best_f = float(xs[i]), float(ys[i])
         if not math.isfinite(ys[i]) or b - a <= tol:
             return best_x, best_f, b - a
-        a, b = float(xs[max(i - 1, 0)]), float(xs[min(i + 1, ZOOM_POINTS - 1)])
+        a, b = float(xs[max(i - 1, 0)]), float(xs[min(i + 1, m - 1)])
 
 
 def _polish(fun: "BranchFunction", x: float, val: float, half_width_mm: float = 0.02) -> tuple[float, float]:
@@ -208,14 +223,15 @@ def _edge(fun: "BranchFunction", valid_x: float, invalid_x: float, tol: float) -
     """Search between a valid and an invalid port x for the edge of the branch's domain
     (vectorised bisection: 16 sub-intervals per call); returns the last valid x and its cost."""
     valid_f = fun.scalar(valid_x)
+    m = _points(fun)
     for _ in range(40):
         if abs(invalid_x - valid_x) <= tol:
             break
-        xs = np.linspace(valid_x, invalid_x, ZOOM_POINTS)
+        xs = np.linspace(valid_x, invalid_x, m)
         ys = fun(xs)
         ok = np.isfinite(ys)
         # first invalid point after the valid start
-        bad = int(np.argmax(~ok[1:])) + 1 if not np.all(ok) else ZOOM_POINTS - 1
+        bad = int(np.argmax(~ok[1:])) + 1 if not np.all(ok) else m - 1
         valid_x, invalid_x = float(xs[bad - 1]), float(xs[bad])
         valid_f = float(ys[bad - 1])
     return valid_x, valid_f
@@ -231,7 +247,15 @@ def refine(
     full = np.full(n, np.inf)
     # evaluate the whole branch on the grid (lanes pruned by the bound are recomputed here)
     lo_l, hi_l = max(int(lanes.min()) - 2, 0), min(int(lanes.max()) + 3, n)
-    full[lo_l:hi_l] = fun(grid_x[lo_l:hi_l])
+    full[lo_l:hi_l] = fun(grid_x[lo_l:hi_l], check_track=False)
+    if fun.limits.checks_track:
+        # the track check (obstacles, radius band) only where it can matter: lanes within the
+        # threshold and their neighbours (whose validity decides edge or interior); lanes above it
+        # keep their unchecked cost, which only serves as "a larger neighbour"
+        low = np.flatnonzero(full <= threshold_mm)
+        cand = np.unique(np.clip(np.concatenate([low - 1, low, low + 1]), 0, n - 1))
+        if cand.size:
+            full[cand] = fun(grid_x[cand])
     finite = np.isfinite(full)
     best: tuple[float, float, float] | None = None
 

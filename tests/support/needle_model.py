@@ -79,3 +79,73 @@ def assert_plan_hits(plan_dict: dict, tol_mm: float = 1e-6) -> None:
     assert needle.min_y >= -1e-9, f"path leaves the tissue (y = {needle.min_y})"
     damage = sum(s["length_mm"] for s in plan_dict["steps"] if s["op"] == "insert")
     assert abs(damage - plan_dict["tissue_damage_mm"]) < 1e-9
+
+
+# ---------------------------------------------------------------- obstacles (independent, sampled)
+def obstacle_data(obstacle):
+    """("circle", centre, radius) or ("polygon", [vertices]) as plain complex numbers, from a
+    needlerig obstacle (its data only) or from its file form ({"circle": [x, y, r]} / {"polygon": ...})."""
+    if isinstance(obstacle, dict):
+        (kind, value), = obstacle.items()
+        if kind == "circle":
+            return ("circle", complex(value[0], value[1]), float(value[2]))
+        return ("polygon", [complex(x, y) for x, y in value])
+    if hasattr(obstacle, "radius_mm"):
+        return ("circle", complex(*obstacle.center_mm), float(obstacle.radius_mm))
+    return ("polygon", [complex(x, y) for x, y in obstacle.vertices_mm])
+
+
+def _segment_distance(p: complex, a: complex, b: complex) -> float:
+    ab = b - a
+    t = ((p - a) * ab.conjugate()).real / abs(ab) ** 2
+    t = min(max(t, 0.0), 1.0)
+    return abs(p - (a + t * ab))
+
+
+def _inside(p: complex, vertices: list[complex]) -> bool:
+    inside = False
+    for a, b in zip(vertices, vertices[1:] + vertices[:1]):
+        if (a.imag > p.imag) != (b.imag > p.imag):
+            x = a.real + (p.imag - a.imag) * (b.real - a.real) / (b.imag - a.imag)
+            if p.real < x:
+                inside = not inside
+    return inside
+
+
+def point_obstacle_distance(p: complex, data) -> float:
+    """Distance from point p to an obstacle (0 inside), by plain formulas."""
+    if data[0] == "circle":
+        return max(abs(p - data[1]) - data[2], 0.0)
+    vs = data[1]
+    if _inside(p, vs):
+        return 0.0
+    return min(_segment_distance(p, a, b) for a, b in zip(vs, vs[1:] + vs[:1]))
+
+
+def track_samples(plan_dict: dict, radius_mm: float | None = None, spacing_mm: float = 0.05) -> list[complex]:
+    """Points every ``spacing_mm`` along every inserted arc when the plan's steps (same port, angle,
+    lengths, rotations) are run by a needle of ``radius_mm`` (default: the plan's)."""
+    r = plan_dict["radius_mm"] if radius_mm is None else radius_mm
+    n = NeedleIntegrator(plan_dict["entry_mm"], plan_dict["insertion_angle_deg"], plan_dict["initial_bevel"], r)
+    pts = [n.z]
+    for step in plan_dict["steps"]:
+        if step["op"] == "insert":
+            length = step["length_mm"]
+            k = max(int(math.ceil(length / spacing_mm)), 1)
+            pts += [n._point(n.z, n.theta, n.k, length * i / k) for i in range(1, k + 1)]
+            n.insert(length)
+        elif step["op"] == "retract":
+            n.retract(step["length_mm"])
+        else:
+            n.rotate(step["angle_deg"])
+    return pts
+
+
+def sampled_clearance(plan_dict: dict, obstacles, radius_mm: float | None = None,
+                      spacing_mm: float = 0.05) -> tuple[float, float]:
+    """(smallest sampled distance from the track to any obstacle, lowest sampled y) at ``radius_mm``.
+    The true distance is at most spacing_mm / 2 smaller than the sampled one."""
+    pts = track_samples(plan_dict, radius_mm, spacing_mm)
+    data = [obstacle_data(o) for o in obstacles]
+    dist = min((point_obstacle_distance(p, d) for p in pts for d in data), default=math.inf)
+    return dist, min(p.imag for p in pts)
