@@ -457,7 +457,8 @@ def follow(
     chain = first[0]
     history = [chain]
     for t, choice in zip(visited[1:], choices[1:]):
-        nxt = next_arcs(chain, tuple(targets[t]), t, radius_mm, limits, choice=choice, check_track=check_track)
+        nxt = next_arcs(chain, tuple(targets[t]), t, radius_mm, limits, choice=choice,
+                        check_track=check_track)
         if not nxt:
             return []
         chain = nxt[0]

@@ -19,11 +19,11 @@ import numpy as np
 from needlerig.errors import InfeasiblePlanError, ObstacleBlockedError, PlanError
 from needlerig.planner.chains import (
     BAND_TISSUE,
-    apply_track,
     REASONS,
     Chain,
     Limits,
     Rejections,
+    apply_track,
     first_arcs,
     follow,
     next_arcs,

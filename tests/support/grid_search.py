@@ -158,8 +158,8 @@ def _arc_sampled_clear(o, start, sweep, sign, r: float, obstacles, clearance_mm:
             kc = int(np.ceil(float((sweep[chunk] * r).max()) / coarse)) + 1
             u = np.linspace(0.0, 1.0, max(kc, 2))
             t = sweep[chunk, None] * u[None, :]
-            d = _point_distances(o[chunk, None] + (start[chunk, None] - o[chunk, None]) * np.exp(1j * sign * t),
-                                 ob, q, rad)
+            pts = o[chunk, None] + (start[chunk, None] - o[chunk, None]) * np.exp(1j * sign * t)
+            d = _point_distances(pts, ob, q, rad)
             flag = d < need + 0.5 * coarse
             any_flag = flag.any(axis=1)
             sub = np.flatnonzero(any_flag)
@@ -171,8 +171,8 @@ def _arc_sampled_clear(o, start, sweep, sign, r: float, obstacles, clearance_mm:
             t0, t1 = sweep[lanes] * u[lo_i], sweep[lanes] * u[hi_i]
             kf = int(np.ceil(float(((t1 - t0) * r).max()) / sample_mm)) + 1
             tf = t0[:, None] + (t1 - t0)[:, None] * np.linspace(0.0, 1.0, max(kf, 2))[None, :]
-            df = _point_distances(o[lanes, None] + (start[lanes, None] - o[lanes, None]) * np.exp(1j * sign * tf),
-                                  ob, q, rad).min(axis=1)
+            pts = o[lanes, None] + (start[lanes, None] - o[lanes, None]) * np.exp(1j * sign * tf)
+            df = _point_distances(pts, ob, q, rad).min(axis=1)
             ok[lanes] &= (df >= need) & (df > 0)
     return ok
 
@@ -201,7 +201,9 @@ def grid_search_obstacles(targets_mm, r: float, lo: float, hi: float, step_mm: f
                 heading = s * 1j * (p0 - o1) / r
                 keep = exists & (heading.imag > 0)
                 sw = _wrap_np(s * (np.angle(first - o1) - np.angle(p0 - o1)))
-                keep &= _arc_sampled_clear(o1, p0, sw, s, r, obs, clearance_mm, sample_mm, margin) | ~keep
+                idx = np.flatnonzero(keep)
+                keep[idx] = _arc_sampled_clear(o1[idx], p0[idx], sw[idx], s, r, obs, clearance_mm, sample_mm,
+                                               margin)
                 lanes = np.flatnonzero(keep)
                 # state per lane: centre, arc start, tip, damage; sign is per branch
                 stack = [(lanes, o1[lanes], p0[lanes], np.full(lanes.size, first), s, r * sw[lanes])]
@@ -218,7 +220,9 @@ def grid_search_obstacles(targets_mm, r: float, lo: float, hi: float, step_mm: f
                             to_bottom = _wrap_np(ns * (np.angle(-1j + 0 * o2) - np.angle(tp - o2)))
                             tissue = (o2.imag >= r) | (to_bottom >= sw2)
                             k = ok & on & tissue
-                            k &= _arc_sampled_clear(o2, tp, sw2, ns, r, obs, clearance_mm, sample_mm, margin) | ~k
+                            idx = np.flatnonzero(k)
+                            k[idx] = _arc_sampled_clear(o2[idx], tp[idx], sw2[idx], ns, r, obs, clearance_mm,
+                                                        sample_mm, margin)
                             if np.any(k):
                                 nxt.append((ln[k], o2[k], tp[k], np.full(int(k.sum()), P), ns,
                                             dmg[k] + r * sw2[k]))

@@ -126,7 +126,8 @@ def track_samples(plan_dict: dict, radius_mm: float | None = None, spacing_mm: f
     """Points every ``spacing_mm`` along every inserted arc when the plan's steps (same port, angle,
     lengths, rotations) are run by a needle of ``radius_mm`` (default: the plan's)."""
     r = plan_dict["radius_mm"] if radius_mm is None else radius_mm
-    n = NeedleIntegrator(plan_dict["entry_mm"], plan_dict["insertion_angle_deg"], plan_dict["initial_bevel"], r)
+    n = NeedleIntegrator(plan_dict["entry_mm"], plan_dict["insertion_angle_deg"], plan_dict["initial_bevel"],
+                         r)
     pts = [n.z]
     for step in plan_dict["steps"]:
         if step["op"] == "insert":
