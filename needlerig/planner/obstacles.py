@@ -114,9 +114,6 @@ class Polygon:
         for i in range(n):
             if math.dist(vs[i], vs[(i + 1) % n]) < 1e-9:
                 raise PlanError(f"polygon vertices {i + 1} and {(i + 1) % n + 1} coincide")
-        area2 = sum(vs[i][0] * vs[(i + 1) % n][1] - vs[(i + 1) % n][0] * vs[i][1] for i in range(n))
-        if abs(area2) < 1e-12:
-            raise PlanError("polygon has zero area")
         for i in range(n):
             a, b = vs[i], vs[(i + 1) % n]
             for j in range(i + 1, n):
@@ -135,6 +132,9 @@ class Polygon:
                     continue
                 if _segments_cross(a, b, c, d):
                     raise PlanError(f"polygon edges {i + 1} and {j + 1} cross (the polygon must be simple)")
+        area2 = sum(vs[i][0] * vs[(i + 1) % n][1] - vs[(i + 1) % n][0] * vs[i][1] for i in range(n))
+        if abs(area2) < 1e-12:
+            raise PlanError("polygon has zero area")
         object.__setattr__(self, "vertices_mm", vs)
         v = np.array(vs, dtype=float)
         c = 0.5 * (v.min(axis=0) + v.max(axis=0))

@@ -122,18 +122,21 @@ def point_obstacle_distance(p: complex, data) -> float:
     return min(_segment_distance(p, a, b) for a, b in zip(vs, vs[1:] + vs[:1]))
 
 
-def track_samples(plan_dict: dict, radius_mm: float | None = None, spacing_mm: float = 0.05) -> list[complex]:
-    """Points every ``spacing_mm`` along every inserted arc when the plan's steps (same port, angle,
-    lengths, rotations) are run by a needle of ``radius_mm`` (default: the plan's)."""
+def track_samples(plan_dict: dict, radius_mm: float | None = None, spacing_mm: float = 0.05,
+                  from_step: int = 0) -> list[complex]:
+    """Points every ``spacing_mm`` along every inserted arc (of the steps from index ``from_step``
+    on) when the plan's steps (same port, angle, lengths, rotations) are run by a needle of
+    ``radius_mm`` (default: the plan's)."""
     r = plan_dict["radius_mm"] if radius_mm is None else radius_mm
     n = NeedleIntegrator(plan_dict["entry_mm"], plan_dict["insertion_angle_deg"], plan_dict["initial_bevel"],
                          r)
-    pts = [n.z]
-    for step in plan_dict["steps"]:
+    pts = [n.z] if from_step == 0 else []
+    for index, step in enumerate(plan_dict["steps"]):
         if step["op"] == "insert":
             length = step["length_mm"]
             k = max(int(math.ceil(length / spacing_mm)), 1)
-            pts += [n._point(n.z, n.theta, n.k, length * i / k) for i in range(1, k + 1)]
+            if index >= from_step:
+                pts += [n._point(n.z, n.theta, n.k, length * i / k) for i in range(0, k + 1)]
             n.insert(length)
         elif step["op"] == "retract":
             n.retract(step["length_mm"])
@@ -143,10 +146,10 @@ def track_samples(plan_dict: dict, radius_mm: float | None = None, spacing_mm: f
 
 
 def sampled_clearance(plan_dict: dict, obstacles, radius_mm: float | None = None,
-                      spacing_mm: float = 0.05) -> tuple[float, float]:
+                      spacing_mm: float = 0.05, from_step: int = 0) -> tuple[float, float]:
     """(smallest sampled distance from the track to any obstacle, lowest sampled y) at ``radius_mm``.
     The true distance is at most spacing_mm / 2 smaller than the sampled one."""
-    pts = track_samples(plan_dict, radius_mm, spacing_mm)
+    pts = track_samples(plan_dict, radius_mm, spacing_mm, from_step)
     data = [obstacle_data(o) for o in obstacles]
     dist = min((point_obstacle_distance(p, d) for p in pts for d in data), default=math.inf)
     return dist, min(p.imag for p in pts)
