@@ -100,7 +100,7 @@ def test_vectorised_clearance_equals_per_obstacle_distances():
     (((0, 0), (2, 2), (2, 0), (0, 2)), "cross"),  # a bow tie
     (((0, 0), (1, 0), (1, 0), (0, 1)), "coincide"),
     (((0, 0), (1, 0), (float("nan"), 1)), "finite"),
-    (((0, 0), (1, 0), (2, 0)), "zero area"),
+    (((0, 0), (1, 0), (2, 0)), "overlap"),  # collinear: no area
     (((0, 0), (4, 0), (2, 0), (2, 2)), "overlap"),
 ])
 def test_polygon_validation(vertices, text):
