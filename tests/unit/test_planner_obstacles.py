@@ -184,23 +184,25 @@ def test_radius_tolerance_plan_is_safe_across_the_band():
 
 
 def test_band_worst_case_can_lie_inside_the_band():
-    # a disc beside the nominal track's deepest arc: radii either side move the track away from it
-    free = plan(T3, 150.0, entry_range_mm=RANGE)
     from needlerig.planner.clearance import band_clearance
 
-    arcs = free.arcs()
-    mid = arcs[0].point_at(0.5 * arcs[0].length_mm)
-    # the disc just touches the nominal track's midpoint from the convex side of the band's motion
-    disc = Circle((mid[0], mid[1] + 3.0), 2.0)
+    free = plan([(95.0, 70.0)], 150.0, entry_range_mm=RANGE)
+    (arc,) = free.arcs()
+    # a small disc on the nominal track: a wrong radius either way moves the track off it, so the
+    # clearance over the band is smallest inside the band (at the nominal radius), not at its ends
+    px, py = arc.point_at(0.8 * arc.length_mm)
+    cx, cy = arc.center_mm
+    u = np.array([px - cx, py - cy]) / math.hypot(px - cx, py - cy)
+    disc = Circle((px + 0.02 * u[0], py + 0.02 * u[1]), 0.05)
     args = (free.entry_mm, free.insertion_angle_deg, free.initial_bevel, free.steps, free.radius_mm)
     worst, r_worst, _low = band_clearance((disc,), *args, 0.05)
-    ends = [sampled_clearance(free.to_dict(), [disc], radius_mm=r, spacing_mm=0.02)[0]
-            for r in (142.5, 157.5)]
-    dense = [sampled_clearance(free.to_dict(), [disc], radius_mm=r, spacing_mm=0.02)[0]
+    d = free.to_dict()
+    ends = [sampled_clearance(d, [disc], radius_mm=r, spacing_mm=0.02)[0] for r in (142.5, 157.5)]
+    dense = [sampled_clearance(d, [disc], radius_mm=r, spacing_mm=0.02)[0]
              for r in np.linspace(142.5, 157.5, 61)]
     assert worst == pytest.approx(min(dense), abs=0.02)
-    if min(ends) > worst + 0.05:  # the case this test is about: checking the ends would be wrong
-        assert 142.5 < r_worst < 157.5
+    assert worst == 0.0 and min(ends) > 0.2
+    assert 145.0 < r_worst < 155.0
 
 
 def test_tolerance_keeps_the_track_in_the_tissue_without_obstacles():
