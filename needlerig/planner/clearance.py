@@ -73,7 +73,9 @@ def band_clearance(obstacles, entry_mm, angle_deg: float, bevel: str, steps, rad
     depth = max_depth_of(steps)
     slack = depth * depth / (2.0 * radii[0] ** 2) * (radii[1] - radii[0])
     for pick in (0, 1):
-        f = np.array([v[pick] for v in vals])
+        # rounded to 1e-12 mm: the lowest y is 0 at the port for every radius, with rounding noise
+        # that would otherwise look like a row of local minima
+        f = np.round(np.array([v[pick] for v in vals]), 12)
         if not np.all(np.isfinite(f)):
             continue
         for k in range(samples):
