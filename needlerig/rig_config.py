@@ -28,7 +28,7 @@ from typing import Any, Literal
 from needlerig.config import from_mapping, load_yaml
 from needlerig.errors import ConfigError
 from needlerig.protocol.drive import AxisMotion, AxisUnits
-from needlerig.tissue import ObstacleConfig, PhantomConfig, target_problem
+from needlerig.tissue import ObstacleConfig, PhantomConfig, obstacle_problem, target_problem
 
 Point = tuple[float, float]
 
@@ -399,6 +399,9 @@ def _cross_check(config: RigConfig) -> None:
         if problem is not None:
             x, y = target
             raise ConfigError(f"procedure.targets_mm[{i}]: ({x:g}, {y:g}) mm is outside the phantom")
+    problem = obstacle_problem(p.obstacles, p.clearance_mm, p.targets_mm)
+    if problem is not None:
+        raise ConfigError(f"procedure.obstacles: {problem}")
     if config.camera.source == "sim" and config.sim is None:
         raise ConfigError("camera.source: 'sim' needs a sim: section (the emulated rig)")
     token = config.control.token

@@ -95,10 +95,33 @@ class ObstacleConfig:
         return f"polygon of {len(self.polygon or ())} vertices"
 
 
+def obstacle_problem(obstacles: Any, clearance_mm: Any,
+                     targets_mm: Any = None) -> str | None:
+    """Why ``obstacles`` (ObstacleConfig or their file form, numbered O1, O2, ...) with
+    ``clearance_mm`` are not acceptable, or None: a shape the planner cannot take (a polygon that
+    crosses itself, ...), a clearance that is not a finite number >= 0, or a target (numbered P1,
+    P2, ...) inside an obstacle or closer to it than the clearance (the planner's own checks)."""
+    from needlerig.errors import PlanError
+    from needlerig.planner import Constraints
+    from needlerig.planner.search import check_targets_clear, obstacles_of
+
+    if isinstance(clearance_mm, bool):
+        return f"clearance {clearance_mm!r} must be a number (mm)"
+    try:
+        specs = tuple(o.to_dict() if isinstance(o, ObstacleConfig) else dict(o) for o in obstacles or ())
+        shapes, clearance, _tol = obstacles_of(Constraints(obstacles=specs, clearance_mm=clearance_mm))
+        if targets_mm is not None:
+            pts = [(float(x), float(y)) for x, y in _pairs(targets_mm)]
+            check_targets_clear(pts, shapes, clearance)
+    except (PlanError, TypeError, ValueError) as exc:
+        return str(exc)
+    return None
+
+
 def _pairs(targets: Any) -> Iterable[Any]:
     if targets is None or isinstance(targets, (str, bytes)):
         raise TypeError("not a sequence of pairs")
     return list(targets)
 
 
-__all__ = ["ObstacleConfig", "PhantomConfig", "target_problem"]
+__all__ = ["ObstacleConfig", "PhantomConfig", "obstacle_problem", "target_problem"]

@@ -22,6 +22,7 @@ from typing import Any
 
 from needlerig.cli import parse_numbers
 from needlerig.errors import CommandError
+from needlerig.jsonable import to_jsonable
 
 EXAMPLE_1_TARGETS_MM: tuple[tuple[float, float], ...] = ((89.1, 68.2), (102.4, 64.0))
 #: the embedded default: the emulated rig's config shipped inside the package
@@ -47,6 +48,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--angle-sigma", type=float, metavar="DEG",
                    help="insertion angle error (standard deviation)")
     p.add_argument("--curvature-noise", type=float, metavar="SIGMA", help="relative curvature noise")
+    p.add_argument("--obstacle", action="append", metavar="SPEC",
+                   help="an inclusion in the gel the needle must keep clear of (true tissue mm), also "
+                        "given to the procedure: circle:X,Y,R or polygon:X1,Y1,X2,Y2,X3,Y3[,...] (repeat)")
+    p.add_argument("--clearance", type=float, metavar="MM",
+                   help="smallest distance from the track to any obstacle (mm; default: the config's, 1.0)")
     p.add_argument("--quiet", action="store_true", help="print only the report table")
 
 
@@ -83,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     changes: dict[str, Any] = {"closed_loop": not args.open_loop}
     if args.nominal_radius is not None:
         changes["nominal_radius_mm"] = args.nominal_radius
+    config = _with_obstacles(config, args)
     config = config.with_procedure(**changes)
     problem = _target_problem(config, targets)
     if problem:
@@ -97,15 +104,23 @@ def run(args: argparse.Namespace) -> int:
               f"curvature noise {n.curvature_noise_rel:g}; "
               f"{'closed' if config.procedure.closed_loop else 'open'} loop", flush=True)
     try:
-        report, _, _ = run_on_emulator(config, targets_mm=targets, out_dir=out,
+        report, _, sim = run_on_emulator(config, targets_mm=targets, out_dir=out,
                                        journal_path=None if out is None else out / "journal.jsonl",
                                        progress=say)
     except (RigError, OSError) as exc:
         raise CommandError(f"demo failed: {exc}", 1) from None
     print(report.table())
+    truth = sim.truth().needle
+    clearance = truth.min_clearance_mm if truth.min_clearance_mm is not None and \
+        truth.min_clearance_mm != float("inf") else None
+    if config.sim.inclusions:
+        print(f"obstacles: {len(config.sim.inclusions)}, contacts {len(truth.contacts)}, smallest true "
+              f"clearance {'-' if clearance is None else f'{clearance:.2f} mm'}")
     if args.json:
+        out_json = {**report.to_json_dict(), "min_clearance_mm": clearance,
+                    "obstacle_contacts": len(truth.contacts)}
         try:
-            Path(args.json).write_text(json.dumps(report.to_json_dict(), indent=2) + "\n", encoding="utf-8")
+            Path(args.json).write_text(json.dumps(to_jsonable(out_json), indent=2) + "\n", encoding="utf-8")
         except OSError as exc:
             raise CommandError(f"cannot write --json {args.json}: {exc.strerror or exc}", 1) from None
     if out is not None and not args.quiet:
@@ -113,10 +128,32 @@ def run(args: argparse.Namespace) -> int:
     return 0 if report.complete else 1
 
 
+def _with_obstacles(config: Any, args: argparse.Namespace) -> Any:
+    """``--obstacle``: inclusions in the emulated gel and the same regions for the procedure to keep
+    clear of (on a real rig the operator knows them from imaging); ``--clearance``."""
+    from dataclasses import replace
+
+    from needlerig.cli import parse_obstacle_spec
+    from needlerig.tissue import ObstacleConfig, obstacle_problem
+
+    specs = [parse_obstacle_spec(o) for o in args.obstacle or []]
+    clearance = config.procedure.clearance_mm if args.clearance is None else args.clearance
+    problem = obstacle_problem(specs, clearance)
+    if problem is not None:
+        raise CommandError(f"bad --obstacle/--clearance: {problem}", 2)
+    if not specs and args.clearance is None:
+        return config
+    shapes = tuple(ObstacleConfig(circle=tuple(s["circle"])) if "circle" in s
+                   else ObstacleConfig(polygon=tuple(tuple(v) for v in s["polygon"])) for s in specs)
+    config = config.with_sim(replace(config.sim, inclusions=config.sim.inclusions + shapes))
+    return config.with_procedure(obstacles=config.procedure.obstacles + shapes, clearance_mm=clearance)
+
+
 def _target_problem(config: Any, targets: Any) -> str | None:
     """The procedure's own target check (needlerig.tissue), with the radius believed before calibration."""
-    from needlerig.tissue import target_problem
+    from needlerig.tissue import obstacle_problem, target_problem
 
     p = config.procedure
-    return target_problem(targets, p.phantom, entry_range_mm=tuple(p.entry_range_mm),
-                          radius_mm=p.nominal_radius_mm)
+    return (target_problem(targets, p.phantom, entry_range_mm=tuple(p.entry_range_mm),
+                           radius_mm=p.nominal_radius_mm)
+            or obstacle_problem(p.obstacles, p.clearance_mm, targets))

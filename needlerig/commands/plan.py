@@ -80,20 +80,12 @@ def file_obstacles(spec: TargetsFile, path: str) -> list:
 
 def parse_obstacle_arg(text: str):
     """``circle:X,Y,R`` or ``polygon:X1,Y1,X2,Y2,X3,Y3[,...]`` -> an obstacle (CommandError, exit 2)."""
+    from needlerig.cli import parse_obstacle_spec
     from needlerig.errors import PlanError
-    from needlerig.planner.obstacles import Circle, Polygon
+    from needlerig.planner.obstacles import parse_obstacle
 
-    kind, sep, rest = text.partition(":")
-    if not sep or kind not in ("circle", "polygon"):
-        raise CommandError(f"bad --obstacle {text!r}: expected circle:X,Y,R or "
-                           "polygon:X1,Y1,X2,Y2,X3,Y3[,...]")
-    values = parse_numbers(rest, 3 if kind == "circle" else None, "--obstacle")
     try:
-        if kind == "circle":
-            return Circle((values[0], values[1]), values[2])
-        if len(values) < 6 or len(values) % 2:
-            raise CommandError(f"bad --obstacle {text!r}: a polygon needs 3 or more X,Y pairs")
-        return Polygon(tuple(zip(values[::2], values[1::2])))
+        return parse_obstacle(parse_obstacle_spec(text))
     except PlanError as exc:
         raise CommandError(f"bad --obstacle {text!r}: {exc}") from None
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -77,11 +78,32 @@ class Correction:
     def __init__(self, settings: ProcedureSection, say: Callable[[str], None] = lambda text: None) -> None:
         self.settings = settings
         self.say = say
+        #: what every plan, re-plan and finish keeps its track away from (the file form, tissue mm),
+        #: and by how much: the configured ones until the operator sets others (set_obstacles)
+        self.obstacles: tuple[dict[str, Any], ...] = tuple(o.to_dict() for o in settings.obstacles)
+        self.clearance_mm: float = settings.clearance_mm
 
     def constraints(self) -> Constraints:
         s = self.settings
         return Constraints(entry_range_mm=tuple(s.entry_range_mm), max_depth_mm=s.max_depth_mm,
-                           min_turn_depth_mm=s.min_turn_depth_mm)
+                           min_turn_depth_mm=s.min_turn_depth_mm, obstacles=self.obstacles,
+                           clearance_mm=self.clearance_mm,
+                           radius_tolerance=s.plan_radius_tolerance_pct / 100.0)
+
+    def keeps_clear(self, body: BodyEstimate, course: Course, steps: list[Step]) -> bool:
+        """Whether ``steps`` after ``course`` on ``body`` keep the clearance from the obstacles, or
+        at least come no nearer to them than the track already is (the real body may have come
+        closer than planned: a finish must not make it worse). True without obstacles."""
+        if not self.obstacles:
+            return True
+        from needlerig.planner.clearance import track_clearance
+        from needlerig.planner.search import obstacles_of
+
+        shapes, clearance, _tol = obstacles_of(self.constraints())
+        head = ((body.entry_x_mm, 0.0), body.angle_deg, course.start_bevel)
+        before, _i, _low = track_clearance(shapes, *head, list(course.steps), body.radius_mm)
+        after, _i, _low = track_clearance(shapes, *head, list(course.steps) + list(steps), body.radius_mm)
+        return after > 0 and after >= min(clearance, before) - 1e-9
 
     # ------------------------------------------------------------------ before the needle moves
     def initial_plan(self, targets_mm: list[tuple[float, float]], radius_mm: float, *,
@@ -183,11 +205,13 @@ class Correction:
         back = 0.0 if last is None else max(0.0, (last.length_mm or 0.0) - BACK_MARGIN_MM)
         options = finish_options(pose, bevel, body.radius_mm, target_mm, max_back_mm=back)
         options += [(0.0, steps) for _dh, steps in z_options(pose, bevel, body.radius_mm, target_mm)]
+        options = [(m, st) for m, st in options if self.keeps_clear(body, course, st)]
         tol = self.settings.correction.continue_tolerance_mm
         if not options or min(m for m, _ in options) > REBRANCH_MISS_MM:
             options += self._rebranch_options(body, course, target, target_mm, tol)
         if not options:
-            raise PlanError(f"P{target} cannot be reached from the measured needle state")
+            raise PlanError(f"P{target} cannot be reached from the measured needle state"
+                            + (" while keeping the clearance from the obstacles" if self.obstacles else ""))
         best = None
         for miss, steps in options:
             cost = MISS_COST_PER_MM * (0.0 if miss <= tol else miss) \

@@ -170,6 +170,9 @@ class Phases(Protocol):
     def stop_all(self, firing: Firing) -> None:
         """Stop every axis (no-op when the bus is closed)."""
 
+    def set_obstacles_now(self, firing: Firing) -> None:
+        """Take ``kwargs['obstacles']`` (and ``clearance_mm``) for every later plan."""
+
     # --- guards ---
     def at_rest(self, firing: Firing) -> bool:
         """Both axes stopped (no move, jog included, in progress)."""
@@ -179,6 +182,10 @@ class Phases(Protocol):
 
     def targets_valid(self, firing: Firing) -> bool:
         """The targets (``kwargs['targets_mm']`` for set_targets, else the stored ones) are valid."""
+
+    def obstacles_valid(self, firing: Firing) -> bool:
+        """``kwargs['obstacles']`` are good shapes, the clearance a number >= 0, and no target held
+        lies inside an obstacle or its clearance."""
 
     def depth_within_limits(self, firing: Firing) -> bool:
         """The next insertion's planned depth lies within the configured limits."""

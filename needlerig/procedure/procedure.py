@@ -101,7 +101,7 @@ from needlerig.procedure.sensing import Measurement, Sensing
 from needlerig.procedure.states import PROCEDURE_TRANSITIONS, State
 from needlerig.rig_config import RigConfig
 from needlerig.text import describe_step
-from needlerig.tissue import target_problem
+from needlerig.tissue import obstacle_problem, target_problem
 
 _LOG = logging.getLogger(__name__)
 
@@ -233,6 +233,23 @@ class Procedure:
     def set_targets(self, targets_mm: Any) -> State:
         return self.trigger("set_targets", targets_mm=[(float(x), float(y)) for x, y in targets_mm])
 
+    def set_obstacles(self, obstacles: Any, clearance_mm: float | None = None) -> State:
+        """= trigger("set_obstacles", ...): ``obstacles`` in the file form ({circle: [x, y, r]} or
+        {polygon: [[x, y], ...]}, tissue mm), an empty list for none."""
+        kwargs: dict[str, Any] = {"obstacles": [dict(o) for o in obstacles]}
+        if clearance_mm is not None:
+            kwargs["clearance_mm"] = clearance_mm
+        return self.trigger("set_obstacles", **kwargs)
+
+    @property
+    def obstacles(self) -> tuple[dict[str, Any], ...]:
+        """The obstacles every plan keeps clear of (file form, tissue mm)."""
+        return self.correction.obstacles
+
+    @property
+    def clearance_mm(self) -> float:
+        return self.correction.clearance_mm
+
     def abort(self) -> None:
         """Stop both axes now (any thread), then take the machine to stopping."""
         self.motion.abort()
@@ -312,6 +329,7 @@ class Procedure:
             "depth_mm": depth, "bevel_deg": bevel, "moving": moving,
             "target": nxt, "next_trigger": self.next_trigger(),
             "targets_mm": None if self.targets_mm is None else [list(t) for t in self.targets_mm],
+            "obstacles": [dict(o) for o in self.obstacles], "clearance_mm": self.clearance_mm,
             "plan": None if self.plan is None else self.plan.to_dict(),
             "next_steps": [s.to_dict() for s in self.queue],
             "radius_mm": self.radius_mm, "closed_loop": self.closed_loop,
@@ -365,6 +383,10 @@ class Procedure:
             if state not in (State.idle, State.fault) or recovered.plan is not None:
                 self.rig.adopt_positions()
         found = rebuild(recovered, records, state=state, depth_mm=self._depth_now)
+        if recovered.obstacles is not None:  # set by the operator: they replace the configured ones
+            self.correction.obstacles = tuple(dict(o) for o in recovered.obstacles)
+        if recovered.clearance_mm is not None:
+            self.correction.clearance_mm = recovered.clearance_mm
         self.radius_mm = found.radius_mm
         self.measurements = found.measurements
         if found.plan is None and state in _HAS_TARGETS:
@@ -642,6 +664,10 @@ class Procedure:
         self._note("calibrated", radius_mm=self.radius_mm)
 
     def on_enter_targeted(self, firing: Firing) -> None:
+        if firing.trigger == "set_obstacles":  # from planned or aligned: the same targets, no plan
+            self.set_obstacles_now(firing)
+            self.plan, self.queue, self._resume = None, [], None
+            return
         targets = firing.kwargs.get("targets_mm")
         chosen = targets if targets is not None else self.settings.targets_mm
         self.targets_mm = tuple((float(x), float(y)) for x, y in chosen)
@@ -844,6 +870,17 @@ class Procedure:
         self._say("abort: both axes stopped")
 
     # ------------------------------------------------------------------ actions
+    def set_obstacles_now(self, firing: Firing) -> None:
+        """Action of ``set_obstacles``: the obstacles (and clearance) every later plan keeps."""
+        c = self.correction
+        c.obstacles = tuple(dict(o) for o in firing.kwargs.get("obstacles", ()))
+        c.clearance_mm = float(firing.kwargs.get("clearance_mm", c.clearance_mm))
+        from needlerig.planner.obstacles import parse_obstacle
+
+        self._say("obstacles: " + (", ".join(f"O{i} {parse_obstacle(o).describe()}"
+                                             for i, o in enumerate(c.obstacles, 1)) or "none")
+                  + f"; clearance {c.clearance_mm:g} mm")
+
     def jog(self, firing: Firing) -> None:
         assert self.rig is not None
         axis, step = firing.kwargs["axis"], float(firing.kwargs["step"])
@@ -879,8 +916,17 @@ class Procedure:
     def target_problem(self, targets: Any) -> str | None:
         """Why ``targets`` are not acceptable (None when they are)."""
         s = self.settings
-        return target_problem(targets, s.phantom, entry_range_mm=tuple(s.entry_range_mm),
-                              radius_mm=self.radius_mm or s.nominal_radius_mm)
+        return (target_problem(targets, s.phantom, entry_range_mm=tuple(s.entry_range_mm),
+                               radius_mm=self.radius_mm or s.nominal_radius_mm)
+                or obstacle_problem(self.obstacles, self.clearance_mm, targets))
+
+    def obstacles_valid(self, firing: Firing) -> bool:
+        return self.obstacle_problem(firing.kwargs.get("obstacles", ()),
+                                     firing.kwargs.get("clearance_mm", self.clearance_mm)) is None
+
+    def obstacle_problem(self, obstacles: Any, clearance_mm: Any) -> str | None:
+        """Why ``obstacles`` with ``clearance_mm`` are not acceptable with the targets held now."""
+        return obstacle_problem(obstacles, clearance_mm, self.targets_mm)
 
     def _resuming_next(self) -> Resume | None:
         """The rest of an interrupted step, when it is the plan's next step."""

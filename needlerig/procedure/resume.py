@@ -79,6 +79,9 @@ class RecoveredState:
     targets_mm: tuple[tuple[float, float], ...] | None = None  # the last set_targets' (None: configured)
     reference_saved: bool = False  # the last alignment's needle-free frame was saved (REFERENCE_NOTE)
     radius_mm: float | None = None  # from the last calibration that reached ``calibrated``
+    #: the last set_obstacles' obstacles (file form) and clearance (None: the configured ones)
+    obstacles: tuple[Mapping[str, Any], ...] | None = None
+    clearance_mm: float | None = None
 
     @property
     def unconfirmed_axes(self) -> tuple[str, ...]:
@@ -108,6 +111,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
     reference_saved = False
     radius: float | None = None
     measured_radius: float | None = None  # of the calibration in progress
+    obstacles: tuple[Mapping[str, Any], ...] | None = None
+    clearance: float | None = None
     for r in records:
         last_seq = r.seq
         kind = r.type
@@ -116,8 +121,12 @@ def recover(records: Iterable[Record]) -> RecoveredState:
         elif kind == "transition":
             source, dest = _to_state(r["from"], r), _to_state(r["to"], r)
             last_trigger = r["trigger"]
+            if last_trigger == "set_obstacles":
+                given = r.get("kwargs") or {}
+                obstacles = tuple(dict(o) for o in given.get("obstacles") or ())
+                clearance = float(given["clearance_mm"]) if "clearance_mm" in given else clearance
             if r.get("internal") and source is dest:
-                continue  # jog / abort in place: the state did not change
+                continue  # jog / abort / set_obstacles in place: the state did not change
             previous, state = source, dest
             moved = []
             if dest is State.fault:
@@ -126,9 +135,10 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                 fault_reason = None
             if dest is State.ready:
                 measurements = []
-            if dest is State.targeted:  # new targets: any plan before them is void
-                given = (r.get("kwargs") or {}).get("targets_mm")
-                targets = None if given is None else tuple((float(x), float(y)) for x, y in given)
+            if dest is State.targeted:  # new targets or obstacles: any plan before them is void
+                if last_trigger != "set_obstacles":
+                    given = (r.get("kwargs") or {}).get("targets_mm")
+                    targets = None if given is None else tuple((float(x), float(y)) for x, y in given)
                 plan, next_step, in_progress = None, None, None
             if dest is State.aligned:
                 reference_saved = False  # every alignment takes (and saves) a new reference frame
@@ -176,7 +186,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                           axes=types.MappingProxyType(axes), plan=plan, next_step=next_step,
                           step_in_progress=in_progress, measurements=tuple(measurements),
                           axes_moved_in_state=tuple(moved), last_seq=last_seq, targets_mm=targets,
-                          reference_saved=reference_saved, radius_mm=radius)
+                          reference_saved=reference_saved, radius_mm=radius, obstacles=obstacles,
+                          clearance_mm=clearance)
 
 
 

@@ -90,6 +90,10 @@ TRANSITIONS: tuple[TransitionSpec, ...] = (
     TransitionSpec("set_targets",
                    (State.calibrated, State.targeted, State.planned, State.aligned, State.done),
                    State.targeted, ("targets_valid",)),
+    # obstacles (and their clearance) change before a plan; a plan already made is void
+    TransitionSpec("set_obstacles", (State.ready, State.calibrated, State.targeted, State.done), None,
+                   ("obstacles_valid",), action="set_obstacles_now"),
+    TransitionSpec("set_obstacles", (State.planned, State.aligned), State.targeted, ("obstacles_valid",)),
     TransitionSpec("plan", (State.targeted, State.planned), State.planned,
                    ("radius_calibrated", "targets_valid")),
     TransitionSpec("align", (State.planned, State.aligned), State.aligned),
@@ -119,7 +123,8 @@ TRANSITIONS: tuple[TransitionSpec, ...] = (
 class Argument:
     """One keyword argument an operator's trigger takes: ``kind`` "number" (finite, not a bool),
     "text", "pairs" (a list of (x, y) numbers; whether they are good targets is the guard's to
-    say) or a tuple of the accepted values; ``required`` or not."""
+    say), "obstacles" (a list of ``{"circle": ...}`` / ``{"polygon": ...}`` mappings; whether the
+    shapes are good is the guard's to say) or a tuple of the accepted values; ``required`` or not."""
 
     kind: str | tuple[str, ...]
     required: bool = True
@@ -129,6 +134,8 @@ class Argument:
 #: value of the wrong kind, is refused before anything happens
 TRIGGER_ARGUMENTS: dict[str, dict[str, Argument]] = {
     "set_targets": {"targets_mm": Argument("pairs", required=False)},  # default: procedure.targets_mm
+    # [{"circle": [x, y, r]} | {"polygon": [[x, y], ...]}, ...] in tissue mm (an empty list: none)
+    "set_obstacles": {"obstacles": Argument("obstacles"), "clearance_mm": Argument("number", required=False)},
     "jog": {"axis": Argument(("insertion", "rotation")), "step": Argument("number")},
     "fault": {"reason": Argument("text", required=False)},
 }
@@ -162,6 +169,10 @@ def _is_kind(kind: str | tuple[str, ...], value: Any) -> bool:
         return _is_number(value)
     if kind == "text":
         return isinstance(value, str)
+    if kind == "obstacles":
+        return (isinstance(value, (list, tuple))
+                and all(isinstance(o, Mapping) and len(o) == 1 and next(iter(o)) in ("circle", "polygon")
+                        for o in value))
     try:  # pairs
         return not isinstance(value, str) and all(len(p) == 2 and all(map(_is_number, p)) for p in value)
     except TypeError:

@@ -75,6 +75,8 @@ class NeedleTruth:
     cut_mm: float = 0.0  # total length of tissue cut (damage)
     branches_mm: tuple[np.ndarray, ...] = field(default=(), repr=False)  # abandoned channels
     contacts: tuple["Contact", ...] = ()  # every time the needle touched an inclusion
+    #: the smallest distance (mm) from the centre line of everything cut to any inclusion (None: none)
+    min_clearance_mm: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -86,7 +88,7 @@ class NeedleTruth:
             "curvature_per_mm": self.curvature_per_mm, "at_boundary": self.at_boundary,
             "blocked_mm": self.blocked_mm, "cut_mm": self.cut_mm,
             "branches_mm": [b.tolist() for b in self.branches_mm],
-            "contacts": [c.to_dict() for c in self.contacts],
+            "contacts": [c.to_dict() for c in self.contacts], "min_clearance_mm": self.min_clearance_mm,
         }
 
 
@@ -213,6 +215,7 @@ class NeedleSim:
         self.config = config
         self.inclusions = tuple(inclusions)
         self.contacts: list[Contact] = []  # over the whole run, across placements
+        self.min_clearance_mm: float | None = None if not self.inclusions else math.inf
         self.phantom = phantom
         self.insertion_axis = insertion_axis
         self.rotation_axis = rotation_axis
@@ -354,7 +357,10 @@ class NeedleSim:
                                    y0 + (math.cos(h0) - np.cos(h1)) / k])
         reach = 0.5 * self.config.diameter_mm
         for i, inc in enumerate(self.inclusions):
-            near = inclusion_distance_mm(inc, pts) <= reach
+            d = inclusion_distance_mm(inc, pts)
+            so_far = math.inf if self.min_clearance_mm is None else self.min_clearance_mm
+            self.min_clearance_mm = min(so_far, float(d.min()))
+            near = d <= reach
             if not near.any():
                 self._touching.discard(i)
                 continue
@@ -400,6 +406,7 @@ class NeedleSim:
                 bevel_deg=self._bevel_deg, curvature_per_mm=self.nominal_curvature(self._bevel_deg),
                 at_boundary=at_wall, blocked_mm=blocked, cut_mm=self._cut_mm,
                 branches_mm=tuple(self._branches), contacts=tuple(self.contacts),
+                min_clearance_mm=self.min_clearance_mm,
             )
 
     def body_mm(self) -> np.ndarray:

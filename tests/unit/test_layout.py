@@ -39,7 +39,9 @@ ALLOWED: dict[str, list[str]] = {
     "service": ["procedure", "planner", "protocol", "vision", "errors", "clock", "config", "rig_config",
                 "tissue", "jsonable", "text", "lazy", "service"],
     "clients": ["service.protocol", "clients", "text", "errors"],
-    "errors.py": _SMALL, "clock.py": _SMALL, "config.py": _SMALL, "tissue.py": _SMALL,
+    "errors.py": _SMALL, "clock.py": _SMALL, "config.py": _SMALL,
+    # tissue.obstacle_problem is the planner's own target/shape check (imported lazily, pure)
+    "tissue.py": [*_SMALL, "planner"],
     "jsonable.py": _SMALL, "text.py": _SMALL, "lazy.py": _SMALL,
     # sim_firmware only lazily: test_sim_firmware_only_lazily_outside_itself enforces that part
     "rig_config.py": ["config", "errors", "tissue", "protocol.drive", "sim_firmware"],

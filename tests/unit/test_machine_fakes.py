@@ -42,6 +42,7 @@ class FakePhases:
         self.measurements: list[tuple[float, int]] = []
         self.stops = 0
         self.jogs: list[tuple[str, float]] = []
+        self.obstacles: tuple[Any, ...] = ()
 
     # ------------------------------------------------------------ helpers
     def bind(self, machine: ProcedureMachine) -> ProcedureMachine:
@@ -99,6 +100,10 @@ class FakePhases:
 
     def on_enter_targeted(self, f: Firing) -> None:
         self._call("on_enter_targeted", f)
+        if f.trigger == "set_obstacles":  # the same targets, the plan void
+            self.obstacles = tuple(f.kwargs.get("obstacles", ()))
+            self.steps, self.next_step = (), 0
+            return
         self.targets_mm = tuple(tuple(t) for t in f.kwargs["targets_mm"])
 
     def on_enter_planned(self, f: Firing) -> None:
@@ -177,6 +182,10 @@ class FakePhases:
         self.moving = False
         self.stops += 1
 
+    def set_obstacles_now(self, f: Firing) -> None:
+        self._call("set_obstacles_now", f)
+        self.obstacles = tuple(f.kwargs.get("obstacles", ()))
+
     # ------------------------------------------------------------ guards
     def _guard(self, name: str, f: Firing, value: bool) -> bool:
         self.calls.append((f"guard:{name}", f.trigger, f.source, f.dest))
@@ -195,6 +204,11 @@ class FakePhases:
         targets: Any = f.kwargs.get("targets_mm", self.targets_mm)
         ok = bool(targets) and all(len(t) == 2 and t[1] > 0 for t in targets)
         return self._guard("targets_valid", f, ok)
+
+    def obstacles_valid(self, f: Firing) -> bool:
+        shapes = f.kwargs.get("obstacles", ())
+        ok = all(("circle" in o and o["circle"][2] > 0) or "polygon" in o for o in shapes)
+        return self._guard("obstacles_valid", f, ok)
 
     def depth_within_limits(self, f: Firing) -> bool:
         nxt = self._peek()

@@ -17,7 +17,25 @@ GUARDED = [(spec.trigger, source, guard)
 def test_every_guard_of_the_table_is_exercised_below() -> None:
     assert {g for _, _, g in GUARDED} == {"at_rest", "radius_calibrated", "targets_valid",
                                           "depth_within_limits", "retract_not_past_port", "plan_complete",
-                                          "jog_within_limits"}
+                                          "jog_within_limits", "obstacles_valid"}
+
+
+def test_set_obstacles_before_a_plan_stays_and_after_one_voids_it() -> None:
+    m, fake = _at(S.targeted)
+    m.fire("set_obstacles", obstacles=[{"circle": [5.0, 20.0, 1.0]}])
+    assert m.state is S.targeted and fake.obstacles == ({"circle": [5.0, 20.0, 1.0]},)
+    m.fire("plan")
+    m.fire("align")
+    m.fire("set_obstacles", obstacles=[])
+    assert m.state is S.targeted  # the plan was made without knowing them: plan again
+    with pytest.raises(GuardRefused, match="obstacles_valid"):
+        m.fire("set_obstacles", obstacles=[{"circle": [5.0, 20.0, -1.0]}])
+    with pytest.raises(TriggerError, match="not allowed in state inserting"):
+        m.fire("plan")
+        m.fire("align")
+        fake.auto = False
+        m.fire("insert")
+        m.fire("set_obstacles", obstacles=[])
 
 
 @pytest.mark.parametrize(("trigger", "source", "guard"), GUARDED,

@@ -66,4 +66,16 @@ def test_not_allowed_lists_only_operator_triggers() -> None:
     with pytest.raises(TriggerError) as info:
         machine.fire_as_operator("insert")
     assert str(info.value) == ("trigger 'insert' is not allowed in state ready "
-                               "(allowed: calibrate, jog, abort)")
+                               "(allowed: calibrate, set_obstacles, jog, abort)")
+
+
+@pytest.mark.parametrize("value, ok", [
+    ([], True), ([{"circle": [1, 2, 3]}], True), ([{"polygon": [[0, 0], [1, 0], [0, 1]]}], True),
+    ("circle:1,2,3", False), ([{"square": [1, 2]}], False), ([{"circle": [1, 2, 3], "polygon": []}], False),
+    ([[1, 2, 3]], False),
+])
+def test_set_obstacles_takes_a_list_of_shapes(value, ok) -> None:
+    problem = argument_problem("set_obstacles", {"obstacles": value})
+    assert (problem is None) is ok, problem
+    if not ok:
+        assert "obstacles" in problem
