@@ -13,10 +13,19 @@ path, see :func:`needlerig.config.from_mapping`)::
                 phantom bounds, poll period, stall detection, mid-course correction
     journal:    path (None: no journal)
     control:    the daemon's control socket (path, mode, group; optional loopback TCP + token)
+    view:       the daemon's live page (``http: "127.0.0.1:8080"``; off unless set; loopback only
+                unless ``allow_remote``; every action needs control.token, abort none)
     sim:        the emulated rig, delegated to :mod:`needlerig.sim_firmware.config` (imported only
                 when the file has a ``sim:`` section: a real rig's config never loads the emulator)
 
 Units are in the names: mm (tissue frame), deg, s, usteps (microsteps), px.
+
+Relative file paths in a file loaded with :func:`load_rig_config` (``journal.path``,
+``control.socket_path``, ``camera.folder``, a ``camera.url`` without a scheme,
+``camera.calibration.file`` and ``.image``) resolve against the directory of the config file,
+not the working directory; ``RigConfig.as_written`` keeps the values as the file gives them
+(the journal's config digest is taken over those, so it does not depend on where the file lies).
+``bus.port`` is a device or URL and is used as given.
 """
 from __future__ import annotations
 
@@ -326,6 +335,47 @@ class ControlSection:
         return int(self.mode, 8)
 
 
+#: host names that are the loopback interface
+LOOPBACK_HOSTS = ("127.0.0.1", "::1", "localhost")
+
+
+@dataclass(frozen=True)
+class ViewSection:
+    """The daemon's live page (issue 14): ``http`` "HOST:PORT" (None: no page). Loopback only
+    unless ``allow_remote`` (a remote operator uses an ssh tunnel). Reading is open on that
+    address; every action needs ``control.token``, abort none. ``fps``: the live camera's rate
+    (frames grabbed for the page only while a page watches); ``journal_records``: the last
+    journal records shown."""
+
+    http: str | None = None
+    allow_remote: bool = False
+    fps: float = 12.0
+    journal_records: int = 30
+
+    def __post_init__(self) -> None:
+        if self.http is not None:
+            host, port = self.address
+            if not 0 <= port <= 65535:
+                raise ValueError(f"http: port must be 0..65535, got {port}")
+            if host not in LOOPBACK_HOSTS and not self.allow_remote:
+                raise ValueError(f"http: {host!r} is not a loopback address (set view.allow_remote: true "
+                                 "to serve the page beyond this machine)")
+        if not (math.isfinite(self.fps) and 0 < self.fps <= 60):
+            raise ValueError(f"fps must be within 0..60, got {self.fps}")
+        if not 1 <= self.journal_records <= 1000:
+            raise ValueError(f"journal_records must be 1..1000, got {self.journal_records}")
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """(host, port) of ``http`` ("HOST:PORT", "[::1]:PORT")."""
+        text = self.http or ""
+        host, sep, port = text.rpartition(":")
+        host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+        if not sep or not host or not port.isdigit():
+            raise ValueError(f"http: expected HOST:PORT, got {text!r}")
+        return host, int(port)
+
+
 @dataclass(frozen=True)
 class RigConfig:
     """The whole rig. ``sim`` (a :class:`needlerig.sim_firmware.config.SimConfig`) is None when the
@@ -337,7 +387,10 @@ class RigConfig:
     procedure: ProcedureSection = field(default_factory=ProcedureSection)
     journal: JournalSection = field(default_factory=JournalSection)
     control: ControlSection = field(default_factory=ControlSection)
+    view: ViewSection = field(default_factory=ViewSection)
     sim: Any = None  # SimConfig | None, typed loosely so that this module does not import the emulator
+    #: (key path, value as written) of every path resolved against the config file's directory
+    as_written: tuple[tuple[str, str], ...] = ()
 
     def with_port(self, port: str) -> "RigConfig":
         return replace(self, bus=replace(self.bus, port=port))
@@ -352,7 +405,14 @@ class RigConfig:
         return replace(self, sim=sim)
 
 
-_SECTIONS = ("bus", "axes", "camera", "procedure", "journal", "control", "sim")
+    def calibration_as_written(self) -> CalibrationSection:
+        """``camera.calibration`` with its paths as the file wrote them (for the config digest)."""
+        prefix = "camera.calibration."
+        changes = {k[len(prefix):]: v for k, v in self.as_written if k.startswith(prefix)}
+        return replace(self.camera.calibration, **changes) if changes else self.camera.calibration
+
+
+_SECTIONS = ("bus", "axes", "camera", "procedure", "journal", "control", "view", "sim")
 
 
 def rig_config_from_mapping(data: Any, path: str = "") -> RigConfig:
@@ -394,22 +454,61 @@ def _cross_check(config: RigConfig) -> None:
     if config.camera.source == "sim" and config.sim is None:
         raise ConfigError("camera.source: 'sim' needs a sim: section (the emulated rig)")
     token = config.control.token
+    if config.view.http is not None and not token:
+        raise ConfigError("view.http: the live page needs control.token (every action on the page asks "
+                          "for it)")
     if token is not None and len(token) < MIN_TOKEN_CHARS:
         raise ConfigError(f"control.token: must be at least {MIN_TOKEN_CHARS} characters, got {len(token)} "
                           "(the value is not shown)")
 
 
 def load_rig_config(path: str | Path) -> RigConfig:
-    """Read and validate a whole rig YAML file (ConfigError names the file and the key path)."""
+    """Read and validate a whole rig YAML file (ConfigError names the file and the key path);
+    relative paths in it resolve against the file's directory (module doc)."""
     data = load_yaml(path)
     try:
-        return rig_config_from_mapping(data)
+        config = rig_config_from_mapping(data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+    return resolve_paths(config, Path(path).resolve().parent)
+
+
+def _is_relative_path(value: str | None, *, url: bool = False) -> bool:
+    if not value:
+        return False
+    if url and "://" in value:
+        return False
+    return not Path(value).is_absolute()
+
+
+def resolve_paths(config: RigConfig, base_dir: str | Path) -> RigConfig:
+    """``config`` with its relative file paths made absolute against ``base_dir`` (module doc);
+    the values as written are kept in ``as_written``."""
+    base = Path(base_dir)
+    written = dict(config.as_written)
+
+    def fix(key: str, value: str | None, *, url: bool = False) -> str | None:
+        if not _is_relative_path(value, url=url):
+            return value
+        assert value is not None
+        written.setdefault(key, value)
+        return str(base / value)
+
+    cam, cal = config.camera, config.camera.calibration
+    cal = replace(cal, file=fix("camera.calibration.file", cal.file),
+                  image=fix("camera.calibration.image", cal.image))
+    cam = replace(cam, folder=fix("camera.folder", cam.folder),
+                  url=fix("camera.url", cam.url, url=True) if cam.source == "url" else cam.url,
+                  calibration=cal)
+    journal = JournalSection(fix("journal.path", config.journal.path))
+    control = replace(config.control, socket_path=fix("control.socket_path", config.control.socket_path))
+    return replace(config, camera=cam, journal=journal, control=control,
+                   as_written=tuple(sorted(written.items())))
 
 
 __all__ = [
     "AxesSection", "BusSection", "CalibrationSection", "CameraSection", "ControlSection", "CorrectionSection",
-    "InsertionAxisConfig", "JournalSection", "MIN_TOKEN_CHARS", "ProcedureSection", "RigConfig",
-    "RotationAxisConfig", "load_rig_config", "rig_config_from_mapping",
+    "InsertionAxisConfig", "JournalSection", "LOOPBACK_HOSTS", "MIN_TOKEN_CHARS", "ProcedureSection",
+    "RigConfig", "RotationAxisConfig", "ViewSection", "load_rig_config", "resolve_paths",
+    "rig_config_from_mapping",
 ]

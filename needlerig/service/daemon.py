@@ -117,8 +117,11 @@ def build_service(options: DaemonOptions) -> tuple[ProcedureService, Any]:
 def _digest_view(config: Any) -> dict[str, Any]:
     """The parts of the config that give the journal's numbers their meaning: the axes (usteps ->
     mm/deg, limits), the procedure and the camera calibration. Ports, URLs, the socket and the
-    emulator may change between runs."""
-    return {"axes": config.axes, "procedure": config.procedure, "calibration": config.camera.calibration}
+    emulator may change between runs. The calibration's paths as the file wrote them (relative
+    ones resolve against the config file's directory): the digest does not depend on the working
+    directory nor on where the config file lies."""
+    return {"axes": config.axes, "procedure": config.procedure,
+            "calibration": config.calibration_as_written()}
 
 
 def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -> int:
