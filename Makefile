@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo plans test bench clean
+.PHONY: demo rig plans test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +14,10 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python -m needlerig demo --true-radius 157 --nominal-radius 150 --out out/demo --json out/demo/report.json
+
+# the emulated rig and its daemon (configs, journal, socket, logs in ./rig); stop with Ctrl-C
+rig: $(STAMP)
+	$(BIN)/needlerig rig --emulated --dir rig
 
 plans: $(STAMP)
 	mkdir -p out
