@@ -109,8 +109,10 @@ class EmulatedRig:
         if not self.sim_yaml.exists():
             import yaml
 
+            sim = _package_sim()["sim"]
+            sim["camera"]["show_targets"] = False  # the page draws the procedure's targets
             self.sim_yaml.write_text("# The emulated world of `needlerig rig --emulated` (edit freely).\n"
-                                     + yaml.safe_dump({"sim": _package_sim()["sim"]}, sort_keys=False))
+                                     + yaml.safe_dump({"sim": sim}, sort_keys=False))
         if not self.token_path.exists():
             fd = os.open(self.token_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
             with os.fdopen(fd, "w") as f:

@@ -71,6 +71,12 @@ class Sensing:
         self.calibration: Any = None  # vision.calibrate.CameraCalibration
         self.reference: np.ndarray | None = None  # the frame with the needle outside the tissue
         self._saved = 0
+        #: the last detected track (N, 2) in tissue mm (for the live page's overlay)
+        self.last_track_mm: np.ndarray | None = None
+        #: called with every frame the procedure grabs (the live page: must only store it, never block)
+        self.frame_listeners: list[Any] = []
+        #: True while the procedure grabs a frame (the live page's own grabs wait meanwhile)
+        self.grabbing = False
 
     # ------------------------------------------------------------------ camera
     def source(self) -> Any:
@@ -97,7 +103,17 @@ class Sensing:
         return self._camera
 
     def frame(self) -> np.ndarray:
-        return self.source().read().image
+        self.grabbing = True
+        try:
+            image = self.source().read().image
+        finally:
+            self.grabbing = False
+        for listener in list(self.frame_listeners):
+            try:
+                listener(image)
+            except Exception:  # the page's listener must never break a measurement
+                _LOG.exception("frame listener failed")
+        return image
 
     def load_calibration(self) -> Any:
         """The px -> mm mapping the config names (``camera.calibration``)."""
@@ -149,6 +165,7 @@ class Sensing:
         det = detect_needle(frame, self.reference, cal.port_px(port_x_mm),
                             into_tissue_px=cal.into_tissue_px(port_x_mm))
         track_mm = cal.px_to_mm(np.asarray(det.track_px, dtype=float))
+        self.last_track_mm = track_mm
         tip = cal.px_to_mm(np.asarray(det.tip_px, dtype=float))
         m = Measurement(kind, target, depth_mm, (float(tip[0]), float(tip[1])), int(len(track_mm)),
                         float(det.confidence), self.true_tip_mm(), time_s=self.clock.now())

@@ -42,6 +42,7 @@ class DaemonOptions:
     socket_path: str | None = None
     port: str | None = None
     out_dir: str | None = None
+    runs_dir: str | None = None
     limits: ServerLimits = ServerLimits()
     watchdog_s: float = WATCHDOG_S
     recovery_wait_s: float = WAIT_TIMEOUT_S
@@ -141,12 +142,19 @@ def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -
     if threading.current_thread() is threading.main_thread():
         previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     server = None
+    view = None
     try:
         group = ctl.group if ctl.mode_bits == 0o660 else None  # 0660: the group may connect
         server = ControlServer(service, socket_path, group=group, tcp=tcp, token=ctl.token,
                                limits=options.limits).start()
         service.start_watchdog()
         _LOG.info("serving on %s%s", socket_path, f" and 127.0.0.1:{server.tcp_address[1]}" if tcp else "")
+        if config.view.http is not None:
+            from needlerig.service.view import ViewServer
+
+            view = ViewServer(service, config, config.view.address, control_socket=str(socket_path),
+                              token=ctl.token, runs_dir=options.runs_dir).start()
+            _LOG.info("live page on %s", view.url)
         sd_notify("READY=1")
         stop.wait()
         name = signal.Signals(caught[0]).name if caught else "request"
@@ -154,6 +162,8 @@ def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -
         shutdown(service, server, reason=f"daemon stopped by {name}")
         return 0
     finally:
+        if view is not None:
+            view.stop()
         if server is not None:
             server.stop()
         service.close()

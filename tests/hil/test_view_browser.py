@@ -1,0 +1,156 @@
+"""The live page in a real browser: headless Chromium (Debian's chromium + chromium-driver) driven
+by selenium, on the emulated rig of ``needlerig rig --emulated`` (two real processes).
+
+The page shows the state change after ``ctl trigger``, fires a trigger from its button with the
+token, aborts an insertion (the emulated drives stop: read from the emulator's truth, which only
+the test reads), and a screenshot of it is not blank. Skipped, with the reason in the summary,
+where Chromium, its driver or selenium is missing (``.ci/run`` installs them).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.hil.test_rig_command import REPO, RigRun
+
+pytestmark = pytest.mark.hil
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+
+
+def _browser_missing() -> str | None:
+    for path, package in ((CHROMIUM, "chromium"), (CHROMEDRIVER, "chromium-driver")):
+        if not os.access(path, os.X_OK):
+            return f"browser test did not run: {path} not found (apt-get install {package})"
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        return "browser test did not run: selenium is not installed (pip install -e '.[test]')"
+    return None
+
+
+@pytest.fixture
+def browser():
+    why = _browser_missing()
+    if why:
+        pytest.skip(why)
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    profile = tempfile.mkdtemp(prefix="nrchrome")
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 f"--user-data-dir={profile}", "--window-size=1280,1400"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    driver.set_page_load_timeout(30)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def _wait(predicate, timeout_s: float = 30.0, what: str = "condition"):
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        last = predicate()
+        if last:
+            return last
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what} (last: {last!r})")
+
+
+def _ctl(socket_path: str, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "needlerig", "ctl", "--socket", socket_path, *args],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+
+
+def _truth(camera: str) -> dict:
+    with urllib.request.urlopen(f"{camera}/truth", timeout=5.0) as r:
+        return json.loads(r.read())
+
+
+def test_the_page_shows_fires_aborts_and_renders(browser, short_dir: Path) -> None:
+    from selenium.webdriver.common.by import By
+
+    rig_dir = short_dir / "rig"
+    run = RigRun(rig_dir, short_dir)
+    try:
+        camera = json.loads((rig_dir / "emulator.json").read_text())["camera"]
+        browser.get(run.page)
+        state = lambda: browser.find_element(By.ID, "state").text  # noqa: E731
+        _wait(lambda: state() == "disconnected", what="the page's first state")
+
+        # a trigger from another client: the page follows (pushed, not polled)
+        r = _ctl(run.socket, "trigger", "connect")
+        assert r.returncode == 0, r.stderr
+        _wait(lambda: state() == "idle", what="idle after ctl trigger connect")
+
+        # a trigger from a button: refused without the token, fired with it
+        def button(name: str):
+            found = browser.find_elements(By.CSS_SELECTOR, f'#triggers button[data-trigger="{name}"]')
+            return found[0] if found else None
+
+        _wait(lambda: button("setup"), what="the setup button").click()
+        _wait(lambda: "token" in browser.find_element(By.ID, "message").text, what="the token refusal")
+        assert state() == "idle"
+        token = (rig_dir / "token").read_text().strip()
+        box = browser.find_element(By.ID, "token")
+        box.send_keys(token)
+        button("setup").click()
+        _wait(lambda: state() == "ready", what="ready after the setup button")
+
+        # an insertion (calibrate), aborted from the page: the drives stop
+        _wait(lambda: button("calibrate"), what="the calibrate button").click()
+        depth = lambda: browser.find_element(By.ID, "depth").text  # noqa: E731
+        _wait(lambda: state() == "calibrating" and depth() not in ("-", "") and float(depth()) > 3.0,
+              what="an insertion under way")
+        browser.find_element(By.ID, "abort").click()
+        _wait(lambda: state() == "stopping", what="stopping after the abort button")
+        axes = lambda: {a["address"]: a for a in _truth(camera)["axes"]}  # noqa: E731
+        def at_rest():
+            a = axes()
+            return a if all(x["speed_usteps_s"] == 0.0 for x in a.values()) else None
+
+        first = _wait(at_rest, timeout_s=5.0, what="both drives at rest")
+        time.sleep(0.5)
+        again = axes()
+        for address, a in first.items():
+            assert again[address]["physical_usteps"] == a["physical_usteps"], (address, a, again[address])
+        # it had moved in, and stopped part way short of its target
+        ins = first[1]
+        assert 0 < ins["physical_usteps"] < 1152000  # calibration_depth_mm 45 mm = 1152000 usteps
+
+        # the camera streams; the page renders (a screenshot that is not blank)
+        img = browser.find_element(By.ID, "camera")
+        _wait(lambda: browser.execute_script("return arguments[0].naturalWidth", img) > 0, what="a frame")
+        shot = short_dir / "page.png"
+        assert browser.save_screenshot(str(shot))
+        import cv2
+
+        pixels = cv2.imread(str(shot))
+        assert pixels is not None and pixels.shape[0] > 200 and pixels.shape[1] > 200
+        assert float(pixels.std()) > 20.0
+        assert len(np.unique(pixels.reshape(-1, 3)[::97], axis=0)) > 50  # camera, text, buttons
+        rows = browser.find_elements(By.CSS_SELECTOR, "#journal li")
+        assert rows and any("transition" in r.text or "commanded" in r.text for r in rows)
+        if os.environ.get("NEEDLERIG_SCREENSHOT"):
+            shutil.copy(shot, os.environ["NEEDLERIG_SCREENSHOT"])
+    finally:
+        assert run.stop(signal.SIGTERM) == 0
