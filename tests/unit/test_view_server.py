@@ -1,0 +1,159 @@
+"""The live page's server (needlerig.service.view) in-process, on a fake service: the token rule,
+abort without a token, the loopback Host check, and bounded memory for pages left open (an hour of
+updates pushed to a reading page and to pages that stopped reading)."""
+from __future__ import annotations
+
+import gc
+import http.client
+import json
+import socket
+import threading
+import time
+import tracemalloc
+from typing import Any
+
+import pytest
+
+from needlerig.rig_config import rig_config_from_mapping
+from needlerig.service.view import ViewServer
+
+TOKEN = "t" * 24
+
+
+class FakeService:
+    def __init__(self) -> None:
+        self.calls = 0
+        self.aborts = 0
+        self.listeners: list[Any] = []
+
+    def status(self) -> dict[str, Any]:
+        self.calls += 1
+        return {"state": "inserting", "moving": True, "depth_mm": self.calls * 0.01, "bevel_deg": 0.0,
+                "next_trigger": None, "measurements": [], "next_steps": []}
+
+    def triggers(self) -> list[str]:
+        return ["abort"]
+
+    def abort(self) -> None:
+        self.aborts += 1
+
+    def add_listener(self, cb: Any) -> Any:
+        self.listeners.append(cb)
+        return lambda: self.listeners.remove(cb)
+
+
+@pytest.fixture
+def view(tmp_path):
+    config = rig_config_from_mapping({"camera": {"source": "folder", "folder": str(tmp_path)},
+                                      "view": {"http": "127.0.0.1:0"}, "control": {"token": TOKEN}})
+    service = FakeService()
+    v = ViewServer(service, config, ("127.0.0.1", 0), control_socket=None, token=TOKEN, max_streams=4).start()
+    try:
+        yield v, service
+    finally:
+        v.stop()
+
+
+def _request(v: ViewServer, method: str, path: str, body: Any = None, headers: dict | None = None):
+    host, port = v._httpd.server_address[:2]
+    c = http.client.HTTPConnection(host, port, timeout=10)
+    c.request(method, path, body=None if body is None else json.dumps(body), headers=headers or {})
+    r = c.getresponse()
+    data = r.read()
+    c.close()
+    return r.status, data
+
+
+def test_actions_need_the_token_abort_does_not(view) -> None:
+    v, service = view
+    status, data = _request(v, "POST", "/api/trigger", {"name": "insert"})
+    assert status == 403 and b"token" in data
+    status, _ = _request(v, "POST", "/api/trigger", {"name": "insert"}, {"X-Needlerig-Token": "x" * 24})
+    assert status == 403
+    status, data = _request(v, "POST", "/api/trigger", {"name": "insert"}, {"X-Needlerig-Token": TOKEN})
+    assert status == 409 and b"no control socket" in data  # past the token: forwarded (no socket here)
+    status, data = _request(v, "POST", "/api/abort")
+    assert status == 200 and service.aborts == 1
+    status, _ = _request(v, "POST", "/api/trigger", {"name": "abort"}, {"X-Needlerig-Token": TOKEN})
+    assert status == 200 and service.aborts == 2
+
+
+def test_a_loopback_page_answers_loopback_host_names_only(view) -> None:
+    v, _ = view
+    assert _request(v, "GET", "/api/status", headers={"Host": "evil.example:80"})[0] == 403
+    status, data = _request(v, "GET", "/api/status")
+    assert status == 200 and json.loads(data)["state"] == "inserting"
+    status, data = _request(v, "GET", "/")
+    assert status == 200 and b"/stream.mjpg" in data and b"abort" in data
+    assert _request(v, "GET", "/static/../view.py")[0] == 404
+
+
+def _stalled(v: ViewServer, path: str) -> socket.socket:
+    """A page that connects and then never reads."""
+    s = socket.create_connection(v._httpd.server_address[:2])
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.sendall(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n".encode())
+    return s
+
+
+def test_pages_left_open_do_not_grow_memory(view) -> None:
+    v, _ = view
+    host, port = v._httpd.server_address[:2]
+    reader = http.client.HTTPConnection(host, port, timeout=10)
+    reader.request("GET", "/events")
+    resp = reader.getresponse()
+    got = []
+    stop = threading.Event()
+
+    def read() -> None:
+        while not stop.is_set():
+            line = resp.fp.readline()
+            if not line:
+                return
+            if line.startswith(b"data: "):
+                got.append(len(line))
+
+    th = threading.Thread(target=read, daemon=True)
+    th.start()
+    stalled = [_stalled(v, "/events"), _stalled(v, "/stream.mjpg"), _stalled(v, "/stream.mjpg")]
+    deadline = time.monotonic() + 5
+    while v.watching() < 4 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert v.watching() == 4
+    assert _request(v, "GET", "/events")[0] == 503  # streams are capped (max_streams 4)
+    payload = b"x" * 2000
+    frame = b"\xff\xd8" + b"j" * 20000
+
+    def an_hour_of(n: int) -> None:
+        for i in range(n):  # 10 updates a second for an hour, as fast as they go
+            v.status.publish(json.dumps({"state": "inserting", "i": i, "pad": payload.decode()}).encode())
+            if i % 10 == 0:
+                v.frames.publish(frame + str(i).encode())
+
+    an_hour_of(2000)  # warm up: threads, buffers, the stalled sockets' kernel buffers fill
+    gc.collect()
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    threads_before = threading.active_count()
+    an_hour_of(36000)
+    time.sleep(0.5)
+    gc.collect()
+    after = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in after.compare_to(before, "filename"))
+    assert grown < 1_000_000, f"memory grew by {grown} bytes"
+    assert threading.active_count() <= threads_before + 1
+    assert got, "the reading page got no update"
+    # the pages that stopped reading are dropped once their socket buffers are full and a send
+    # then waits SEND_TIMEOUT_S (until then the kernel, not the daemon, holds what they did not read)
+    big = json.dumps({"pad": "y" * 200_000}).encode()
+    deadline = time.monotonic() + 30
+    while v.watching() > 1 and time.monotonic() < deadline:
+        v.status.publish(big)
+        v.frames.publish(frame)
+        time.sleep(0.02)
+    assert v.watching() == 1, v._streams
+    stop.set()
+    reader.close()
+    for s in stalled:
+        s.close()
