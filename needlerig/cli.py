@@ -35,6 +35,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "daemon": ("daemon", "run the rig service that owns the bus"),
     "ctl": ("ctl", "send one request to the rig service"),
     "menu": ("menu", "terminal menu for the rig service"),
+    "runs": ("runs", "list the run records and show their reports"),
     "rig": ("rig", "start the emulated rig and its daemon (two processes) with one command"),
 }
 

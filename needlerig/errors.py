@@ -165,6 +165,10 @@ class DaemonError(RigError):
     """The daemon cannot start (socket in use, bad permissions, bad options)."""
 
 
+class RunsError(RigError):
+    """A run record cannot be found or read (``needlerig runs``)."""
+
+
 class CommandError(RigError):
     """Raised by a ``needlerig`` subcommand to exit with ``exit_code`` and a one-line message."""
 

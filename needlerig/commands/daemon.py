@@ -20,6 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--socket", metavar="PATH", help="control socket path (default: control.socket_path)")
     p.add_argument("--port", metavar="URL", help="serial port or URL of the bus (default: bus.port)")
     p.add_argument("--out", metavar="DIR", help="save overlays and plots of each phase here")
+    p.add_argument("--runs", metavar="DIR",
+                   help="keep a run folder per procedure here (default: runs/ next to journal.path)")
     p.add_argument("--watchdog", type=float, default=1.0, metavar="S",  # = service.rig_service.WATCHDOG_S
                    help="seconds between boot-marker checks of the drives (0: off; default 1)")
     p.add_argument("--verbose", action="store_true", help="debug logging")
@@ -33,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"bad --watchdog {args.watchdog!r}: must be >= 0")
     setup_logging(logging.DEBUG if args.verbose else logging.INFO)
     options = DaemonOptions(config_path=args.config, socket_path=args.socket, port=args.port,
-                            out_dir=args.out, watchdog_s=args.watchdog)
+                            out_dir=args.out, runs_dir=args.runs, watchdog_s=args.watchdog)
     try:
         return run_daemon(options)
     except ConfigError as exc:

@@ -103,6 +103,13 @@ def run(args: argparse.Namespace) -> int:
     except (RigError, OSError) as exc:
         raise CommandError(f"demo failed: {exc}", 1) from None
     print(report.table())
+    if out is not None:  # the run record: run.json, report.json, config.yaml next to the journal and overlays
+        from needlerig.procedure.runs import write_run
+
+        try:
+            write_run(out, report, config, source="demo")
+        except OSError as exc:
+            raise CommandError(f"cannot write the run record in {out}: {exc.strerror or exc}", 1) from None
     if args.json:
         try:
             Path(args.json).write_text(json.dumps(report.to_json_dict(), indent=2) + "\n", encoding="utf-8")

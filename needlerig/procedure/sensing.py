@@ -172,6 +172,8 @@ class Sensing:
         if self.out_dir is not None:
             from needlerig.vision.overlay import draw_detection, draw_tips
 
+            self.save_frame(f"{kind}_{target or 0}", frame)
+
             img = draw_detection(frame, det)
             if target_mm is not None:
                 img = draw_tips(img, [det.tip_px], cal, expected_mm=[target_mm])
@@ -197,6 +199,17 @@ class Sensing:
 
         self._saved += 1
         cv2.imwrite(str(self.out_dir / f"{self._saved:02d}_{name}.png"), image)
+
+    def save_frame(self, name: str, image: np.ndarray) -> None:
+        """Keep a raw frame (a measurement's) as ``frames/NN_name.png`` in ``out_dir``."""
+        if self.out_dir is None:
+            return
+        import cv2
+
+        frames = self.out_dir / "frames"
+        frames.mkdir(parents=True, exist_ok=True)
+        n = len(list(frames.glob("*.png"))) + 1
+        cv2.imwrite(str(frames / f"{n:02d}_{name}.png"), image)
 
     def save_plan(self, plan: Any, name: str, *, image: np.ndarray | None = None,
                   guide_length_mm: float | None = None) -> None:

@@ -103,6 +103,11 @@ def build_service(options: DaemonOptions) -> tuple[ProcedureService, Any]:
             # counters are adopted (they agreed with the journal) or after a new setup
             proc.attach_drives(adopt=start.positions_trusted)
         service = ProcedureService(proc, bus=bus, start=start, watchdog_s=options.watchdog_s)
+        runs_root = runs_dir_of(config, options.runs_dir)
+        if runs_root is not None:
+            from needlerig.procedure.runs import RunRecorder
+
+            service.runs = RunRecorder(proc, runs_root, config).attach()
         if start.complete_move and state in MOTION_STATES:
             _LOG.info("the %s move completed while the daemon was down: firing its completion", start.state)
             proc.complete_move()
@@ -113,6 +118,16 @@ def build_service(options: DaemonOptions) -> tuple[ProcedureService, Any]:
         if journal is not None:
             journal.close()
         raise
+
+
+def runs_dir_of(config: Any, runs_dir: str | None = None) -> Path | None:
+    """Where the daemon keeps its run records: ``runs_dir``, else ``runs/`` next to the journal
+    (the state directory), else nowhere (no journal: no record of where a run was)."""
+    if runs_dir:
+        return Path(runs_dir)
+    if config.journal.path:
+        return Path(config.journal.path).parent / "runs"
+    return None
 
 
 def _digest_view(config: Any) -> dict[str, Any]:
@@ -153,7 +168,7 @@ def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -
             from needlerig.service.view import ViewServer
 
             view = ViewServer(service, config, config.view.address, control_socket=str(socket_path),
-                              token=ctl.token, runs_dir=options.runs_dir).start()
+                              token=ctl.token, runs_dir=runs_dir_of(config, options.runs_dir)).start()
             _LOG.info("live page on %s", view.url)
         sd_notify("READY=1")
         stop.wait()

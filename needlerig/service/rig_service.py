@@ -46,6 +46,7 @@ class ProcedureService:
         self._stop = threading.Event()
         self._watchdog: threading.Thread | None = None
         self._check_lock = threading.Lock()
+        self.runs: Any = None  # procedure.runs.RunRecorder of the daemon's run folders, if any
 
     # ---------------------------------------------------------------- RigService
     def status(self) -> dict[str, Any]:
@@ -93,6 +94,8 @@ class ProcedureService:
         self._stop.set()
         if self._watchdog is not None and self._watchdog is not threading.current_thread():
             self._watchdog.join(max(1.0, 2 * self.watchdog_s))  # two periods: the check under way ends
+        if self.runs is not None:
+            self.runs.close()
         self.procedure.close()
 
     # ---------------------------------------------------------------- drive checks
