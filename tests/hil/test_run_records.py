@@ -28,7 +28,8 @@ def test_a_daemon_procedure_leaves_a_run_folder() -> None:
         assert r.returncode == 0, r.stderr
         runs = json.loads(r.stdout)
         assert len(runs) == 1 and runs[0]["complete"] is True and runs[0]["state"] == "done"
-        assert len(runs[0]["targets_mm"]) == 2 and all(e is not None and e < 1.0 for e in runs[0]["errors_mm"])
+        errors = runs[0]["errors_mm"]
+        assert len(runs[0]["targets_mm"]) == 2 and all(e is not None and e < 1.0 for e in errors)
         folder = root / runs[0]["id"]
         for name in ("run.json", "report.json", "config.yaml", "journal.jsonl", "result.png", "plan.png"):
             assert (folder / name).is_file(), name
