@@ -43,8 +43,32 @@ Point = tuple[float, float]
 
 
 @dataclass(frozen=True)
+class RS485Section:
+    """Direction control for an adapter without it (pyserial's RS-485 mode, see
+    :mod:`needlerig.protocol.rs485`): RTS levels while sending and receiving, delays in s;
+    ``mode`` "auto" (the kernel's where the driver has it, else pyserial's software toggling),
+    "kernel" or "software"."""
+
+    rts_level_for_tx: bool = True
+    rts_level_for_rx: bool = False
+    delay_before_tx_s: float = 0.0
+    delay_before_rx_s: float = 0.0
+    mode: Literal["auto", "kernel", "software"] = "auto"
+
+    def __post_init__(self) -> None:
+        for name in ("delay_before_tx_s", "delay_before_rx_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.rts_level_for_tx == self.rts_level_for_rx:
+            raise ValueError("rts_level_for_tx and rts_level_for_rx must differ (the transceiver could "
+                             "never switch)")
+
+
+@dataclass(frozen=True)
 class BusSection:
-    """The RS-485 line: ``port`` for serial.serial_for_url; timeouts per attempt in s."""
+    """The RS-485 line: ``port`` for serial.serial_for_url (a device, or ``socket://HOST:PORT`` for an
+    Ethernet-to-RS-485 gateway); timeouts per attempt in s; ``rs485`` for an adapter whose direction
+    is switched by RTS (None: the adapter does it)."""
 
     port: str = "/dev/ttyUSB0"
     baud: int = 115200
@@ -52,6 +76,7 @@ class BusSection:
     timeout_s: float = 0.2
     retries: int = 2
     host_address: int = 2
+    rs485: RS485Section | None = None
 
     def __post_init__(self) -> None:
         if not self.port:
@@ -62,6 +87,9 @@ class BusSection:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
         if self.retries < 0:
             raise ValueError(f"retries must be >= 0, got {self.retries}")
+        if self.rs485 is not None and "://" in self.port:
+            raise ValueError(f"rs485: {self.port!r} is a URL, not a serial device (a gateway switches the "
+                             "direction itself): remove bus.rs485")
 
 
 @dataclass(frozen=True)
@@ -509,6 +537,6 @@ def resolve_paths(config: RigConfig, base_dir: str | Path) -> RigConfig:
 __all__ = [
     "AxesSection", "BusSection", "CalibrationSection", "CameraSection", "ControlSection", "CorrectionSection",
     "InsertionAxisConfig", "JournalSection", "LOOPBACK_HOSTS", "MIN_TOKEN_CHARS", "ProcedureSection",
-    "RigConfig", "RotationAxisConfig", "ViewSection", "load_rig_config", "resolve_paths",
+    "RS485Section", "RigConfig", "RotationAxisConfig", "ViewSection", "load_rig_config", "resolve_paths",
     "rig_config_from_mapping",
 ]

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from needlerig.clock import Clock, MonotonicClock
 from needlerig.errors import LimitError, PositionLost, RigError
@@ -61,8 +61,17 @@ def open_bus(section: BusSection, *, clock: Clock | None = None) -> TmclBus:
     only then is the emulator imported (it registers that URL scheme with pyserial)."""
     if section.port.startswith(EMULATOR_SCHEME):
         import needlerig.sim_firmware  # noqa: F401  (the config asks for the in-process emulator)
-    return TmclBus(section.port, baudrate=section.baud, echo=section.echo, timeout_s=section.timeout_s,
-                   retries=section.retries, host_address=section.host_address, clock=clock)
+    port: Any = section.port
+    if section.rs485 is not None:  # an adapter switched by RTS: pyserial's RS-485 mode
+        from needlerig.protocol.rs485 import RS485Options, open_rs485_port
+
+        r = section.rs485
+        port = open_rs485_port(section.port, RS485Options(r.rts_level_for_tx, r.rts_level_for_rx,
+                                                          r.delay_before_tx_s, r.delay_before_rx_s, r.mode),
+                               baudrate=section.baud, timeout_s=section.timeout_s)
+    return TmclBus(port, baudrate=section.baud, echo=section.echo, timeout_s=section.timeout_s,
+                   retries=section.retries, host_address=section.host_address, clock=clock,
+                   close_port=True)
 
 
 class Rig:
