@@ -88,7 +88,8 @@ function renderCost(s) {
   if (!c) { g.fillText("no plan yet", 20, 20); return; }
   const all = c.curves.flatMap((l) => l.cost_mm.filter((v) => v !== null));
   const x0 = Math.min(...c.x_mm), x1 = Math.max(...c.x_mm);
-  const y0 = 0, y1 = Math.max(...all, c.chosen[1]) * 1.05 || 1;
+  // up to 3x the chosen plan's damage: a far worse order does not flatten the others
+  const y0 = 0, y1 = Math.min(Math.max(...all, c.chosen[1]), 3 * c.chosen[1]) * 1.05 || 1;
   const px = (x) => 40 + (x - x0) / (x1 - x0) * (cv.width - 50);
   const py = (y) => cv.height - 25 - (y - y0) / (y1 - y0) * (cv.height - 40);
   g.strokeStyle = "#888"; g.strokeRect(40, 15, cv.width - 50, cv.height - 40);
@@ -96,6 +97,7 @@ function renderCost(s) {
   g.fillText(`port x ${x0.toFixed(0)}..${x1.toFixed(0)} mm`, 45, cv.height - 8);
   g.fillText(`${y1.toFixed(0)} mm`, 2, 20);
   const colours = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f"];
+  g.save(); g.beginPath(); g.rect(40, 15, cv.width - 50, cv.height - 40); g.clip();
   c.curves.forEach((l, i) => {
     g.strokeStyle = colours[i % colours.length]; g.beginPath();
     let pen = false;
@@ -105,7 +107,10 @@ function renderCost(s) {
       pen = true;
     });
     g.stroke();
-    g.fillStyle = g.strokeStyle; g.fillText(l.label, cv.width - 110, 30 + 12 * i);
+  });
+  g.restore();
+  c.curves.forEach((l, i) => {
+    g.fillStyle = colours[i % colours.length]; g.fillText(l.label, cv.width - 110, 30 + 12 * i);
   });
   g.fillStyle = "#000"; g.beginPath(); g.arc(px(c.chosen[0]), py(c.chosen[1]), 4, 0, 7); g.fill();
 }
