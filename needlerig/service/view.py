@@ -696,10 +696,8 @@ def _make_handler(view: ViewServer) -> type[BaseHTTPRequestHandler]:
         def _frame(self) -> None:
             if not view._enter_stream("mjpeg"):
                 return self._error(503, "too many streams")
-            try:
-                value = view.frames.value
-                if value is None:
-                    _, value = view.frames.wait_newer(0, 5.0)
+            try:  # a frame grabbed after this request (the camera thread wakes for it), else the last one
+                _, value = view.frames.wait_newer(view.frames.version, 5.0)
             finally:
                 view._leave_stream("mjpeg")
             if value is None:

@@ -26,8 +26,10 @@ from tests.hil.test_rig_command import REPO, RigRun
 
 pytestmark = pytest.mark.hil
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+#: Debian's paths; NEEDLERIG_CHROMIUM / NEEDLERIG_CHROMEDRIVER point elsewhere
+CHROMIUM = os.environ.get("NEEDLERIG_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = (os.environ.get("NEEDLERIG_CHROMEDRIVER") or shutil.which("chromedriver")
+                or "/usr/bin/chromedriver")
 
 
 def _browser_missing() -> str | None:

@@ -157,3 +157,20 @@ def test_pages_left_open_do_not_grow_memory(view) -> None:
     reader.close()
     for s in stalled:
         s.close()
+
+
+def test_a_single_frame_and_the_journal_tail(view, tmp_path) -> None:
+    from needlerig.service.view import JournalTail
+
+    v, _ = view
+    status, data = _request(v, "GET", "/frame.jpg")
+    assert status == 200 and data[:2] == b"\xff\xd8"  # a JPEG (black: this fake has no camera frames)
+    path = tmp_path / "journal.jsonl"
+    tail = JournalTail(str(path), 3)
+    assert not tail.poll()  # no file yet
+    path.write_text("".join(json.dumps({"seq": i, "type": "note"}) + "\n" for i in range(1, 6)) + '{"seq": 6')
+    assert tail.poll() and [r["seq"] for r in tail.records] == [3, 4, 5]
+    with open(path, "a") as f:
+        f.write(', "type": "note"}\n')  # the torn line completes
+    assert tail.poll() and [r["seq"] for r in tail.records] == [4, 5, 6]
+    assert not tail.poll()
