@@ -99,6 +99,7 @@ class RunRecorder:
         self.config = config
         self.current: Path | None = None
         self._start_seq = 1
+        self._start_offset = 0  # where the run's first record starts in the journal file (bytes)
         self._started: float | None = None
         self._unsubscribe: Any = None
 
@@ -129,6 +130,7 @@ class RunRecorder:
         if run.get("state") == "done":
             return
         self.current, self._start_seq, self._started = d, int(run.get("first_seq", 1)), run.get("started")
+        self._start_offset = int(run.get("journal_offset", 0))
         self._point_output(d, keep_count=True)
 
     def _new_run(self) -> None:
@@ -140,12 +142,10 @@ class RunRecorder:
         (d / "frames").mkdir(parents=True)
         journal = self.proc.journal
         if journal is not None:
-            from needlerig.procedure.journal import read_journal
-
             # the journal's own listener ran first: its last record is the transition opening the run
-            self._start_seq = max(1, read_journal(journal.path).last_seq)
+            self._start_offset, self._start_seq = _last_record_at(Path(journal.path))
         else:
-            self._start_seq = 1
+            self._start_offset, self._start_seq = 0, 1
         self._started = time.time()
         self.current = d
         _atomic_write(self.root / CURRENT_FILE, d.name + "\n")
@@ -184,15 +184,38 @@ class RunRecorder:
         assert self.current is not None
         records = None
         journal = self.proc.journal
-        if journal is not None:
-            from needlerig.procedure.journal import read_journal
+        if journal is not None:  # only the run's own bytes are read, however long the journal is
+            from needlerig.procedure.journal import parse_journal
 
-            records = [r for r in read_journal(journal.path).records if r.seq >= self._start_seq]
+            with open(journal.path, "rb") as f:
+                f.seek(self._start_offset)
+                data = f.read()
+            records = [r for r in parse_journal(data, source=str(journal.path)).records
+                       if r.seq >= self._start_seq]
         d = write_run(self.current, self.proc.report(), self.config, run_id=self.current.name,
                       started=self._started, journal_records=records, source="daemon")
         run = json.loads((d / RUN_FILE).read_text())
         run["first_seq"] = self._start_seq
+        run["journal_offset"] = self._start_offset
         _atomic_write(d / RUN_FILE, json.dumps(run, indent=2) + "\n")
+
+
+def _last_record_at(path: Path, window: int = 65536) -> tuple[int, int]:
+    """(byte offset, seq) of the last complete record of a journal file, read from its tail."""
+    with open(path, "rb") as f:
+        size = f.seek(0, os.SEEK_END)
+        start = max(0, size - window)
+        f.seek(start)
+        data = f.read()
+    end = data.rstrip(b"\n")
+    begin = end.rfind(b"\n") + 1
+    if not end or (begin == 0 and start > 0):
+        return size, 1
+    try:
+        seq = int(json.loads(end[begin:])["seq"])
+    except (ValueError, KeyError, TypeError):
+        return size, 1
+    return start + begin, seq
 
 
 # -------------------------------------------------------------------- reading

@@ -50,3 +50,27 @@ def test_a_daemon_procedure_leaves_a_run_folder() -> None:
         assert r.returncode == 2 and "no run folder" in r.stderr
     finally:
         rigged.close()
+
+
+def test_a_restarted_daemon_continues_its_open_run() -> None:
+    rigged = Rigged()
+    try:
+        rigged.start_daemon()
+        with rigged.client() as c:
+            c.request("subscribe")
+            walk(c, until="planned")
+        rigged.daemon.kill9()
+        rigged.start_daemon()
+        with rigged.client() as c:
+            c.request("subscribe")
+            assert walk(c)["state"] == "done"
+        rigged.daemon.terminate()
+        runs = json.loads(run_cli("runs", "--config", str(rigged.config), "list", "--json").stdout)
+        assert len(runs) == 1 and runs[0]["complete"] is True, runs
+        records = read_journal(rigged.dir / "runs" / runs[0]["id"] / "journal.jsonl").records
+        sessions = [r for r in read_journal(rigged.journal).records if r.type == "session"]
+        assert len(sessions) == 2 and any(r.seq > sessions[1].seq for r in records)  # both daemons' records
+        assert records[0]["trigger"] == "calibrate" and records[-1].seq > sessions[1].seq
+        assert [r.seq for r in records] == list(range(records[0].seq, records[-1].seq + 1))
+    finally:
+        rigged.close()
