@@ -1,6 +1,6 @@
 """``needlerig tmcl``: send one TMCL request, or scan the bus for modules (rig bring-up).
 
-    needlerig tmcl --port URL [--baud 115200] [--echo auto|on|off] [--timeout 0.2]
+    needlerig tmcl --port URL [--baud 115200] [--echo auto|on|off] [--timeout 0.2] [--rs485 MODE]
                    ADDRESS COMMAND TYPE MOTOR VALUE
     needlerig tmcl --port URL scan [--max-address 16]
 
@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, default=0.2, help="reply timeout in seconds (default 0.2)")
     parser.add_argument("--retries", type=int, default=2,
                         help="extra attempts for idempotent requests (default 2)")
+    parser.add_argument("--rs485", choices=("auto", "kernel", "software"),
+                        help="switch an RTS-driven transceiver (bus.rs485 in the rig config; RTS high "
+                             "while sending): the kernel's RS-485 mode, pyserial's toggling, or either")
     parser.add_argument("--max-address", type=int, default=16,
                         help="scan: highest module address (default 16)")
     parser.add_argument("words", nargs="*", metavar="ADDRESS COMMAND TYPE MOTOR VALUE | scan",
@@ -111,7 +114,14 @@ def _open_bus(args: argparse.Namespace, **overrides: Any) -> Any:
                                   retries=args.retries)
     kwargs.update(overrides)
     try:
-        return TmclBus(args.port, **kwargs)
+        port: Any = args.port
+        if getattr(args, "rs485", None):
+            from needlerig.protocol.rs485 import RS485Options, open_rs485_port
+
+            port = open_rs485_port(args.port, RS485Options(mode=args.rs485), baudrate=args.baud,
+                                   timeout_s=args.timeout)
+            kwargs["close_port"] = True
+        return TmclBus(port, **kwargs)
     except PortError as exc:
         raise CommandError(str(exc)) from None
     except ValueError as exc:

@@ -51,8 +51,8 @@ def open_rs485_port(port: str, options: RS485Options, *, baudrate: int, timeout_
     ``serial_class``/``rs485_class``: the pyserial classes (tests give fakes built on them).
     """
     if "://" in port:
-        raise PortError(f"bus.rs485: {port!r} is a URL, not a serial device: the gateway or emulator "
-                        "behind it switches the line's direction itself (remove bus.rs485)")
+        raise PortError(f"RS-485 direction control (bus.rs485, --rs485): {port!r} is a URL, not a serial "
+                        "device: the gateway or emulator behind it switches the line's direction itself")
     kernel_problem = software_problem = None
     if options.mode in ("auto", "kernel"):
         try:

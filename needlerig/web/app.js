@@ -29,6 +29,11 @@ function fire(name) {
     if (!text) return;
     const targets = text.trim().split(/\s+/).map((p) => p.split(",").map(Number));
     post("/api/set_targets", { targets_mm: targets }, true);
+  } else if (name === "jog") {
+    const text = prompt("jog: axis and step (mm or deg), e.g. insertion -1 or rotation 10", "insertion 1");
+    if (!text) return;
+    const [axis, step] = text.trim().split(/\s+/);
+    post("/api/trigger", { name, args: { axis, step: Number(step) } }, true);
   } else {
     post("/api/trigger", { name }, true);
   }

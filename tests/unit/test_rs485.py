@@ -171,6 +171,22 @@ def test_a_real_pty_supports_neither() -> None:
         os.close(s)
 
 
+def test_tmcl_rs485_option_is_a_one_line_error_on_a_pty(capsys) -> None:
+    import os
+    import pty
+
+    from needlerig.cli import main
+
+    m, s = pty.openpty()
+    try:
+        assert main(["tmcl", "--port", os.ttyname(s), "--rs485", "auto", "scan"]) == 2
+    finally:
+        os.close(m)
+        os.close(s)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "supports no RS-485 direction control" in err
+
+
 def test_the_config_section() -> None:
     rs485 = {"rts_level_for_tx": True, "rts_level_for_rx": False,
              "delay_before_tx_s": 0, "delay_before_rx_s": 0}
