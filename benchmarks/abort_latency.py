@@ -352,7 +352,10 @@ def run(args: argparse.Namespace) -> int:
     op: Operator | None = None
     aborter = None
     aborts: list[Abort] = []
+    page = None
     try:
+        if args.page:
+            page = enable_page(rig)
         rig.start_daemon()
         kin = kinematics(rig.config)
         op = Operator(rig)
@@ -364,6 +367,8 @@ def run(args: argparse.Namespace) -> int:
         if args.clients > 0 or fuzz is not None:  # forks: before any thread starts here
             flood = Flood(rig.socket_path, clients=args.clients, fuzzer_seed=fuzz, fuzz_rate=args.fuzz_rate,
                           requests=tuple(args.flood.split(","))).start()
+        if page is not None:
+            watch_page(page)  # threads: after the flood's forks
         sampler = Sampler(rig.sim.camera, args.factor, args.sample_ms / 1e3).start()
         if sampler.wait_for(0, lambda s: True, 10.0) is None:
             raise RuntimeError("the emulator's /truth does not answer")
@@ -372,7 +377,8 @@ def run(args: argparse.Namespace) -> int:
             f" at {args.fuzz_rate:g} lines/s" if args.fuzz_rate > 0 else " (as fast as answered)")
         print(f"{count} aborts, emulator clock x{args.factor:g}, {args.clients} flood clients "
               f"({args.flood.replace(',', '/')}){fuzzer}, seed {args.seed}"
-              + (", a new connection per abort" if args.fresh else ""))
+              + (", a new connection per abort" if args.fresh else "")
+              + (f", the live page open (SSE + MJPEG at {page})" if page else ""))
         t_run = time.monotonic()
         for n in range(count):
             axis = INSERTION if rng.random() < 0.5 else ROTATION
@@ -500,6 +506,40 @@ def report(aborts: list[Abort], sampler: Sampler, stats: Any, run_s: float, args
     return 1 if (args.strict and not ok) else 0
 
 
+def enable_page(rig: Rigged) -> str:
+    """Turn on the daemon's live page (view.http on a free port, a control token); its URL."""
+    import socket
+
+    import yaml
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    data = yaml.safe_load(rig.config.read_text())
+    data["view"] = {"http": f"127.0.0.1:{port}"}
+    data["control"]["token"] = "p" * 24
+    rig.config.write_text(yaml.safe_dump(data))
+    return f"http://127.0.0.1:{port}/"
+
+
+def watch_page(url: str) -> None:
+    """A page left open: one thread reads the SSE stream, one the MJPEG stream, as a browser does."""
+    import threading
+    import urllib.request
+
+    def read(path: str) -> None:
+        while True:
+            try:
+                with urllib.request.urlopen(url + path, timeout=10) as r:
+                    while r.read(65536):
+                        pass
+            except OSError:
+                time.sleep(0.5)
+
+    for path in ("events", "stream.mjpg"):
+        threading.Thread(target=read, args=(path,), daemon=True).start()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="10 aborts instead of 100")
@@ -519,6 +559,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fresh", action="store_true",
                     help="a new connection per abort, timed from connecting (as ctl abort does)")
     ap.add_argument("--strict", action="store_true", help="exit 1 when the aim is missed")
+    ap.add_argument("--page", action="store_true", help="with the live page open (SSE + MJPEG read)")
     ap.add_argument("-v", "--verbose", action="store_true", help="one line per abort")
     return run(ap.parse_args(argv))
 

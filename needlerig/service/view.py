@@ -273,6 +273,7 @@ class ViewServer:
         self._cost: dict[str, Any] | None = None
         self._cost_for: Any = None
         self._cost_busy = False
+        self._triggers: list[str] | None = None
         self.counters = {"status_made": 0, "frames_made": 0, "actions": 0, "aborts": 0, "refused": 0}
         self.url = ""
 
@@ -359,7 +360,7 @@ class ViewServer:
         last = b""
         moving = False
         while not self._stop.is_set():
-            self._dirty.wait(STATUS_PERIOD_S if moving else IDLE_PERIOD_S)
+            event = self._dirty.wait(STATUS_PERIOD_S if moving else IDLE_PERIOD_S)
             if self._stop.is_set():
                 return
             if self.watching() == 0 and self.status.value is not None:
@@ -368,7 +369,8 @@ class ViewServer:
             self._dirty.clear()
             started = time.monotonic()
             try:
-                snap = self.snapshot()
+                # the triggers (their guards read the drives) change with the machine's events only
+                snap = self.snapshot(triggers=event or self._triggers is None)
             except Exception as exc:  # the page shows the last good snapshot
                 _LOG.debug("view snapshot failed: %s", exc)
                 continue
@@ -381,21 +383,24 @@ class ViewServer:
             spent = time.monotonic() - started
             self._stop.wait(max(0.0, STATUS_PERIOD_S / 2 - spent))  # at most ~8 snapshots a second
 
-    def snapshot(self) -> dict[str, Any]:
-        """What the page shows (JSON-able)."""
+    def snapshot(self, *, triggers: bool = True) -> dict[str, Any]:
+        """What the page shows (JSON-able); ``triggers``: probe the allowed triggers again (else the
+        last list)."""
         st = dict(self.service.status())
-        try:
-            triggers = list(self.service.triggers())
-        except Exception as exc:
-            triggers = []
-            st.setdefault("last_error", str(exc))
+        if triggers or self._triggers is None:
+            try:
+                self._triggers = [t for t in self.service.triggers() if t != "abort"]
+            except Exception as exc:
+                self._triggers = []
+                st.setdefault("last_error", str(exc))
+        triggers_now = list(self._triggers)
         self.journal.poll()
         plan = st.get("plan")
         measurements = list(st.get("measurements") or [])[-MAX_ROWS:]
         snap = {
             "state": st.get("state"), "fault_reason": st.get("fault_reason"), "moving": st.get("moving"),
             "depth_mm": st.get("depth_mm"), "bevel_deg": st.get("bevel_deg"), "target": st.get("target"),
-            "next_trigger": st.get("next_trigger"), "triggers": [t for t in triggers if t != "abort"],
+            "next_trigger": st.get("next_trigger"), "triggers": triggers_now,
             "targets_mm": st.get("targets_mm"), "radius_mm": st.get("radius_mm"),
             "next_steps": list(st.get("next_steps") or [])[:MAX_ROWS], "measurements": measurements,
             "last_error": st.get("last_error"), "recovery": st.get("recovery"),
@@ -403,11 +408,16 @@ class ViewServer:
                                                                         "initial_bevel", "order",
                                                                         "tissue_damage_mm")},
             "journal": list(self.journal.records),
-            "cost": self._cost_curve(),
+            "cost": self._cost_version(),
             "result": self._result_version(),
             "streams": self.watching(),
         }
         return snap
+
+    def _cost_version(self) -> str | None:
+        """An id of the cost curve the page can fetch (``GET /api/cost``), None before a plan."""
+        cost = self._cost_curve()
+        return None if cost is None else f"{id(self._cost_for):x}"
 
     def _cost_curve(self) -> dict[str, Any] | None:
         """The plan's cost against port x (computed once per plan on its own thread)."""
@@ -672,6 +682,8 @@ def _make_handler(view: ViewServer) -> type[BaseHTTPRequestHandler]:
                 if value is None:
                     value = json.dumps(to_jsonable(view.snapshot())).encode()
                 return self._send(200, value, "application/json")
+            if path == "/api/cost":
+                return self._json(200, view._cost_curve())
             if path == "/events":
                 return self._events()
             if path == "/stream.mjpg":

@@ -83,11 +83,13 @@ function renderJournal(s) {
 }
 
 let costKey;
-function renderCost(s) {
-  const c = s.cost;
-  const key = c ? JSON.stringify(c.chosen) + c.x_mm.length : null;
-  if (key === costKey) return;
-  costKey = key;
+async function renderCost(s) {
+  if (s.cost === costKey) return;
+  costKey = s.cost;
+  let c = null;
+  if (s.cost) {
+    try { c = await (await fetch("/api/cost")).json(); } catch (e) { costKey = undefined; return; }
+  }
   const cv = $("cost"), g = cv.getContext("2d");
   g.clearRect(0, 0, cv.width, cv.height);
   if (!c) { g.fillText("no plan yet", 20, 20); return; }
