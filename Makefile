@@ -17,7 +17,7 @@ demo: $(STAMP)
 
 # the emulated rig and its daemon (configs, journal, socket, logs in ./rig); stop with Ctrl-C
 rig: $(STAMP)
-	$(BIN)/needlerig rig --emulated --dir rig
+	@$(BIN)/needlerig rig --emulated --dir rig
 
 plans: $(STAMP)
 	mkdir -p out
