@@ -116,6 +116,13 @@ def run(args: argparse.Namespace) -> int:
     if config.sim.inclusions:
         print(f"obstacles: {len(config.sim.inclusions)}, contacts {len(truth.contacts)}, smallest true "
               f"clearance {'-' if clearance is None else f'{clearance:.2f} mm'}")
+    if out is not None:  # the run record: run.json, report.json, config.yaml next to the journal and overlays
+        from needlerig.procedure.runs import write_run
+
+        try:
+            write_run(out, report, config, source="demo")
+        except OSError as exc:
+            raise CommandError(f"cannot write the run record in {out}: {exc.strerror or exc}", 1) from None
     if args.json:
         out_json = {**report.to_json_dict(), "min_clearance_mm": clearance,
                     "obstacle_contacts": len(truth.contacts)}

@@ -42,6 +42,7 @@ class DaemonOptions:
     socket_path: str | None = None
     port: str | None = None
     out_dir: str | None = None
+    runs_dir: str | None = None
     limits: ServerLimits = ServerLimits()
     watchdog_s: float = WATCHDOG_S
     recovery_wait_s: float = WAIT_TIMEOUT_S
@@ -102,6 +103,11 @@ def build_service(options: DaemonOptions) -> tuple[ProcedureService, Any]:
             # counters are adopted (they agreed with the journal) or after a new setup
             proc.attach_drives(adopt=start.positions_trusted)
         service = ProcedureService(proc, bus=bus, start=start, watchdog_s=options.watchdog_s)
+        runs_root = runs_dir_of(config, options.runs_dir)
+        if runs_root is not None:
+            from needlerig.procedure.runs import RunRecorder
+
+            service.runs = RunRecorder(proc, runs_root, config).attach()
         if start.complete_move and state in MOTION_STATES:
             _LOG.info("the %s move completed while the daemon was down: firing its completion", start.state)
             proc.complete_move()
@@ -114,11 +120,24 @@ def build_service(options: DaemonOptions) -> tuple[ProcedureService, Any]:
         raise
 
 
+def runs_dir_of(config: Any, runs_dir: str | None = None) -> Path | None:
+    """Where the daemon keeps its run records: ``runs_dir``, else ``runs/`` next to the journal
+    (the state directory), else nowhere (no journal: no record of where a run was)."""
+    if runs_dir:
+        return Path(runs_dir)
+    if config.journal.path:
+        return Path(config.journal.path).parent / "runs"
+    return None
+
+
 def _digest_view(config: Any) -> dict[str, Any]:
     """The parts of the config that give the journal's numbers their meaning: the axes (usteps ->
     mm/deg, limits), the procedure and the camera calibration. Ports, URLs, the socket and the
-    emulator may change between runs."""
-    return {"axes": config.axes, "procedure": config.procedure, "calibration": config.camera.calibration}
+    emulator may change between runs. The calibration's paths as the file wrote them (relative
+    ones resolve against the config file's directory): the digest does not depend on the working
+    directory nor on where the config file lies."""
+    return {"axes": config.axes, "procedure": config.procedure,
+            "calibration": config.calibration_as_written()}
 
 
 def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -> int:
@@ -138,12 +157,19 @@ def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -
     if threading.current_thread() is threading.main_thread():
         previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     server = None
+    view = None
     try:
         group = ctl.group if ctl.mode_bits == 0o660 else None  # 0660: the group may connect
         server = ControlServer(service, socket_path, group=group, tcp=tcp, token=ctl.token,
                                limits=options.limits).start()
         service.start_watchdog()
         _LOG.info("serving on %s%s", socket_path, f" and 127.0.0.1:{server.tcp_address[1]}" if tcp else "")
+        if config.view.http is not None:
+            from needlerig.service.view import ViewServer
+
+            view = ViewServer(service, config, config.view.address, control_socket=str(socket_path),
+                              token=ctl.token, runs_dir=runs_dir_of(config, options.runs_dir)).start()
+            _LOG.info("live page on %s", view.url)
         sd_notify("READY=1")
         stop.wait()
         name = signal.Signals(caught[0]).name if caught else "request"
@@ -151,6 +177,8 @@ def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -
         shutdown(service, server, reason=f"daemon stopped by {name}")
         return 0
     finally:
+        if view is not None:
+            view.stop()
         if server is not None:
             server.stop()
         service.close()
