@@ -64,18 +64,13 @@ def parse_numbers(text: str, count: int | None = None, name: str = "value") -> l
 
 
 def parse_obstacle_spec(text: str, name: str = "--obstacle") -> dict[str, Any]:
-    """``circle:X,Y,R`` or ``polygon:X1,Y1,X2,Y2,X3,Y3[,...]`` (tissue mm) -> the file form
-    ``{"circle": [x, y, r]}`` / ``{"polygon": [[x, y], ...]}``; CommandError (exit 2) naming the
-    text. Whether the shape itself is good (r > 0, a simple polygon) is the planner's to say."""
-    kind, sep, rest = text.partition(":")
-    if not sep or kind not in ("circle", "polygon"):
-        raise CommandError(f"bad {name} {text!r}: expected circle:X,Y,R or polygon:X1,Y1,X2,Y2,X3,Y3[,...]")
-    values = parse_numbers(rest, 3 if kind == "circle" else None, name)
-    if kind == "circle":
-        return {"circle": values}
-    if len(values) < 6 or len(values) % 2:
-        raise CommandError(f"bad {name} {text!r}: a polygon needs 3 or more X,Y pairs")
-    return {"polygon": [list(v) for v in zip(values[::2], values[1::2])]}
+    """``text.parse_obstacle`` with a CommandError (exit 2) naming ``name`` and the text."""
+    from needlerig.text import parse_obstacle
+
+    try:
+        return parse_obstacle(text)
+    except ValueError as exc:
+        raise CommandError(f"bad {name} {text!r}: {exc}") from None
 
 
 def add_tcp_arguments(p: argparse.ArgumentParser) -> None:

@@ -36,6 +36,28 @@ def parse_kv(items: Iterable[str]) -> dict[str, Any]:
     return out
 
 
+def parse_obstacle(text: str) -> dict[str, Any]:
+    """``circle:X,Y,R`` or ``polygon:X1,Y1,X2,Y2,X3,Y3[,...]`` (tissue mm) -> the file form
+    ``{"circle": [x, y, r]}`` / ``{"polygon": [[x, y], ...]}``; ValueError naming what is wrong.
+    Whether the shape itself is good (r > 0, a simple polygon) is the planner's to say."""
+    kind, sep, rest = text.partition(":")
+    if not sep or kind not in ("circle", "polygon"):
+        raise ValueError("expected circle:X,Y,R or polygon:X1,Y1,X2,Y2,X3,Y3[,...]")
+    try:
+        values = [float(v) for v in rest.split(",")]
+    except ValueError:
+        raise ValueError("expected comma-separated numbers after the colon") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError("values must be finite")
+    if kind == "circle":
+        if len(values) != 3:
+            raise ValueError("a circle is circle:X,Y,R (3 numbers)")
+        return {"circle": values}
+    if len(values) < 6 or len(values) % 2:
+        raise ValueError("a polygon needs 3 or more X,Y pairs")
+    return {"polygon": [list(v) for v in zip(values[::2], values[1::2])]}
+
+
 def _fmt(value: Any, unit: str = "", digits: int = 3) -> str:
     if value is None:
         return "-"

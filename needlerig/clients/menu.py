@@ -28,7 +28,7 @@ from typing import Any, TextIO
 from needlerig.clients.connection import ControlClient
 from needlerig.errors import ControlError, ProtocolError
 from needlerig.service.protocol import MOTION_STATE_NAMES, check_targets
-from needlerig.text import format_status, parse_kv
+from needlerig.text import format_status, parse_kv, parse_obstacle
 
 __all__ = ["Menu", "parse_choice"]
 
@@ -67,11 +67,30 @@ def parse_choice(text: str, options: list[str]) -> tuple[str, Any]:
         return "error", f"unknown choice {head!r}: type a number, a trigger name, a, r or q"
     if name == "set_targets" and rest and "=" not in rest[0]:
         return _targets(rest)
+    if name == "set_obstacles" and rest and "=" not in rest[0]:
+        return _obstacles(rest)
     try:
         kwargs = parse_kv(rest)
     except ValueError as exc:
         return "error", str(exc)
     return "trigger", (name, kwargs)
+
+
+def _obstacles(words: list[str]) -> tuple[str, Any]:
+    """``circle:X,Y,R polygon:X1,Y1,... [clearance=MM]`` -> set_obstacles; "none" clears them."""
+    shapes, kwargs = [], {}
+    for w in words:
+        if w.startswith("clearance="):
+            try:
+                kwargs.update(parse_kv([w]))
+            except ValueError as exc:
+                return "error", str(exc)
+        elif w != "none":
+            try:
+                shapes.append(parse_obstacle(w))
+            except ValueError as exc:
+                return "error", f"bad obstacle {w!r}: {exc}"
+    return "obstacles", (shapes, kwargs.get("clearance"))
 
 
 def _targets(words: list[str]) -> tuple[str, Any]:
@@ -339,6 +358,8 @@ class Menu:
             self._prompt = None
             if name == "set_targets":
                 action, payload = _targets(line.split())
+            elif name == "set_obstacles":
+                action, payload = _obstacles(line.split() or ["none"])
             else:
                 action, payload = parse_choice(f"{name} {line}", self.options)
         else:
@@ -360,6 +381,11 @@ class Menu:
                 self._prompt = ("set_targets", "targets (X,Y mm, space-separated)> ")
                 self.prompt()
                 return False
+            if name == "set_obstacles" and "obstacles" not in kwargs:
+                self._prompt = ("set_obstacles", "obstacles (circle:X,Y,R polygon:X1,Y1,X2,Y2,X3,Y3 ... "
+                                                 "[clearance=MM], or none)> ")
+                self.prompt()
+                return False
             if name == "jog" and not kwargs:
                 self._prompt = ("jog", "jog: axis=insertion|rotation step=<mm|deg>> ")
                 self.prompt()
@@ -374,6 +400,10 @@ class Menu:
                 self.say("  abort sent: both axes stopped")
             elif action == "targets":
                 self.status = self.client.request("set_targets", targets_mm=[list(t) for t in payload])
+            elif action == "obstacles":
+                shapes, clearance = payload
+                extra = {} if clearance is None else {"clearance_mm": clearance}
+                self.status = self.client.request("set_obstacles", obstacles=shapes, **extra)
             else:
                 name, kwargs = payload
                 res = self.client.request("trigger", name=name, **({"args": kwargs} if kwargs else {}))

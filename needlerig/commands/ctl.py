@@ -7,6 +7,8 @@
     needlerig ctl --socket PATH trigger NAME [KEY=VALUE ...] [--wait]
     needlerig ctl --socket PATH abort
     needlerig ctl --socket PATH set-targets X,Y X,Y ...      (tissue frame, mm)
+    needlerig ctl --socket PATH set-obstacles [circle:X,Y,R | polygon:X1,Y1,X2,Y2,X3,Y3,...] ...
+                                              [--clearance MM]   (none given: no obstacles)
     needlerig ctl --tcp PORT --token-file FILE ...           (the optional loopback TCP listener)
 
 Exit codes: 0 ok; 1 the daemon answered with an error (its message is printed); 2 bad
@@ -19,7 +21,7 @@ import json
 import sys
 from typing import Any
 
-from needlerig.cli import add_tcp_arguments, address_of, parse_numbers
+from needlerig.cli import add_tcp_arguments, address_of, parse_numbers, parse_obstacle_spec
 from needlerig.errors import CommandError
 from needlerig.service.protocol import DEFAULT_SOCKET_PATH
 from needlerig.text import format_status, parse_kv
@@ -43,6 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub.add_parser("abort", help="stop both axes now (allowed to every client)")
     ts = sub.add_parser("set-targets", help="set the targets (tissue mm)")
     ts.add_argument("targets", nargs="+", metavar="X,Y")
+    so = sub.add_parser("set-obstacles", help="set the obstacles every plan keeps clear of (tissue mm; "
+                                              "none given: no obstacles)")
+    so.add_argument("obstacles", nargs="*", metavar="SPEC",
+                    help="circle:X,Y,R or polygon:X1,Y1,X2,Y2,X3,Y3[,...]")
+    so.add_argument("--clearance", type=float, metavar="MM", help="smallest distance from the track (mm)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,6 +74,13 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"bad trigger argument: {exc}") from None
         if kwargs:
             request["args"] = kwargs
+    elif args.action == "set-obstacles":
+        request = {"cmd": "set_obstacles",
+                   "obstacles": [parse_obstacle_spec(o, "obstacle") for o in args.obstacles]}
+        if args.clearance is not None:
+            if args.clearance != args.clearance or args.clearance < 0:
+                raise CommandError(f"bad --clearance {args.clearance!r}: must be a number >= 0")
+            request["clearance_mm"] = args.clearance
     else:
         pairs = [parse_numbers(t, count=2, name="target") for t in args.targets]
         request = {"cmd": "set_targets", "targets_mm": targets_arg(pairs)}

@@ -104,18 +104,16 @@ def run(args: argparse.Namespace) -> int:
               f"curvature noise {n.curvature_noise_rel:g}; "
               f"{'closed' if config.procedure.closed_loop else 'open'} loop", flush=True)
     try:
-        report, _, sim = run_on_emulator(config, targets_mm=targets, out_dir=out,
+        report, _, _ = run_on_emulator(config, targets_mm=targets, out_dir=out,
                                        journal_path=None if out is None else out / "journal.jsonl",
                                        progress=say)
     except (RigError, OSError) as exc:
         raise CommandError(f"demo failed: {exc}", 1) from None
     print(report.table())
-    truth = sim.truth().needle
-    clearance = truth.min_clearance_mm if truth.min_clearance_mm is not None and \
-        truth.min_clearance_mm != float("inf") else None
     if config.sim.inclusions:
-        print(f"obstacles: {len(config.sim.inclusions)}, contacts {len(truth.contacts)}, smallest true "
-              f"clearance {'-' if clearance is None else f'{clearance:.2f} mm'}")
+        c = report.min_clearance_mm
+        print(f"obstacles: {len(config.sim.inclusions)}, contacts {report.obstacle_contacts}, smallest true "
+              f"clearance {'-' if c is None else f'{c:.2f} mm'}")
     if out is not None:  # the run record: run.json, report.json, config.yaml next to the journal and overlays
         from needlerig.procedure.runs import write_run
 
@@ -124,10 +122,9 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise CommandError(f"cannot write the run record in {out}: {exc.strerror or exc}", 1) from None
     if args.json:
-        out_json = {**report.to_json_dict(), "min_clearance_mm": clearance,
-                    "obstacle_contacts": len(truth.contacts)}
         try:
-            Path(args.json).write_text(json.dumps(to_jsonable(out_json), indent=2) + "\n", encoding="utf-8")
+            Path(args.json).write_text(json.dumps(to_jsonable(report.to_json_dict()), indent=2) + "\n",
+                                       encoding="utf-8")
         except OSError as exc:
             raise CommandError(f"cannot write --json {args.json}: {exc.strerror or exc}", 1) from None
     if out is not None and not args.quiet:

@@ -75,6 +75,11 @@ class HttpSimLink:
     def true_board(self) -> dict[str, float] | None:
         return self._truth().get("board")
 
+    def true_contacts(self) -> tuple[float | None, int]:
+        """(smallest true clearance of the track to an inclusion in mm or None, contacts so far)."""
+        needle = self._truth()["needle"]
+        return needle.get("min_clearance_mm"), len(needle.get("contacts", []))
+
 
 class InProcessLink:
     """The same endpoints on a SimRig in this process, and its camera."""
@@ -101,6 +106,12 @@ class InProcessLink:
 
     def true_board(self) -> dict[str, float] | None:
         return self.rig.truth().board
+
+    def true_contacts(self) -> tuple[float | None, int]:
+        """(smallest true clearance of the track to an inclusion in mm or None, contacts so far)."""
+        needle = self.rig.truth().needle
+        d = needle.min_clearance_mm
+        return (None if d is None or d == float("inf") else d), len(needle.contacts)
 
 
 def sim_link(sim: Any = None, place_url: str | None = None) -> Any:

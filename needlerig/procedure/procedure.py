@@ -355,7 +355,19 @@ class Procedure:
             turns=turns, planned_turns=None if plan is None else plan.turns, extra_turns=self.extra_turns,
             phases=tuple(self.phase_times), state=self.machine.state.value,
             fault_reason=self.machine.fault_reason, entry_mm=None if plan is None else plan.entry_mm,
-            true_entry_mm=self._placement_entry(), replans=self.replans)
+            true_entry_mm=self._placement_entry(), replans=self.replans, **self._true_contacts())
+
+    def _true_contacts(self) -> dict[str, Any]:
+        """The emulator's record of the needle against its inclusions (for the report only)."""
+        link = self.sim
+        if link is None or not hasattr(link, "true_contacts"):
+            return {}
+        try:
+            clearance, contacts = link.true_contacts()
+        except Exception as exc:  # the truth is for the report only
+            _LOG.warning("no contact record from the emulator: %s", exc)
+            return {}
+        return {"min_clearance_mm": clearance, "obstacle_contacts": contacts}
 
     def executed_plan(self) -> Plan:
         """The executed steps as a Plan on the best estimate of the real port, angle and radius

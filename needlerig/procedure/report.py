@@ -82,6 +82,10 @@ class ProcedureReport:
     entry_mm: Point | None = None
     true_entry_mm: Point | None = None
     replans: int = 0
+    #: on the emulated rig: the smallest true distance from the track to an inclusion (None: none),
+    #: and how many times the needle touched one
+    min_clearance_mm: float | None = None
+    obstacle_contacts: int | None = None
 
     @property
     def errors_mm(self) -> list[float | None]:
@@ -108,6 +112,8 @@ class ProcedureReport:
             "closed_loop": self.closed_loop,
             "radius_estimate_mm": self.radius_estimate_mm,
             "phases": [p.to_dict() for p in self.phases],
+            "min_clearance_mm": self.min_clearance_mm,
+            "obstacle_contacts": self.obstacle_contacts,
         }
 
     def phase_totals(self) -> dict[str, tuple[float, float]]:

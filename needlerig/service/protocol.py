@@ -12,6 +12,8 @@ Requests (unknown keys are errors, like typos in a config)::
     {"cmd": "triggers"}                       -> result: {"state": .., "triggers": [names allowed now]}
     {"cmd": "trigger", "name": "insert", "args": {..}}   -> result: status after the trigger
     {"cmd": "set_targets", "targets_mm": [[x, y], ...]}  -> result: status after set_targets
+    {"cmd": "set_obstacles", "obstacles": [{"circle": [x, y, r]} | {"polygon": [[x, y], ...]}, ...],
+     "clearance_mm": c}                       -> result: status after set_obstacles (clearance optional)
     {"cmd": "abort"}                          -> result: status after the abort
     {"cmd": "subscribe"}                      -> result: status; then event lines follow
     {"cmd": "auth", "token": ".."}            -> only on the loopback TCP listener, first line
@@ -43,7 +45,7 @@ from needlerig.jsonable import to_jsonable
 from needlerig.procedure.states import MOTION_STATES
 
 __all__ = [
-    "COMMANDS", "CONTROL_COMMANDS", "DEFAULT_SOCKET_PATH", "MAX_LINE_BYTES", "MAX_TARGETS",
+    "COMMANDS", "CONTROL_COMMANDS", "check_obstacles", "DEFAULT_SOCKET_PATH", "MAX_LINE_BYTES", "MAX_TARGETS",
     "MOTION_STATE_NAMES", "ErrorCode", "Request", "check_targets", "encode", "error_response", "event_line",
     "ok_response", "parse_message", "parse_request", "targets_arg",
 ]
@@ -87,12 +89,13 @@ COMMANDS: dict[str, dict[str, bool]] = {
     "triggers": {},
     "trigger": {"name": True, "args": False},
     "set_targets": {"targets_mm": True},
+    "set_obstacles": {"obstacles": True, "clearance_mm": False},
     "abort": {},
     "subscribe": {},
     "auth": {"token": True},
 }
 #: commands that change the procedure and need the controlling client (abort does not: anyone may stop)
-CONTROL_COMMANDS: frozenset[str] = frozenset({"trigger", "set_targets"})
+CONTROL_COMMANDS: frozenset[str] = frozenset({"trigger", "set_targets", "set_obstacles"})
 
 
 @dataclass(frozen=True)
@@ -159,6 +162,33 @@ def _check_arg_value(name: str, value: Any) -> Any:
     raise ProtocolError(ErrorCode.BAD_REQUEST,
                         f"argument {name!r} must be a finite number, a string, a boolean, "
                         f"null or a list of up to {MAX_TARGETS} numbers or [x, y] pairs")
+
+
+#: most vertices of one polygon obstacle accepted by set_obstacles
+MAX_POLYGON_VERTICES = 64
+
+
+def check_obstacles(value: Any) -> list[dict[str, Any]]:
+    """``[{"circle": [x, y, r]} | {"polygon": [[x, y], ...]}, ...]`` (0..MAX_TARGETS of them, finite
+    numbers) -> the same as plain lists; ProtocolError otherwise. Whether a shape is good (r > 0, a
+    simple polygon, clear of the targets) is the procedure's guard's to say."""
+    if not isinstance(value, list) or len(value) > MAX_TARGETS:
+        raise ProtocolError(ErrorCode.BAD_REQUEST,
+                            f"'obstacles' must be a list of up to {MAX_TARGETS} shapes")
+    out: list[dict[str, Any]] = []
+    for i, o in enumerate(value, 1):
+        kind = next(iter(o)) if isinstance(o, dict) and len(o) == 1 else None
+        shape = o.get(kind) if kind is not None else None
+        if kind == "circle" and isinstance(shape, list) and len(shape) == 3 and all(map(_is_number, shape)):
+            out.append({"circle": [float(v) for v in shape]})
+        elif kind == "polygon" and isinstance(shape, list) and 3 <= len(shape) <= MAX_POLYGON_VERTICES \
+                and all(isinstance(v, list) and len(v) == 2 and all(map(_is_number, v)) for v in shape):
+            out.append({"polygon": [[float(x), float(y)] for x, y in shape]})
+        else:
+            raise ProtocolError(ErrorCode.BAD_REQUEST,
+                                f"'obstacles' item {i} must be {{\"circle\": [x, y, r]}} or "
+                                f"{{\"polygon\": [[x, y], ...]}} (3..{MAX_POLYGON_VERTICES} vertices)")
+    return out
 
 
 def check_targets(value: Any) -> tuple[tuple[float, float], ...]:
@@ -232,6 +262,12 @@ def parse_request(line: bytes | str) -> Request:
             args["args"] = {_check_name(k, "argument name"): _check_arg_value(k, v) for k, v in extra.items()}
         elif cmd == "set_targets":
             args["targets_mm"] = check_targets(obj["targets_mm"])
+        elif cmd == "set_obstacles":
+            args["obstacles"] = check_obstacles(obj["obstacles"])
+            if "clearance_mm" in obj:
+                if not _is_number(obj["clearance_mm"]):
+                    raise ProtocolError(ErrorCode.BAD_REQUEST, "'clearance_mm' must be a finite number")
+                args["clearance_mm"] = float(obj["clearance_mm"])
         elif cmd == "auth":
             token = obj["token"]
             if not isinstance(token, str) or len(token) > MAX_STRING_CHARS:

@@ -70,6 +70,11 @@ class ProcedureService:
         if name == "jog" and self.position_lost():
             raise GuardError("position lost: jogging is refused (the soft limits would be measured from a "
                              "restarted counter); take the needle out by hand, then reset and set up again")
+        if name == "set_obstacles" and "obstacles" in kwargs:  # say why, not only which guard
+            problem = self.procedure.obstacle_problem(kwargs["obstacles"],
+                                                      kwargs.get("clearance_mm", self.procedure.clearance_mm))
+            if problem is not None:
+                raise GuardError(f"'set_obstacles' refused: {problem}")
         self._running = name
         try:
             return self.procedure.trigger(name, **kwargs)

@@ -978,6 +978,10 @@ class ControlServer:
             elif request.cmd == "set_targets":
                 targets = [tuple(t) for t in request.args["targets_mm"]]
                 self._run_trigger(conn, rid, "set_targets", lambda: self.service.set_targets(targets))
+            elif request.cmd == "set_obstacles":
+                kwargs = {k: request.args[k] for k in ("obstacles", "clearance_mm") if k in request.args}
+                self._run_trigger(conn, rid, "set_obstacles",
+                                  lambda: self.service.trigger("set_obstacles", **kwargs))
             elif request.cmd == "auth":
                 conn.push(cp.ok_response({"authenticated": True}, rid))  # Unix sockets need none
             else:  # pragma: no cover - parse_request knows the same commands

@@ -12,7 +12,7 @@ from needlerig.cli import main
 pytestmark = pytest.mark.hil
 
 JSON_KEYS = {"targets_mm", "measured_mm", "true_mm", "errors_mm", "tissue_damage_mm", "turns", "closed_loop",
-             "radius_estimate_mm", "phases"}
+             "radius_estimate_mm", "phases", "min_clearance_mm", "obstacle_contacts"}
 
 
 def test_demo_default_is_example_1(tmp_path: Path, capsys) -> None:

@@ -45,9 +45,26 @@ def test_trigger_args_lists_become_tuples() -> None:
     assert r.args["args"]["v"] == (1.0, 2.5)
 
 
-def test_control_commands_are_trigger_and_set_targets_only() -> None:
-    assert cp.CONTROL_COMMANDS == {"trigger", "set_targets"}
+def test_control_commands_are_the_ones_that_change_the_procedure() -> None:
+    assert cp.CONTROL_COMMANDS == {"trigger", "set_targets", "set_obstacles"}
     assert "abort" not in cp.CONTROL_COMMANDS  # anyone may stop the rig
+
+
+def test_set_obstacles_request_is_checked() -> None:
+    req = cp.parse_request(b'{"cmd": "set_obstacles", "obstacles": [{"circle": [1, 2, 3]}, '
+                           b'{"polygon": [[0, 0], [1, 0], [0, 1]]}], "clearance_mm": 2}\n')
+    assert req.args == {"obstacles": [{"circle": [1.0, 2.0, 3.0]},
+                                      {"polygon": [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]}], "clearance_mm": 2.0}
+    assert cp.parse_request(b'{"cmd": "set_obstacles", "obstacles": []}\n').args == {"obstacles": []}
+    for bad in (b'{"cmd": "set_obstacles"}', b'{"cmd": "set_obstacles", "obstacles": {"circle": [1, 2, 3]}}',
+                b'{"cmd": "set_obstacles", "obstacles": [{"circle": [1, 2]}]}',
+                b'{"cmd": "set_obstacles", "obstacles": [{"circle": [1, 2, 3], "polygon": []}]}',
+                b'{"cmd": "set_obstacles", "obstacles": [{"polygon": [[0, 0], [1, 0]]}]}',
+                b'{"cmd": "set_obstacles", "obstacles": [{"circle": [1, 2, 1e999]}]}',
+                b'{"cmd": "set_obstacles", "obstacles": [], "clearance_mm": "1"}'):
+        with pytest.raises(ProtocolError) as info:
+            cp.parse_request(bad + b"\n")
+        assert info.value.code == cp.ErrorCode.BAD_REQUEST
 
 
 # ------------------------------------------------------------------ invalid requests

@@ -9,7 +9,7 @@ import pytest
 from needlerig.procedure.report import PhaseTime, ProcedureReport, TargetResult
 
 JSON_KEYS = {"targets_mm", "measured_mm", "true_mm", "errors_mm", "tissue_damage_mm", "turns", "closed_loop",
-             "radius_estimate_mm", "phases"}
+             "radius_estimate_mm", "phases", "min_clearance_mm", "obstacle_contacts"}
 
 
 def make(state: str = "done") -> ProcedureReport:
