@@ -173,10 +173,7 @@ def run(args: argparse.Namespace) -> int:
     except PlanError as exc:
         raise CommandError(str(exc), 2) from None
     if args.json:
-        out = result.to_dict()
-        out["min_clearance_mm"] = result.min_clearance_mm
-        out["worst_clearance_mm"] = result.worst_clearance_mm
-        json.dump(out, sys.stdout)
+        json.dump(result.to_dict(), sys.stdout)  # min_clearance_mm / worst_clearance_mm included
         sys.stdout.write("\n")
     else:
         print(format_table(result))

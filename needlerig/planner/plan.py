@@ -62,6 +62,10 @@ class Step:
         raise PlanError(f"unknown step op {op!r}")
 
 
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
 @dataclass(frozen=True)
 class Arc:
     """One insertion arc of the plan, for drawing and simulation.
@@ -143,6 +147,8 @@ class Plan:
             "turning_points_mm": [list(t) for t in self.turning_points_mm],
             "steps": [s.to_dict() for s in self.steps],
             "tissue_damage_mm": self.tissue_damage_mm,
+            "min_clearance_mm": self.min_clearance_mm,
+            "worst_clearance_mm": self.worst_clearance_mm,
         }
 
     @classmethod
@@ -158,6 +164,8 @@ class Plan:
                 turning_points_mm=tuple((float(x), float(y)) for x, y in d["turning_points_mm"]),
                 steps=tuple(Step.from_dict(s) for s in d["steps"]),
                 tissue_damage_mm=float(d["tissue_damage_mm"]),
+                min_clearance_mm=_optional_float(d.get("min_clearance_mm")),
+                worst_clearance_mm=_optional_float(d.get("worst_clearance_mm")),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise PlanError(f"invalid plan data: {exc!r}") from None

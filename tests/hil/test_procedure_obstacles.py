@@ -83,3 +83,43 @@ def test_set_obstacles_voids_the_plan_and_survives_a_restart(tmp_path: Path) -> 
     assert rec.state is State.planned
     assert rec.obstacles == ({"circle": [130.5, 38.0, 3.0]},) and rec.clearance_mm == 2.0
     assert rec.targets_mm == ((89.1, 68.2), (102.4, 64.0))  # set_obstacles kept the targets
+
+
+def test_daemon_takes_obstacles_from_ctl_and_plans_clear_of_them(rigged) -> None:
+    import subprocess
+
+    from tests.hil.test_daemon_process import PY, REPO, fire, walk
+
+    rigged.start_daemon()
+    ctl = [PY, "-m", "needlerig", "ctl", "--socket", str(rigged.socket_path)]
+    client = rigged.client()
+    client.request("subscribe")
+    walk(client, until="calibrated")
+    client.close()  # ctl takes control of the rig in its turn
+
+    def run(*args: str):
+        return subprocess.run([*ctl, *args], cwd=REPO, capture_output=True, text=True, timeout=30)
+
+    bad = run("set-obstacles", "circle:89.1,68.2,2", "circle:50,50,2")  # over P1 of the configured targets?
+    assert bad.returncode == 0, bad.stderr  # no targets are held yet: nothing to be inside of
+    assert run("set-targets", "89.1,68.2", "102.4,64").returncode == 1  # P1 lies inside O1
+    bad = run("set-obstacles", "circle:130.5,38,3", "polygon:0,0,10,10,10,0,0,10")
+    assert bad.returncode == 1 and "cross" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    syntax = run("set-obstacles", "circle:1,2")
+    assert syntax.returncode == 2 and "circle:X,Y,R" in syntax.stderr
+    ok = run("set-obstacles", BLOCKING, "--clearance", "1.5")
+    assert ok.returncode == 0, ok.stderr
+    assert run("set-targets", "89.1,68.2", "102.4,64").returncode == 0
+    inside = run("set-obstacles", "circle:89.1,68.2,2")
+    assert inside.returncode == 1 and "inside obstacle O1" in inside.stderr, inside.stderr
+    client = rigged.client()
+    client.request("subscribe")
+    try:
+        st = client.request("status")
+        assert st["obstacles"] == [{"circle": [130.5, 38.0, 3.0]}] and st["clearance_mm"] == 1.5
+        st = fire(client, "plan")
+        assert st["plan"]["min_clearance_mm"] >= 1.5 - 1e-6
+        st = walk(client)
+        assert st["state"] == "done"
+    finally:
+        client.close()
