@@ -357,6 +357,17 @@ class Procedure:
             fault_reason=self.machine.fault_reason, entry_mm=None if plan is None else plan.entry_mm,
             true_entry_mm=self._placement_entry(), replans=self.replans, **self._true_contacts())
 
+    def _obstacle_kwargs(self, *, shapes: bool = False) -> dict[str, Any]:
+        """``obstacles``/``clearance_mm`` for the overlays (file form) or the plots (planner shapes)."""
+        if not self.obstacles:
+            return {}
+        if shapes:
+            from needlerig.planner.obstacles import parse_obstacle
+
+            return {"obstacles": [parse_obstacle(dict(o)) for o in self.obstacles],
+                    "clearance_mm": self.clearance_mm}
+        return {"obstacles": self.obstacles, "clearance_mm": self.clearance_mm}
+
     def _true_contacts(self) -> dict[str, Any]:
         """The emulator's record of the needle against its inclusions (for the report only)."""
         link = self.sim
@@ -700,8 +711,8 @@ class Procedure:
                   f"{plan.initial_bevel}, order {'-'.join(f'P{k}' for k in plan.order)}, damage "
                   f"{plan.tissue_damage_mm:.2f} mm, {plan.turns} turn(s); steps: "
                   + ", ".join(describe_step(s) for s in plan.steps))
-        self.sensing.plot(plan, "plan.png")
-        self.sensing.save_plan(plan, "plan")
+        self.sensing.plot(plan, "plan.png", **self._obstacle_kwargs(shapes=True))
+        self.sensing.save_plan(plan, "plan", **self._obstacle_kwargs())
 
     def on_enter_aligned(self, firing: Firing) -> None:
         assert self.plan is not None and self.radius_mm is not None
@@ -720,7 +731,8 @@ class Procedure:
         self.sensing.save_reference(reference)
         self._note(REFERENCE_NOTE, path=str(reference))  # a restart may measure against it
         self.sensing.save_plan(replace(plan, insertion_angle_deg=angle), "align_guide",
-                               image=self.sensing.reference, guide_length_mm=ALIGN_GUIDE_MM)
+                               image=self.sensing.reference, guide_length_mm=ALIGN_GUIDE_MM,
+                               **self._obstacle_kwargs())
         aimed = angle - plan.insertion_angle_deg
         self._say(f"align: needle at port x {plan.entry_mm[0]:.2f} mm, angle {angle:.2f} deg"
                   + (f" (aimed {aimed:+.2f} deg for the correction)" if aimed else "")
@@ -870,7 +882,8 @@ class Procedure:
             tips = [self.reached[k].tip_mm for k in sorted(self.reached)]
             loop = "closed" if self.closed_loop else "open"
             self.sensing.plot(self.executed_plan(), "result.png", measured_mm=tips or None,
-                              title=f"{loop} loop: executed steps (model) and measured tips")
+                              title=f"{loop} loop: executed steps (model) and measured tips",
+                              **self._obstacle_kwargs(shapes=True))
 
     def on_enter_fault(self, firing: Firing) -> None:
         self._stop_quietly()

@@ -212,13 +212,17 @@ class Sensing:
         cv2.imwrite(str(frames / f"{n:02d}_{name}.png"), image)
 
     def save_plan(self, plan: Any, name: str, *, image: np.ndarray | None = None,
-                  guide_length_mm: float | None = None) -> None:
-        """The plan drawn on a frame (the reference, or a new one), as an overlay."""
+                  guide_length_mm: float | None = None, obstacles: Any = (),
+                  clearance_mm: float = 0.0) -> None:
+        """The plan drawn on a frame (the reference, or a new one), as an overlay, with the
+        ``obstacles`` (file form) and their clearance."""
         if self.out_dir is None:
             return
-        from needlerig.vision.overlay import draw_plan
+        from needlerig.vision.overlay import draw_obstacles, draw_plan
 
         base = self.frame() if image is None else image
+        if obstacles:
+            base = draw_obstacles(base, obstacles, self.calibration, clearance_mm=clearance_mm)
         kwargs = {} if guide_length_mm is None else {"guide_length_mm": guide_length_mm}
         self.save(name, draw_plan(base, plan, self.calibration, **kwargs))
 

@@ -93,6 +93,8 @@ class LiveContext:
     targets_mm: tuple[tuple[float, float], ...]
     measurements: tuple[Any, ...]  # procedure.sensing.Measurement
     track_mm: np.ndarray | None
+    obstacles: tuple[Any, ...] = ()  # file form, tissue mm (procedure.obstacles / set_obstacles)
+    clearance_mm: float = 0.0
 
 
 def _plan_layer(image: np.ndarray, ctx: LiveContext) -> np.ndarray:
@@ -140,8 +142,18 @@ def _measured_layer(image: np.ndarray, ctx: LiveContext) -> np.ndarray:
     return img
 
 
-#: drawn on every live frame, in order: ``layer(image, ctx) -> image`` (add obstacles/beads here)
-OVERLAY_LAYERS: list[Callable[[np.ndarray, LiveContext], np.ndarray]] = [_plan_layer, _measured_layer]
+def _obstacle_layer(image: np.ndarray, ctx: LiveContext) -> np.ndarray:
+    """The obstacles the plan keeps clear of, with their clearance."""
+    if not ctx.obstacles:
+        return image
+    from needlerig.vision.overlay import draw_obstacles
+
+    return draw_obstacles(image, ctx.obstacles, ctx.calibration, clearance_mm=ctx.clearance_mm)
+
+
+#: drawn on every live frame, in order: ``layer(image, ctx) -> image``
+OVERLAY_LAYERS: list[Callable[[np.ndarray, LiveContext], np.ndarray]] = [_obstacle_layer, _plan_layer,
+                                                                         _measured_layer]
 
 
 def draw_live(image: np.ndarray, ctx: LiveContext | None) -> np.ndarray:
@@ -483,7 +495,8 @@ class ViewServer:
         cal = proc.calibration or self._config_calibration()
         targets = proc.targets_mm or tuple(proc.settings.targets_mm)
         return LiveContext(proc.state.value, cal, proc.plan, tuple(tuple(t) for t in targets),
-                           tuple(proc.measurements[-1:]), proc.sensing.last_track_mm)
+                           tuple(proc.measurements[-1:]), proc.sensing.last_track_mm,
+                           tuple(proc.obstacles), proc.clearance_mm)
 
     def _config_calibration(self) -> Any:
         if self._calibration is None:

@@ -108,6 +108,59 @@ def draw_plan(image: np.ndarray, plan: "Plan", calibration: CameraCalibration, *
     return img
 
 
+def obstacle_outline_mm(spec: Any, offset_mm: float = 0.0, points: int = 96) -> list[np.ndarray]:
+    """Closed outlines (tissue mm, (N, 2) each) of an obstacle in its file form
+    ({"circle": [x, y, r]} / {"polygon": [[x, y], ...]}) grown by ``offset_mm`` (its clearance):
+    a circle of radius r + offset; a polygon's edges pushed out with round corners (the offset
+    curve of a convex vertex is an arc; of a concave one, the edges' crossing is approximated by
+    their ends, which only draws inside the region)."""
+    if "circle" in spec:
+        x, y, r = (float(v) for v in spec["circle"])
+        t = np.linspace(0.0, 2 * math.pi, points, endpoint=False)
+        return [np.column_stack([x + (r + offset_mm) * np.cos(t), y + (r + offset_mm) * np.sin(t)])]
+    v = np.asarray(spec["polygon"], dtype=float)
+    if offset_mm <= 0:
+        return [v]
+    area2 = float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
+    sign = 1.0 if area2 > 0 else -1.0  # CCW in (x, y): outward normal is (dy, -dx)
+    out = []
+    n = len(v)
+    for i in range(n):
+        a, b = v[i], v[(i + 1) % n]
+        e = (b - a) / max(float(np.hypot(*(b - a))), 1e-12)
+        normal = sign * np.array([e[1], -e[0]])
+        out.extend([a + offset_mm * normal, b + offset_mm * normal])
+        c = v[(i + 2) % n]
+        e2 = (c - b) / max(float(np.hypot(*(c - b))), 1e-12)
+        n2 = sign * np.array([e2[1], -e2[0]])
+        a0, a1 = math.atan2(normal[1], normal[0]), math.atan2(n2[1], n2[0])
+        turn = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
+        if turn * sign < 0:  # convex corner (seen from outside): a round cap
+            for f in np.linspace(0.0, 1.0, 8)[1:-1]:
+                ang = a0 + turn * f
+                out.append(b + offset_mm * np.array([math.cos(ang), math.sin(ang)]))
+    return [np.asarray(out)]
+
+
+def draw_obstacles(image: np.ndarray, obstacles: Sequence[Any], calibration: CameraCalibration, *,
+                   clearance_mm: float = 0.0, color: BGR = (0, 140, 255)) -> np.ndarray:
+    """Each obstacle (file form, tissue mm) outlined, its clearance dashed around it, and its
+    number O1, O2, ... beside it."""
+    img = as_bgr(image).copy()
+    for number, spec in enumerate(obstacles, start=1):
+        for ring in obstacle_outline_mm(spec):
+            px = calibration.mm_to_px(np.vstack([ring, ring[:1]]))
+            _polyline(img, px, color, 2)
+        if clearance_mm > 0:
+            for ring in obstacle_outline_mm(spec, clearance_mm):
+                px = calibration.mm_to_px(np.vstack([ring, ring[:1]]))
+                for k in range(0, len(px) - 1, 2):  # dashed
+                    _polyline(img, px[k:k + 2], color, 1)
+        top = calibration.mm_to_px(obstacle_outline_mm(spec, clearance_mm)[0]).min(axis=0)
+        _text(img, f"O{number}", (float(top[0]), float(top[1]) - 3.0), color, 0.4)
+    return img
+
+
 def tip_errors_mm(measured_px: Sequence[Any], expected_mm: Sequence[Any],
                   calibration: CameraCalibration) -> np.ndarray:
     """Distances (mm) between measured tips (px) and their expected positions (tissue mm)."""

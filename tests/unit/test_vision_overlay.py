@@ -87,3 +87,21 @@ def test_detection_overlay():
     assert out.shape == (200, 200, 3)
     assert near_color(out, (125.0, 90.0), STYLE.track)
     assert near_color(out, (150.0 + STYLE.marker_px - 1, 140.0), STYLE.tip)
+
+
+def test_obstacle_outlines_lie_at_their_clearance() -> None:
+    from needlerig.planner.obstacles import parse_obstacle
+    from needlerig.vision.overlay import draw_obstacles, obstacle_outline_mm
+
+    for spec in ({"circle": [50.0, 40.0, 3.0]}, {"polygon": [[40, 20], [60, 20], [55, 35]]},
+                 {"polygon": [[40, 20], [55, 35], [60, 20]]}):  # both windings
+        shape = parse_obstacle(spec)
+        for offset in (0.0, 1.5):
+            ring = obstacle_outline_mm(spec, offset)[0]
+            d = shape.point_distance(ring[:, 0], ring[:, 1])
+            assert np.allclose(d, offset, atol=1e-9), (spec, offset, d.min(), d.max())
+    cal = CameraCalibration.from_scale(0.4265, (20.0, 40.0))
+    img = np.full((480, 640, 3), 200, np.uint8)
+    out = draw_obstacles(img, [{"circle": [50.0, 40.0, 3.0]}], cal, clearance_mm=1.0)
+    u, v = np.round(cal.mm_to_px((53.0, 40.0))).astype(int)  # on the outline
+    assert out[v, u].tolist() != [200, 200, 200] and img[v, u].tolist() == [200, 200, 200]
