@@ -8,7 +8,9 @@ path, see :func:`needlerig.config.from_mapping`)::
     axes:       insertion (address 1) and rotation (address 2): motor, lead_mm (insertion),
                 soft limits (min_mm/max_mm, min_deg/max_deg), speeds, accelerations, currents,
                 microsteps; rotation.left_bevel_deg (the angle at which the bevel curves left)
-    camera:     source kind + parameters, calibration (scale, points or a YAML file)
+    camera:     source kind + parameters, calibration (board: measured by the camera-calibration
+                phase; scale, points or a YAML file: the operator's choice), board (the
+                calibration checkerboard and its poses)
     procedure:  closed_loop, radii, calibration insertion, entry range, depth limits, targets,
                 phantom bounds, poll period, stall detection, mid-course correction
     journal:    path (None: no journal)
@@ -166,11 +168,16 @@ class AxesSection:
 
 @dataclass(frozen=True)
 class CalibrationSection:
-    """px -> mm: ``kind`` "scale" (mm_per_px, origin_px, x_axis_angle_deg, flip_y),
-    "points" (px_points/mm_points, >= 2 pairs), "file" (a YAML written by CameraCalibration)
-    or "checkerboard" (``image`` of a board with ``pattern`` inner corners and ``square_mm``)."""
+    """px -> mm: ``kind`` "board" (measured by the procedure's camera-calibration phase from
+    the poses of ``camera.board``: the lens and the phantom plane, saved as ``file``, default
+    ``camera.yaml`` next to the journal or in the output directory; refused when its
+    reprojection RMS exceeds ``max_rms_px``), or the operator's choice, not measured (the
+    procedure warns): "scale" (mm_per_px, origin_px, x_axis_angle_deg, flip_y), "points"
+    (px_points/mm_points, >= 2 pairs), "file" (a YAML written by CameraCalibration or
+    CameraModel) or "checkerboard" (``image`` of a board with ``pattern`` inner corners and
+    ``square_mm``)."""
 
-    kind: Literal["scale", "points", "file", "checkerboard"] = "scale"
+    kind: Literal["board", "scale", "points", "file", "checkerboard"] = "scale"
     mm_per_px: float = 0.4265
     origin_px: Point = (20.0, 40.0)
     x_axis_angle_deg: float = 0.0
@@ -181,8 +188,11 @@ class CalibrationSection:
     image: str | None = None
     pattern: tuple[int, int] = (9, 6)
     square_mm: float = 5.0
+    max_rms_px: float = 0.5
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_rms_px) and self.max_rms_px > 0):
+            raise ValueError(f"max_rms_px must be > 0, got {self.max_rms_px}")
         if self.kind == "scale" and not self.mm_per_px > 0:
             raise ValueError(f"mm_per_px must be > 0, got {self.mm_per_px}")
         if self.kind == "points" and (len(self.px_points) < 2 or len(self.px_points) != len(self.mm_points)):
@@ -191,6 +201,68 @@ class CalibrationSection:
             raise ValueError("kind file needs `file`")
         if self.kind == "checkerboard" and not self.image:
             raise ValueError("kind checkerboard needs `image`")
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """Where the operator lays the checkerboard (the emulator's ``POST /board`` pose): inner
+    corner (i, j) is the board point b = (i * square_mm, j * square_mm, 0); flat on the
+    phantom (z_mm 0, no tilt) it lies at tissue (x_mm, y_mm) + Rot(angle_deg) @ b; ``z_mm``
+    raises it towards the camera and ``tilt_x_deg``/``tilt_y_deg`` tilt it (lens poses)."""
+
+    x_mm: float
+    y_mm: float
+    z_mm: float = 0.0
+    angle_deg: float = 0.0
+    tilt_x_deg: float = 0.0
+    tilt_y_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("x_mm", "y_mm", "z_mm", "angle_deg", "tilt_x_deg", "tilt_y_deg"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)}")
+        if not (abs(self.tilt_x_deg) < 80 and abs(self.tilt_y_deg) < 80):
+            raise ValueError(f"tilts must be within +-80 deg, got {self.tilt_x_deg}, {self.tilt_y_deg}")
+
+    @property
+    def flat(self) -> bool:
+        """Lying on the phantom plane (a pose the tissue frame can be taken from)."""
+        return self.z_mm == 0.0 and self.tilt_x_deg == 0.0 and self.tilt_y_deg == 0.0
+
+    def to_dict(self) -> dict[str, float]:
+        return {"x_mm": self.x_mm, "y_mm": self.y_mm, "z_mm": self.z_mm, "angle_deg": self.angle_deg,
+                "tilt_x_deg": self.tilt_x_deg, "tilt_y_deg": self.tilt_y_deg}
+
+
+@dataclass(frozen=True)
+class BoardSection:
+    """The calibration checkerboard: ``inner_corners`` (columns, rows), ``square_mm``, the
+    ``poses`` the operator lays it at in turn (at least 3 for the lens), and which one
+    (``phantom_pose``, 0-based index) lies flat on the phantom with its placement confirmed:
+    the tissue frame is taken from it. ``correct_port_line``: move the frame so that the
+    phantom's edge found in the image is y = 0 (else only report where it lies)."""
+
+    inner_corners: tuple[int, int] = (9, 6)
+    square_mm: float = 10.0
+    poses: tuple[BoardPose, ...] = ()
+    phantom_pose: int = 0
+    correct_port_line: bool = True
+
+    def __post_init__(self) -> None:
+        cols, rows = self.inner_corners
+        if cols < 3 or rows < 3 or cols == rows:
+            raise ValueError(f"inner_corners must be two different counts >= 3, got {list(self.inner_corners)}")
+        if not (math.isfinite(self.square_mm) and self.square_mm > 0):
+            raise ValueError(f"square_mm must be > 0, got {self.square_mm}")
+        if self.poses:
+            if len(self.poses) < 3:
+                raise ValueError(f"poses: the lens needs at least 3 board poses, got {len(self.poses)}")
+            if not 0 <= self.phantom_pose < len(self.poses):
+                raise ValueError(f"phantom_pose {self.phantom_pose} is not an index of the "
+                                 f"{len(self.poses)} poses (0..{len(self.poses) - 1})")
+            if not self.poses[self.phantom_pose].flat:
+                raise ValueError(f"phantom_pose {self.phantom_pose}: that pose must lie flat on the phantom "
+                                 "(z_mm 0, no tilt)")
 
 
 @dataclass(frozen=True)
@@ -207,8 +279,11 @@ class CameraSection:
     timeout_s: float = 2.0
     place_url: str | None = None
     calibration: CalibrationSection = field(default_factory=CalibrationSection)
+    board: BoardSection = field(default_factory=BoardSection)
 
     def __post_init__(self) -> None:
+        if self.calibration.kind == "board" and not self.board.poses:
+            raise ValueError("calibration kind board needs camera.board.poses (at least 3)")
         if self.source == "url" and not self.url:
             raise ValueError("source url needs `url`")
         if self.source == "folder" and not self.folder:
@@ -417,7 +492,8 @@ def load_rig_config(path: str | Path) -> RigConfig:
 
 
 __all__ = [
-    "AxesSection", "BusSection", "CalibrationSection", "CameraSection", "ControlSection", "CorrectionSection",
+    "AxesSection", "BoardPose", "BoardSection", "BusSection", "CalibrationSection", "CameraSection",
+    "ControlSection", "CorrectionSection",
     "InsertionAxisConfig", "JournalSection", "MIN_TOKEN_CHARS", "ProcedureSection", "RigConfig",
     "RotationAxisConfig", "load_rig_config", "rig_config_from_mapping",
 ]

@@ -9,13 +9,23 @@ The disturbance flags override the sim config: ``--true-radius`` (the needle's r
 ``--nominal-radius`` (what the rig believes before calibration), ``--placement-sigma`` /
 ``--angle-sigma`` (port and angle placement errors, standard deviations) and
 ``--curvature-noise`` (relative curvature noise). ``--json FILE`` writes the keys listed in
-issue 6; ``--out DIR`` the overlays of each phase, the plan plot and the journal.
+issue 6 (+ ``camera``: the measured camera's rms_px, rms_mm, poses); ``--out DIR`` the overlays
+of each phase, the plan plot, camera.yaml and the journal.
+
+The camera (issue 11): the emulated camera is made imperfect by ``--camera-tilt-deg`` (2.0),
+``--camera-rotation-deg`` (0.7), ``--camera-k1`` (-0.05) and ``--camera-scale-error`` (1.5 %:
+the true mm/px above the nominal), with a slow illumination drift and flicker; all four zero is
+the ideal camera. The controller is told none of it: the demo runs the camera-calibration phase
+first (the board poses of the config's ``camera.board``). Beads mark the targets (``--target``
+places one at each, true tissue mm); ``--targets-from image`` (default) makes the controller
+use the beads it detects, in the order of tissue x, and ``mm`` gives it the positions.
 Exit 0 when every target was reached and the needle withdrawn, 1 otherwise, 2 for bad input.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -47,6 +57,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--angle-sigma", type=float, metavar="DEG",
                    help="insertion angle error (standard deviation)")
     p.add_argument("--curvature-noise", type=float, metavar="SIGMA", help="relative curvature noise")
+    p.add_argument("--camera-tilt-deg", type=float, default=2.0, metavar="DEG",
+                   help="the emulated camera's tilt from overhead (default 2.0)")
+    p.add_argument("--camera-rotation-deg", type=float, default=0.7, metavar="DEG",
+                   help="the emulated camera's rotation in the image (default 0.7)")
+    p.add_argument("--camera-k1", type=float, default=-0.05, metavar="K1",
+                   help="the emulated lens's radial distortion k1 (default -0.05)")
+    p.add_argument("--camera-scale-error", type=float, default=1.5, metavar="PCT",
+                   help="the true mm/px this many percent above the nominal (default 1.5)")
+    p.add_argument("--targets-from", choices=("mm", "image"), default="image",
+                   help="image (default): the controller uses the beads it detects; mm: it is given "
+                        "the target positions")
     p.add_argument("--quiet", action="store_true", help="print only the report table")
 
 
@@ -59,7 +80,13 @@ def _targets(args: argparse.Namespace, config: Any) -> tuple[tuple[float, float]
 
 def run(args: argparse.Namespace) -> int:
     from needlerig.errors import ConfigError, RigError
-    from needlerig.procedure.emulated import Disturbances, apply_disturbances, run_on_emulator
+    from needlerig.procedure.emulated import (
+        CameraErrors,
+        Disturbances,
+        apply_camera,
+        apply_disturbances,
+        run_on_emulator,
+    )
     from needlerig.rig_config import load_rig_config
 
     path = Path(args.config)
@@ -80,6 +107,15 @@ def run(args: argparse.Namespace) -> int:
                                                          args.angle_sigma, args.curvature_noise, args.seed))
     except ValueError as exc:
         raise CommandError(f"bad disturbance: {exc}", 2) from None
+    for name in ("camera_tilt_deg", "camera_rotation_deg", "camera_k1", "camera_scale_error"):
+        v = getattr(args, name)
+        if not math.isfinite(v):
+            raise CommandError(f"bad --{name.replace('_', '-')} {v!r}: must be a finite number", 2)
+    errors = CameraErrors(args.camera_tilt_deg, args.camera_rotation_deg, args.camera_k1, args.camera_scale_error)
+    try:
+        config = apply_camera(config, errors, beads_mm=targets)
+    except ValueError as exc:
+        raise CommandError(f"bad camera: {exc}", 2) from None
     changes: dict[str, Any] = {"closed_loop": not args.open_loop}
     if args.nominal_radius is not None:
         changes["nominal_radius_mm"] = args.nominal_radius
@@ -96,10 +132,16 @@ def run(args: argparse.Namespace) -> int:
               f"placement sigma {n.placement_sigma_x_mm:g} mm / {n.placement_sigma_angle_deg:g} deg, "
               f"curvature noise {n.curvature_noise_rel:g}; "
               f"{'closed' if config.procedure.closed_loop else 'open'} loop", flush=True)
+        cam = ("ideal camera" if errors.ideal else
+               f"camera tilted {errors.tilt_deg:g} deg, rotated {errors.rotation_deg:g} deg, k1 {errors.k1:g}, "
+               f"scale {errors.scale_error_pct:+g} %, illumination drift and flicker")
+        print(f"emulated camera: {cam} (the controller calibrates it: camera calibration "
+              f"{config.camera.calibration.kind}); beads at the targets, targets from {args.targets_from}",
+              flush=True)
     try:
         report, _, _ = run_on_emulator(config, targets_mm=targets, out_dir=out,
                                        journal_path=None if out is None else out / "journal.jsonl",
-                                       progress=say)
+                                       progress=say, targets_from=args.targets_from)
     except (RigError, OSError) as exc:
         raise CommandError(f"demo failed: {exc}", 1) from None
     print(report.table())

@@ -118,10 +118,27 @@ camera:
   # camera outlive a daemon crash, as real ones do): use the block below instead.
   source: sim
   timeout_s: 2.0
-  calibration:             # matches sim.camera (0.4265 mm/px, tissue origin at px (20, 40))
+  calibration:
+    # kind scale copies the IDEAL sim.camera (0.4265 mm/px, tissue origin at px (20, 40)): the
+    # operator's choice, not measured (the procedure warns). `needlerig demo` switches to
+    # kind board: the camera-calibration phase measures the lens and the phantom plane from
+    # the board poses below and saves camera.yaml (next to the journal / in --out).
     kind: scale
     mm_per_px: 0.4265
     origin_px: [20.0, 40.0]
+    max_rms_px: 0.5        # kind board: a calibration with a larger reprojection RMS is refused
+  board:                   # the calibration checkerboard and where the operator lays it
+    inner_corners: [9, 6]
+    square_mm: 10.0
+    phantom_pose: 0        # index of the pose lying flat on the phantom (the tissue frame)
+    poses:                 # the emulator places each (POST /board); a real operator confirms each
+      - {x_mm: 70.0, y_mm: 20.0, angle_deg: 0.0}
+      - {x_mm: 20.0, y_mm: 15.0, z_mm: 5.0, tilt_x_deg: 25.0}
+      - {x_mm: 150.0, y_mm: 15.0, z_mm: 5.0, tilt_y_deg: -25.0}
+      - {x_mm: 20.0, y_mm: 85.0, z_mm: 5.0, tilt_y_deg: 25.0}
+      - {x_mm: 150.0, y_mm: 85.0, z_mm: 5.0, tilt_x_deg: -25.0}
+      - {x_mm: 90.0, y_mm: 60.0, z_mm: 10.0, angle_deg: 10.0, tilt_x_deg: 15.0, tilt_y_deg: 15.0}
+      - {x_mm: 110.0, y_mm: 100.0, angle_deg: -5.0}
 # ---- camera for a daemon in its own process (begin) ----
 # Start the emulator first, as its own process:
 #     needlerig sim-firmware --config examples/sim.yaml --pty --camera-http 127.0.0.1:PORT
@@ -141,6 +158,7 @@ camera:
 #     kind: scale
 #     mm_per_px: 0.4265
 #     origin_px: [20.0, 40.0]
+#   (for the measured camera: kind: board, with the board: block above)
 # ---- camera for a daemon in its own process (end) ----
 procedure:
   closed_loop: true

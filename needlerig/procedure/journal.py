@@ -51,7 +51,7 @@ from needlerig.procedure.machine import Refusal, StateChange
 from needlerig.procedure.states import State
 
 __all__ = [
-    "EXECUTED_NOTE", "FINISH_NOTE", "INSERT_NOTE", "REFERENCE_NOTE", "Journal", "JournalContents", "Record",
+    "CAMERA_NOTE", "EXECUTED_NOTE", "FINISH_NOTE", "INSERT_NOTE", "REFERENCE_NOTE", "Journal", "JournalContents", "Record",
     "config_digest", "parse_journal", "read_journal",
 ]
 
@@ -78,6 +78,9 @@ FINISH_NOTE = "mid-course finish"
 EXECUTED_NOTE = "executed"
 #: the note that the needle-free reference frame of an alignment was saved next to the journal
 REFERENCE_NOTE = "reference frame saved"
+#: the note of a measured camera calibration: ``file`` (camera.yaml), ``rms_px``, ``rms_mm``,
+#: ``poses``, ``port_line``: a restarted controller loads the camera from ``file``
+CAMERA_NOTE = "camera calibrated"
 
 
 def _check_fields(kind: str, fields: Mapping[str, Any]) -> str | None:

@@ -170,12 +170,26 @@ class Phases(Protocol):
     def stop_all(self, firing: Firing) -> None:
         """Stop every axis (no-op when the bus is closed)."""
 
+    def calibrate_camera(self, firing: Firing) -> None:
+        """Capture the board pose ``firing.kwargs['pose']`` (or all of them) and, once every pose
+        is in, calibrate the camera (lens + phantom plane); the state does not change."""
+
     # --- guards ---
     def at_rest(self, firing: Firing) -> bool:
         """Both axes stopped (no move, jog included, in progress)."""
 
     def radius_calibrated(self, firing: Firing) -> bool:
         """A radius of curvature has been measured."""
+
+    def needle_outside(self, firing: Firing) -> bool:
+        """The needle is outside the tissue (insertion depth at the port)."""
+
+    def board_configured(self, firing: Firing) -> bool:
+        """Calibration board poses are configured (camera.board.poses)."""
+
+    def camera_calibrated(self, firing: Firing) -> bool:
+        """The camera's px -> mm mapping is known: measured (calibration kind board) or the
+        operator's configured choice."""
 
     def targets_valid(self, firing: Firing) -> bool:
         """The targets (``kwargs['targets_mm']`` for set_targets, else the stored ones) are valid."""

@@ -91,7 +91,14 @@ from needlerig.planner.plan import Bevel, flip
 from needlerig.procedure.closed_loop import BodyEstimate
 from needlerig.procedure.correction import Correction, Course
 from needlerig.procedure.emulated import sim_link
-from needlerig.procedure.journal import EXECUTED_NOTE, FINISH_NOTE, INSERT_NOTE, REFERENCE_NOTE, Journal
+from needlerig.procedure.journal import (
+    CAMERA_NOTE,
+    EXECUTED_NOTE,
+    FINISH_NOTE,
+    INSERT_NOTE,
+    REFERENCE_NOTE,
+    Journal,
+)
 from needlerig.procedure.machine import Firing, ProcedureMachine, StateChange
 from needlerig.procedure.motion import Motion, Segment
 from needlerig.procedure.report import PhaseTime, ProcedureReport, TargetResult
@@ -114,6 +121,12 @@ CALIBRATION_SKIP_DEPTH_MM = 2.0
 CALIBRATION_MIN_POINTS = 10
 #: a retraction must end at least this deep (mm): never past the port
 PORT_EPSILON_MM = 1e-6
+#: the closed loop's last correction aims at the bead seen within this distance of its target (mm)
+BEAD_MATCH_MM = 2.0
+#: the report matches each target to the true bead within this distance (mm; truth, emulator only)
+TRUE_BEAD_MATCH_MM = 3.0
+#: the errors a camera-calibration step reports to the operator without a fault (nothing moved)
+_CAMERA_ERRORS = (RigError, ValueError, OSError)
 #: states in which the procedure holds targets (set_targets was fired)
 _HAS_TARGETS = frozenset({State.targeted, State.planned, State.aligned})
 #: the trigger the plan fires next from each rest state (at_target and calibrated depend on the plan)
@@ -163,6 +176,9 @@ class Procedure:
         self.phase_times: list[PhaseTime] = []
         self._phase_start: tuple[str, str, float, float] | None = None
         self._port_mm: tuple[float, float] | None = None
+        self.camera: dict[str, Any] | None = None  # the measured camera: rms_px, rms_mm, poses, file, ...
+        self._board_views: dict[int, Any] = {}  # captured board poses (index -> vision.lens.BoardView)
+        self._action_error: Exception | None = None  # a refused in-place action (calibrate_camera)
         self._busy = threading.Lock()
         self._current_target: int | None = None
         self._step_index = 0
@@ -206,6 +222,8 @@ class Procedure:
     def next_trigger(self) -> str | None:
         """The operator trigger the procedure would fire next (None when there is nothing to do)."""
         s = self.machine.state
+        if s is State.ready and not self._camera_known():
+            return "calibrate_camera"
         if s in _NEXT_TRIGGER:
             return _NEXT_TRIGGER[s]
         if s is State.calibrated:
@@ -224,7 +242,11 @@ class Procedure:
             raise NotReadyError(f"cannot fire {name!r}: a phase is running (abort is always possible)")
         try:
             self.motion.reset_abort()
+            self._action_error = None
             self.machine.fire_as_operator(name, **kwargs)
+            error, self._action_error = self._action_error, None
+            if error is not None:
+                raise error  # the in-place action was refused (the state did not change)
             self._drive()
             return self.machine.state
         finally:
@@ -273,13 +295,26 @@ class Procedure:
         if adopt and not self.rig.is_set_up:
             self.rig.adopt_positions()
 
-    def run_all(self, progress: Callable[[str], None] | None = None) -> ProcedureReport:
-        """Run every phase automatically from the current state to done (or fault/stopping)."""
+    def run_all(self, progress: Callable[[str], None] | None = None, *,
+                targets_from: str = "mm") -> ProcedureReport:
+        """Run every phase automatically from the current state to done (or fault/stopping).
+        ``targets_from`` "image": the targets are the beads detected in the image once the radius
+        is calibrated (in the order of tissue x), whatever ``targets_mm`` says; "mm": the given
+        or configured targets."""
+        if targets_from not in ("mm", "image"):
+            raise ValueError(f"targets_from must be 'mm' or 'image', got {targets_from!r}")
         if progress is not None:
             self._progress = progress
-        if self.machine.state is State.calibrated and not self.targets_mm and not self.settings.targets_mm:
+        if (targets_from == "mm" and self.machine.state is State.calibrated and not self.targets_mm
+                and not self.settings.targets_mm):
             raise PlanError("no targets: give them in procedure.targets_mm or with set_targets")
         while self.machine.state not in (State.done, State.fault):
+            if targets_from == "image" and self.machine.state is State.calibrated:
+                found = self.detect_targets()
+                if not found:
+                    raise VisionError("no bead found in the image: no targets")
+                self.set_targets([tuple(b["mm"]) for b in found])
+                continue
             name = self.next_trigger()
             if name is None:
                 break
@@ -319,15 +354,49 @@ class Procedure:
             "bus": None if self._bus is None else dict(vars(self._bus.counters)),
             "last_error": self.last_error,
             "phases": [t.to_dict() for t in self.phase_times],
+            "camera": self.camera_status(),
         }
+
+    def camera_status(self) -> dict[str, Any]:
+        """The camera's px -> mm mapping: ``kind`` (config), ``measured`` (by calibrate_camera),
+        its ``rms_px``/``rms_mm``/``poses``/``file``/``port_line`` when measured, the board poses
+        ``captured`` so far, and a ``warning`` when the mapping in use was not measured."""
+        kind = self.config.camera.calibration.kind
+        out: dict[str, Any] = {"kind": kind, "measured": self.camera is not None,
+                               "captured": sorted(self._board_views),
+                               "poses_configured": len(self.config.camera.board.poses), "warning": None}
+        if self.camera is not None:
+            out.update(self.camera)
+        elif kind != "board":
+            out["warning"] = self._camera_warning()
+        return out
+
+    def _camera_warning(self) -> str:
+        return (f"camera calibration kind {self.config.camera.calibration.kind} from the config is used as "
+                "the operator's choice: it was not measured (no calibrate_camera with the board)")
+
+    def detect_targets(self) -> list[dict[str, Any]]:
+        """The beads seen in a new frame, as candidate targets: ``px`` [u, v], ``mm`` [x, y]
+        (through the camera mapping in use), ``radius_px``, ``visible``; inside the phantom, in
+        the order of tissue x (then y)."""
+        beads = self.sensing.beads()
+        return [{"px": [float(b.px[0]), float(b.px[1])], "mm": [float(b.mm[0]), float(b.mm[1])],
+                 "radius_px": float(b.radius_px), "visible": float(b.visible)} for b in beads]
+
+    def targets_from_px(self, points_px: Any) -> list[tuple[float, float]]:
+        """Image positions (px) -> tissue mm through the camera mapping in use."""
+        pts = np.asarray(points_px, dtype=float).reshape(-1, 2)
+        mm = self.sensing.mapping().px_to_mm(pts)
+        return [(float(x), float(y)) for x, y in mm]
 
     def report(self) -> ProcedureReport:
         targets = self.targets_mm or ()
         rows = []
+        beads = self._true_beads()
         for k, t in enumerate(targets, start=1):
             m = self.reached.get(k)
             rows.append(TargetResult(k, (float(t[0]), float(t[1])), None if m is None else m.tip_mm,
-                                     None if m is None else m.true_tip_mm))
+                                     None if m is None else m.true_tip_mm, _nearest(beads, t, TRUE_BEAD_MATCH_MM)))
         damage = float(sum(s.length_mm or 0.0 for s in self.executed if s.op == "insert"))
         turns = sum(1 for s in self.executed if s.op == "rotate")
         plan = self.plan
@@ -337,7 +406,18 @@ class Procedure:
             turns=turns, planned_turns=None if plan is None else plan.turns, extra_turns=self.extra_turns,
             phases=tuple(self.phase_times), state=self.machine.state.value,
             fault_reason=self.machine.fault_reason, entry_mm=None if plan is None else plan.entry_mm,
-            true_entry_mm=self._placement_entry(), replans=self.replans)
+            true_entry_mm=self._placement_entry(), replans=self.replans,
+            camera=None if self.camera is None else {k: self.camera[k] for k in ("rms_px", "rms_mm", "poses")})
+
+    def _true_beads(self) -> list[tuple[float, float]]:
+        """The emulated beads (truth, for the report only); empty on a real rig."""
+        if self.sim is None or not hasattr(self.sim, "true_beads_mm"):
+            return []
+        try:
+            return list(self.sim.true_beads_mm())
+        except Exception as exc:  # the truth is for the report only
+            _LOG.warning("no true beads from the emulator: %s", exc)
+            return []
 
     def executed_plan(self) -> Plan:
         """The executed steps as a Plan on the best estimate of the real port, angle and radius
@@ -365,6 +445,11 @@ class Procedure:
             if state not in (State.idle, State.fault) or recovered.plan is not None:
                 self.rig.adopt_positions()
         found = rebuild(recovered, records, state=state, depth_mm=self._depth_now)
+        camera = getattr(recovered, "camera", None)
+        if camera is not None and camera.get("file"):
+            self.camera = dict(camera)
+            self.sensing.camera_file = Path(camera["file"])
+            self.sensing.load_calibration()
         self.radius_mm = found.radius_mm
         self.measurements = found.measurements
         if found.plan is None and state in _HAS_TARGETS:
@@ -599,6 +684,10 @@ class Procedure:
     def on_enter_calibrating(self, firing: Firing) -> None:
         assert self.rig is not None
         cal = self.sensing.load_calibration()
+        if self.camera is None:
+            warning = self._camera_warning()
+            self._note("camera not measured", warning=warning)
+            self._say(f"calibrate: WARNING: {warning}")
         s = self.settings
         x, a = s.calibration_entry_x_mm, s.calibration_angle_deg
         if self.sim is not None:
@@ -737,7 +826,8 @@ class Procedure:
         self._record_measurement(m)
         course = self._course()
         pose, bevel = self.correction.model_tip(est, course)
-        finish = self.correction.choose_finish(est, course, pose, bevel, target, self.targets_mm[target - 1],
+        aim = self._aim_at_bead(target)
+        finish = self.correction.choose_finish(est, course, pose, bevel, target, aim,
                                                self._remaining(besides=target))
         last = max(i for i, st in enumerate(finish) if st.op == "insert")
         finish[last] = replace(finish[last], target=target)  # the finish ends at the target
@@ -760,6 +850,32 @@ class Procedure:
                   + ", ".join(describe_step(s) for s in finish) + (f" (+{flips} turn)" if flips else ""))
         assert not self.motion.has_queued
         self.motion.run(deque(segs))  # the finishing moves run now, within this phase
+
+    def _aim_at_bead(self, target: int) -> tuple[float, float]:
+        """The aim of a mid-course correction: the target's bead as seen in the measurement's own
+        frame (the tip and the bead through the same mapping: a residual calibration error
+        cancels), else the stored target (with a note)."""
+        assert self.targets_mm is not None
+        stored = self.targets_mm[target - 1]
+        frame = self.sensing.last_frame
+        seen: tuple[float, float] | None = None
+        why = "no frame"
+        if frame is not None:
+            try:
+                beads = [tuple(b.mm) for b in self.sensing.beads(frame)]
+                seen = _nearest(beads, stored, BEAD_MATCH_MM)
+                why = f"no bead within {BEAD_MATCH_MM:g} mm of it"
+            except VisionError as exc:
+                why = f"bead detection failed ({exc})"
+        if seen is None:
+            self._note("bead aim", target=target, stored_mm=list(stored), seen_mm=None, why=why)
+            self._say(f"  mid-course: P{target}'s bead not seen in the frame ({why}): aiming at the stored target")
+            return stored
+        shift = math.hypot(seen[0] - stored[0], seen[1] - stored[1])
+        self._note("bead aim", target=target, stored_mm=list(stored), seen_mm=list(seen), shift_mm=shift)
+        self._say(f"  mid-course: P{target}'s bead seen at ({seen[0]:.2f}, {seen[1]:.2f}) mm in the same frame "
+                  f"({shift:.3f} mm from the stored target): aiming at it")
+        return seen
 
     def on_enter_measuring(self, firing: Firing) -> None:
         target = self._current_target
@@ -855,6 +971,123 @@ class Procedure:
         """``abort`` where the state stays (fault, disconnected): stop, journal the rest positions."""
         self._stop_quietly()
 
+    def calibrate_camera(self, firing: Firing) -> None:
+        """In place (the needle outside): capture board pose ``pose`` (its index in
+        camera.board.poses; the emulator lays it) or, without one, every pose (emulator) / the
+        calibration from the poses captured (real rig); then, once every pose is in, the lens
+        and the phantom plane (refused above ``max_rms_px``), the port-line check, camera.yaml
+        and a journal note. A failure (a board not seen, the RMS) is refused to the operator:
+        nothing changed and the state stays (:meth:`trigger` raises it)."""
+        try:
+            self._camera_calibration(firing.kwargs.get("pose"))
+        except _CAMERA_ERRORS as exc:
+            self._remove_board()
+            self._note("camera calibration failed", error=f"{type(exc).__name__}: {exc}")
+            self._say(f"calibrate camera: FAILED: {exc}")
+            self.last_error = str(exc)
+            self._action_error = exc
+
+    def _camera_calibration(self, pose: Any) -> None:
+        board = self.config.camera.board
+        poses = board.poses
+        can_place = self.sim is not None and hasattr(self.sim, "place_board")
+        if pose is not None:
+            if isinstance(pose, float) and not pose.is_integer() or not 0 <= int(pose) < len(poses):
+                raise ValueError(f"calibrate_camera: pose {pose!r} is not an index of camera.board.poses "
+                                 f"(0..{len(poses) - 1})")
+            self._capture_pose(int(pose), can_place)
+            if can_place:
+                self._remove_board()
+            missing = [i for i in range(len(poses)) if i not in self._board_views]
+            if missing:
+                self._say(f"calibrate camera: {len(self._board_views)} of {len(poses)} poses in; next: pose "
+                          f"{missing[0]} ({_pose_text(poses[missing[0]])})")
+                return
+            if not can_place:
+                self._say("calibrate camera: every pose is in; take the board away and fire calibrate_camera "
+                          "(no pose) to compute")
+                return
+        elif can_place:
+            self._board_views = {}
+            for i in range(len(poses)):
+                self._capture_pose(i, can_place)
+            self._remove_board()
+        else:
+            missing = [i for i in range(len(poses)) if i not in self._board_views]
+            if missing:
+                raise ValueError("calibrate_camera: board poses not captured yet: "
+                                 + ", ".join(f"{i} ({_pose_text(poses[i])})" for i in missing)
+                                 + " (lay the board at each and fire calibrate_camera pose=N)")
+        self._compute_camera()
+
+    def _capture_pose(self, index: int, can_place: bool) -> None:
+        board = self.config.camera.board
+        pose = board.poses[index]
+        name = f"pose {index}" + (" (on the phantom)" if index == board.phantom_pose else "")
+        if can_place:
+            try:
+                self.sim.place_board(pose.to_dict())
+            except ValueError as exc:
+                raise ValueError(f"{name}: the emulator refused the board pose: {exc}") from None
+        self._board_views[index] = self.sensing.board_view(name, pose, on_phantom=index == board.phantom_pose)
+        self._note("camera pose captured", pose=index, board=pose.to_dict())
+        self._say(f"calibrate camera: {name} confirmed ({_pose_text(pose)}): corners found")
+
+    def _remove_board(self) -> None:
+        if self.sim is not None and hasattr(self.sim, "place_board"):
+            try:
+                self.sim.place_board(None)
+            except Exception as exc:  # taking the board away must not hide the real outcome
+                _LOG.warning("could not remove the board: %s", exc)
+
+    def _compute_camera(self) -> None:
+        """Lens + plane from the captured views, the port line, camera.yaml and the journal."""
+        cal = self.config.camera.calibration
+        board = self.config.camera.board
+        views = [self._board_views[i] for i in sorted(self._board_views)]
+        model, per_pose = self.sensing.calibrate_lens(views, cal.max_rms_px)
+        worst = max(per_pose, key=lambda r: r.rms_px)
+        line: dict[str, Any] | None = None
+        corrected = False
+        try:
+            found = self.sensing.port_line(model)
+            line = {"offset_mm": found.offset_mm, "angle_deg": found.angle_deg, "x_ref_mm": found.x_ref_mm,
+                    "rms_mm": found.rms_mm, "offset_sigma_mm": found.offset_sigma_mm, "points": found.points}
+            text = (f"port line: the phantom's edge at y {found.offset_mm:+.3f} mm (+- {found.offset_sigma_mm:.3f})"
+                    f", {found.angle_deg:+.3f} deg from the board's x axis, rms {found.rms_mm:.3f} mm over "
+                    f"{found.points} points")
+            if board.correct_port_line:
+                model = found.corrected(model)
+                corrected = True
+                text += "; tissue frame moved onto it"
+        except VisionError as exc:
+            text = f"port line: not found ({exc}); the tissue frame stays the board's"
+        path = self._camera_path()
+        self.sensing.use_camera_model(model, path)
+        self._board_views = {}
+        self.camera = {"rms_px": float(model.rms_px), "rms_mm": float(model.rms_mm), "poses": int(model.poses),
+                       "file": None if path is None else str(path), "port_line": line,
+                       "port_line_corrected": corrected,
+                       "k1": float(model.dist[0]), "k2": float(model.dist[1])}
+        self._note(CAMERA_NOTE, **self.camera)
+        self._say(f"calibrate camera: {model.poses} poses, reprojection rms {model.rms_px:.3f} px (worst pose "
+                  f"{worst.name} {worst.rms_px:.3f} px; limit {cal.max_rms_px:g} px), {model.rms_mm:.3f} mm on "
+                  f"the phantom; lens k1 {model.dist[0]:+.4f} k2 {model.dist[1]:+.4f}; {text}; "
+                  + (f"saved {path}" if path is not None else "not saved (no journal, out dir or file)"))
+
+    def _camera_path(self) -> Path | None:
+        """Where camera.yaml goes: camera.calibration.file, else next to the journal, else out_dir."""
+        c = self.config.camera.calibration
+        if c.kind == "board" and c.file:
+            return Path(c.file)
+        if self.journal is not None:
+            return Path(self.journal.path).parent / "camera.yaml"
+        return None if self.out_dir is None else self.out_dir / "camera.yaml"
+
+    def _camera_known(self) -> bool:
+        """A px -> mm mapping can be used: measured, or a configured kind other than board."""
+        return self.camera is not None or self.config.camera.calibration.kind != "board"
+
     # ------------------------------------------------------------------ guards
     def at_rest(self, firing: Firing) -> bool:
         if self.motion.moving:
@@ -868,6 +1101,20 @@ class Procedure:
 
     def radius_calibrated(self, firing: Firing) -> bool:
         return self.radius_mm is not None
+
+    def needle_outside(self, firing: Firing) -> bool:
+        if self.rig is None or not self.rig.is_set_up:
+            return False
+        try:
+            return self._depth_now() <= PORT_EPSILON_MM
+        except RigError:
+            return False
+
+    def board_configured(self, firing: Firing) -> bool:
+        return len(self.config.camera.board.poses) >= 3
+
+    def camera_calibrated(self, firing: Firing) -> bool:
+        return self._camera_known()
 
     def targets_valid(self, firing: Firing) -> bool:
         targets = firing.kwargs.get("targets_mm") if firing.trigger == "set_targets" else self.targets_mm
@@ -964,4 +1211,19 @@ class Procedure:
                      ", ".join(describe_step(s) for s in steps)))
 
 
-__all__ = ["ALIGN_GUIDE_MM", "Procedure"]
+def _nearest(points: Any, to: Any, within_mm: float) -> tuple[float, float] | None:
+    """The point of ``points`` nearest to ``to`` if it lies within ``within_mm``, else None."""
+    best = min(points, key=lambda p: math.hypot(p[0] - to[0], p[1] - to[1]), default=None)
+    if best is None or math.hypot(best[0] - to[0], best[1] - to[1]) > within_mm:
+        return None
+    return float(best[0]), float(best[1])
+
+
+def _pose_text(pose: Any) -> str:
+    text = f"x {pose.x_mm:g} y {pose.y_mm:g} mm, angle {pose.angle_deg:g} deg"
+    if not pose.flat:
+        text += f", raised {pose.z_mm:g} mm, tilted {pose.tilt_x_deg:g}/{pose.tilt_y_deg:g} deg"
+    return text
+
+
+__all__ = ["ALIGN_GUIDE_MM", "BEAD_MATCH_MM", "Procedure"]

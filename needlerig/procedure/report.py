@@ -39,12 +39,14 @@ class PhaseTime:
 
 @dataclass(frozen=True)
 class TargetResult:
-    """One target (1-based ``number``): planned point, measured tip, true tip (or None)."""
+    """One target (1-based ``number``): planned point (where the controller believes it is),
+    measured tip, true tip and, on the emulated rig, the true bead at that target (or None)."""
 
     number: int
     target_mm: Point
     measured_mm: Point | None = None
     true_mm: Point | None = None
+    true_target_mm: Point | None = None
 
     @property
     def reached(self) -> bool:
@@ -52,8 +54,9 @@ class TargetResult:
 
     @property
     def error_mm(self) -> float | None:
-        """Distance from the target to the true tip (None off the emulator or if not reached)."""
-        return _dist(self.target_mm, self.true_mm)
+        """Distance from the true bead (the planned target when no bead marks it) to the true
+        tip: None off the emulator or if not reached."""
+        return _dist(self.true_target_mm or self.target_mm, self.true_mm)
 
     @property
     def measured_error_mm(self) -> float | None:
@@ -82,6 +85,7 @@ class ProcedureReport:
     entry_mm: Point | None = None
     true_entry_mm: Point | None = None
     replans: int = 0
+    camera: dict[str, Any] | None = None  # the measured camera: rms_px, rms_mm, poses (None: not measured)
 
     @property
     def errors_mm(self) -> list[float | None]:
@@ -97,7 +101,8 @@ class ProcedureReport:
         return self.state == "done" and all(t.reached for t in self.targets)
 
     def to_json_dict(self) -> dict[str, Any]:
-        """Exactly the keys of ``needlerig demo --json`` (issue 6)."""
+        """Exactly the keys of ``needlerig demo --json`` (issue 6, + ``camera`` of issue 11:
+        ``{"rms_px", "rms_mm", "poses"}`` of the measured camera, null when not measured)."""
         return {
             "targets_mm": [list(t.target_mm) for t in self.targets],
             "measured_mm": [None if t.measured_mm is None else list(t.measured_mm) for t in self.targets],
@@ -108,6 +113,7 @@ class ProcedureReport:
             "closed_loop": self.closed_loop,
             "radius_estimate_mm": self.radius_estimate_mm,
             "phases": [p.to_dict() for p in self.phases],
+            "camera": None if self.camera is None else dict(self.camera),
         }
 
     def phase_totals(self) -> dict[str, tuple[float, float]]:
@@ -141,6 +147,9 @@ class ProcedureReport:
                      f"turns {self.turns} (planned "
                      f"{self.planned_turns if self.planned_turns is not None else '-'}, "
                      f"+{self.extra_turns} by mid-course corrections), re-plans {self.replans}")
+        if self.camera is not None:
+            lines.append(f"camera: measured from {self.camera['poses']} board poses, reprojection rms "
+                         f"{self.camera['rms_px']:.3f} px, {self.camera['rms_mm']:.3f} mm on the phantom")
         lines.append(f"radius estimate {f(self.radius_estimate_mm)} mm; port "
                      f"{pt(self.entry_mm)} planned, {pt(self.true_entry_mm)} true")
         totals = self.phase_totals()

@@ -25,7 +25,14 @@ from needlerig.errors import JournalError
 from needlerig.planner import Plan, Step
 from needlerig.planner.plan import Bevel
 from needlerig.procedure.closed_loop import BodyEstimate
-from needlerig.procedure.journal import EXECUTED_NOTE, FINISH_NOTE, INSERT_NOTE, REFERENCE_NOTE, Record
+from needlerig.procedure.journal import (
+    CAMERA_NOTE,
+    EXECUTED_NOTE,
+    FINISH_NOTE,
+    INSERT_NOTE,
+    REFERENCE_NOTE,
+    Record,
+)
 from needlerig.procedure.motion import Segment
 from needlerig.procedure.rig import INSERTION
 from needlerig.procedure.sensing import Measurement
@@ -79,6 +86,7 @@ class RecoveredState:
     targets_mm: tuple[tuple[float, float], ...] | None = None  # the last set_targets' (None: configured)
     reference_saved: bool = False  # the last alignment's needle-free frame was saved (REFERENCE_NOTE)
     radius_mm: float | None = None  # from the last calibration that reached ``calibrated``
+    camera: Mapping[str, Any] | None = None  # the last measured camera calibration (CAMERA_NOTE's fields)
 
     @property
     def unconfirmed_axes(self) -> tuple[str, ...]:
@@ -108,6 +116,7 @@ def recover(records: Iterable[Record]) -> RecoveredState:
     reference_saved = False
     radius: float | None = None
     measured_radius: float | None = None  # of the calibration in progress
+    camera: Mapping[str, Any] | None = None
     for r in records:
         last_seq = r.seq
         kind = r.type
@@ -138,6 +147,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                 radius = measured_radius  # an interrupted calibration's radius is not taken
         elif kind == "note" and r.get("text") == REFERENCE_NOTE:
             reference_saved = True
+        elif kind == "note" and r.get("text") == CAMERA_NOTE:
+            camera = types.MappingProxyType({k: v for k, v in r.fields.items() if k != "text"})
         elif kind == "fault":
             if state is not State.fault:
                 previous, state = state, State.fault
@@ -176,7 +187,7 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                           axes=types.MappingProxyType(axes), plan=plan, next_step=next_step,
                           step_in_progress=in_progress, measurements=tuple(measurements),
                           axes_moved_in_state=tuple(moved), last_seq=last_seq, targets_mm=targets,
-                          reference_saved=reference_saved, radius_mm=radius)
+                          reference_saved=reference_saved, radius_mm=radius, camera=camera)
 
 
 

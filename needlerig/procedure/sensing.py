@@ -68,7 +68,11 @@ class Sensing:
         self.out_dir = Path(out_dir) if out_dir is not None else None
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.calibration: Any = None  # vision.calibrate.CameraCalibration
+        self.calibration: Any = None  # vision.calibrate.CameraCalibration or vision.lens.CameraModel
+        #: camera.yaml of the camera-calibration phase (measured), None when not (yet) measured
+        self.camera_file: Path | None = None
+        #: the frame of the last measurement (the closed loop finds the target's bead in it)
+        self.last_frame: np.ndarray | None = None
         self.reference: np.ndarray | None = None  # the frame with the needle outside the tissue
         self._saved = 0
 
@@ -100,12 +104,18 @@ class Sensing:
         return self.source().read().image
 
     def load_calibration(self) -> Any:
-        """The px -> mm mapping the config names (``camera.calibration``)."""
+        """The px -> mm mapping: the measured ``camera_file`` when there is one, else the one
+        the config names (``camera.calibration``; kind board needs the measured file)."""
         from needlerig.vision.calibrate import CameraCalibration
         from needlerig.vision.camera import read_image
 
         c = self.config.camera.calibration
-        if c.kind == "scale":
+        if self.camera_file is not None:
+            cal = CameraCalibration.load_yaml(self.camera_file)
+        elif c.kind == "board":
+            raise VisionError("camera.calibration kind board: the camera is not calibrated yet "
+                              "(fire calibrate_camera)")
+        elif c.kind == "scale":
             cal = CameraCalibration.from_scale(c.mm_per_px, tuple(c.origin_px),
                                                x_axis_angle_deg=c.x_axis_angle_deg, flip_y=c.flip_y)
         elif c.kind == "points":
@@ -116,6 +126,65 @@ class Sensing:
             cal = CameraCalibration.from_checkerboard(read_image(c.image), tuple(c.pattern), c.square_mm)
         self.calibration = cal
         return cal
+
+    def mapping(self) -> Any:
+        """The px -> mm mapping in use, loaded first when there is none yet."""
+        return self.calibration if self.calibration is not None else self.load_calibration()
+
+    # ------------------------------------------------------------------ camera calibration
+    def board_view(self, name: str, pose: Any, *, on_phantom: bool) -> Any:
+        """A frame of the board laid at ``pose`` (a rig_config.BoardPose) with its corners found
+        now (BoardNotFound names the pose): a vision.lens.BoardView, its placement set for the
+        pose on the phantom."""
+        from needlerig.vision.lens import BoardView, find_board_corners
+
+        board = self.config.camera.board
+        placement = (pose.x_mm, pose.y_mm, pose.angle_deg) if on_phantom else None
+        view = BoardView(name, self.frame(), placement=placement)
+        find_board_corners(view.image, tuple(board.inner_corners), expected_angle_deg=view.angle_for_order(),
+                           name=name)
+        return view
+
+    def calibrate_lens(self, views: Any, max_rms_px: float) -> tuple[Any, list[Any]]:
+        """The lens and the phantom plane from the board views (vision.lens.calibrate_camera),
+        refused (CalibrationRefused, with the figure) above ``max_rms_px``."""
+        from needlerig.vision.lens import calibrate_camera, check_rms
+
+        board = self.config.camera.board
+        model, per_pose = calibrate_camera(views, inner_corners=tuple(board.inner_corners),
+                                           square_mm=board.square_mm)
+        return check_rms(model, max_rms_px), per_pose
+
+    def port_line(self, model: Any) -> Any:
+        """The phantom's edge in a new frame (board removed) in ``model``'s tissue frame
+        (vision.surface.PortLine), sampled over the phantom's x range."""
+        from needlerig.vision.surface import detect_port_line
+
+        ph = self.config.procedure.phantom
+        return detect_port_line(self.frame(), model, x_range_mm=(ph.xmin_mm, ph.xmax_mm))
+
+    def use_camera_model(self, model: Any, path: Path | None) -> None:
+        """Measure with ``model`` from now on; saved as ``path`` (camera.yaml) when given."""
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            model.save_yaml(path)
+        self.camera_file = path
+        self.calibration = model
+
+    # ------------------------------------------------------------------ targets from the image
+    def beads(self, image: np.ndarray | None = None) -> list[Any]:
+        """The beads (vision.beads.Bead, px and tissue mm) in ``image`` (default: a new frame)
+        that lie inside the phantom, in the order of tissue x (then y)."""
+        from needlerig.vision.beads import BeadParams, detect_beads
+
+        cal = self.mapping()
+        ph = self.config.procedure.phantom
+        frame = self.frame() if image is None else image
+        scale = cal.mm_per_px_at(cal.mm_to_px([0.5 * (ph.xmin_mm + ph.xmax_mm), 0.5 * ph.depth_mm]))
+        found = detect_beads(frame, cal, params=BeadParams(mm_per_px=scale))
+        inside = [b for b in found if b.mm is not None and ph.xmin_mm < b.mm[0] < ph.xmax_mm
+                  and 0.0 < b.mm[1] < ph.depth_mm]
+        return sorted(inside, key=lambda b: (b.mm[0], b.mm[1]))
 
     # ------------------------------------------------------------------ reference frame
     def take_reference(self) -> None:
@@ -140,14 +209,16 @@ class Sensing:
                 target_mm: tuple[float, float] | None = None) -> tuple[Measurement, np.ndarray]:
         """Detect the needle in a new frame: the measurement and the track (N, 2) in tissue mm.
         The detection overlay is saved (with the target when ``target_mm`` is given)."""
-        from needlerig.vision.needle import detect_needle
+        from needlerig.vision.needle import DetectorParams, detect_needle
 
         if self.reference is None or self.calibration is None:
             raise VisionError("no reference frame (align first)")
         frame = self.frame()
+        self.last_frame = frame
         cal = self.calibration
+        # grey "max": the tip is not lost where the needle lies over a red bead (luma stops short)
         det = detect_needle(frame, self.reference, cal.port_px(port_x_mm),
-                            into_tissue_px=cal.into_tissue_px(port_x_mm))
+                            into_tissue_px=cal.into_tissue_px(port_x_mm), params=DetectorParams(grey="max"))
         track_mm = cal.px_to_mm(np.asarray(det.track_px, dtype=float))
         tip = cal.px_to_mm(np.asarray(det.tip_px, dtype=float))
         m = Measurement(kind, target, depth_mm, (float(tip[0]), float(tip[1])), int(len(track_mm)),

@@ -26,7 +26,7 @@ class State(str, Enum):
     disconnected = "disconnected"  # bus closed
     idle = "idle"  # bus open, drives found, axes not yet zeroed
     ready = "ready"  # drives configured, axes zeroed at the loaded position
-    calibrating = "calibrating"  # camera mapping + calibration insertion and full retraction
+    calibrating = "calibrating"  # calibration insertion and full retraction (the radius)
     calibrated = "calibrated"  # radius of curvature known
     targeted = "targeted"  # targets set and validated
     planned = "planned"  # plan computed
@@ -79,13 +79,18 @@ class TransitionSpec:
 
 
 _ALL = tuple(State)
+#: where the camera may be calibrated (again): the rest states before an insertion
+_CAMERA_SOURCES = (State.ready, State.calibrated, State.targeted, State.planned, State.done)
 
 #: The procedure, as data (DESIGN.md "The procedure"). Order = menu order.
 TRANSITIONS: tuple[TransitionSpec, ...] = (
     TransitionSpec("connect", (State.disconnected,), State.idle),
     TransitionSpec("setup", (State.idle,), State.ready),
+    # the camera (lens + phantom plane) from the board poses: in place, the needle outside
+    TransitionSpec("calibrate_camera", _CAMERA_SOURCES, None, ("at_rest", "needle_outside", "board_configured"),
+                   action="calibrate_camera"),
     TransitionSpec("calibrate", (State.ready, State.calibrated, State.targeted, State.planned, State.done),
-                   State.calibrating, ("at_rest",)),
+                   State.calibrating, ("at_rest", "camera_calibrated")),
     TransitionSpec("reached", (State.calibrating,), State.calibrated, ("radius_calibrated",), by="procedure"),
     TransitionSpec("set_targets",
                    (State.calibrated, State.targeted, State.planned, State.aligned, State.done),
@@ -129,6 +134,9 @@ class Argument:
 #: value of the wrong kind, is refused before anything happens
 TRIGGER_ARGUMENTS: dict[str, dict[str, Argument]] = {
     "set_targets": {"targets_mm": Argument("pairs", required=False)},  # default: procedure.targets_mm
+    # one board pose (its index in camera.board.poses) laid and confirmed by the operator; none:
+    # every pose (the emulator lays each) or, on a real rig, compute once all are captured
+    "calibrate_camera": {"pose": Argument("number", required=False)},
     "jog": {"axis": Argument(("insertion", "rotation")), "step": Argument("number")},
     "fault": {"reason": Argument("text", required=False)},
 }

@@ -42,6 +42,9 @@ class FakePhases:
         self.measurements: list[tuple[float, int]] = []
         self.stops = 0
         self.jogs: list[tuple[str, float]] = []
+        self.board_poses = 3  # calibration board poses configured (0: none)
+        self.needs_camera = False  # calibration kind board: calibrate needs calibrate_camera first
+        self.camera_poses: list[Any] = []  # poses captured by calibrate_camera
 
     # ------------------------------------------------------------ helpers
     def bind(self, machine: ProcedureMachine) -> ProcedureMachine:
@@ -172,6 +175,10 @@ class FakePhases:
         else:
             self.bevel_deg = (self.bevel_deg + step) % 360.0
 
+    def calibrate_camera(self, f: Firing) -> None:
+        self._call("calibrate_camera", f)
+        self.camera_poses.append(f.kwargs.get("pose", "all"))
+
     def stop_all(self, f: Firing) -> None:
         self._call("stop_all", f)
         self.moving = False
@@ -187,6 +194,16 @@ class FakePhases:
 
     def at_rest(self, f: Firing) -> bool:
         return self._guard("at_rest", f, not self.moving)
+
+    def needle_outside(self, f: Firing) -> bool:
+        return self._guard("needle_outside", f, self.depth_mm <= 0.0)
+
+    def board_configured(self, f: Firing) -> bool:
+        return self._guard("board_configured", f, self.board_poses >= 3)
+
+    def camera_calibrated(self, f: Firing) -> bool:
+        measured = "all" in self.camera_poses or len(set(self.camera_poses)) >= self.board_poses
+        return self._guard("camera_calibrated", f, measured or not self.needs_camera)
 
     def radius_calibrated(self, f: Firing) -> bool:
         return self._guard("radius_calibrated", f, self.radius_mm is not None and self.radius_mm > 0)
