@@ -17,7 +17,8 @@ GUARDED = [(spec.trigger, source, guard)
 def test_every_guard_of_the_table_is_exercised_below() -> None:
     assert {g for _, _, g in GUARDED} == {"at_rest", "radius_calibrated", "targets_valid",
                                           "depth_within_limits", "retract_not_past_port", "plan_complete",
-                                          "jog_within_limits"}
+                                          "jog_within_limits", "needle_outside", "board_configured",
+                                          "camera_calibrated"}
 
 
 @pytest.mark.parametrize(("trigger", "source", "guard"), GUARDED,
@@ -148,3 +149,50 @@ def test_queued_refusal_reaches_listeners_without_raising() -> None:
     refusals = [e for e in events if isinstance(e, Refusal)]
     assert refusals == [Refusal("insert", S.aligned_for_next, "depth_within_limits", queued=True)]
     assert refusals[0].to_dict()["guard"] == "depth_within_limits"
+
+
+def test_calibrate_camera_is_in_place_and_needs_the_needle_outside() -> None:
+    m, fake = make(initial=S.ready, auto=True)
+    events: list = []
+    m.add_listener(events.append)
+    assert m.fire("calibrate_camera") is S.ready
+    assert fake.camera_poses == ["all"] and events[-1].internal and events[-1].trigger == "calibrate_camera"
+    fake.depth_mm = 5.0  # the needle inside: refused, nothing ran
+    with pytest.raises(GuardRefused, match="needle_outside"):
+        m.fire("calibrate_camera", pose=1)
+    assert fake.camera_poses == ["all"] and m.state is S.ready
+
+
+def test_calibrate_camera_needs_board_poses() -> None:
+    m, fake = make(initial=S.ready, auto=True)
+    fake.board_poses = 0
+    with pytest.raises(GuardRefused, match="board_configured"):
+        m.fire("calibrate_camera")
+    assert not fake.camera_poses
+
+
+def test_calibrate_needs_the_camera_when_the_calibration_is_measured() -> None:
+    m, fake = make(initial=S.ready, auto=True)
+    fake.needs_camera = True
+    with pytest.raises(GuardRefused, match="camera_calibrated"):
+        m.fire("calibrate")
+    assert m.state is S.ready and fake.radius_mm is None
+    for pose in (0, 1):  # one pose per trigger: not all in yet
+        m.fire("calibrate_camera", pose=pose)
+    with pytest.raises(GuardRefused, match="camera_calibrated"):
+        m.fire("calibrate")
+    m.fire("calibrate_camera", pose=2)
+    assert m.fire("calibrate") is S.calibrated
+
+
+@pytest.mark.parametrize("state", [S.calibrated, S.targeted, S.planned, S.done])
+def test_the_camera_can_be_calibrated_again_from_the_rest_states(state: State) -> None:
+    m, fake = make(initial=state, auto=True)
+    assert m.fire("calibrate_camera") is state and fake.camera_poses == ["all"]
+
+
+@pytest.mark.parametrize("state", [S.aligned, S.at_target, S.aligned_for_next, S.inserting, S.idle])
+def test_the_camera_is_not_calibrated_with_the_needle_placed_or_moving(state: State) -> None:
+    m, _ = make(initial=state, auto=False)
+    with pytest.raises(TriggerError, match="not allowed"):
+        m.fire("calibrate_camera")

@@ -9,7 +9,7 @@ import pytest
 from needlerig.procedure.report import PhaseTime, ProcedureReport, TargetResult
 
 JSON_KEYS = {"targets_mm", "measured_mm", "true_mm", "errors_mm", "tissue_damage_mm", "turns", "closed_loop",
-             "radius_estimate_mm", "phases"}
+             "radius_estimate_mm", "phases", "camera"}
 
 
 def make(state: str = "done") -> ProcedureReport:
@@ -34,7 +34,7 @@ def test_target_errors() -> None:
 def test_json_has_exactly_the_issue_keys() -> None:
     r = make()
     d = r.to_json_dict()
-    assert set(d) == JSON_KEYS
+    assert set(d) == JSON_KEYS and d["camera"] is None  # not measured
     assert d["targets_mm"] == [[10.0, 20.0], [30.0, 40.0]] and d["measured_mm"][1] is None
     assert d["errors_mm"][0] == pytest.approx(0.5) and d["errors_mm"][1] is None
     assert d["turns"] == 3 and d["closed_loop"] is True and d["radius_estimate_mm"] == 61.2
@@ -63,3 +63,15 @@ def test_table() -> None:
     assert "inserting 15.0/0.30" in text
     assert "fault (stall)" in ProcedureReport((), False, None, 0.0, 0, state="fault",
                                               fault_reason="stall").table()
+
+
+def test_the_error_is_from_the_true_bead_and_the_camera_is_reported() -> None:
+    # the controller believed the target at (10, 20) (a bead it saw); the bead truly is at (10.1, 20)
+    t = TargetResult(1, (10.0, 20.0), (10.0, 20.0), (10.1, 20.2), true_target_mm=(10.1, 20.0))
+    assert t.error_mm == pytest.approx(0.2) and t.measured_error_mm == pytest.approx(0.0)
+    r = ProcedureReport(targets=(t,), closed_loop=True, radius_estimate_mm=60.0, tissue_damage_mm=1.0, turns=0,
+                        state="done", camera={"rms_px": 0.07, "rms_mm": 0.03, "poses": 7})
+    d = r.to_json_dict()
+    assert set(d) == JSON_KEYS and d["errors_mm"] == [pytest.approx(0.2)]
+    assert d["camera"] == {"rms_px": 0.07, "rms_mm": 0.03, "poses": 7}
+    assert "7 board poses" in r.table()

@@ -22,6 +22,9 @@ from tests.unit.test_machine_fakes import FakePhases
     ("jog", {"axis": "insertion"}, "trigger 'jog' needs argument 'step'"),
     ("set_targets", {"targets_mm": [(1.0, 2.0, 3.0)]},
      "argument targets_mm=[(1.0, 2.0, 3.0)] must be a pairs"),
+    ("calibrate_camera", {"pose": "first"}, "trigger 'calibrate_camera': argument pose='first' must be a number"),
+    ("calibrate_camera", {"pose": True}, "trigger 'calibrate_camera': argument pose=True must be a number"),
+    ("calibrate_camera", {"poses": 1}, "trigger 'calibrate_camera' takes no argument 'poses' (it takes: pose)"),
 ])
 def test_bad_arguments_are_named(trigger, kwargs, problem) -> None:
     assert problem in argument_problem(trigger, kwargs)
@@ -29,6 +32,7 @@ def test_bad_arguments_are_named(trigger, kwargs, problem) -> None:
 
 @pytest.mark.parametrize("trigger, kwargs", [
     ("calibrate", {}), ("jog", {"axis": "rotation", "step": -180}), ("set_targets", {}),
+    ("calibrate_camera", {}), ("calibrate_camera", {"pose": 3}),
     ("set_targets", {"targets_mm": ((70.0, 40.0), (85.0, 55.0))}),
 ])
 def test_good_arguments_pass(trigger, kwargs) -> None:
@@ -66,4 +70,4 @@ def test_not_allowed_lists_only_operator_triggers() -> None:
     with pytest.raises(TriggerError) as info:
         machine.fire_as_operator("insert")
     assert str(info.value) == ("trigger 'insert' is not allowed in state ready "
-                               "(allowed: calibrate, jog, abort)")
+                               "(allowed: calibrate_camera, calibrate, jog, abort)")
