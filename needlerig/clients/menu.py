@@ -7,6 +7,8 @@ operator triggers allowed now, numbered. The operator types:
 * ``N`` (a number) or a trigger's name, optionally followed by ``KEY=VALUE`` arguments;
   ``set_targets`` and ``jog`` prompt for what they need when none are given;
 * ``t X,Y X,Y ...`` to set targets (tissue mm); ``a`` abort (always); ``r`` redraw; ``q`` quit.
+  ``set_targets`` without targets lists the beads the camera sees (``detect_targets``, in the
+  order of tissue x) and takes ``b`` (all of them), ``b1 b3`` (some) or X,Y pairs in mm.
 
 While a motion runs the menu prints progress lines (at most every ``progress_every_s``);
 it redraws on every state change and reconnects when the daemon restarts.
@@ -72,6 +74,23 @@ def parse_choice(text: str, options: list[str]) -> tuple[str, Any]:
     except ValueError as exc:
         return "error", str(exc)
     return "trigger", (name, kwargs)
+
+
+def _chosen_beads(words: list[str], beads: list[tuple[float, float]]) -> tuple[str, Any] | None:
+    """``b`` (every bead offered) or ``b1 b3 ...`` -> ("targets", [...]); None if not a bead choice."""
+    if not words or not all(w.lower().startswith("b") for w in words):
+        return None
+    if not beads:
+        return "error", "no beads were seen: give targets as X,Y pairs in mm"
+    if [w.lower() for w in words] == ["b"]:
+        return "targets", list(beads)
+    out = []
+    for w in words:
+        n = w[1:]
+        if not n.isdigit() or not 1 <= int(n) <= len(beads):
+            return "error", f"no bead {w!r}: choose b1..b{len(beads)} or b for all"
+        out.append(beads[int(n) - 1])
+    return "targets", out
 
 
 def _targets(words: list[str]) -> tuple[str, Any]:
@@ -145,6 +164,7 @@ class Menu:
         self._last_progress = -1e9
         self._last_progress_text = ""
         self._prompt: tuple[str, str] | None = None  # (trigger, what) while asking for arguments
+        self._beads: list[tuple[float, float]] = []  # the beads offered as targets (tissue mm)
         self._busy = False  # pipe mode: a command is still in progress
         self._rendered: tuple[Any, ...] | None = None
 
@@ -338,7 +358,7 @@ class Menu:
             name, _ = self._prompt
             self._prompt = None
             if name == "set_targets":
-                action, payload = _targets(line.split())
+                action, payload = _chosen_beads(line.split(), self._beads) or _targets(line.split())
             else:
                 action, payload = parse_choice(f"{name} {line}", self.options)
         else:
@@ -357,7 +377,9 @@ class Menu:
         if action == "trigger":
             name, kwargs = payload
             if name == "set_targets" and "targets_mm" not in kwargs:
-                self._prompt = ("set_targets", "targets (X,Y mm, space-separated)> ")
+                self._offer_beads()
+                hint = f", or b for the {len(self._beads)} beads, b1 b2 ... for some" if self._beads else ""
+                self._prompt = ("set_targets", f"targets (X,Y mm, space-separated{hint})> ")
                 self.prompt()
                 return False
             if name == "jog" and not kwargs:
@@ -366,6 +388,22 @@ class Menu:
                 return False
         self._send(action, payload)
         return False
+
+    def _offer_beads(self) -> None:
+        """List the beads the camera sees (detect_targets) as candidate targets."""
+        self._beads = []
+        try:
+            res = self.client.request("detect_targets")
+        except ControlError as exc:
+            if exc.code in ("unreachable", "timeout"):
+                raise
+            self.say(f"  beads: not detected ({exc})")
+            return
+        self._beads = [tuple(b["mm"]) for b in (res.get("beads", []) if isinstance(res, dict) else [])]
+        if not self._beads:
+            self.say("  beads: none seen")
+        for i, b in enumerate(res.get("beads", []) if self._beads else [], 1):
+            self.say(f"  b{i}: ({b['mm'][0]:.2f}, {b['mm'][1]:.2f}) mm  [px {b['px'][0]:.1f}, {b['px'][1]:.1f}]")
 
     def _send(self, action: str, payload: Any) -> None:
         try:

@@ -7,6 +7,8 @@
     needlerig ctl --socket PATH trigger NAME [KEY=VALUE ...] [--wait]
     needlerig ctl --socket PATH abort
     needlerig ctl --socket PATH set-targets X,Y X,Y ...      (tissue frame, mm)
+    needlerig ctl --socket PATH set-targets --px U,V U,V ... (image px: the daemon's camera model)
+    needlerig ctl --socket PATH detect-targets [--json]      (the beads seen: px and mm, by tissue x)
     needlerig ctl --tcp PORT --token-file FILE ...           (the optional loopback TCP listener)
 
 Exit codes: 0 ok; 1 the daemon answered with an error (its message is printed); 2 bad
@@ -41,8 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     help="trigger arguments, e.g. axis=insertion step=1 (numbers are sent as numbers)")
     tr.add_argument("--wait", action="store_true", help="if the trigger starts a motion, wait until it ends")
     sub.add_parser("abort", help="stop both axes now (allowed to every client)")
-    ts = sub.add_parser("set-targets", help="set the targets (tissue mm)")
-    ts.add_argument("targets", nargs="+", metavar="X,Y")
+    ts = sub.add_parser("set-targets", help="set the targets (tissue mm, or image px with --px)")
+    ts.add_argument("targets", nargs="*", metavar="X,Y")
+    ts.add_argument("--px", nargs="+", metavar="U,V", help="targets as image positions (px) instead")
+    dt = sub.add_parser("detect-targets", help="the beads the camera sees (px and tissue mm)")
+    dt.add_argument("--json", action="store_true", help="print them as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,9 +72,17 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"bad trigger argument: {exc}") from None
         if kwargs:
             request["args"] = kwargs
+    elif args.action == "detect-targets":
+        request = {"cmd": "detect_targets"}
     else:
-        pairs = [parse_numbers(t, count=2, name="target") for t in args.targets]
-        request = {"cmd": "set_targets", "targets_mm": targets_arg(pairs)}
+        if bool(args.targets) == bool(args.px):
+            raise CommandError("set-targets: give targets as X,Y (mm) or as --px U,V, not both, not neither")
+        if args.px:
+            pairs = [parse_numbers(t, count=2, name="--px") for t in args.px]
+            request = {"cmd": "set_targets", "targets_px": targets_arg(pairs)}
+        else:
+            pairs = [parse_numbers(t, count=2, name="target") for t in args.targets]
+            request = {"cmd": "set_targets", "targets_mm": targets_arg(pairs)}
 
     address, token = address_of(args)
     client = ControlClient(address, timeout_s=args.timeout, token=token)
@@ -113,6 +126,16 @@ def _print_result(args: argparse.Namespace, result: Any) -> None:
     elif args.action == "triggers":
         names = result.get("triggers", []) if isinstance(result, dict) else []
         print("\n".join(names) if names else "(none)")
+    elif args.action == "detect-targets":
+        beads = result.get("beads", []) if isinstance(result, dict) else []
+        if args.json:
+            print(json.dumps(beads, indent=2))
+        elif not beads:
+            print("(no bead seen)")
+        else:
+            print(f"{len(beads)} bead(s), in the order of tissue x:")
+            for i, b in enumerate(beads, 1):
+                print(f"B{i}  px ({b['px'][0]:.2f}, {b['px'][1]:.2f})  mm ({b['mm'][0]:.3f}, {b['mm'][1]:.3f})")
     else:
         st = result if isinstance(result, dict) else {}
         running = " (running)" if st.get("running") else ""

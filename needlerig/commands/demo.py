@@ -107,6 +107,13 @@ def run(args: argparse.Namespace) -> int:
                                                          args.angle_sigma, args.curvature_noise, args.seed))
     except ValueError as exc:
         raise CommandError(f"bad disturbance: {exc}", 2) from None
+    changes: dict[str, Any] = {"closed_loop": not args.open_loop}
+    if args.nominal_radius is not None:
+        changes["nominal_radius_mm"] = args.nominal_radius
+    config = config.with_procedure(**changes)
+    problem = _target_problem(config, targets)
+    if problem:
+        raise CommandError(f"bad --target: {problem}", 2)
     for name in ("camera_tilt_deg", "camera_rotation_deg", "camera_k1", "camera_scale_error"):
         v = getattr(args, name)
         if not math.isfinite(v):
@@ -116,13 +123,6 @@ def run(args: argparse.Namespace) -> int:
         config = apply_camera(config, errors, beads_mm=targets)
     except ValueError as exc:
         raise CommandError(f"bad camera: {exc}", 2) from None
-    changes: dict[str, Any] = {"closed_loop": not args.open_loop}
-    if args.nominal_radius is not None:
-        changes["nominal_radius_mm"] = args.nominal_radius
-    config = config.with_procedure(**changes)
-    problem = _target_problem(config, targets)
-    if problem:
-        raise CommandError(f"bad --target: {problem}", 2)
     out = Path(args.out) if args.out else None
     say = (lambda text: None) if args.quiet else (lambda text: print(text, flush=True))
     if not args.quiet:

@@ -158,7 +158,7 @@ camera:
 #     kind: scale
 #     mm_per_px: 0.4265
 #     origin_px: [20.0, 40.0]
-#   (for the measured camera: kind: board, with the board: block above)
+#     # or kind board, measured from the board poses of the block above
 # ---- camera for a daemon in its own process (end) ----
 procedure:
   closed_loop: true

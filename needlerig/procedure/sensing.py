@@ -58,6 +58,10 @@ class Sensing:
     """The camera side of the procedure (module doc). ``sim`` is the emulator link (see
     :mod:`needlerig.procedure.emulated`), None on a real rig."""
 
+    #: how the tip detector makes a colour frame grey: "max" (the brightest channel), so that the
+    #: tip is not lost where the needle lies over a red bead (with luma it stops ~0.5 mm short)
+    GREY = "max"
+
     def __init__(self, config: RigConfig, *, clock: Clock, camera: Any = None, sim: Any = None,
                  out_dir: str | Path | None = None) -> None:
         self.config = config
@@ -69,7 +73,8 @@ class Sensing:
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         self.calibration: Any = None  # vision.calibrate.CameraCalibration or vision.lens.CameraModel
-        #: camera.yaml of the camera-calibration phase (measured), None when not (yet) measured
+        #: the camera-calibration phase's model (measured) and its camera.yaml (None: not saved)
+        self.camera_model: Any = None
         self.camera_file: Path | None = None
         #: the frame of the last measurement (the closed loop finds the target's bead in it)
         self.last_frame: np.ndarray | None = None
@@ -110,8 +115,10 @@ class Sensing:
         from needlerig.vision.camera import read_image
 
         c = self.config.camera.calibration
-        if self.camera_file is not None:
-            cal = CameraCalibration.load_yaml(self.camera_file)
+        if self.camera_model is not None:
+            cal = self.camera_model
+        elif self.camera_file is not None:
+            cal = self.camera_model = CameraCalibration.load_yaml(self.camera_file)
         elif c.kind == "board":
             raise VisionError("camera.calibration kind board: the camera is not calibrated yet "
                               "(fire calibrate_camera)")
@@ -169,7 +176,7 @@ class Sensing:
             path.parent.mkdir(parents=True, exist_ok=True)
             model.save_yaml(path)
         self.camera_file = path
-        self.calibration = model
+        self.camera_model = self.calibration = model
 
     # ------------------------------------------------------------------ targets from the image
     def beads(self, image: np.ndarray | None = None) -> list[Any]:
@@ -216,9 +223,8 @@ class Sensing:
         frame = self.frame()
         self.last_frame = frame
         cal = self.calibration
-        # grey "max": the tip is not lost where the needle lies over a red bead (luma stops short)
         det = detect_needle(frame, self.reference, cal.port_px(port_x_mm),
-                            into_tissue_px=cal.into_tissue_px(port_x_mm), params=DetectorParams(grey="max"))
+                            into_tissue_px=cal.into_tissue_px(port_x_mm), params=DetectorParams(grey=self.GREY))
         track_mm = cal.px_to_mm(np.asarray(det.track_px, dtype=float))
         tip = cal.px_to_mm(np.asarray(det.tip_px, dtype=float))
         m = Measurement(kind, target, depth_mm, (float(tip[0]), float(tip[1])), int(len(track_mm)),

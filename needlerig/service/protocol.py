@@ -12,6 +12,11 @@ Requests (unknown keys are errors, like typos in a config)::
     {"cmd": "triggers"}                       -> result: {"state": .., "triggers": [names allowed now]}
     {"cmd": "trigger", "name": "insert", "args": {..}}   -> result: status after the trigger
     {"cmd": "set_targets", "targets_mm": [[x, y], ...]}  -> result: status after set_targets
+    {"cmd": "set_targets", "targets_px": [[u, v], ...]}  -> the same with image positions (px): the
+                                              service converts them through its camera model
+    {"cmd": "detect_targets"}                 -> result: {"beads": [{"px": [u, v], "mm": [x, y],
+                                              "radius_px", "visible"}, ...] (inside the phantom, in
+                                              the order of tissue x), "order": "x"}
     {"cmd": "abort"}                          -> result: status after the abort
     {"cmd": "subscribe"}                      -> result: status; then event lines follow
     {"cmd": "auth", "token": ".."}            -> only on the loopback TCP listener, first line
@@ -86,7 +91,8 @@ COMMANDS: dict[str, dict[str, bool]] = {
     "status": {},
     "triggers": {},
     "trigger": {"name": True, "args": False},
-    "set_targets": {"targets_mm": True},
+    "set_targets": {"targets_mm": False, "targets_px": False},  # exactly one of the two
+    "detect_targets": {},
     "abort": {},
     "subscribe": {},
     "auth": {"token": True},
@@ -108,7 +114,7 @@ class Request:
         if self.id is not None:
             out["id"] = self.id
         for k, v in self.args.items():
-            out[k] = [list(t) for t in v] if k == "targets_mm" else v
+            out[k] = [list(t) for t in v] if k in ("targets_mm", "targets_px") else v
         return out
 
     def to_line(self) -> bytes:
@@ -161,17 +167,19 @@ def _check_arg_value(name: str, value: Any) -> Any:
                         f"null or a list of up to {MAX_TARGETS} numbers or [x, y] pairs")
 
 
-def check_targets(value: Any) -> tuple[tuple[float, float], ...]:
-    """``[[x_mm, y_mm], ...]`` (1..MAX_TARGETS finite pairs) -> tuple of float pairs; ProtocolError
-    otherwise."""
+def check_targets(value: Any, name: str = "targets_mm") -> tuple[tuple[float, float], ...]:
+    """``[[x_mm, y_mm], ...]`` (1..MAX_TARGETS finite pairs; ``name`` "targets_px": [u, v] image
+    positions) -> tuple of float pairs; ProtocolError otherwise."""
+    unit = "px" if name == "targets_px" else "mm"
+    xy = "[u, v]" if unit == "px" else "[x_mm, y_mm]"
     if not isinstance(value, list) or not 1 <= len(value) <= MAX_TARGETS:
         raise ProtocolError(ErrorCode.BAD_REQUEST,
-                            f"'targets_mm' must be a list of 1 to {MAX_TARGETS} [x_mm, y_mm] pairs")
+                            f"{name!r} must be a list of 1 to {MAX_TARGETS} {xy} pairs")
     out = []
     for i, pair in enumerate(value):
         if not (isinstance(pair, list) and len(pair) == 2 and all(_is_number(c) for c in pair)):
             raise ProtocolError(ErrorCode.BAD_REQUEST,
-                                f"'targets_mm'[{i}] must be [x_mm, y_mm] with finite numbers, "
+                                f"{name!r}[{i}] must be {xy} with finite numbers, "
                                 f"got {_short(pair)}")
         out.append((float(pair[0]), float(pair[1])))
     return tuple(out)
@@ -231,7 +239,11 @@ def parse_request(line: bytes | str) -> Request:
                 raise ProtocolError(ErrorCode.BAD_REQUEST, f"'args' has more than {MAX_TRIGGER_ARGS} entries")
             args["args"] = {_check_name(k, "argument name"): _check_arg_value(k, v) for k, v in extra.items()}
         elif cmd == "set_targets":
-            args["targets_mm"] = check_targets(obj["targets_mm"])
+            given = [k for k in ("targets_mm", "targets_px") if k in obj]
+            if len(given) != 1:
+                raise ProtocolError(ErrorCode.BAD_REQUEST,
+                                    "set_targets: give exactly one of 'targets_mm' and 'targets_px'")
+            args[given[0]] = check_targets(obj[given[0]], given[0])
         elif cmd == "auth":
             token = obj["token"]
             if not isinstance(token, str) or len(token) > MAX_STRING_CHARS:

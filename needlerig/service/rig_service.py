@@ -82,6 +82,18 @@ class ProcedureService:
         finally:
             self._running = None
 
+    def set_targets_px(self, points_px: list[tuple[float, float]]) -> Any:
+        """set_targets with image positions (px), converted through the procedure's camera model."""
+        self._running = "set_targets"
+        try:
+            return self.procedure.set_targets(self.procedure.targets_from_px(points_px))
+        finally:
+            self._running = None
+
+    def detect_targets(self) -> list[dict[str, Any]]:
+        """The beads seen in a new frame (px and tissue mm, in the order of tissue x)."""
+        return self.procedure.detect_targets()
+
     def abort(self) -> Any:
         """Stop both axes now (the procedure journals where they come to rest)."""
         return self.procedure.abort()

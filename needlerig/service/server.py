@@ -91,6 +91,8 @@ class RigService(Protocol):
     def abort(self) -> Any: ...
     def add_listener(self, callback: Callable[[Any], None]) -> Any: ...
     def close(self) -> None: ...
+    # optional (issue 11; answered not_allowed without them): detect_targets() -> [bead dicts],
+    # set_targets_px(points_px) -> like set_targets, the image positions through the camera model
 
 
 
@@ -975,9 +977,18 @@ class ControlServer:
                 name = request.args["name"]
                 kwargs = dict(request.args.get("args", {}))
                 self._run_trigger(conn, rid, name, lambda: self.service.trigger(name, **kwargs))
+            elif request.cmd == "set_targets" and "targets_px" in request.args:
+                points = [tuple(t) for t in request.args["targets_px"]]
+                self._run_trigger(conn, rid, "set_targets", lambda: self._service_call("set_targets_px", points))
             elif request.cmd == "set_targets":
                 targets = [tuple(t) for t in request.args["targets_mm"]]
                 self._run_trigger(conn, rid, "set_targets", lambda: self.service.set_targets(targets))
+            elif request.cmd == "detect_targets":
+                if self._runner.busy is not None:
+                    raise ProtocolError(ErrorCode.NOT_ALLOWED, f"detect_targets: {self._runner.busy!r} is running "
+                                        "(the camera is the phase's): wait for it")
+                beads = self._service_call("detect_targets")
+                conn.push(cp.ok_response({"beads": beads, "order": "x"}, rid))
             elif request.cmd == "auth":
                 conn.push(cp.ok_response({"authenticated": True}, rid))  # Unix sockets need none
             else:  # pragma: no cover - parse_request knows the same commands
@@ -988,6 +999,13 @@ class ControlServer:
             code, message = classify(exc)
             conn.push(cp.error_response(code, message, rid))
 
+
+    def _service_call(self, name: str, *args: Any) -> Any:
+        """An optional RigService method (detect_targets, set_targets_px): not_allowed without it."""
+        method = getattr(self.service, name, None)
+        if method is None:
+            raise ProtocolError(ErrorCode.NOT_ALLOWED, f"this rig service has no {name}")
+        return method(*args)
 
     def _claim(self, conn: _Connection) -> None:
         with self._lock:

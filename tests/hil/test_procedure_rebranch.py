@@ -12,6 +12,7 @@ import pytest
 
 import needlerig.procedure.correction as correction
 from needlerig.procedure.emulated import Disturbances, apply_disturbances, run_on_emulator
+from needlerig.procedure.sensing import Sensing
 from needlerig.rig_config import load_rig_config
 
 pytestmark = pytest.mark.hil
@@ -29,11 +30,15 @@ def paper_config():
     config = apply_disturbances(config, Disturbances(true_radius_mm=TRUE_RADIUS_MM, placement_sigma_mm=0.5,
                                                      angle_sigma_deg=0.33, curvature_noise=0.01, seed=SEED))
     config = config.with_procedure(closed_loop=True, nominal_radius_mm=NOMINAL_RADIUS_MM)
-    return config.with_sim(replace(config.sim, faults=replace(config.sim.faults, seed=SEED)))
+    # the case as found: no beads in the scene (sim.yaml's two are not at these targets)
+    camera = replace(config.sim.camera, show_targets=False, targets_mm=())
+    return config.with_sim(replace(config.sim, camera=camera, faults=replace(config.sim.faults, seed=SEED)))
 
 
 def _finish_retracts(monkeypatch) -> list[bool]:
     """Record, for every mid-course finish chosen, whether it starts by retracting."""
+    # the case as found, with the tip detector of then (luma): its measurements lead to the re-branch
+    monkeypatch.setattr(Sensing, "GREY", "luma")
     seen: list[bool] = []
     orig = correction.Correction.choose_finish
 

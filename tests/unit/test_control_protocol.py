@@ -33,6 +33,9 @@ def test_each_command_parses() -> None:
     assert r.args == {"name": "insert", "args": {}}
     r = parse_request(b'{"cmd": "set_targets", "targets_mm": [[89.1, 68.2], [102, 64]], "id": "a1"}')
     assert r.args["targets_mm"] == ((89.1, 68.2), (102.0, 64.0)) and r.id == "a1"
+    r = parse_request(b'{"cmd": "set_targets", "targets_px": [[320.5, 240], [100, 7]]}')
+    assert r.args == {"targets_px": ((320.5, 240.0), (100.0, 7.0))} and parse_request(r.to_line()) == r
+    assert parse_request(b'{"cmd": "detect_targets", "id": 3}') == cp.Request("detect_targets", {}, 3)
     assert parse_request(b'{"cmd": "abort"}').cmd == "abort"
     assert parse_request(b'{"cmd": "subscribe"}').cmd == "subscribe"
     assert parse_request(b'{"cmd": "auth", "token": "t"}').args == {"token": "t"}
@@ -88,8 +91,14 @@ def test_error_messages_name_what_is_wrong() -> None:
         parse_request(b'{"cmd": "set_targets", "targets_mm": [[1, 2], [3]]}')
     with pytest.raises(ProtocolError, match="unknown command 'launch' .known: status"):
         parse_request(b'{"cmd": "launch"}')
-    with pytest.raises(ProtocolError, match="set_targets: missing field 'targets_mm'"):
+    with pytest.raises(ProtocolError, match="set_targets: give exactly one of 'targets_mm' and 'targets_px'"):
         parse_request(b'{"cmd": "set_targets"}')
+    with pytest.raises(ProtocolError, match="give exactly one of"):
+        parse_request(b'{"cmd": "set_targets", "targets_mm": [[1, 2]], "targets_px": [[3, 4]]}')
+    with pytest.raises(ProtocolError, match=r"'targets_px'\[0\] must be \[u, v\]"):
+        parse_request(b'{"cmd": "set_targets", "targets_px": [[1, "a"]]}')
+    with pytest.raises(ProtocolError, match="detect_targets: unknown field 'px'"):
+        parse_request(b'{"cmd": "detect_targets", "px": 1}')
     with pytest.raises(ProtocolError, match="status: unknown field 'x'"):
         parse_request(b'{"cmd": "status", "x": 1}')
 
@@ -158,6 +167,9 @@ _requests = st.one_of(
               st.dictionaries(_names, _scalars, max_size=5)),
     st.builds(lambda t: {"cmd": "set_targets", "targets_mm": t},
               st.lists(st.tuples(_finite, _finite).map(list), min_size=1, max_size=cp.MAX_TARGETS)),
+    st.builds(lambda t: {"cmd": "set_targets", "targets_px": t},
+              st.lists(st.tuples(_finite, _finite).map(list), min_size=1, max_size=cp.MAX_TARGETS)),
+    st.builds(lambda: {"cmd": "detect_targets"}),
 )
 
 
@@ -172,7 +184,8 @@ def test_valid_requests_round_trip(obj: dict, rid) -> None:
     again = parse_request(req.to_line())
     assert again == req
     if obj["cmd"] == "set_targets":
-        assert req.args["targets_mm"] == tuple((float(x), float(y)) for x, y in obj["targets_mm"])
+        key = "targets_mm" if "targets_mm" in obj else "targets_px"
+        assert req.args[key] == tuple((float(x), float(y)) for x, y in obj[key])
 
 
 @PROPS
