@@ -60,7 +60,8 @@ def random_case(seed: int, nominal_mm: float = NOMINAL_RADIUS_MM) -> dict:
                 "seed": seed}
 
 
-def run_case(case: dict, closed_loop: bool, camera: str = "realistic") -> dict:
+def run_case(case: dict, closed_loop: bool, camera: str = "realistic",
+             correction: dict | None = None) -> dict:
     from needlerig.procedure.emulated import (
         CameraErrors,
         Disturbances,
@@ -77,6 +78,8 @@ def run_case(case: dict, closed_loop: bool, camera: str = "realistic") -> dict:
     errors = CameraErrors() if camera == "realistic" else CameraErrors(0.0, 0.0, 0.0, 0.0)
     config = apply_camera(config, errors, beads_mm=case["targets"])
     config = config.with_procedure(closed_loop=closed_loop, nominal_radius_mm=case["nominal_radius_mm"])
+    if correction:
+        config = config.with_procedure(correction=replace(config.procedure.correction, **correction))
     config = config.with_sim(replace(config.sim, faults=replace(config.sim.faults, seed=case["seed"])))
     t0 = time.perf_counter()
     try:
@@ -86,14 +89,15 @@ def run_case(case: dict, closed_loop: bool, camera: str = "realistic") -> dict:
         return {"ok": False, "reason": f"{type(exc).__name__}: {exc}", "errors": [],
                 "wall_s": time.perf_counter() - t0}
     errors_mm = [e for e in report.errors_mm if e is not None]
-    return {"ok": report.complete and len(report.targets) == len(case["targets"]), "reason": report.fault_reason,
+    return {"ok": report.complete and len(report.targets) == len(case["targets"]),
+            "reason": report.fault_reason,
             "errors": errors_mm, "turns": report.turns, "extra_turns": report.extra_turns,
             "damage_mm": report.tissue_damage_mm, "planned_damage_mm": report.planned_damage_mm,
             "camera_rms_px": None if report.camera is None else report.camera["rms_px"],
             "targets": len(report.targets), "wall_s": time.perf_counter() - t0}
 
 
-def _job(args: tuple[dict, bool, str]) -> dict:
+def _job(args: tuple[dict, bool, str, dict]) -> dict:
     return run_case(*args)
 
 
@@ -128,23 +132,32 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"seeds A..B (default {REPORT_SEEDS[0]}-{REPORT_SEEDS[-1]})")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--radius", type=float, action="append", metavar="MM",
-                    help=f"nominal radius (repeatable; default {PAPER_RADIUS_MM:g} and {NOMINAL_RADIUS_MM:g})")
+                    help=f"nominal radius (repeatable; default {PAPER_RADIUS_MM:g} and "
+                         f"{NOMINAL_RADIUS_MM:g})")
     ap.add_argument("--camera", choices=("realistic", "ideal"), action="append",
                     help="camera (repeatable; default both)")
-    ap.add_argument("--loop", choices=("closed", "open"), action="append", help="loop (repeatable; default both)")
+    ap.add_argument("--loop", choices=("closed", "open"), action="append",
+                    help="loop (repeatable; default both)")
+    ap.add_argument("--margin-mm", type=float, default=None,
+                    help="override procedure.correction.margin_mm (tuning: on seeds other than 1000-1099)")
+    ap.add_argument("--lead-mm", type=float, default=None, help="override procedure.correction.lead_mm")
     args = ap.parse_args(argv)
     seeds = args.seeds or (QUICK_SEEDS if args.quick else REPORT_SEEDS)
     radii = args.radius or [PAPER_RADIUS_MM, NOMINAL_RADIUS_MM]
     cameras = args.camera or ["realistic", "ideal"]
     loops = args.loop or ["closed", "open"]
-    print(f"accuracy on the emulated rig: seeds {seeds[0]}-{seeds[-1]} ({len(seeds)} procedures) x 3 targets, "
+    correction = {k: v for k, v in (("margin_mm", args.margin_mm), ("lead_mm", args.lead_mm))
+                  if v is not None}
+    print(f"accuracy on the emulated rig: seeds {seeds[0]}-{seeds[-1]} ({len(seeds)} procedures) "
+          f"x 3 targets, "
           f"true radius 5-10% off the nominal, placement sigma 0.5 mm / 0.33 deg, curvature noise 0.01; "
-          f"targets = the beads the controller detects; errors: true bead to true tip", flush=True)
+          f"targets = the beads the controller detects; errors: true bead to true tip"
+          + (f"; correction overrides {correction}" if correction else ""), flush=True)
     t_all = time.perf_counter()
     for r0 in radii:
         cases = [random_case(seed, r0) for seed in seeds]
         combos = [(cam, loop) for cam in cameras for loop in loops]
-        jobs = [(c, loop == "closed", cam) for cam, loop in combos for c in cases]
+        jobs = [(c, loop == "closed", cam, correction) for cam, loop in combos for c in cases]
         t0 = time.perf_counter()
         if args.jobs > 1:
             with ProcessPoolExecutor(args.jobs) as pool:
@@ -165,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
                            reverse=True)[:3]
             print("    worst: " + ", ".join(f"seed {s} {e:.3f} mm" for e, s in worst)
                   + (f"; camera rms {min(rms):.3f}-{max(rms):.3f} px" if rms else ""), flush=True)
-    print(f"paper's open-loop experiments: {PAPER_OPEN_LOOP_MM[0]}..{PAPER_OPEN_LOOP_MM[1]} mm; aim realistic "
+    print(f"paper's open-loop experiments: {PAPER_OPEN_LOOP_MM[0]}..{PAPER_OPEN_LOOP_MM[1]} mm; "
+          f"aim realistic "
           f"closed loop: max <= 0.5 mm, median <= 0.15 mm, all complete, extra damage <= 5 %")
     print(f"wall time {time.perf_counter() - t_all:.0f} s")
     return 0

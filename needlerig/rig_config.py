@@ -251,7 +251,8 @@ class BoardSection:
     def __post_init__(self) -> None:
         cols, rows = self.inner_corners
         if cols < 3 or rows < 3 or cols == rows:
-            raise ValueError(f"inner_corners must be two different counts >= 3, got {list(self.inner_corners)}")
+            raise ValueError(f"inner_corners must be two different counts >= 3, "
+                             f"got {list(self.inner_corners)}")
         if not (math.isfinite(self.square_mm) and self.square_mm > 0):
             raise ValueError(f"square_mm must be > 0, got {self.square_mm}")
         if self.poses:

@@ -74,6 +74,17 @@ def format_status(st: dict[str, Any]) -> str:
     meas = st.get("measurements") or []
     if meas:
         lines.append(f"last measurement: {describe_measurement(meas[-1], targets)} ({len(meas)} so far)")
+    cam = st.get("camera")
+    if isinstance(cam, dict):
+        if cam.get("measured"):
+            lines.append(f"camera: measured ({cam.get('poses')} board poses, "
+                         f"rms {_fmt(cam.get('rms_px'), 'px', 3)}, "
+                         f"{_fmt(cam.get('rms_mm'), 'mm', 3)})")
+        elif cam.get("warning"):
+            lines.append(f"camera: WARNING {cam['warning']}")
+        elif cam.get("kind") == "board":
+            lines.append(f"camera: not calibrated yet ({len(cam.get('captured') or [])} of "
+                         f"{cam.get('poses_configured')} board poses captured)")
     bus = st.get("bus")
     if isinstance(bus, dict) and bus:
         lines.append("bus: " + ", ".join(f"{k} {v}" for k, v in bus.items()))

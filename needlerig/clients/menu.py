@@ -403,7 +403,8 @@ class Menu:
         if not self._beads:
             self.say("  beads: none seen")
         for i, b in enumerate(res.get("beads", []) if self._beads else [], 1):
-            self.say(f"  b{i}: ({b['mm'][0]:.2f}, {b['mm'][1]:.2f}) mm  [px {b['px'][0]:.1f}, {b['px'][1]:.1f}]")
+            self.say(f"  b{i}: ({b['mm'][0]:.2f}, {b['mm'][1]:.2f}) mm  "
+                     f"[px {b['px'][0]:.1f}, {b['px'][1]:.1f}]")
 
     def _send(self, action: str, payload: Any) -> None:
         try:

@@ -135,7 +135,8 @@ def _print_result(args: argparse.Namespace, result: Any) -> None:
         else:
             print(f"{len(beads)} bead(s), in the order of tissue x:")
             for i, b in enumerate(beads, 1):
-                print(f"B{i}  px ({b['px'][0]:.2f}, {b['px'][1]:.2f})  mm ({b['mm'][0]:.3f}, {b['mm'][1]:.3f})")
+                print(f"B{i}  px ({b['px'][0]:.2f}, {b['px'][1]:.2f})  "
+                      f"mm ({b['mm'][0]:.3f}, {b['mm'][1]:.3f})")
     else:
         st = result if isinstance(result, dict) else {}
         running = " (running)" if st.get("running") else ""

@@ -118,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if not math.isfinite(v):
             raise CommandError(f"bad --{name.replace('_', '-')} {v!r}: must be a finite number", 2)
-    errors = CameraErrors(args.camera_tilt_deg, args.camera_rotation_deg, args.camera_k1, args.camera_scale_error)
+    errors = CameraErrors(args.camera_tilt_deg, args.camera_rotation_deg, args.camera_k1,
+                          args.camera_scale_error)
     try:
         config = apply_camera(config, errors, beads_mm=targets)
     except ValueError as exc:
@@ -133,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
               f"curvature noise {n.curvature_noise_rel:g}; "
               f"{'closed' if config.procedure.closed_loop else 'open'} loop", flush=True)
         cam = ("ideal camera" if errors.ideal else
-               f"camera tilted {errors.tilt_deg:g} deg, rotated {errors.rotation_deg:g} deg, k1 {errors.k1:g}, "
+               f"camera tilted {errors.tilt_deg:g} deg, rotated {errors.rotation_deg:g} deg, "
+               f"k1 {errors.k1:g}, "
                f"scale {errors.scale_error_pct:+g} %, illumination drift and flicker")
         print(f"emulated camera: {cam} (the controller calibrates it: camera calibration "
               f"{config.camera.calibration.kind}); beads at the targets, targets from {args.targets_from}",

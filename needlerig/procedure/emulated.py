@@ -175,10 +175,12 @@ def apply_camera(config: Any, errors: CameraErrors, *, beads_mm: Any = None,
     sim = config.sim
     camera = sim.camera
     if not errors.ideal:
-        camera = camera_with_errors(camera, errors.tilt_deg, errors.rotation_deg, errors.k1, errors.scale_error_pct,
-                                    illumination_drift=REALISTIC_ILLUMINATION_DRIFT, flicker=REALISTIC_FLICKER)
+        camera = camera_with_errors(camera, errors.tilt_deg, errors.rotation_deg, errors.k1,
+                                    errors.scale_error_pct, illumination_drift=REALISTIC_ILLUMINATION_DRIFT,
+                                    flicker=REALISTIC_FLICKER)
     if beads_mm is not None:
-        camera = replace(camera, show_targets=True, targets_mm=tuple((float(x), float(y)) for x, y in beads_mm))
+        camera = replace(camera, show_targets=True,
+                         targets_mm=tuple((float(x), float(y)) for x, y in beads_mm))
     config = config.with_sim(replace(sim, camera=camera))
     if calibrate and config.camera.board.poses:
         cam = config.camera
@@ -228,5 +230,6 @@ def run_on_emulator(config: Any, *, targets_mm: Any, transport: str = "pty",
         sim.stop()
 
 
-__all__ = ["CAMERA_SEED_OFFSET", "CameraErrors", "Disturbances", "apply_camera", "apply_disturbances", "HTTP_TIMEOUT_S", "HttpSimLink",
+__all__ = ["CAMERA_SEED_OFFSET", "CameraErrors", "Disturbances", "apply_camera", "apply_disturbances",
+           "HTTP_TIMEOUT_S", "HttpSimLink",
            "InProcessLink", "run_on_emulator", "sim_link", "start_on_emulator"]

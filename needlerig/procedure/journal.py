@@ -51,8 +51,8 @@ from needlerig.procedure.machine import Refusal, StateChange
 from needlerig.procedure.states import State
 
 __all__ = [
-    "CAMERA_NOTE", "EXECUTED_NOTE", "FINISH_NOTE", "INSERT_NOTE", "REFERENCE_NOTE", "Journal", "JournalContents", "Record",
-    "config_digest", "parse_journal", "read_journal",
+    "CAMERA_NOTE", "EXECUTED_NOTE", "FINISH_NOTE", "INSERT_NOTE", "REFERENCE_NOTE", "Journal",
+    "JournalContents", "Record", "config_digest", "parse_journal", "read_journal",
 ]
 
 

@@ -396,7 +396,8 @@ class Procedure:
         for k, t in enumerate(targets, start=1):
             m = self.reached.get(k)
             rows.append(TargetResult(k, (float(t[0]), float(t[1])), None if m is None else m.tip_mm,
-                                     None if m is None else m.true_tip_mm, _nearest(beads, t, TRUE_BEAD_MATCH_MM)))
+                                     None if m is None else m.true_tip_mm,
+                                     _nearest(beads, t, TRUE_BEAD_MATCH_MM)))
         damage = float(sum(s.length_mm or 0.0 for s in self.executed if s.op == "insert"))
         turns = sum(1 for s in self.executed if s.op == "rotate")
         plan = self.plan
@@ -407,7 +408,8 @@ class Procedure:
             phases=tuple(self.phase_times), state=self.machine.state.value,
             fault_reason=self.machine.fault_reason, entry_mm=None if plan is None else plan.entry_mm,
             true_entry_mm=self._placement_entry(), replans=self.replans,
-            camera=None if self.camera is None else {k: self.camera[k] for k in ("rms_px", "rms_mm", "poses")})
+            camera=(None if self.camera is None
+                    else {k: self.camera[k] for k in ("rms_px", "rms_mm", "poses")}))
 
     def _true_beads(self) -> list[tuple[float, float]]:
         """The emulated beads (truth, for the report only); empty on a real rig."""
@@ -869,11 +871,13 @@ class Procedure:
                 why = f"bead detection failed ({exc})"
         if seen is None:
             self._note("bead aim", target=target, stored_mm=list(stored), seen_mm=None, why=why)
-            self._say(f"  mid-course: P{target}'s bead not seen in the frame ({why}): aiming at the stored target")
+            self._say(f"  mid-course: P{target}'s bead not seen in the frame ({why}): "
+                      "aiming at the stored target")
             return stored
         shift = math.hypot(seen[0] - stored[0], seen[1] - stored[1])
         self._note("bead aim", target=target, stored_mm=list(stored), seen_mm=list(seen), shift_mm=shift)
-        self._say(f"  mid-course: P{target}'s bead seen at ({seen[0]:.2f}, {seen[1]:.2f}) mm in the same frame "
+        self._say(f"  mid-course: P{target}'s bead seen at ({seen[0]:.2f}, {seen[1]:.2f}) mm "
+                  "in the same frame "
                   f"({shift:.3f} mm from the stored target): aiming at it")
         return seen
 
@@ -1053,7 +1057,8 @@ class Procedure:
             found = self.sensing.port_line(model)
             line = {"offset_mm": found.offset_mm, "angle_deg": found.angle_deg, "x_ref_mm": found.x_ref_mm,
                     "rms_mm": found.rms_mm, "offset_sigma_mm": found.offset_sigma_mm, "points": found.points}
-            text = (f"port line: the phantom's edge at y {found.offset_mm:+.3f} mm (+- {found.offset_sigma_mm:.3f})"
+            text = (f"port line: the phantom's edge at y {found.offset_mm:+.3f} mm "
+                    f"(+- {found.offset_sigma_mm:.3f})"
                     f", {found.angle_deg:+.3f} deg from the board's x axis, rms {found.rms_mm:.3f} mm over "
                     f"{found.points} points")
             if board.correct_port_line:
@@ -1065,13 +1070,15 @@ class Procedure:
         path = self._camera_path()
         self.sensing.use_camera_model(model, path)
         self._board_views = {}
-        self.camera = {"rms_px": float(model.rms_px), "rms_mm": float(model.rms_mm), "poses": int(model.poses),
+        self.camera = {"rms_px": float(model.rms_px), "rms_mm": float(model.rms_mm),
+                       "poses": int(model.poses),
                        "file": None if path is None else str(path), "port_line": line,
                        "port_line_corrected": corrected,
                        "k1": float(model.dist[0]), "k2": float(model.dist[1])}
         self._note(CAMERA_NOTE, **self.camera)
-        self._say(f"calibrate camera: {model.poses} poses, reprojection rms {model.rms_px:.3f} px (worst pose "
-                  f"{worst.name} {worst.rms_px:.3f} px; limit {cal.max_rms_px:g} px), {model.rms_mm:.3f} mm on "
+        self._say(f"calibrate camera: {model.poses} poses, reprojection rms {model.rms_px:.3f} px "
+                  f"(worst pose {worst.name} {worst.rms_px:.3f} px; limit {cal.max_rms_px:g} px), "
+                  f"{model.rms_mm:.3f} mm on "
                   f"the phantom; lens k1 {model.dist[0]:+.4f} k2 {model.dist[1]:+.4f}; {text}; "
                   + (f"saved {path}" if path is not None else "not saved (no journal, out dir or file)"))
 

@@ -224,7 +224,8 @@ class Sensing:
         self.last_frame = frame
         cal = self.calibration
         det = detect_needle(frame, self.reference, cal.port_px(port_x_mm),
-                            into_tissue_px=cal.into_tissue_px(port_x_mm), params=DetectorParams(grey=self.GREY))
+                            into_tissue_px=cal.into_tissue_px(port_x_mm),
+                            params=DetectorParams(grey=self.GREY))
         track_mm = cal.px_to_mm(np.asarray(det.track_px, dtype=float))
         tip = cal.px_to_mm(np.asarray(det.tip_px, dtype=float))
         m = Measurement(kind, target, depth_mm, (float(tip[0]), float(tip[1])), int(len(track_mm)),

@@ -87,7 +87,8 @@ TRANSITIONS: tuple[TransitionSpec, ...] = (
     TransitionSpec("connect", (State.disconnected,), State.idle),
     TransitionSpec("setup", (State.idle,), State.ready),
     # the camera (lens + phantom plane) from the board poses: in place, the needle outside
-    TransitionSpec("calibrate_camera", _CAMERA_SOURCES, None, ("at_rest", "needle_outside", "board_configured"),
+    TransitionSpec("calibrate_camera", _CAMERA_SOURCES, None,
+                   ("at_rest", "needle_outside", "board_configured"),
                    action="calibrate_camera"),
     TransitionSpec("calibrate", (State.ready, State.calibrated, State.targeted, State.planned, State.done),
                    State.calibrating, ("at_rest", "camera_calibrated")),

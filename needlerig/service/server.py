@@ -979,13 +979,15 @@ class ControlServer:
                 self._run_trigger(conn, rid, name, lambda: self.service.trigger(name, **kwargs))
             elif request.cmd == "set_targets" and "targets_px" in request.args:
                 points = [tuple(t) for t in request.args["targets_px"]]
-                self._run_trigger(conn, rid, "set_targets", lambda: self._service_call("set_targets_px", points))
+                self._run_trigger(conn, rid, "set_targets",
+                                  lambda: self._service_call("set_targets_px", points))
             elif request.cmd == "set_targets":
                 targets = [tuple(t) for t in request.args["targets_mm"]]
                 self._run_trigger(conn, rid, "set_targets", lambda: self.service.set_targets(targets))
             elif request.cmd == "detect_targets":
                 if self._runner.busy is not None:
-                    raise ProtocolError(ErrorCode.NOT_ALLOWED, f"detect_targets: {self._runner.busy!r} is running "
+                    raise ProtocolError(ErrorCode.NOT_ALLOWED,
+                                        f"detect_targets: {self._runner.busy!r} is running "
                                         "(the camera is the phase's): wait for it")
                 beads = self._service_call("detect_targets")
                 conn.push(cp.ok_response({"beads": beads, "order": "x"}, rid))

@@ -26,7 +26,8 @@ from tests.hil.test_daemon_process import (
 pytestmark = pytest.mark.hil
 
 #: sim_firmware.config.camera_with_errors(camera) of sim.yaml's ideal camera: the realistic one
-REALISTIC_CAMERA = {"mm_per_px": 0.4265 * 1.015, "rotation_deg": 0.7, "tilt_x_deg": 2.0 * math.cos(math.pi / 6),
+REALISTIC_CAMERA = {"mm_per_px": 0.4265 * 1.015, "rotation_deg": 0.7,
+                    "tilt_x_deg": 2.0 * math.cos(math.pi / 6),
                     "tilt_y_deg": 2.0 * math.sin(math.pi / 6), "k1": -0.05, "illumination_drift": 0.03,
                     "flicker": 0.004}
 

@@ -88,7 +88,8 @@ def test_a_calibration_above_the_rms_limit_is_refused_with_the_figure(tmp_path: 
     try:
         proc.trigger("connect")
         proc.trigger("setup")
-        with pytest.raises(CalibrationRefused, match=r"reprojection RMS 0\.0\d\d px exceeds the limit 0\.010 px"):
+        with pytest.raises(CalibrationRefused,
+                           match=r"reprojection RMS 0\.0\d\d px exceeds the limit 0\.010 px"):
             proc.trigger("calibrate_camera")
         assert proc.state is State.ready and proc.next_trigger() == "calibrate_camera"
     finally:
@@ -154,12 +155,14 @@ def test_a_restart_reloads_the_measured_camera(tmp_path: Path) -> None:
         records = read_journal(path).records
         assert any(r.type == "note" and r.get("text") == CAMERA_NOTE for r in records)
         recovered = recover(records)
-        assert recovered.state is State.calibrated and recovered.camera["file"] == str(tmp_path / "camera.yaml")
+        assert recovered.state is State.calibrated
+        assert recovered.camera["file"] == str(tmp_path / "camera.yaml")
         restarted = Procedure(proc.config, clock=sim.clock, sim=sim, initial=recovered.state)
         try:
             restarted.restore(recovered, records)
             assert restarted.camera_status()["measured"]
-            assert restarted.calibration.px_to_mm([320.0, 240.0]) == pytest.approx(model.px_to_mm([320.0, 240.0]))
+            centre = [320.0, 240.0]
+            assert restarted.calibration.px_to_mm(centre) == pytest.approx(model.px_to_mm(centre))
             restarted.set_targets([tuple(b["mm"]) for b in restarted.detect_targets()])
             assert restarted.trigger("plan") is State.planned
         finally:

@@ -69,7 +69,8 @@ def test_the_error_is_from_the_true_bead_and_the_camera_is_reported() -> None:
     # the controller believed the target at (10, 20) (a bead it saw); the bead truly is at (10.1, 20)
     t = TargetResult(1, (10.0, 20.0), (10.0, 20.0), (10.1, 20.2), true_target_mm=(10.1, 20.0))
     assert t.error_mm == pytest.approx(0.2) and t.measured_error_mm == pytest.approx(0.0)
-    r = ProcedureReport(targets=(t,), closed_loop=True, radius_estimate_mm=60.0, tissue_damage_mm=1.0, turns=0,
+    r = ProcedureReport(targets=(t,), closed_loop=True, radius_estimate_mm=60.0, tissue_damage_mm=1.0,
+                        turns=0,
                         state="done", camera={"rms_px": 0.07, "rms_mm": 0.03, "poses": 7})
     d = r.to_json_dict()
     assert set(d) == JSON_KEYS and d["errors_mm"] == [pytest.approx(0.2)]

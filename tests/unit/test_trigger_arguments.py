@@ -22,9 +22,11 @@ from tests.unit.test_machine_fakes import FakePhases
     ("jog", {"axis": "insertion"}, "trigger 'jog' needs argument 'step'"),
     ("set_targets", {"targets_mm": [(1.0, 2.0, 3.0)]},
      "argument targets_mm=[(1.0, 2.0, 3.0)] must be a pairs"),
-    ("calibrate_camera", {"pose": "first"}, "trigger 'calibrate_camera': argument pose='first' must be a number"),
+    ("calibrate_camera", {"pose": "first"},
+     "trigger 'calibrate_camera': argument pose='first' must be a number"),
     ("calibrate_camera", {"pose": True}, "trigger 'calibrate_camera': argument pose=True must be a number"),
-    ("calibrate_camera", {"poses": 1}, "trigger 'calibrate_camera' takes no argument 'poses' (it takes: pose)"),
+    ("calibrate_camera", {"poses": 1},
+     "trigger 'calibrate_camera' takes no argument 'poses' (it takes: pose)"),
 ])
 def test_bad_arguments_are_named(trigger, kwargs, problem) -> None:
     assert problem in argument_problem(trigger, kwargs)
