@@ -449,14 +449,20 @@ class Procedure:
         found = rebuild(recovered, records, state=state, depth_mm=self._depth_now)
         camera = getattr(recovered, "camera", None)
         if camera is not None and camera.get("file"):
-            self.camera = dict(camera)
-            self.sensing.camera_file = Path(camera["file"])
-            self.sensing.load_calibration()
+            try:  # the measured camera of the journal's last calibrate_camera
+                self.sensing.camera_file = Path(camera["file"])
+                self.sensing.camera_model = None
+                self.sensing.load_calibration()
+                self.camera = dict(camera)
+            except (VisionError, OSError) as exc:
+                self.sensing.camera_file = None
+                self.last_error = f"the measured camera {camera['file']} could not be loaded: {exc}"
+                self._say(f"restore: {self.last_error}; fire calibrate_camera again")
         self.radius_mm = found.radius_mm
         self.measurements = found.measurements
         if found.plan is None and state in _HAS_TARGETS:
             self.targets_mm = found.targets_mm or (tuple(self.settings.targets_mm) or None)
-        if self.radius_mm is not None or recovered.plan:
+        if (self.radius_mm is not None or recovered.plan) and self._camera_known():
             self.sensing.load_calibration()
         if found.plan is None:
             return

@@ -167,5 +167,14 @@ def test_a_restart_reloads_the_measured_camera(tmp_path: Path) -> None:
             assert restarted.trigger("plan") is State.planned
         finally:
             restarted.close()
+        (tmp_path / "camera.yaml").unlink()  # lost: the restart says so and asks for a new calibration
+        again = Procedure(_with_calibration(proc.config, kind="board"), clock=sim.clock, sim=sim,
+                          initial=State.ready)
+        try:
+            again.restore(recover(records), records)
+            assert not again.camera_status()["measured"] and "could not be loaded" in again.last_error
+            assert again.next_trigger() == "calibrate_camera"
+        finally:
+            again.close()
     finally:
         sim.stop()
