@@ -114,3 +114,23 @@ def test_systemd_unit_runs_the_daemon_with_notify_and_sigterm() -> None:
     assert svc["RuntimeDirectory"] == "needlerig" and svc["UMask"] == "0077"
     assert cp["Install"]["WantedBy"] == "multi-user.target"
     assert "StartLimitBurst" in cp["Unit"]
+
+
+def test_menu_bead_choices() -> None:
+    from needlerig.clients.menu import _chosen_beads
+
+    beads = [(80.0, 40.0), (120.0, 60.0)]
+    assert _chosen_beads(["b"], beads) == ("targets", beads)
+    assert _chosen_beads(["b2", "B1"], beads) == ("targets", [beads[1], beads[0]])
+    assert _chosen_beads(["b3"], beads) == ("error", "no bead 'b3': choose b1..b2 or b for all")
+    assert _chosen_beads(["b"], [])[0] == "error"
+    assert _chosen_beads(["80,40"], beads) is None  # mm pairs are not a bead choice
+
+
+def test_format_status_shows_the_camera() -> None:
+    measured = format_status({"state": "ready", "camera": {"measured": True, "poses": 7, "rms_px": 0.072,
+                                                           "rms_mm": 0.034}})
+    assert "camera: measured (7 board poses, rms 0.072 px, 0.034 mm)" in measured
+    warned = format_status({"state": "ready", "camera": {"measured": False, "kind": "scale",
+                                                         "warning": "kind scale ... not measured"}})
+    assert "camera: WARNING kind scale ... not measured" in warned
