@@ -39,6 +39,19 @@ camera:
   calibration:             # a checkerboard photo on the phantom plane, or kind: file / points / scale
     kind: file
     file: /etc/needlerig/camera_calibration.yaml   # written by `needlerig vision calibrate`
+  # Measured by the procedure instead (recommended: the lens and the tilt are estimated; kinds
+  # file/points/scale are used as the operator's choice, with a warning that they were not measured):
+  #   calibration: {kind: board, file: /var/lib/needlerig/camera.yaml, max_rms_px: 0.5}
+  #   board:                 # lay it at each pose and fire `calibrate_camera pose=N`, then
+  #     inner_corners: [9, 6]  # take it away and fire `calibrate_camera` to compute
+  #     square_mm: 10.0
+  #     phantom_pose: 0      # flat on the phantom, its corner (0, 0) at (x_mm, y_mm): the tissue frame
+  #     poses:
+  #       - {x_mm: 70.0, y_mm: 20.0, angle_deg: 0.0}
+  #       - {x_mm: 20.0, y_mm: 15.0, z_mm: 5.0, tilt_x_deg: 25.0}
+  #       - {x_mm: 150.0, y_mm: 15.0, z_mm: 5.0, tilt_y_deg: -25.0}
+  #       - {x_mm: 20.0, y_mm: 85.0, z_mm: 5.0, tilt_y_deg: 25.0}
+  #       - {x_mm: 150.0, y_mm: 85.0, z_mm: 5.0, tilt_x_deg: -25.0}
 procedure:
   closed_loop: true
   nominal_radius_mm: 60.0
