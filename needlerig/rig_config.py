@@ -239,14 +239,17 @@ class BoardSection:
     """The calibration checkerboard: ``inner_corners`` (columns, rows), ``square_mm``, the
     ``poses`` the operator lays it at in turn (at least 3 for the lens), and which one
     (``phantom_pose``, 0-based index) lies flat on the phantom with its placement confirmed:
-    the tissue frame is taken from it. ``correct_port_line``: move the frame so that the
-    phantom's edge found in the image is y = 0 (else only report where it lies)."""
+    the tissue frame is taken from it. ``port_line_tolerance_mm``: the confirmed placement
+    is trusted while the phantom's edge found in the image lies within this of y = 0 over the
+    phantom's width (the edge is then only reported: the edge detector's own bias, ~0.2 mm on
+    the emulated camera, is larger than a placement's error on the emulator); an edge farther
+    off moves the tissue frame onto it (a board placed off), with a warning."""
 
     inner_corners: tuple[int, int] = (9, 6)
     square_mm: float = 10.0
     poses: tuple[BoardPose, ...] = ()
     phantom_pose: int = 0
-    correct_port_line: bool = True
+    port_line_tolerance_mm: float = 0.5
 
     def __post_init__(self) -> None:
         cols, rows = self.inner_corners
@@ -255,6 +258,8 @@ class BoardSection:
                              f"got {list(self.inner_corners)}")
         if not (math.isfinite(self.square_mm) and self.square_mm > 0):
             raise ValueError(f"square_mm must be > 0, got {self.square_mm}")
+        if not (math.isfinite(self.port_line_tolerance_mm) and self.port_line_tolerance_mm >= 0):
+            raise ValueError(f"port_line_tolerance_mm must be >= 0, got {self.port_line_tolerance_mm}")
         if self.poses:
             if len(self.poses) < 3:
                 raise ValueError(f"poses: the lens needs at least 3 board poses, got {len(self.poses)}")

@@ -131,6 +131,7 @@ camera:
     inner_corners: [9, 6]
     square_mm: 10.0
     phantom_pose: 0        # index of the pose lying flat on the phantom (the tissue frame)
+    port_line_tolerance_mm: 0.5  # the phantom edge found farther than this from y = 0 moves the frame
     poses:                 # the emulator places each (POST /board); a real operator confirms each
       - {x_mm: 70.0, y_mm: 20.0, angle_deg: 0.0}
       - {x_mm: 20.0, y_mm: 15.0, z_mm: 5.0, tilt_x_deg: 25.0}

@@ -1067,10 +1067,18 @@ class Procedure:
                     f"(+- {found.offset_sigma_mm:.3f})"
                     f", {found.angle_deg:+.3f} deg from the board's x axis, rms {found.rms_mm:.3f} mm over "
                     f"{found.points} points")
-            if board.correct_port_line:
+            ph = self.settings.phantom
+            off_mm = max(abs(found.y_at(x)) for x in (ph.xmin_mm, ph.xmax_mm))
+            line["max_offset_mm"] = off_mm
+            if off_mm > board.port_line_tolerance_mm:
                 model = found.corrected(model)
                 corrected = True
-                text += "; tissue frame moved onto it"
+                text += (f"; WARNING: up to {off_mm:.2f} mm off the board's y = 0 (tolerance "
+                         f"{board.port_line_tolerance_mm:g} mm): the board was placed off? tissue frame "
+                         "moved onto the edge")
+            else:
+                text += (f"; within {board.port_line_tolerance_mm:g} mm of the board's y = 0 over the "
+                         "phantom: the confirmed placement is kept")
         except VisionError as exc:
             text = f"port line: not found ({exc}); the tissue frame stays the board's"
         path = self._camera_path()
