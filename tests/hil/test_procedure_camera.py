@@ -7,6 +7,7 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from needlerig.errors import BoardNotFound, CalibrationRefused, GuardRefused
@@ -177,4 +178,37 @@ def test_a_restart_reloads_the_measured_camera(tmp_path: Path) -> None:
         finally:
             again.close()
     finally:
+        sim.stop()
+
+
+def test_a_board_placed_off_is_caught_by_the_phantom_edge(tmp_path: Path) -> None:
+    """The operator confirms the phantom pose but lays the board 1.2 mm deeper: the edge found in the
+    image is 1.2 mm off the board's y = 0, beyond the tolerance, so the frame moves onto the edge."""
+    config = camera_config(BEAD_SETS[0])
+    phantom = config.camera.board.phantom_pose
+    lines: list[str] = []
+    proc, sim = start_on_emulator(config, transport="inprocess", progress=lines.append)
+    real_place = proc.sim.place_board
+
+    def misplaced(pose):
+        if pose is not None and pose == config.camera.board.poses[phantom].to_dict():
+            pose = {**pose, "y_mm": pose["y_mm"] + 1.2}
+        return real_place(pose)
+
+    proc.sim.place_board = misplaced
+    try:
+        proc.trigger("connect")
+        proc.trigger("setup")
+        proc.trigger("calibrate_camera")
+        line = proc.camera_status()["port_line"]
+        assert line["offset_mm"] == pytest.approx(-1.2, abs=0.3)
+        assert proc.camera_status()["port_line_corrected"]
+        assert any("WARNING" in t and "placed off" in t for t in lines)
+        # the corrected frame: the true phantom edge (y = 0) maps to y ~ 0 (within the edge detector's bias)
+        cam = sim.camera
+        for x in (60.0, 130.0, 200.0):
+            y = proc.calibration.px_to_mm(cam.mm_to_px(np.array([x, 0.0])))[1]
+            assert abs(y) < 0.3, (x, y)
+    finally:
+        proc.close()
         sim.stop()
