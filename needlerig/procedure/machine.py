@@ -172,6 +172,9 @@ class Phases(Protocol):
 
     def set_obstacles_now(self, firing: Firing) -> None:
         """Take ``kwargs['obstacles']`` (and ``clearance_mm``) for every later plan."""
+    def calibrate_camera(self, firing: Firing) -> None:
+        """Capture the board pose ``firing.kwargs['pose']`` (or all of them) and, once every pose
+        is in, calibrate the camera (lens + phantom plane); the state does not change."""
 
     # --- guards ---
     def at_rest(self, firing: Firing) -> bool:
@@ -179,6 +182,16 @@ class Phases(Protocol):
 
     def radius_calibrated(self, firing: Firing) -> bool:
         """A radius of curvature has been measured."""
+
+    def needle_outside(self, firing: Firing) -> bool:
+        """The needle is outside the tissue (insertion depth at the port)."""
+
+    def board_configured(self, firing: Firing) -> bool:
+        """Calibration board poses are configured (camera.board.poses)."""
+
+    def camera_calibrated(self, firing: Firing) -> bool:
+        """The camera's px -> mm mapping is known: measured (calibration kind board) or the
+        operator's configured choice."""
 
     def targets_valid(self, firing: Firing) -> bool:
         """The targets (``kwargs['targets_mm']`` for set_targets, else the stored ones) are valid."""

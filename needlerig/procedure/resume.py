@@ -25,7 +25,14 @@ from needlerig.errors import JournalError
 from needlerig.planner import Plan, Step
 from needlerig.planner.plan import Bevel
 from needlerig.procedure.closed_loop import BodyEstimate
-from needlerig.procedure.journal import EXECUTED_NOTE, FINISH_NOTE, INSERT_NOTE, REFERENCE_NOTE, Record
+from needlerig.procedure.journal import (
+    CAMERA_NOTE,
+    EXECUTED_NOTE,
+    FINISH_NOTE,
+    INSERT_NOTE,
+    REFERENCE_NOTE,
+    Record,
+)
 from needlerig.procedure.motion import Segment
 from needlerig.procedure.rig import INSERTION
 from needlerig.procedure.sensing import Measurement
@@ -82,6 +89,7 @@ class RecoveredState:
     #: the last set_obstacles' obstacles (file form) and clearance (None: the configured ones)
     obstacles: tuple[Mapping[str, Any], ...] | None = None
     clearance_mm: float | None = None
+    camera: Mapping[str, Any] | None = None  # the last measured camera calibration (CAMERA_NOTE's fields)
 
     @property
     def unconfirmed_axes(self) -> tuple[str, ...]:
@@ -113,6 +121,7 @@ def recover(records: Iterable[Record]) -> RecoveredState:
     measured_radius: float | None = None  # of the calibration in progress
     obstacles: tuple[Mapping[str, Any], ...] | None = None
     clearance: float | None = None
+    camera: Mapping[str, Any] | None = None
     for r in records:
         last_seq = r.seq
         kind = r.type
@@ -148,6 +157,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                 radius = measured_radius  # an interrupted calibration's radius is not taken
         elif kind == "note" and r.get("text") == REFERENCE_NOTE:
             reference_saved = True
+        elif kind == "note" and r.get("text") == CAMERA_NOTE:
+            camera = types.MappingProxyType({k: v for k, v in r.fields.items() if k != "text"})
         elif kind == "fault":
             if state is not State.fault:
                 previous, state = state, State.fault
@@ -187,7 +198,7 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                           step_in_progress=in_progress, measurements=tuple(measurements),
                           axes_moved_in_state=tuple(moved), last_seq=last_seq, targets_mm=targets,
                           reference_saved=reference_saved, radius_mm=radius, obstacles=obstacles,
-                          clearance_mm=clearance)
+                          clearance_mm=clearance, camera=camera)
 
 
 

@@ -14,6 +14,11 @@ Requests (unknown keys are errors, like typos in a config)::
     {"cmd": "set_targets", "targets_mm": [[x, y], ...]}  -> result: status after set_targets
     {"cmd": "set_obstacles", "obstacles": [{"circle": [x, y, r]} | {"polygon": [[x, y], ...]}, ...],
      "clearance_mm": c}                       -> result: status after set_obstacles (clearance optional)
+    {"cmd": "set_targets", "targets_px": [[u, v], ...]}  -> the same with image positions (px): the
+                                              service converts them through its camera model
+    {"cmd": "detect_targets"}                 -> result: {"beads": [{"px": [u, v], "mm": [x, y],
+                                              "radius_px", "visible"}, ...] (inside the phantom, in
+                                              the order of tissue x), "order": "x"}
     {"cmd": "abort"}                          -> result: status after the abort
     {"cmd": "subscribe"}                      -> result: status; then event lines follow
     {"cmd": "auth", "token": ".."}            -> only on the loopback TCP listener, first line
@@ -88,8 +93,9 @@ COMMANDS: dict[str, dict[str, bool]] = {
     "status": {},
     "triggers": {},
     "trigger": {"name": True, "args": False},
-    "set_targets": {"targets_mm": True},
+    "set_targets": {"targets_mm": False, "targets_px": False},  # exactly one of the two
     "set_obstacles": {"obstacles": True, "clearance_mm": False},
+    "detect_targets": {},
     "abort": {},
     "subscribe": {},
     "auth": {"token": True},
@@ -111,7 +117,7 @@ class Request:
         if self.id is not None:
             out["id"] = self.id
         for k, v in self.args.items():
-            out[k] = [list(t) for t in v] if k == "targets_mm" else v
+            out[k] = [list(t) for t in v] if k in ("targets_mm", "targets_px") else v
         return out
 
     def to_line(self) -> bytes:
@@ -191,17 +197,19 @@ def check_obstacles(value: Any) -> list[dict[str, Any]]:
     return out
 
 
-def check_targets(value: Any) -> tuple[tuple[float, float], ...]:
-    """``[[x_mm, y_mm], ...]`` (1..MAX_TARGETS finite pairs) -> tuple of float pairs; ProtocolError
-    otherwise."""
+def check_targets(value: Any, name: str = "targets_mm") -> tuple[tuple[float, float], ...]:
+    """``[[x_mm, y_mm], ...]`` (1..MAX_TARGETS finite pairs; ``name`` "targets_px": [u, v] image
+    positions) -> tuple of float pairs; ProtocolError otherwise."""
+    unit = "px" if name == "targets_px" else "mm"
+    xy = "[u, v]" if unit == "px" else "[x_mm, y_mm]"
     if not isinstance(value, list) or not 1 <= len(value) <= MAX_TARGETS:
         raise ProtocolError(ErrorCode.BAD_REQUEST,
-                            f"'targets_mm' must be a list of 1 to {MAX_TARGETS} [x_mm, y_mm] pairs")
+                            f"{name!r} must be a list of 1 to {MAX_TARGETS} {xy} pairs")
     out = []
     for i, pair in enumerate(value):
         if not (isinstance(pair, list) and len(pair) == 2 and all(_is_number(c) for c in pair)):
             raise ProtocolError(ErrorCode.BAD_REQUEST,
-                                f"'targets_mm'[{i}] must be [x_mm, y_mm] with finite numbers, "
+                                f"{name!r}[{i}] must be {xy} with finite numbers, "
                                 f"got {_short(pair)}")
         out.append((float(pair[0]), float(pair[1])))
     return tuple(out)
@@ -261,7 +269,11 @@ def parse_request(line: bytes | str) -> Request:
                 raise ProtocolError(ErrorCode.BAD_REQUEST, f"'args' has more than {MAX_TRIGGER_ARGS} entries")
             args["args"] = {_check_name(k, "argument name"): _check_arg_value(k, v) for k, v in extra.items()}
         elif cmd == "set_targets":
-            args["targets_mm"] = check_targets(obj["targets_mm"])
+            given = [k for k in ("targets_mm", "targets_px") if k in obj]
+            if len(given) != 1:
+                raise ProtocolError(ErrorCode.BAD_REQUEST,
+                                    "set_targets: give exactly one of 'targets_mm' and 'targets_px'")
+            args[given[0]] = check_targets(obj[given[0]], given[0])
         elif cmd == "set_obstacles":
             args["obstacles"] = check_obstacles(obj["obstacles"])
             if "clearance_mm" in obj:
