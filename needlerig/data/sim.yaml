@@ -159,7 +159,8 @@ camera:
 #     kind: scale
 #     mm_per_px: 0.4265
 #     origin_px: [20.0, 40.0]
-#     # or kind board, measured from the board poses of the block above
+#     max_rms_px: 0.5
+#     # or kind board, measured from the board poses of the block above (copy board: too)
 # ---- camera for a daemon in its own process (end) ----
 procedure:
   closed_loop: true
