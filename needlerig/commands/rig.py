@@ -109,10 +109,11 @@ class EmulatedRig:
         if not self.sim_yaml.exists():
             import yaml
 
-            sim = _package_sim()["sim"]
-            sim["camera"]["show_targets"] = False  # the page draws the procedure's targets
-            self.sim_yaml.write_text("# The emulated world of `needlerig rig --emulated` (edit freely).\n"
-                                     + yaml.safe_dump({"sim": sim}, sort_keys=False))
+            self.sim_yaml.write_text("# The emulated world of `needlerig rig --emulated` (edit freely): the\n"
+                                     "# demo's realistic camera (tilt, rotation, lens, scale error, light\n"
+                                     "# drift and flicker), which the daemon measures with the board, and\n"
+                                     "# beads at the paper's Example 1 targets.\n"
+                                     + yaml.safe_dump({"sim": _realistic_sim()}, sort_keys=False))
         if not self.token_path.exists():
             fd = os.open(self.token_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
             with os.fdopen(fd, "w") as f:
@@ -125,10 +126,13 @@ class EmulatedRig:
         import yaml
 
         data = {k: v for k, v in _package_sim().items() if k != "sim"}
-        cal = data["camera"]["calibration"]
+        # measured by calibrate_camera from the board poses (the projection is the emulator's alone)
+        cal = {"kind": "board", "file": "camera.yaml",
+               "max_rms_px": data["camera"]["calibration"]["max_rms_px"]}
+        board = data["camera"]["board"]
         data["bus"]["port"] = self.pty
         data["camera"] = {"source": "url", "url": f"{self.camera}/snapshot.png", "place_url": self.camera,
-                          "timeout_s": 2.0, "calibration": cal}
+                          "timeout_s": 2.0, "calibration": cal, "board": board}
         data["journal"] = {"path": "journal.jsonl"}  # relative: resolved against this file's directory
         data["control"] = {"socket_path": "ctl.sock", "mode": "0600", "token": self.token()}
         data["view"] = {"http": f"127.0.0.1:{page_port}"}
@@ -266,6 +270,18 @@ def _package_sim() -> dict[str, Any]:
     import yaml
 
     return yaml.safe_load((Path(__file__).resolve().parents[1] / "data" / "sim.yaml").read_text())
+
+
+def _realistic_sim() -> dict[str, Any]:
+    """The package's ``sim:`` section with the demo's realistic camera and beads at the targets."""
+    from needlerig.jsonable import to_jsonable
+    from needlerig.procedure.emulated import CameraErrors, apply_camera
+    from needlerig.rig_config import rig_config_from_mapping
+
+    package = _package_sim()
+    config = rig_config_from_mapping(package)
+    config = apply_camera(config, CameraErrors(), beads_mm=config.procedure.targets_mm, calibrate=False)
+    return to_jsonable(config.sim)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -499,6 +499,10 @@ class ViewServer:
                            tuple(proc.obstacles), proc.clearance_mm)
 
     def _config_calibration(self) -> Any:
+        """The config's own px -> mm mapping for the overlay before the procedure has one; None when
+        the config's camera must be measured first (kind board): the frame is shown bare."""
+        if self.config.camera.calibration.kind == "board":
+            return None
         if self._calibration is None:
             from needlerig.clock import MonotonicClock
             from needlerig.procedure.sensing import Sensing

@@ -118,8 +118,10 @@ def test_the_page_shows_fires_aborts_and_renders(browser, short_dir: Path) -> No
         button("setup").click()
         _wait(lambda: state() == "ready", what="ready after the setup button")
 
-        # an insertion (calibrate), aborted from the page: the drives stop
-        _wait(lambda: button("calibrate"), what="the calibrate button").click()
+        # the camera measured from the board (the emulated rig's realistic camera), from its button
+        _wait(lambda: button("calibrate_camera"), what="the calibrate_camera button").click()
+        # an insertion (calibrate: allowed once the camera is measured), aborted from the page
+        _wait(lambda: button("calibrate"), timeout_s=60.0, what="the calibrate button").click()
         depth = lambda: browser.find_element(By.ID, "depth").text  # noqa: E731
         _wait(lambda: state() == "calibrating" and depth() not in ("-", "") and float(depth()) > 3.0,
               what="an insertion under way")
