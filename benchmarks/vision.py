@@ -96,17 +96,7 @@ def sim_camera_errors(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | Non
     except ImportError:
         return None
 
-    class StubAxis:
-        usteps = 0.0
-
-        def physical_usteps(self, t=None):
-            return self.usteps
-
-        def physical_speed(self, t=None):
-            return 0.0
-
-        def breakpoints(self, t0, t1):
-            return []
+    from tests.support.still_axis import StillAxis as StubAxis
 
     rng = np.random.default_rng(5)
     along, across, rad = [], [], []

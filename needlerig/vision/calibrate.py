@@ -56,8 +56,40 @@ def _apply(h: np.ndarray, points: Any) -> np.ndarray:
     return out[0] if single else out.reshape(p.shape)
 
 
+class PlaneMapping:
+    """What every px <-> tissue-mm mapping offers on top of its ``px_to_mm`` / ``mm_to_px`` (this
+    module's CameraCalibration and vision.lens.CameraModel)."""
+
+    def px_to_mm(self, points_px: Any) -> np.ndarray:  # pragma: no cover - each mapping has its own
+        raise NotImplementedError
+
+    def mm_to_px(self, points_mm: Any) -> np.ndarray:  # pragma: no cover - each mapping has its own
+        raise NotImplementedError
+
+    def mm_per_px_at(self, point_px: Any) -> float:
+        """Local scale (mm per px, geometric mean of the two axes) at an image point."""
+        u, v = (float(c) for c in np.asarray(point_px, dtype=float).reshape(2))
+        e = 0.5
+        j = np.column_stack([(self.px_to_mm([u + e, v]) - self.px_to_mm([u - e, v])) / (2 * e),
+                             (self.px_to_mm([u, v + e]) - self.px_to_mm([u, v - e])) / (2 * e)])
+        return float(math.sqrt(abs(np.linalg.det(j))))
+
+    def port_px(self, x_mm: float) -> tuple[float, float]:
+        """Image position of the port at tissue (x_mm, 0)."""
+        u, v = self.mm_to_px([x_mm, 0.0])
+        return float(u), float(v)
+
+    def into_tissue_px(self, x_mm: float) -> tuple[float, float]:
+        """Unit image direction of tissue +y (into the tissue) at the port (x_mm, 0)."""
+        a = self.mm_to_px([x_mm, 0.0])
+        b = self.mm_to_px([x_mm, 1.0])
+        d = b - a
+        n = float(np.hypot(*d))
+        return float(d[0] / n), float(d[1] / n)
+
+
 @dataclass(frozen=True)
-class CameraCalibration:
+class CameraCalibration(PlaneMapping):
     """px <-> tissue-mm mapping with ``[x_mm, y_mm, 1] ~ px_to_mm_h @ [u, v, 1]``.
 
     ``residual_px`` / ``residual_mm`` are the RMS errors over the calibration points (0 for
@@ -90,27 +122,6 @@ class CameraCalibration:
     def mm_to_px(self, points_mm: Any) -> np.ndarray:
         """Tissue mm (2,) or (..., 2) -> image px, same shape."""
         return _apply(self.h_mm_to_px, points_mm)
-
-    def mm_per_px_at(self, point_px: Any) -> float:
-        """Local scale (mm per px, geometric mean of the two axes) at an image point."""
-        u, v = (float(c) for c in np.asarray(point_px, dtype=float).reshape(2))
-        e = 0.5
-        j = np.column_stack([(self.px_to_mm([u + e, v]) - self.px_to_mm([u - e, v])) / (2 * e),
-                             (self.px_to_mm([u, v + e]) - self.px_to_mm([u, v - e])) / (2 * e)])
-        return float(math.sqrt(abs(np.linalg.det(j))))
-
-    def port_px(self, x_mm: float) -> tuple[float, float]:
-        """Image position of the port at tissue (x_mm, 0)."""
-        u, v = self.mm_to_px([x_mm, 0.0])
-        return float(u), float(v)
-
-    def into_tissue_px(self, x_mm: float) -> tuple[float, float]:
-        """Unit image direction of tissue +y (into the tissue) at the port (x_mm, 0)."""
-        a = self.mm_to_px([x_mm, 0.0])
-        b = self.mm_to_px([x_mm, 1.0])
-        d = b - a
-        n = float(np.hypot(*d))
-        return float(d[0] / n), float(d[1] / n)
 
     # -- construction -------------------------------------------------------------------
     @classmethod

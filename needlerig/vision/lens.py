@@ -47,7 +47,7 @@ import numpy as np
 import yaml
 
 from needlerig.errors import BoardNotFound, CalibrationRefused, VisionError
-from needlerig.vision.calibrate import Matrix3, _apply, _as_matrix3, _rms
+from needlerig.vision.calibrate import Matrix3, PlaneMapping, _apply, _as_matrix3, _rms
 from needlerig.vision.needle import to_gray
 
 INNER_CORNERS = (9, 6)
@@ -157,7 +157,7 @@ def _distort_normalised(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class CameraModel:
+class CameraModel(PlaneMapping):
     """Image px <-> tissue mm through the lens and the phantom plane.
 
     ``camera_matrix`` K, ``dist`` (k1, k2, p1, p2, k3) in OpenCV's model; ``undist_to_mm_h``
@@ -251,25 +251,6 @@ class CameraModel:
         """Tissue mm on the phantom plane (2,) or (..., 2) -> image px (with the distortion)."""
         und = _apply(np.linalg.inv(np.array(self.undist_to_mm_h)), np.asarray(points_mm, dtype=float))
         return self.distort_px(und)
-
-    def mm_per_px_at(self, point_px: Any) -> float:
-        """Local scale (mm per px, geometric mean of the two axes) at an image point."""
-        u, v = (float(c) for c in np.asarray(point_px, dtype=float).reshape(2))
-        e = 0.5
-        j = np.column_stack([(self.px_to_mm([u + e, v]) - self.px_to_mm([u - e, v])) / (2 * e),
-                             (self.px_to_mm([u, v + e]) - self.px_to_mm([u, v - e])) / (2 * e)])
-        return float(math.sqrt(abs(np.linalg.det(j))))
-
-    def port_px(self, x_mm: float) -> tuple[float, float]:
-        """Image position of the port at tissue (x_mm, 0)."""
-        u, v = self.mm_to_px([x_mm, 0.0])
-        return float(u), float(v)
-
-    def into_tissue_px(self, x_mm: float) -> tuple[float, float]:
-        """Unit image direction of tissue +y (into the tissue) at the port (x_mm, 0)."""
-        d = self.mm_to_px([x_mm, 1.0]) - self.mm_to_px([x_mm, 0.0])
-        n = float(np.hypot(*d))
-        return float(d[0] / n), float(d[1] / n)
 
     # -- images -------------------------------------------------------------------------
     def undistort(self, image: np.ndarray) -> np.ndarray:

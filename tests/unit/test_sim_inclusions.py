@@ -13,22 +13,9 @@ from needlerig.errors import ConfigError
 from needlerig.sim_firmware.config import NeedleConfig, sim_config_from_mapping
 from needlerig.sim_firmware.needle import NeedleSim, inclusion_distance_mm
 from needlerig.tissue import ObstacleConfig, PhantomConfig
+from tests.support.still_axis import StillAxis
 
-
-class _Axis:
-    """An axis whose shaft position is set by the test (no ramps)."""
-
-    def __init__(self) -> None:
-        self.usteps = 0.0
-
-    def physical_usteps(self, t: float | None = None) -> float:
-        return self.usteps
-
-    def physical_speed(self, t: float | None = None) -> float:
-        return 0.0
-
-    def breakpoints(self, t0: float, t1: float) -> list[float]:
-        return []
+_Axis = StillAxis
 
 
 def _needle(inclusions, radius_mm=60.0):

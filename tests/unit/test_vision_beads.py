@@ -110,18 +110,7 @@ def test_beads_in_the_emulators_frames(realistic):
     from needlerig.clock import FakeClock
     from needlerig.sim_firmware.config import CameraConfig, NeedleConfig, PhantomConfig, camera_with_errors
     from needlerig.sim_firmware.needle import NeedleSim
-
-    class Still:
-        usteps = 0.0
-
-        def physical_usteps(self, t=None):
-            return self.usteps
-
-        def physical_speed(self, t=None):
-            return 0.0
-
-        def breakpoints(self, t0, t1):
-            return []
+    from tests.support.still_axis import StillAxis as Still
 
     targets = ((60.0, 40.0), (110.0, 90.0), (170.0, 60.0), (220.0, 130.0))
     cfg = NeedleConfig(curvature_noise_rel=0.0, placement_sigma_x_mm=0.0, placement_sigma_angle_deg=0.0)

@@ -12,22 +12,9 @@ from needlerig.vision import CameraCalibration, NeedleDetector, SimulatedSource,
 sim_camera = pytest.importorskip("needlerig.sim_firmware.camera")
 from needlerig.sim_firmware.config import CameraConfig, NeedleConfig, PhantomConfig  # noqa: E402
 from needlerig.sim_firmware.needle import NeedleSim  # noqa: E402
+from tests.support.still_axis import StillAxis
 
-
-class StubAxis:
-    """An axis standing still at ``usteps`` (what NeedleSim reads from a motor)."""
-
-    def __init__(self) -> None:
-        self.usteps = 0.0
-
-    def physical_usteps(self, t=None):
-        return self.usteps
-
-    def physical_speed(self, t=None):
-        return 0.0
-
-    def breakpoints(self, t0, t1):
-        return []
+StubAxis = StillAxis
 
 
 def make_rig(radius_mm, angle_deg, x_mm, rotation_deg=0.0, noise=2.0):
