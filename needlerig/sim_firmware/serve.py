@@ -270,7 +270,10 @@ class SimRig:
         return self._camera
 
     def serve_camera(self, host: str = "127.0.0.1", port: int = 0) -> str:
-        """Start the loopback HTTP camera server; returns its base URL."""
+        """Start the loopback HTTP camera server; returns its base URL. The camera is built first:
+        building it (the background, the beads) takes a fraction of a second under the rig's
+        lock, which must not happen on a first snapshot while a controller talks on the bus."""
+        _ = self.camera
         server = ThreadingHTTPServer((host, port), _make_handler(self))
         server.daemon_threads = True
         self._spawn(server.serve_forever, "sim-camera-http")

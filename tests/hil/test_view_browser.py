@@ -109,19 +109,36 @@ def test_the_page_shows_fires_aborts_and_renders(browser, short_dir: Path) -> No
             found = browser.find_elements(By.CSS_SELECTOR, f'#triggers button[data-trigger="{name}"]')
             return found[0] if found else None
 
-        _wait(lambda: button("setup"), what="the setup button").click()
+        def click(name: str, timeout_s: float = 30.0) -> None:
+            """Click the trigger's button (the list is redrawn on every pushed update: a button
+            found just before a redraw is stale, so find it again)."""
+            from selenium.common.exceptions import StaleElementReferenceException
+
+            def attempt():
+                b = button(name)
+                if b is None:
+                    return None
+                try:
+                    b.click()
+                except StaleElementReferenceException:
+                    return None
+                return True
+
+            _wait(attempt, timeout_s=timeout_s, what=f"a click on the {name} button")
+
+        click("setup")
         _wait(lambda: "token" in browser.find_element(By.ID, "message").text, what="the token refusal")
         assert state() == "idle"
         token = (rig_dir / "token").read_text().strip()
         box = browser.find_element(By.ID, "token")
         box.send_keys(token)
-        button("setup").click()
+        click("setup")
         _wait(lambda: state() == "ready", what="ready after the setup button")
 
         # the camera measured from the board (the emulated rig's realistic camera), from its button
-        _wait(lambda: button("calibrate_camera"), what="the calibrate_camera button").click()
+        click("calibrate_camera")
         # an insertion (calibrate: allowed once the camera is measured), aborted from the page
-        _wait(lambda: button("calibrate"), timeout_s=60.0, what="the calibrate button").click()
+        click("calibrate", timeout_s=60.0)
         depth = lambda: browser.find_element(By.ID, "depth").text  # noqa: E731
         _wait(lambda: state() == "calibrating" and depth() not in ("-", "") and float(depth()) > 3.0,
               what="an insertion under way")
