@@ -53,12 +53,15 @@ def open_rs485_port(port: str, options: RS485Options, *, baudrate: int, timeout_
     if "://" in port:
         raise PortError(f"RS-485 direction control (bus.rs485, --rs485): {port!r} is a URL, not a serial "
                         "device: the gateway or emulator behind it switches the line's direction itself")
-    kernel_problem = software_problem = None
-    if options.mode in ("auto", "kernel"):
+    def open_with(cls: Any) -> Any:
         try:
-            ser = serial_class(port, baudrate=baudrate, timeout=timeout_s)
+            return cls(port, baudrate=baudrate, timeout=timeout_s)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise PortError(f"cannot open serial port {port!r}: {_why(exc)}") from None
+
+    kernel_problem = software_problem = None
+    if options.mode in ("auto", "kernel"):
+        ser = open_with(serial_class)
         try:
             ser.rs485_mode = options.settings()
             ser.rs485_kind = "kernel"
@@ -69,10 +72,7 @@ def open_rs485_port(port: str, options: RS485Options, *, baudrate: int, timeout_
         if options.mode == "kernel":
             raise PortError(f"serial port {port!r}: the driver has no kernel RS-485 mode ({kernel_problem}); "
                             "use bus.rs485.mode software (RTS toggled by pyserial)")
-    try:
-        ser = rs485_class(port, baudrate=baudrate, timeout=timeout_s)
-    except (serial.SerialException, OSError, ValueError) as exc:
-        raise PortError(f"cannot open serial port {port!r}: {_why(exc)}") from None
+    ser = open_with(rs485_class)
     try:
         ser.rts = options.rts_level_for_rx  # the line must be settable, and idle in receive
         ser.rs485_mode = options.settings()

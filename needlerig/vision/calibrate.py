@@ -57,14 +57,12 @@ def _apply(h: np.ndarray, points: Any) -> np.ndarray:
 
 
 class PlaneMapping:
-    """What every px <-> tissue-mm mapping offers on top of its ``px_to_mm`` / ``mm_to_px`` (this
-    module's CameraCalibration and vision.lens.CameraModel)."""
+    """What every px <-> tissue-mm mapping (this module's CameraCalibration, vision.lens.CameraModel)
+    offers on top of the ``px_to_mm``, ``mm_to_px`` and ``to_dict`` each defines."""
 
-    def px_to_mm(self, points_px: Any) -> np.ndarray:  # pragma: no cover - each mapping has its own
-        raise NotImplementedError
-
-    def mm_to_px(self, points_mm: Any) -> np.ndarray:  # pragma: no cover - each mapping has its own
-        raise NotImplementedError
+    def save_yaml(self, path: str | Path) -> None:
+        data = {"camera_calibration": self.to_dict()}  # type: ignore[attr-defined]
+        Path(path).write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
 
     def mm_per_px_at(self, point_px: Any) -> float:
         """Local scale (mm per px, geometric mean of the two axes) at an image point."""
@@ -268,10 +266,6 @@ class CameraCalibration(PlaneMapping):
                        int(d.get("points", 0)), None if size is None else (int(size[0]), int(size[1])))
         except (TypeError, ValueError, IndexError) as exc:
             raise VisionError(f"{where}: invalid value ({exc})") from None
-
-    def save_yaml(self, path: str | Path) -> None:
-        Path(path).write_text(yaml.safe_dump({"camera_calibration": self.to_dict()}, sort_keys=False),
-                              encoding="utf-8")
 
     @classmethod
     def load_yaml(cls, path: str | Path) -> "CameraCalibration":

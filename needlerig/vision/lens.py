@@ -44,7 +44,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import yaml
 
 from needlerig.errors import BoardNotFound, CalibrationRefused, VisionError
 from needlerig.vision.calibrate import Matrix3, PlaneMapping, _apply, _as_matrix3, _rms
@@ -313,10 +312,6 @@ class CameraModel(PlaneMapping):
                        tuple(str(f) for f in d.get("fixed", FIXED)))
         except (TypeError, ValueError, IndexError) as exc:
             raise VisionError(f"{where}: invalid value ({exc})") from None
-
-    def save_yaml(self, path: str | Path) -> None:
-        Path(path).write_text(yaml.safe_dump({"camera_calibration": self.to_dict()}, sort_keys=False),
-                              encoding="utf-8")
 
     @classmethod
     def load_yaml(cls, path: str | Path) -> "CameraModel":
