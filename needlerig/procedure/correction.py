@@ -90,20 +90,25 @@ class Correction:
                            clearance_mm=self.clearance_mm,
                            radius_tolerance=s.plan_radius_tolerance_pct / 100.0)
 
-    def keeps_clear(self, body: BodyEstimate, course: Course, steps: list[Step]) -> bool:
-        """Whether ``steps`` after ``course`` on ``body`` keep the clearance from the obstacles, or
-        at least come no nearer to them than the track already is (the real body may have come
-        closer than planned: a finish must not make it worse). True without obstacles."""
+    def clear_of_obstacles(self, body: BodyEstimate, course: Course) -> Callable[[list[Step]], bool]:
+        """A test of steps after ``course`` on ``body``: they keep the clearance from the obstacles,
+        or at least come no nearer to them than the track already is (the real body may have come
+        closer than planned: a finish must not make it worse). Always true without obstacles."""
         if not self.obstacles:
-            return True
+            return lambda steps: True
         from needlerig.planner.clearance import track_clearance
         from needlerig.planner.search import obstacles_of
 
         shapes, clearance, _tol = obstacles_of(self.constraints())
         head = ((body.entry_x_mm, 0.0), body.angle_deg, course.start_bevel)
         before, _i, _low = track_clearance(shapes, *head, list(course.steps), body.radius_mm)
-        after, _i, _low = track_clearance(shapes, *head, list(course.steps) + list(steps), body.radius_mm)
-        return after > 0 and after >= min(clearance, before) - 1e-9
+        floor = min(clearance, before) - 1e-9
+
+        def keeps(steps: list[Step]) -> bool:
+            after, _i, _low = track_clearance(shapes, *head, list(course.steps) + list(steps), body.radius_mm)
+            return after > 0 and after >= floor
+
+        return keeps
 
     # ------------------------------------------------------------------ before the needle moves
     def initial_plan(self, targets_mm: list[tuple[float, float]], radius_mm: float, *,
@@ -205,7 +210,8 @@ class Correction:
         back = 0.0 if last is None else max(0.0, (last.length_mm or 0.0) - BACK_MARGIN_MM)
         options = finish_options(pose, bevel, body.radius_mm, target_mm, max_back_mm=back)
         options += [(0.0, steps) for _dh, steps in z_options(pose, bevel, body.radius_mm, target_mm)]
-        options = [(m, st) for m, st in options if self.keeps_clear(body, course, st)]
+        keeps = self.clear_of_obstacles(body, course)
+        options = [(m, st) for m, st in options if keeps(st)]
         tol = self.settings.correction.continue_tolerance_mm
         if not options or min(m for m, _ in options) > REBRANCH_MISS_MM:
             options += self._rebranch_options(body, course, target, target_mm, tol)
