@@ -10,7 +10,7 @@ full planner. Frames and units as in ``needlerig.planner``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -83,6 +83,7 @@ def replan(
     *,
     constraints: Constraints | None = None,
     approach_tol_mm: float = 0.5,
+    band: "ContinueBand | None" = None,
 ) -> Replan:
     """Minimum-damage remaining steps from the state reached by ``executed_steps``.
 
@@ -96,6 +97,13 @@ def replan(
     re-insertion without rotating is allowed: it is what a real needle off its planned body
     often needs to reach a target the rotated branch can no longer reach. Raises
     InfeasiblePlanError if no remaining plan exists on the real body.
+
+    ``band`` (a :class:`ContinueBand`; default: ``approach_tol_mm`` either side) replaces that
+    tolerance by an asymmetric one: a closed loop that measures part way corrects a target lying
+    *outside* the current arc's circle (away from its centre) with one flip near the end
+    (closed_loop.finish_options), while a target inside the circle can only be reached by a new
+    branch. The steps then insert to the target's angular position; the procedure's mid-course
+    finish makes up the offset.
     """
     if not radius_mm > 0 or not math.isfinite(radius_mm):
         raise PlanError(f"radius must be a finite number > 0 mm, got {radius_mm!r}")
@@ -118,6 +126,8 @@ def replan(
                        else constraints.min_turn_depth_mm),
         obstacles=obstacles, clearance_mm=clearance, radius_tolerance=tol,
     )
+    if band is None:
+        band = ContinueBand(approach_tol_mm, approach_tol_mm)
     root = _chain_of(body, bevel, entry_mm, angle_deg, radius_mm)
     best: tuple[float, list[Chain]] | None = None
     rej = Rejections() if obstacles else None
@@ -135,9 +145,10 @@ def replan(
             if t not in chain.visited:
                 children.extend(next_arcs(chain, tuple(pts[t]), t, radius_mm, limits, rej))
                 children.extend(next_arcs(chain, tuple(pts[t]), t, radius_mm, limits, rej, rotate=False))
-                ahead = _continue_to(chain, tuple(pts[t]), t, radius_mm, limits, approach_tol_mm, rej)
-                if ahead is not None:
-                    children.append(ahead)
+                for ahead in (_continue_to(chain, tuple(pts[t]), t, radius_mm, limits, band, rej),
+                              _flip_continue_to(chain, tuple(pts[t]), t, radius_mm, limits, band, rej)):
+                    if ahead is not None:
+                        children.append(ahead)
         for child in sorted(children, key=lambda c: float(c.damage[0])):
             dfs(path + [child])
 
@@ -160,7 +171,9 @@ def replan(
     path = best[1]
     steps: list[Step] = []
     for prev, cur in zip(path, path[1:]):
-        if cur.choices[-1][0] == CONTINUE:
+        if cur.choices[-1][0] in (CONTINUE, FLIP_CONTINUE):
+            if cur.choices[-1][0] == FLIP_CONTINUE:
+                steps.append(Step("rotate", angle_deg=180.0))
             steps.append(Step("insert", length_mm=float(cur.damage[0] - prev.damage[0]),
                               target=numbers[cur.visited[-1]]))
             continue
@@ -183,21 +196,51 @@ def replan(
 
 #: marker in Chain.choices for "insert further along the current arc"
 CONTINUE = -2
+#: ... and for "rotate 180 at the tip, then insert" (no retraction)
+FLIP_CONTINUE = -3
+
+
+@dataclass(frozen=True)
+class ContinueBand:
+    """How far off the current arc's circle (mm) a target may lie and be reached by inserting
+    further on it (see :func:`replan`): ``inside_mm`` towards the centre; away from it,
+    ``outside_mm`` for an insertion of at least ``full_mm`` and ``outside_mm * (L / full_mm)**2``
+    for a shorter one of length L (a correction over a shorter length moves the path less),
+    none below ``min_mm``; never less than ``inside_mm``."""
+
+    inside_mm: float
+    outside_mm: float
+    full_mm: float = 0.0
+    min_mm: float = 0.0
+
+    def outside_limit_mm(self, length_mm: float) -> float:
+        if length_mm < self.min_mm:
+            return self.inside_mm
+        scale = 1.0 if length_mm >= self.full_mm else (length_mm / self.full_mm) ** 2
+        return max(self.inside_mm, self.outside_mm * scale)
+
+    def admits(self, offset_mm: float, length_mm: float) -> bool:
+        """``offset_mm``: the target's distance from the centre less r (> 0: outside)."""
+        if offset_mm <= 0:
+            return -offset_mm <= self.inside_mm
+        return offset_mm <= self.outside_limit_mm(length_mm)
 
 
 def _continue_to(chain: Chain, target, t: int, radius_mm: float, limits: Limits,
-                 tol_mm: float, rejections: Rejections | None = None) -> Chain | None:
+                 band: ContinueBand, rejections: Rejections | None = None) -> Chain | None:
     """The chain that inserts further on the current arc to its closest point to ``target``."""
     r = radius_mm
     last = chain.arcs[-1]
     cx, cy = float(last.cx[0]), float(last.cy[0])
-    miss = abs(math.hypot(target[0] - cx, target[1] - cy) - r)
-    if miss > tol_mm:
+    offset = math.hypot(target[0] - cx, target[1] - cy) - r
+    if offset < -band.inside_mm or offset > max(band.inside_mm, band.outside_mm):
         return None
     tip_phi = float(last.phi0[0]) + last.sign * float(last.sweep[0])
     phi = math.atan2(target[1] - cy, target[0] - cx)
     extra = (last.sign * (phi - tip_phi)) % (2 * math.pi)
     if extra > math.pi:  # the closest point is behind the tip
+        return None
+    if not band.admits(offset, extra * r):
         return None
     # stay in the tissue: the extension must not pass the circle's lowest point below y = 0
     if cy < r and ((last.sign * (-0.5 * math.pi - tip_phi)) % (2 * math.pi)) < extra:
@@ -217,6 +260,28 @@ def _continue_to(chain: Chain, target, t: int, radius_mm: float, limits: Limits,
                  chain.visited + (t,), chain.choices + ((CONTINUE, 0),), fixed)
 
 
+def _flip_continue_to(chain: Chain, target, t: int, radius_mm: float, limits: Limits,
+                      band: ContinueBand, rejections: Rejections | None = None) -> Chain | None:
+    """The chain that rotates 180 deg at the tip (no retraction) and inserts on the new arc to
+    its closest point to ``target`` (within ``band`` of it, as :func:`_continue_to`)."""
+    r = radius_mm
+    last = chain.arcs[-1]
+    tip_phi = float(last.phi0[0]) + last.sign * float(last.sweep[0])
+    tx = float(last.cx[0]) + r * math.cos(tip_phi)
+    ty = float(last.cy[0]) + r * math.sin(tip_phi)
+    if ty < limits.min_turn_y_mm:  # the tip is the turning point
+        return None
+    # the circle tangent to the present one at the tip, on its other side
+    new = BodyArc(np.array([2 * tx - float(last.cx[0])]), np.array([2 * ty - float(last.cy[0])]),
+                  np.array([tip_phi + math.pi]), np.array([0.0]), -last.sign)
+    flipped = Chain(chain.lane, chain.x, chain.heading0, chain.arcs + [new], -chain.bevel, chain.damage,
+                    chain.visited, chain.choices, chain.fixed)
+    ahead = _continue_to(flipped, target, t, radius_mm, limits, band, rejections)
+    if ahead is None:
+        return None
+    return replace(ahead, choices=chain.choices + ((FLIP_CONTINUE, 0),))
+
+
 def _normalise_after(executed: list[Step], steps: list[Step], locate) -> list[Step]:
     """Normalise only the new steps (an insert that covers a target must be a new one)."""
     n = len(executed)
@@ -228,4 +293,4 @@ def _normalise_after(executed: list[Step], steps: list[Step], locate) -> list[St
     return steps
 
 
-__all__ = ["Replan", "replan", "body_after"]
+__all__ = ["ContinueBand", "Replan", "replan", "body_after"]

@@ -14,8 +14,8 @@ function here is a pure function of its arguments (numpy and the planner only: n
   when no plan exists from where the tip is.
 * :func:`finish_options` / :func:`z_options` - mid-course finishes (straight on, one flip,
   two flips) reaching a target from a pose.
-* :func:`biased_first_arc` / :func:`bias_targets` - aim ``margin_mm`` to the inner side of a
-  target so that a flip can correct outwards.
+* :func:`biased_first_arc` / :func:`biased_branch` - aim the first insertion, or a new branch's
+  turning point, ``margin_mm`` to the inner side of a target so that a flip can correct outwards.
 """
 from __future__ import annotations
 
@@ -57,23 +57,25 @@ class BodyEstimate:
 EXTENSIONS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0)
 
 
-def replan_or_extend(args: tuple, remaining: dict[int, tuple[float, float]], constraints: Constraints
-                     ) -> tuple[list[Step], float]:
+def replan_or_extend(args: tuple, remaining: dict[int, tuple[float, float]], constraints: Constraints,
+                     **band: Any) -> tuple[list[Step], float]:
     """``planner.replan`` from the body of ``args`` = (entry, angle, bevel, executed, radius); if
     no plan exists (a turning point would lie just beyond the tip), insert a little further
-    first (EXTENSIONS_MM) and plan from there. Returns (steps, added damage mm)."""
+    first (EXTENSIONS_MM) and plan from there. ``band``: replan's continuation keywords
+    (``approach_tol_mm``, ``band``). Returns (steps, added damage mm)."""
     from needlerig.planner.replan import replan
 
     entry, angle, bevel0, executed, r = args
     try:
-        rp = replan(entry, angle, bevel0, list(executed), r, remaining, constraints=constraints)
+        rp = replan(entry, angle, bevel0, list(executed), r, remaining, constraints=constraints, **band)
         return list(rp.steps), float(rp.added_damage_mm)
     except PlanError as exc:
         first = exc
     for e in EXTENSIONS_MM:
         ext = Step("insert", length_mm=e, target=None)
         try:
-            rp = replan(entry, angle, bevel0, list(executed) + [ext], r, remaining, constraints=constraints)
+            rp = replan(entry, angle, bevel0, list(executed) + [ext], r, remaining, constraints=constraints,
+                        **band)
         except PlanError:
             continue
         return [ext, *rp.steps], e + float(rp.added_damage_mm)
@@ -332,28 +334,71 @@ def biased_first_arc(entry_mm: tuple[float, float], angle_deg: float, bevel: Bev
     return float(best), _along(pose, bevel, r, T)
 
 
-def bias_targets(args: tuple, steps: list[Step], remaining: dict[int, tuple[float, float]],
-                  margin_mm: float) -> dict[int, tuple[float, float]] | None:
-    """Remaining targets with the next one moved ``margin_mm`` towards the centre of the arc
-    that reaches it after the planned retract and flip (aim inside: the flip corrects outwards)."""
+def new_branch(steps: list[Step]) -> int | None:
+    """Index of the insertion that starts a new branch at the head of ``steps`` (retract,
+    [rotate,] insert to a target), or None."""
+    if len(steps) >= 2 and steps[0].op == "retract":
+        i = 2 if steps[1].op == "rotate" else 1
+        if i < len(steps) and steps[i].op == "insert" and steps[i].target is not None:
+            return i
+    return None
+
+
+def biased_branch(args: tuple, steps: list[Step], target: tuple[float, float], margin_mm: float, *,
+                  window_mm: float = 15.0, min_turn_y_mm: float = -math.inf) -> list[Step] | None:
+    """The new branch at the head of ``steps`` (:func:`new_branch`) with its turning point moved
+    along the track so that its arc passes ``margin_mm`` inside ``target`` (the target then lies
+    outside the arc, where a flip near the end corrects outwards); the insertion ends at the
+    target's angular position. The turning point moves at most ``window_mm`` and stays at
+    tissue y >= ``min_turn_y_mm``; the rest of ``steps`` is kept. None if there is no such
+    turning point (or ``steps`` start no branch)."""
     from needlerig.planner.steps import simulate
 
+    head = new_branch(steps)
+    if head is None:
+        return None
     entry, angle, bevel0, executed, r = args
-    poses = simulate(entry, angle, bevel0, executed + steps[:2], r)
-    pose, bevel = poses[-1]
-    k = steps[2].target
-    if k not in remaining:
+    turn = steps[1:head]  # [rotate] or []
+    T = np.asarray(target, dtype=float)
+    depth = sum((st.length_mm or 0.0) * (1 if st.op == "insert" else -1)
+                for st in executed if st.op in ("insert", "retract"))
+    back0 = float(steps[0].length_mm or 0.0)
+
+    def at(back: float) -> tuple[Pose, Bevel]:
+        return simulate(entry, angle, bevel0, [*executed, Step("retract", length_mm=back), *turn], r)[-1]
+
+    def gap(back: float) -> float:
+        pose, bevel = at(back)
+        return float(np.hypot(*(T - arc_centre(pose, bevel, r)))) - r - margin_mm
+
+    lo, hi = max(1e-3, back0 - window_mm), min(depth - 1e-3, back0 + window_mm)
+    if not hi > lo:
         return None
-    T = np.asarray(remaining[k], dtype=float)
-    c = arc_centre(pose, bevel, r)
-    d = c - T
-    n = float(np.hypot(*d))
-    if n < 1e-9:
-        return None
-    out = dict(remaining)
-    out[k] = tuple((T + margin_mm * d / n).tolist())
-    return out
+    grid = np.linspace(lo, hi, 61)
+    vals = [gap(float(b)) for b in grid]
+    roots = []
+    for i in range(len(grid) - 1):
+        if vals[i] == 0 or vals[i] * vals[i + 1] < 0:
+            b0, b1, f0 = float(grid[i]), float(grid[i + 1]), vals[i]
+            for _ in range(40):
+                m = 0.5 * (b0 + b1)
+                fm = gap(m)
+                if f0 * fm <= 0:
+                    b1 = m
+                else:
+                    b0, f0 = m, fm
+            roots.append(0.5 * (b0 + b1))
+    for back in sorted(roots, key=lambda b: abs(b - back0)):
+        pose, bevel = at(back)
+        if pose.y < min_turn_y_mm:
+            continue
+        length = _along(pose, bevel, r, T)
+        if not 0.0 < length < 0.5 * math.pi * r:
+            continue
+        return [Step("retract", length_mm=back), *turn,
+                Step("insert", length_mm=length, target=steps[head].target), *steps[head + 1:]]
+    return None
 
 
-__all__ = ["EXTENSIONS_MM", "BodyEstimate", "arc_centre", "bias_targets", "biased_first_arc", "body_points",
-           "finish_options", "fit_body", "replan_or_extend", "z_options"]
+__all__ = ["EXTENSIONS_MM", "BodyEstimate", "arc_centre", "biased_branch", "biased_first_arc", "body_points",
+           "finish_options", "fit_body", "new_branch", "replan_or_extend", "z_options"]

@@ -9,11 +9,14 @@ the bevel they started with). It never touches the rig, the camera or the journa
 
 Numbers (mm unless named): :data:`PLAN_TURN_MARGIN_MM`, :data:`RELAXED_TURN_DEPTH_MM`,
 :data:`TURN_COST_MM`, :data:`REBRANCH_MISS_MM`, :data:`AIM_EXTRA_MM`, :data:`MISS_COST_PER_MM`,
-:data:`UNREACHABLE_COST_MM`, :data:`BACK_MARGIN_MM`.
+:data:`UNREACHABLE_COST_MM`, :data:`BACK_MARGIN_MM`, :data:`CONTINUE_INSIDE_MM`,
+:data:`OUTSIDE_GAIN`, :data:`MIN_CONTINUE_LEAD_MM`, :data:`MIN_SHORT_LEAD_MM`,
+:data:`PASS_MARGIN_MM`, :data:`BIAS_MAX_COST_MM`.
 """
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -26,10 +29,11 @@ from needlerig.planner.geometry import Pose
 from needlerig.planner.plan import Bevel
 from needlerig.procedure.closed_loop import (
     BodyEstimate,
-    bias_targets,
+    biased_branch,
     biased_first_arc,
     finish_options,
     fit_body,
+    new_branch,
     replan_or_extend,
     z_options,
 )
@@ -58,6 +62,22 @@ MISS_COST_PER_MM = 1000.0
 UNREACHABLE_COST_MM = 1e6
 #: a finish may retract at most the last insertion's length less this (mm) before it flips
 BACK_MARGIN_MM = 1.0
+#: a re-plan may reach a target by inserting further on the present arc when the target lies
+#: this close (mm) to its circle on the inner side (no flip can correct inwards)
+CONTINUE_INSIDE_MM = 0.1
+#: ... and up to OUTSIDE_GAIN * l**2 / r outside it (a one-flip finish over the last l mm shifts
+#: the path outwards by up to about l**2 / r; l = lead_mm, or the whole insertion if shorter)
+OUTSIDE_GAIN = 0.75
+#: the shortest insertion on from a reached target that is measured first and finished (mm)
+MIN_CONTINUE_LEAD_MM = 3.0
+#: the shortest length (mm) a new branch shorter than lead_mm + min_first_mm is corrected over
+#: (after its first min_first_mm; it is not aimed inside its target)
+MIN_SHORT_LEAD_MM = 10.0
+#: a re-planned branch that goes on to another target without retracting is aimed only this
+#: much (mm) inside its first one (a larger aim turns the way on away from the next)
+PASS_MARGIN_MM = 0.5
+#: the most insertion (mm) a branch's aim inside its target may add; else half the margin, else none
+BIAS_MAX_COST_MM = 3.0
 
 
 @dataclass(frozen=True)
@@ -142,13 +162,44 @@ class Correction:
             return angle, replace(first, length_mm=length)
         return plan.insertion_angle_deg, first
 
-    def first_part_mm(self, step: Step) -> float | None:
-        """How far an insertion goes before its mid-course measurement (None: in one go)."""
+    def first_part_mm(self, step: Step, *, continuing: bool = False) -> float | None:
+        """How far an insertion goes before its mid-course measurement (None: in one go): all
+        but ``lead_mm`` of it; one shorter than ``lead_mm + min_first_mm`` goes ``min_first_mm``
+        when at least MIN_SHORT_LEAD_MM are then left to correct over. ``continuing``: it goes
+        on from a reached target without retracting (on its arc, or rotated at the tip): the
+        body up to the tip is measured already, so a short one (at least MIN_CONTINUE_LEAD_MM)
+        is measured before it moves (first part 0) and finished from there."""
         corr = self.settings.correction
         length = float(step.length_mm or 0.0)
-        if corr.enabled and step.target is not None and length >= corr.lead_mm + corr.min_first_mm:
+        if not corr.enabled or step.target is None:
+            return None
+        if length >= corr.lead_mm + corr.min_first_mm:
             return length - corr.lead_mm
+        if continuing and length >= MIN_CONTINUE_LEAD_MM:
+            return 0.0
+        if length >= corr.min_first_mm + MIN_SHORT_LEAD_MM:
+            return corr.min_first_mm
         return None
+
+    def lead_of(self, step: Step, *, continuing: bool = False) -> float | None:
+        """The length (mm) over which the mid-course finish of ``step`` corrects (None: none)."""
+        first = self.first_part_mm(step, continuing=continuing)
+        return None if first is None else float(step.length_mm or 0.0) - first
+
+    def band(self, radius_mm: float) -> dict[str, Any]:
+        """The re-plan's continuation band (planner.replan's ``band``): a target up to
+        ``OUTSIDE_GAIN * l**2 / r`` outside the present arc's circle is reached by inserting on,
+        l being the length over which the mid-course finish corrects (``lead_mm``, or the whole
+        insertion when it is shorter: :meth:`first_part_mm`); inside it, only within
+        CONTINUE_INSIDE_MM (no flip corrects inwards). Without the correction: the planner's
+        symmetric tolerance."""
+        from needlerig.planner.replan import ContinueBand
+
+        corr = self.settings.correction
+        if not corr.enabled:
+            return {}
+        return {"band": ContinueBand(CONTINUE_INSIDE_MM, OUTSIDE_GAIN * corr.lead_mm ** 2 / radius_mm,
+                                     full_mm=corr.lead_mm, min_mm=MIN_CONTINUE_LEAD_MM)}
 
     # ------------------------------------------------------------------ after a measurement
     @staticmethod
@@ -170,37 +221,64 @@ class Correction:
     def replan(self, body: BodyEstimate, course: Course,
                remaining: dict[int, tuple[float, float]]) -> list[Step]:
         """The remaining targets re-planned on the body the needle really made."""
-        from needlerig.planner.replan import replan
-
         args = course.args(body)
+        band = self.band(body.radius_mm)
+        min_turn_y = self.settings.min_turn_depth_mm
         try:
             try:
-                steps, _ = replan_or_extend(args, remaining, self.constraints())
+                steps, _ = replan_or_extend(args, remaining, self.constraints(), **band)
             except PlanError:
                 # turning points may have moved towards the surface on the real body: allow them
                 # down to RELAXED_TURN_DEPTH_MM (still inside the tissue) before giving up
                 shallowest = min(RELAXED_TURN_DEPTH_MM, self.settings.min_turn_depth_mm or 0.0)
                 relaxed = replace(self.constraints(), min_turn_depth_mm=shallowest)
-                steps, _ = replan_or_extend(args, remaining, relaxed)
+                steps, _ = replan_or_extend(args, remaining, relaxed, **band)
+                min_turn_y = shallowest
                 self.say(f"  re-plan: turning point allowed down to y = {relaxed.min_turn_depth_mm:g} mm")
-            corr = self.settings.correction
-            if corr.enabled and corr.margin_mm > 0 and len(steps) >= 3 and steps[0].op == "retract" \
-                    and steps[1].op == "rotate" and steps[2].op == "insert":
-                biased = bias_targets(args, steps, remaining, corr.margin_mm)
-                if biased is not None:
-                    try:
-                        rb = replan(*args, biased, constraints=self.constraints())
-                        ins = next((st for st in rb.steps if st.op == "insert"), None)
-                        if rb.steps and rb.steps[0].op == "retract" and ins is not None \
-                                and ins.target == steps[2].target \
-                                and (ins.length_mm or 0.0) >= corr.lead_mm + corr.min_first_mm:
-                            steps = list(rb.steps)
-                    except PlanError:
-                        pass
+            biased = self._biased(body, course, args, steps, remaining, min_turn_y)
+            if biased is not None:
+                steps = biased
         except PlanError as exc:
             _LOG.debug("re-plan failed from %r for %r", args, remaining)
             raise PlanError(f"re-plan from the measured needle body failed: {exc}") from None
         return steps
+
+    def _biased(self, body: BodyEstimate, course: Course, args: tuple, steps: list[Step],
+                remaining: dict[int, tuple[float, float]], min_turn_y: float | None) -> list[Step] | None:
+        """``steps`` with the new branch at their head moved (its turning point) so that it
+        passes inside its target by a margin a flip over its lead corrects outwards: the
+        configured ``margin_mm``, PASS_MARGIN_MM when the branch goes on to another target
+        without retracting (a larger aim there spoils the way on), nothing for a branch
+        shorter than ``lead_mm + min_first_mm`` (it is measured and corrected only if it must);
+        half the margin if the full one costs more than BIAS_MAX_COST_MM of insertion, else
+        unbiased (None)."""
+        corr = self.settings.correction
+        head = new_branch(steps)
+        if not corr.enabled or corr.margin_mm <= 0 or head is None:
+            return None
+        length = float(steps[head].length_mm or 0.0)
+        if length < corr.lead_mm + corr.min_first_mm:
+            return None
+        passes = head + 1 < len(steps) and steps[head + 1].op in ("insert", "rotate")
+        margin = min(corr.margin_mm, PASS_MARGIN_MM) if passes else corr.margin_mm
+        for m in (margin, 0.5 * margin):
+            biased = biased_branch(args, steps, remaining[steps[head].target], m,
+                                   min_turn_y_mm=-math.inf if min_turn_y is None else min_turn_y)
+            if biased is None or float(biased[head].length_mm or 0.0) - length > BIAS_MAX_COST_MM:
+                continue
+            if self._branch_fits(body, course, biased[:head + 1]):
+                return biased
+        return None
+
+    def _branch_fits(self, body: BodyEstimate, course: Course, branch: list[Step]) -> bool:
+        """A biased branch (retract, [rotate,] insert) is split for its mid-course measurement,
+        stays within ``max_depth_mm`` and keeps the obstacles' clearance."""
+        s = self.settings
+        depth = sum((st.length_mm or 0.0) * (1 if st.op == "insert" else -1)
+                    for st in course.steps + tuple(branch) if st.op in ("insert", "retract"))
+        return self.lead_of(branch[-1]) is not None \
+            and (s.max_depth_mm is None or depth <= s.max_depth_mm) \
+            and self.clear_of_obstacles(body, course)(branch)
 
     def choose_finish(self, body: BodyEstimate, course: Course, pose: Pose, bevel: Bevel, target: int,
                       target_mm: tuple[float, float], rest: dict[int, tuple[float, float]]) -> list[Step]:
@@ -226,7 +304,8 @@ class Correction:
             if rest:
                 try:
                     longer = Course(course.steps + tuple(steps), course.start_bevel)
-                    _, added = replan_or_extend(longer.args(body), rest, self.constraints())
+                    _, added = replan_or_extend(longer.args(body), rest, self.constraints(),
+                                                **self.band(body.radius_mm))
                     cost += added
                 except (PlanError, ValueError):
                     cost += UNREACHABLE_COST_MM  # the rest would be unreachable from this body

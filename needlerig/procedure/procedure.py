@@ -857,10 +857,16 @@ class Procedure:
             bevel_deg = self._bevel_angle(self.plan.initial_bevel)
             segs.append(Segment("bevel", bevel_deg))
         length = float(step.length_mm or 0.0)
-        first = self.correction.first_part_mm(step) if self.closed_loop else None
+        # going on from a reached target without retracting (on its arc, or rotated at the tip):
+        # the body up to the tip is measured already
+        moved = [st for st in self.executed if st.op != "rotate"]
+        continuing = bool(moved) and moved[-1].op == "insert"
+        first = self.correction.first_part_mm(step, continuing=continuing) if self.closed_loop else None
         first_depth = None if first is None else depth + first
         if first is not None:
-            segs.append(Segment("depth", depth + first, step=Step("insert", length_mm=first, target=None)))
+            if first > 0:
+                segs.append(Segment("depth", depth + first,
+                                    step=Step("insert", length_mm=first, target=None)))
             segs.append(Segment("measure", label="midcourse", target=step.target))
         else:
             segs.append(Segment("depth", depth + length,
@@ -870,10 +876,10 @@ class Procedure:
         self._note(INSERT_NOTE, index=self._active_step, target=step.target, start_depth_mm=depth,
                    bevel_deg=bevel_deg, first_depth_mm=first_depth, end_depth_mm=depth + length,
                    split=first is not None)
-        lead = self.settings.correction.lead_mm
         self._say(f"insert: {length:.2f} mm " + (f"towards P{step.target}" if step.target
                                                  else "past the target, to turn")
-                  + (f" (stopping {lead:g} mm before it to measure)" if first is not None else ""))
+                  + ("" if first is None else " (measuring first)" if first == 0
+                     else f" (stopping {length - first:.3g} mm before it to measure)"))
         self.motion.start(segs, "reached")
 
     def _midcourse(self, target: int) -> None:

@@ -432,9 +432,10 @@ def _rest_of_insert(index: int, step: Step, after: list[Record], history: list[R
         if seg.get("bevel_deg") is not None:
             segs.append(Segment("bevel", float(seg["bevel_deg"])))
         to = float(seg["first_depth_mm"]) if split else end_mm
-        segs.append(Segment("depth", to, step=Step("insert", length_mm=to - start_mm,
-                                                  target=None if split else target), start_mm=start_mm))
-        parts.append(f"to depth {to:.3f} mm" + (" (the first part)" if split else ""))
+        if not (split and to == start_mm):  # a first part of 0: measured before it moves
+            segs.append(Segment("depth", to, step=Step("insert", length_mm=to - start_mm,
+                                                      target=None if split else target), start_mm=start_mm))
+            parts.append(f"to depth {to:.3f} mm" + (" (the first part)" if split else ""))
     if split:
         finish = next((r for r in recs if r.type == "note" and r.get("text") == FINISH_NOTE
                        and r.get("index") == index), None)

@@ -123,6 +123,11 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
         "measuring": ("journal", lambda r: r.type == "measurement" and r["kind"] == "target"),
         # while the first part of the second target's insertion moves
         "second-target": ("clock", lambda: in_step(_records_of(path), 1, None)),
+        # right after the segments of an insertion measured before it moves (first part 0: it
+        # goes on from a reached target) were journaled
+        "measure-first": ("journal", lambda r: (r.type == "note" and r.get("text") == INSERT_NOTE
+                                                and r.get("split")
+                                                and r["first_depth_mm"] == r["start_depth_mm"])),
         # while the retraction to the turning point moves
         "retract": ("clock", lambda: moving_in(_records_of(path), "retract")),
         # right after the rotation step was journaled as started, before its move was commanded
@@ -145,12 +150,22 @@ EXPECT = {
     "finish": ("aligned_for_next", "insert", r"^3 of 3 finishing moves$"),
     "finish-late": ("aligned_for_next", "insert", r"^1 of 3 finishing moves$"),
     "measuring": ("aligned_for_next", "insert", r"^its moves were complete: measure at the target$"),
-    "second-target": ("aligned_for_next", "insert", r"^to depth [\d.]+ mm$"),
+    # the second insertion is short (a new branch of ~21 mm): split after min_first_mm
+    "second-target": ("aligned_for_next", "insert",
+                      r"^to depth [\d.]+ mm \(the first part\), then the mid-course measurement "
+                      r"and finish towards P\d$"),
+    "measure-first": ("aligned_for_next", "insert",
+                      r"^the mid-course measurement and finish towards P\d$"),
     "retract": ("at_target", "retract", r"^to depth [\d.]+ mm$"),
     "rotate": ("at_target", "rotate", None),
     "retract-executed": ("at_target", "retract", r"^its move was complete$"),
     "into-rotating": ("at_target", "rotate", None),
 }
+
+
+#: the targets of a crash point when not the paper's Example 1 (TARGET_SETS[2]): the crash sweep's,
+#: whose last insertion goes on from the second target's tip and is measured before it moves
+TARGETS = {"measure-first": ((70.0, 40.0), (85.0, 55.0), (100.0, 45.0))}
 
 
 @pytest.mark.parametrize("point", list(EXPECT))
@@ -171,7 +186,7 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal)
         for name in ("connect", "setup", "calibrate"):
             proc.trigger(name)
-        proc.set_targets(TARGET_SETS[2])
+        proc.set_targets(TARGETS.get(point, TARGET_SETS[2]))
         proc.trigger("plan")
         proc.trigger("align")
         armed["on"] = True
@@ -234,6 +249,10 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
             assert not sent  # the moves were complete: the insert only measured
         elif point == "retract-executed":  # the retraction is not moved again: the rotation follows
             assert [r["axis"] for r in sent] == ["rotation"]
+        elif point == "measure-first":  # nothing was moving: it measures first, then finishes
+            first_move = next(i for i, r in enumerate(new) if r.type == "commanded")
+            assert any(r.type == "measurement" and r["kind"] == "midcourse" for r in new[:first_move])
+            assert any(r.type == "note" and r.get("text") == FINISH_NOTE for r in new[:first_move])
         elif point in ("rotate", "into-rotating"):  # a fresh rotation by 180 deg
             assert sent[0]["axis"] == "rotation"
             assert abs(sent[0]["target_units"] - st["bevel_deg"]) == pytest.approx(180.0)
@@ -258,9 +277,10 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
     # every executed step has its real length: what went in came out (the withdraw ends at the port)
     moved = [(r["step"]["op"], r["step"]["length_mm"]) for r in executed if r["step"]["op"] != "rotate"]
     assert sum(n if op == "insert" else -n for op, n in moved) == pytest.approx(0.0, abs=1e-3), moved
-    assert {s["target"] for s in inserts if s["target"]} == {1, 2}  # each finish ends at its target
+    n = len(TARGETS.get(point, TARGET_SETS[2]))
+    assert {s["target"] for s in inserts if s["target"]} == set(range(1, n + 1))  # each finish ends there
     assert (sum(1 for r in records if r.type == "measurement" and r["kind"] == "target")
-            == 2 + (point == "measuring"))
+            == n + (point == "measuring"))
 
 
 def _restart(config: Any, sim: SimRig, path: Path, clock: Any = None) -> tuple[Procedure, Any, Any, Any]:

@@ -110,3 +110,127 @@ def test_replan_extends_past_a_target_when_the_turn_lies_beyond_the_tip() -> Non
     steps, added = replan_or_extend(args, targets, cons)
     assert steps[0].op == "insert" and steps[0].target is None and 0 < steps[0].length_mm <= 8.0
     assert {s.target for s in steps if s.op == "insert"} == {None, 1, 2} and added > steps[0].length_mm
+
+
+@settings(deadline=None, max_examples=40)
+@given(h=st.floats(0.6, 1.2), left=st.booleans(), depth=st.floats(40.0, 70.0), back=st.floats(15.0, 30.0),
+       ahead=st.floats(30.0, 60.0), margin=st.floats(0.4, 2.5), flipped_tip=st.booleans())
+def test_biased_branch_passes_margin_inside_its_target(h: float, left: bool, depth: float, back: float,
+                                                       ahead: float, margin: float,
+                                                       flipped_tip: bool) -> None:
+    """A branch from a plain body rotates; from a body whose tip was flipped by a correction
+    it re-inserts without rotating (the other bevel already): both kinds are moved."""
+    from needlerig.procedure.closed_loop import biased_branch
+
+    bevel = "left" if left else "right"
+    executed = [Step("insert", length_mm=depth)]
+    if flipped_tip:
+        executed += [Step("rotate", angle_deg=180.0), Step("insert", length_mm=12.0)]
+    args = ((100.0, 0.0), math.degrees(h) + 30.0, bevel, executed, R)
+    turn = [] if flipped_tip else [Step("rotate", angle_deg=180.0)]
+    plan_steps = [Step("retract", length_mm=back), *turn, Step("insert", length_mm=ahead, target=4)]
+    target = simulate(*args[:3], executed + plan_steps, R)[-1][0]
+    biased = biased_branch(args, plan_steps, (target.x, target.y), margin)
+    if biased is None:  # no turning point within the window puts the arc there: nothing is claimed
+        _NONE.append(1)
+        return
+    _FOUND.append(1)
+    assert [s.op for s in biased] == [s.op for s in plan_steps] and biased[-1].target == 4
+    assert abs(biased[0].length_mm - back) <= 15.0 + 1e-9
+    poses = simulate(*args[:3], executed + biased[:-1], R)
+    pose, b = poses[-1]
+    c = arc_centre(pose, b, R)
+    assert math.hypot(target.x - c[0], target.y - c[1]) - R == pytest.approx(margin, abs=1e-6)
+    tip = simulate(*args[:3], executed + biased, R)[-1][0]
+    assert math.hypot(tip.x - target.x, tip.y - target.y) == pytest.approx(margin, abs=1e-6)
+
+
+_NONE: list[int] = []
+_FOUND: list[int] = []
+
+
+def test_biased_branch_is_found_for_most_branches() -> None:
+    """The property above is not vacuous: most of its branches could be moved."""
+    test_biased_branch_passes_margin_inside_its_target()
+    assert len(_FOUND) > 3 * len(_NONE)
+
+
+def test_biased_branch_needs_a_branch_at_the_head() -> None:
+    from needlerig.procedure.closed_loop import biased_branch
+
+    args = ((100.0, 0.0), 80.0, "left", [Step("insert", length_mm=50.0)], R)
+    assert biased_branch(args, [Step("insert", length_mm=20.0, target=1)], (90.0, 60.0), 1.0) is None
+
+
+def _continuation_case(offset_mm: float, ahead_mm: float):
+    """A needle 40 mm in and a target ``ahead_mm`` further on its arc, moved ``offset_mm`` away
+    from the arc's centre (< 0: towards it)."""
+    executed = [Step("insert", length_mm=40.0)]
+    args = ((100.0, 0.0), 70.0, "left", executed, R)
+    pose, bevel = simulate(*args[:3], executed, R)[-1]
+    q = advance(pose, ahead_mm, R, bevel)
+    c = arc_centre(pose, bevel, R)
+    v = np.array([q.x, q.y]) - c
+    return args, tuple(c + v / np.linalg.norm(v) * (R + offset_mm))
+
+
+@pytest.mark.parametrize(("offset", "ahead", "continues"), [
+    (1.5, 40.0, True),     # outside, within the band, long enough to be corrected part way
+    (1.5, 20.0, False),    # outside but too short an insertion to measure part way
+    (3.5, 40.0, False),    # outside beyond the band
+    (-0.05, 20.0, True),   # inside within the inner tolerance
+    (-0.3, 40.0, False),   # inside beyond it: no flip corrects inwards
+])
+def test_replan_continues_within_the_band_only(offset: float, ahead: float, continues: bool) -> None:
+    args, target = _continuation_case(offset, ahead)
+
+    def continued(**band: float) -> bool:
+        try:
+            rp = replan(*args, {1: target}, **band)
+        except PlanError:  # no branch reaches it either
+            return False
+        if [s.op for s in rp.steps] == ["insert"]:
+            assert rp.steps[0].length_mm == pytest.approx(ahead, abs=1e-6) and rp.steps[0].target == 1
+            return True
+        return False
+
+    from needlerig.planner.replan import ContinueBand
+
+    assert continued(band=ContinueBand(0.1, 3.0, min_mm=30.0)) == continues
+    # without a band the planner's symmetric tolerance (0.5 mm) applies as before
+    assert continued() == (abs(offset) <= 0.5)
+
+
+@pytest.mark.parametrize(("offset", "continues"), [(1.0, True), (-0.05, True), (-0.4, False), (4.0, False)])
+def test_replan_may_rotate_at_the_tip_and_go_on(offset: float, continues: bool) -> None:
+    """A target ahead on the circle the needle takes once rotated at the tip (no retraction) is
+    reached by rotate + insert when it lies within the band (outside: the finish's flip corrects)."""
+    from needlerig.planner.replan import ContinueBand
+
+    executed = [Step("insert", length_mm=40.0)]
+    args = ((100.0, 0.0), 70.0, "left", executed, R)
+    pose, _ = simulate(*args[:3], executed, R)[-1]
+    q = advance(pose, 25.0, R, "right")
+    c = arc_centre(pose, "right", R)
+    v = np.array([q.x, q.y]) - c
+    target = tuple(c + v / np.linalg.norm(v) * (R + offset))
+    band = ContinueBand(0.1, 3.0, full_mm=22.0, min_mm=3.0)  # 3 mm at >= 22 mm: 25 mm is long enough
+    try:
+        rp = replan(*args, {1: target}, band=band)
+        ops = [s.op for s in rp.steps]
+    except PlanError:
+        ops = []
+    assert (ops == ["rotate", "insert"]) == continues
+    if continues:
+        assert rp.steps[1].length_mm == pytest.approx(25.0, abs=1e-6) and rp.steps[1].target == 1
+        tip = simulate(*args[:3], executed + list(rp.steps), R)[-1][0]
+        assert math.hypot(tip.x - target[0], tip.y - target[1]) == pytest.approx(abs(offset), abs=1e-6)
+
+
+def test_continue_band_scales_with_the_correction_length() -> None:
+    from needlerig.planner.replan import ContinueBand
+
+    band = ContinueBand(0.1, 2.0, full_mm=20.0, min_mm=3.0)
+    assert band.outside_limit_mm(40.0) == 2.0 and band.outside_limit_mm(10.0) == pytest.approx(0.5)
+    assert band.outside_limit_mm(2.0) == 0.1  # too short to measure first: the inner tolerance only
+    assert band.admits(1.9, 25.0) and not band.admits(1.9, 10.0) and not band.admits(-0.2, 25.0)
