@@ -20,6 +20,7 @@ function here is a pure function of its arguments (numpy and the planner only: n
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -300,6 +301,27 @@ def z_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], *
     return [(f[0], f[2]) for f in chosen]
 
 
+def grid_roots(f: Callable[[float], float], lo: float, hi: float, samples: int,
+               iterations: int = 50) -> list[float]:
+    """Every root of ``f`` on [lo, hi] that a sign change between ``samples`` evenly spaced
+    points brackets, each refined by ``iterations`` bisections (in increasing order)."""
+    grid = np.linspace(lo, hi, samples)
+    vals = [f(float(x)) for x in grid]
+    roots = []
+    for i in range(len(grid) - 1):
+        if vals[i] == 0 or vals[i] * vals[i + 1] < 0:
+            x0, x1, f0 = float(grid[i]), float(grid[i + 1]), vals[i]
+            for _ in range(iterations):
+                m = 0.5 * (x0 + x1)
+                fm = f(m)
+                if f0 * fm <= 0:
+                    x1 = m
+                else:
+                    x0, f0 = m, fm
+            roots.append(0.5 * (x0 + x1))
+    return roots
+
+
 def biased_first_arc(entry_mm: tuple[float, float], angle_deg: float, bevel: Bevel, r: float,
                       target: tuple[float, float], margin_mm: float) -> tuple[float, float]:
     """Insertion angle whose arc from the port passes ``margin_mm`` inside ``target`` (so that
@@ -311,23 +333,8 @@ def biased_first_arc(entry_mm: tuple[float, float], angle_deg: float, bevel: Bev
         pose = Pose(entry_mm[0], entry_mm[1], math.radians(a))
         return float(np.hypot(*(T - arc_centre(pose, bevel, r)))) - r - margin_mm
 
-    lo, hi = angle_deg - 10.0, angle_deg + 10.0
-    grid = np.linspace(lo, hi, 81)
-    vals = np.array([gap(a) for a in grid])
-    best = None
-    for i in range(len(grid) - 1):
-        if vals[i] == 0 or vals[i] * vals[i + 1] < 0:
-            a0, a1, f0 = grid[i], grid[i + 1], vals[i]
-            for _ in range(50):
-                m = 0.5 * (a0 + a1)
-                fm = gap(m)
-                if f0 * fm <= 0:
-                    a1 = m
-                else:
-                    a0, f0 = m, fm
-            cand = 0.5 * (a0 + a1)
-            if best is None or abs(cand - angle_deg) < abs(best - angle_deg):
-                best = cand
+    roots = grid_roots(gap, angle_deg - 10.0, angle_deg + 10.0, 81)
+    best = min(roots, key=lambda a: abs(a - angle_deg)) if roots else None
     if best is None or not 0.0 < best < 180.0:
         best = angle_deg
     pose = Pose(entry_mm[0], entry_mm[1], math.radians(best))
@@ -374,21 +381,7 @@ def biased_branch(args: tuple, steps: list[Step], target: tuple[float, float], m
     lo, hi = max(1e-3, back0 - window_mm), min(depth - 1e-3, back0 + window_mm)
     if not hi > lo:
         return None
-    grid = np.linspace(lo, hi, 61)
-    vals = [gap(float(b)) for b in grid]
-    roots = []
-    for i in range(len(grid) - 1):
-        if vals[i] == 0 or vals[i] * vals[i + 1] < 0:
-            b0, b1, f0 = float(grid[i]), float(grid[i + 1]), vals[i]
-            for _ in range(40):
-                m = 0.5 * (b0 + b1)
-                fm = gap(m)
-                if f0 * fm <= 0:
-                    b1 = m
-                else:
-                    b0, f0 = m, fm
-            roots.append(0.5 * (b0 + b1))
-    for back in sorted(roots, key=lambda b: abs(b - back0)):
+    for back in sorted(grid_roots(gap, lo, hi, 61), key=lambda b: abs(b - back0)):
         pose, bevel = at(back)
         if pose.y < min_turn_y_mm:
             continue
@@ -401,4 +394,4 @@ def biased_branch(args: tuple, steps: list[Step], target: tuple[float, float], m
 
 
 __all__ = ["EXTENSIONS_MM", "BodyEstimate", "arc_centre", "biased_branch", "biased_first_arc", "body_points",
-           "finish_options", "fit_body", "new_branch", "replan_or_extend", "z_options"]
+           "finish_options", "fit_body", "grid_roots", "new_branch", "replan_or_extend", "z_options"]

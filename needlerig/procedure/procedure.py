@@ -165,6 +165,8 @@ class Procedure:
         self.aim_angle_deg: float | None = None
         self.queue: list[Step] = []
         self.executed: list[Step] = []
+        #: restore: a step whose move completed while the daemon was down (complete_move records it)
+        self._completed_step: Step | None = None
         self.executed_start_bevel: Bevel | None = None
         self.body: BodyEstimate | None = None
         self.measurements: list[Measurement] = []
@@ -298,6 +300,10 @@ class Procedure:
         """After a restart whose recovery found the recovered state's move complete: fire its
         completion as if it had been watched (the start decision makes sure that moves nothing)."""
         with self._busy:
+            done, self._completed_step = self._completed_step, None
+            if done is not None:  # its move ended unwatched: it was executed all the same
+                self.executed.append(done)
+                self._note(EXECUTED_NOTE, step=done.to_dict(), start_bevel=self.executed_start_bevel)
             self.machine.fire("reached")
             self._drive()
             return self.machine.state
@@ -520,6 +526,7 @@ class Procedure:
         self._journaled_steps, self.queue = found.journaled_steps, found.queue
         self._step_index, self._active_step = found.step_index, found.active_step
         self._current_target, self._resume = found.current_target, found.resume
+        self._completed_step = found.completed_step
         self._port_mm = (self.plan.entry_mm[0], 0.0)
         self.sensing.load_reference(self._reference_path())
 

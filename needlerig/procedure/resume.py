@@ -290,6 +290,9 @@ class Rebuilt:
     active_step: int | None = None
     current_target: int | None = None
     resume: Resume | None = None
+    #: the plan step whose move was commanded and completed while the daemon was down, with no
+    #: ``executed`` note (a rotation: the start decision fires its completion): it was executed
+    completed_step: Step | None = None
 
 
 def rebuild(recovered: RecoveredState, records: Iterable[Record] | None, *, state: State,
@@ -367,6 +370,14 @@ def rebuild(recovered: RecoveredState, records: Iterable[Record] | None, *, stat
             out.current_target = _last_target(steps[:k])
     else:
         nxt = first_open + (1 if running is not None else 0)
+        if (recovered.state is State.rotating and "rotation" in recovered.axes_moved_in_state
+                and running is not None and 0 <= running < len(steps) and steps[running].op == "rotate"
+                and after is not None):
+            started = _started(after, running)
+            noted = started is not None and any(
+                r.type == "note" and r.get("text") == EXECUTED_NOTE and r.seq > started.seq for r in after)
+            if started is not None and not noted:
+                out.completed_step = steps[running]
         out.queue = steps[nxt:]
         out.step_index = nxt
         out.active_step = running

@@ -352,3 +352,55 @@ def test_a_second_crash_while_the_step_is_continued_is_continued_too(tmp_path: P
     finishes = [r for r in records if r.type == "note" and r.get("text") == FINISH_NOTE and r["target"] == 2]
     assert len(finishes) == 1  # the finish chosen before the second crash was carried out, not re-chosen
     assert sum(1 for r in records if r.type == "note" and r.get("text") == INSERT_NOTE) == 2  # P2, then P1
+
+
+@pytest.mark.parametrize("targets", ["retract-rotate", "rotate-at-tip"])
+def test_a_rotation_that_completes_while_the_controller_is_down_counts_as_executed(
+        targets: str, tmp_path: Path) -> None:
+    """The controller dies while a plan's rotation moves (after a retraction, or at the tip between
+    two targets); the 180 deg move ends unwatched, the restart fires its completion, and the
+    rotation is an executed step: the later fits and finishes use the bevel the needle has (before,
+    the model kept the old bevel and the next target was missed by millimetres)."""
+    config = sim_config(closed_loop=True)
+    path = tmp_path / "journal.jsonl"
+    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
+    chosen = TARGET_SETS[2] if targets == "retract-rotate" else TARGETS["measure-first"]
+
+    def rotating() -> bool:
+        records = _records_of(path)
+        last = max((r.seq for r in records if r.type == "transition"), default=0)
+        into = next((r for r in records if r.seq == last), None)
+        rest = [r for r in records if r.seq > last]
+        return (into is not None and into["to"] == "rotating"
+                and any(r.type == "commanded" and r["axis"] == "rotation" for r in rest)
+                and not any(r.type == "confirmed" and r["axis"] == "rotation" for r in rest))
+
+    try:
+        armed = {"on": False}
+        proc = Procedure(config.with_port(sim.url), sim=sim, journal=Journal.open(path),
+                         clock=CrashingClock(sim.clock, lambda: armed["on"] and rotating()))
+        for name in ("connect", "setup", "calibrate"):
+            proc.trigger(name)
+        proc.set_targets(chosen)
+        proc.trigger("plan")
+        proc.trigger("align")
+        armed["on"] = True
+        with pytest.raises(Crash):
+            while True:
+                proc.trigger(proc.next_trigger())
+        _die(proc, proc._bus, sim)
+        before = path.read_bytes()
+        proc, bus, d, recovered = _restart(config, sim, path)
+        assert recovered.state is State.rotating and d.complete_move, d.reason
+        executed_before = len(proc.executed)
+        proc.complete_move()
+        assert len(proc.executed) == executed_before + 1 and proc.executed[-1].op == "rotate"
+        report = proc.run_all()
+        proc.close()
+        bus.close()
+        assert path.read_bytes().startswith(before)
+    finally:
+        sim.stop()
+    assert report.state == "done" and report.complete, report.table()
+    for t in report.targets:
+        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
