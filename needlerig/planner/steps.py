@@ -54,7 +54,7 @@ def transition_steps(prev: Chain, cur: Chain, radius_mm: float,
 
 
 def _depths(steps: list[Step]) -> list[float]:
-    """Tip depth (needle length in tissue, mm) before each step."""
+    """Tip depth (needle length in tissue, mm) before each step, then after the last."""
     depth, out = 0.0, []
     for s in steps:
         out.append(depth)
@@ -62,7 +62,12 @@ def _depths(steps: list[Step]) -> list[float]:
             depth += s.length_mm or 0.0
         elif s.op == "retract":
             depth -= s.length_mm or 0.0
-    return out
+    return out + [depth]
+
+
+def depth_after(steps: list[Step]) -> float:
+    """Tip depth (needle length in tissue, mm) after ``steps`` from the port."""
+    return _depths(list(steps))[-1]
 
 
 def normalise(steps: list[Step], locate=None) -> list[Step]:

@@ -359,7 +359,7 @@ def biased_branch(args: tuple, steps: list[Step], target: tuple[float, float], m
     target's angular position. The turning point moves at most ``window_mm`` and stays at
     tissue y >= ``min_turn_y_mm``; the rest of ``steps`` is kept. None if there is no such
     turning point (or ``steps`` start no branch)."""
-    from needlerig.planner.steps import simulate
+    from needlerig.planner.steps import depth_after, simulate
 
     head = new_branch(steps)
     if head is None:
@@ -367,8 +367,7 @@ def biased_branch(args: tuple, steps: list[Step], target: tuple[float, float], m
     entry, angle, bevel0, executed, r = args
     turn = steps[1:head]  # [rotate] or []
     T = np.asarray(target, dtype=float)
-    depth = sum((st.length_mm or 0.0) * (1 if st.op == "insert" else -1)
-                for st in executed if st.op in ("insert", "retract"))
+    depth = depth_after(executed)
     back0 = float(steps[0].length_mm or 0.0)
 
     def at(back: float) -> tuple[Pose, Bevel]:

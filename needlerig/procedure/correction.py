@@ -181,11 +181,6 @@ class Correction:
             return corr.min_first_mm
         return None
 
-    def lead_of(self, step: Step, *, continuing: bool = False) -> float | None:
-        """The length (mm) over which the mid-course finish of ``step`` corrects (None: none)."""
-        first = self.first_part_mm(step, continuing=continuing)
-        return None if first is None else float(step.length_mm or 0.0) - first
-
     def band(self, radius_mm: float) -> dict[str, Any]:
         """The re-plan's continuation band (planner.replan's ``band``): a target up to
         ``OUTSIDE_GAIN * l**2 / r`` outside the present arc's circle is reached by inserting on,
@@ -273,11 +268,11 @@ class Correction:
     def _branch_fits(self, body: BodyEstimate, course: Course, branch: list[Step]) -> bool:
         """A biased branch (retract, [rotate,] insert) is split for its mid-course measurement,
         stays within ``max_depth_mm`` and keeps the obstacles' clearance."""
+        from needlerig.planner.clearance import max_depth_of
+
         s = self.settings
-        depth = sum((st.length_mm or 0.0) * (1 if st.op == "insert" else -1)
-                    for st in course.steps + tuple(branch) if st.op in ("insert", "retract"))
-        return self.lead_of(branch[-1]) is not None \
-            and (s.max_depth_mm is None or depth <= s.max_depth_mm) \
+        return self.first_part_mm(branch[-1]) is not None \
+            and (s.max_depth_mm is None or max_depth_of([*course.steps, *branch]) <= s.max_depth_mm) \
             and self.clear_of_obstacles(body, course)(branch)
 
     def choose_finish(self, body: BodyEstimate, course: Course, pose: Pose, bevel: Bevel, target: int,

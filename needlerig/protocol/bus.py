@@ -435,7 +435,7 @@ class TmclBus:
                 try:
                     self._port.close()
                 except (serial.SerialException, OSError):
-                    pass
+                    pass  # on purpose: a port that fails to close is unusable anyway; close never raises
 
     def __enter__(self) -> "TmclBus":
         return self

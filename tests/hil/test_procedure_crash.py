@@ -305,21 +305,34 @@ def _die(proc: Procedure, bus: Any, sim: SimRig) -> None:
     assert all(a.position_reached for a in sim.truth().axes)
 
 
+def _aligned(config: Any, sim: SimRig, path: Path, targets: Any, crash_when: Callable[[], bool]) -> Procedure:
+    """A procedure on ``sim`` taken to ``aligned`` on ``targets``, whose clock raises Crash once
+    ``crash_when()`` holds (armed only from here on)."""
+    armed = {"on": False}
+    proc = Procedure(config.with_port(sim.url), sim=sim, journal=Journal.open(path),
+                     clock=CrashingClock(sim.clock, lambda: armed["on"] and crash_when()))
+    for name in ("connect", "setup", "calibrate"):
+        proc.trigger(name)
+    proc.set_targets(targets)
+    proc.trigger("plan")
+    proc.trigger("align")
+    armed["on"] = True
+    return proc
+
+
+def _assert_finished(report: Any) -> None:
+    assert report.state == "done" and report.complete, report.table()
+    for t in report.targets:
+        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
+
+
 def test_a_second_crash_while_the_step_is_continued_is_continued_too(tmp_path: Path) -> None:
     config = sim_config(closed_loop=True)
     path = tmp_path / "journal.jsonl"
     sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
     try:
         points = _crash_points(path, sim)
-        armed = {"on": False}
-        proc = Procedure(config.with_port(sim.url), sim=sim, journal=Journal.open(path),
-                         clock=CrashingClock(sim.clock, lambda: armed["on"] and points["first-part"][1]()))
-        for name in ("connect", "setup", "calibrate"):
-            proc.trigger(name)
-        proc.set_targets(TARGET_SETS[2])
-        proc.trigger("plan")
-        proc.trigger("align")
-        armed["on"] = True
+        proc = _aligned(config, sim, path, TARGET_SETS[2], points["first-part"][1])
         with pytest.raises(Crash):
             proc.trigger("insert")
         _die(proc, proc._bus, sim)
@@ -345,9 +358,7 @@ def test_a_second_crash_while_the_step_is_continued_is_continued_too(tmp_path: P
         assert path.read_bytes().startswith(before)
     finally:
         sim.stop()
-    assert report.state == "done" and report.complete, report.table()
-    for t in report.targets:
-        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
+    _assert_finished(report)
     records = read_journal(path).records
     finishes = [r for r in records if r.type == "note" and r.get("text") == FINISH_NOTE and r["target"] == 2]
     assert len(finishes) == 1  # the finish chosen before the second crash was carried out, not re-chosen
@@ -376,15 +387,7 @@ def test_a_rotation_that_completes_while_the_controller_is_down_counts_as_execut
                 and not any(r.type == "confirmed" and r["axis"] == "rotation" for r in rest))
 
     try:
-        armed = {"on": False}
-        proc = Procedure(config.with_port(sim.url), sim=sim, journal=Journal.open(path),
-                         clock=CrashingClock(sim.clock, lambda: armed["on"] and rotating()))
-        for name in ("connect", "setup", "calibrate"):
-            proc.trigger(name)
-        proc.set_targets(chosen)
-        proc.trigger("plan")
-        proc.trigger("align")
-        armed["on"] = True
+        proc = _aligned(config, sim, path, chosen, rotating)
         with pytest.raises(Crash):
             while True:
                 proc.trigger(proc.next_trigger())
@@ -401,6 +404,4 @@ def test_a_rotation_that_completes_while_the_controller_is_down_counts_as_execut
         assert path.read_bytes().startswith(before)
     finally:
         sim.stop()
-    assert report.state == "done" and report.complete, report.table()
-    for t in report.targets:
-        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
+    _assert_finished(report)
