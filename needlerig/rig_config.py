@@ -295,8 +295,22 @@ class CorrectionSection:
     #: calibrate the tip's roll lag (torsion) in the calibration insertion and over-rotate each
     #: 180 deg rotation in the gel by the lag expected there, then come back (issue 21)
     torsion_compensation: bool = True
+    #: how a compensated rotation in the gel settles the tip (issue 21): "dither" swings the hub
+    #: about the new angle with decaying amplitude (from 1.5 times the expected static windup),
+    #: which leaves the tip within about a tenth of the windup whatever the lag's estimate;
+    #: "over" goes past by the expected lag and comes back once (as good as that estimate)
+    torsion_settle: str = "dither"
+    #: the finish's last insertion stops this far (mm) before its target for a second look and a
+    #: second finish from there, when that insertion is at least second_look_mm + 4 mm long
+    #: (0: one look): the curvature's variation along the track bends the path by about
+    #: l^2 / 2r times its few %, l the length finished blind (issue 21)
+    second_look_mm: float = 10.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.second_look_mm) and self.second_look_mm >= 0):
+            raise ValueError(f"second_look_mm must be >= 0, got {self.second_look_mm}")
+        if self.torsion_settle not in ("dither", "over"):
+            raise ValueError(f"torsion_settle must be 'dither' or 'over', got {self.torsion_settle!r}")
         for name in ("lead_mm", "min_first_mm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

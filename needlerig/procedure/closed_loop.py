@@ -204,6 +204,60 @@ def fit_body(track_mm: np.ndarray, tip_mm: tuple[float, float], steps: list[Step
     return BodyEstimate(float(p[0]), float(p[1]), float(p[2]), rms, int(len(pts)))
 
 
+#: local_tip_pose: the track points this far (mm along the track) behind the tip are fitted...
+LOCAL_FIT_MM = 15.0
+#: ... leaving out the last LOCAL_TIP_SKIP_MM (the tip's own detection) and needing this many points
+LOCAL_TIP_SKIP_MM = 0.5
+LOCAL_MIN_POINTS = 12
+#: the local pose replaces the body's only within these of it (mm, deg): else something is wrong
+LOCAL_MAX_SHIFT_MM = 1.0
+LOCAL_MAX_TURN_DEG = 5.0
+
+
+def local_tip_pose(track_mm: np.ndarray, tip_mm: tuple[float, float], bevel: Bevel, r: float,
+                   prior: Pose, branch_mm: float) -> Pose | None:
+    """The tip's pose from the track near it: a circle of radius ``r`` (the needle's) fitted to the
+    points up to LOCAL_FIT_MM (and at most ``branch_mm``, the present branch's length) behind the
+    measured tip, its tangent at the tip. A body fitted with one radius to the whole track
+    explains the track as a whole, but where the curvature varies along it (a few % in gel) its
+    heading at the tip is off by up to a degree or two, which a finish inserted blind turns into a
+    lateral miss of a few tenths of a mm; the track just behind the tip shows the heading there.
+    None (use ``prior``, the body's tip) when too few points or the result is far from ``prior``."""
+    pts = np.asarray(track_mm, dtype=float).reshape(-1, 2)
+    tip = np.asarray(tip_mm, dtype=float)
+    length = min(LOCAL_FIT_MM, float(branch_mm))
+    if len(pts) < LOCAL_MIN_POINTS or length <= 2 * LOCAL_TIP_SKIP_MM:
+        return None
+    # arc length back from the tip along the polyline (the track runs from the port to the tip)
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    back = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]]) + float(np.hypot(*(pts[-1] - tip)))
+    near = pts[(back > LOCAL_TIP_SKIP_MM) & (back < length)]
+    if len(near) < LOCAL_MIN_POINTS:
+        return None
+    c = arc_centre(prior, bevel, r)
+    for _ in range(20):  # Gauss-Newton on the centre, the radius held
+        v = near - c
+        d = np.hypot(v[:, 0], v[:, 1])
+        res = d - r
+        jac = -v / d[:, None]
+        try:
+            delta = -np.linalg.solve(jac.T @ jac, jac.T @ res)
+        except np.linalg.LinAlgError:
+            return None
+        c = c + delta
+        if float(np.hypot(*delta)) < 1e-9:
+            break
+    u = tip - c
+    u = u / max(float(np.hypot(*u)), 1e-12)
+    at = c + r * u
+    heading = math.atan2(u[1], u[0]) + bevel_sign(bevel) * 0.5 * math.pi
+    turn = math.degrees((heading - prior.heading_rad + math.pi) % (2 * math.pi) - math.pi)
+    shift = float(np.hypot(at[0] - prior.x, at[1] - prior.y))
+    if shift > LOCAL_MAX_SHIFT_MM or abs(turn) > LOCAL_MAX_TURN_DEG:
+        return None
+    return Pose(float(at[0]), float(at[1]), prior.heading_rad + math.radians(turn))
+
+
 def _signed_along(pose: Pose, bevel: Bevel, r: float, point: np.ndarray) -> float:
     """Arc length from ``pose`` to the angular position of ``point``, in (-pi r, pi r] (negative: behind)."""
     a = _along(pose, bevel, r, point)
@@ -496,4 +550,4 @@ def roll_lag_deg(branches: list[np.ndarray], turn_mm: tuple[float, float], headi
 
 __all__ = ["EXTENSIONS_MM", "BodyEstimate", "arc_centre", "biased_branch", "biased_first_arc", "body_points",
            "branch_offsets", "camera_centre_mm", "finish_options", "fit_body", "grid_roots", "new_branch",
-           "replan_or_extend", "roll_lag_deg", "z_options"]
+           "local_tip_pose", "replan_or_extend", "roll_lag_deg", "z_options"]

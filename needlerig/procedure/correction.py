@@ -84,6 +84,18 @@ TORSION_BRANCH_MM = 35.0
 MAX_OVER_ROTATION_DEG = 90.0
 #: a measured lag below this (deg) is not compensated (within the measurement's noise)
 MIN_LAG_DEG = 0.5
+#: the settling dither (``torsion_settle`` "dither"): the first swing goes this many times the
+#: expected static windup past the new angle (the calibration measures the lag after a turn, about
+#: 0.85-1 of the windup), at least DITHER_MIN_START_DEG; each next swing, to the other side, is
+#: DITHER_RATIO of the one before, down to DITHER_END_DEG (measured on the stick-slip of
+#: sim_firmware.needle, windups 2-40 deg, the estimate +-20 % off: the tip ends within 0.15 of
+#: the windup, median 0.04; going past by the estimate and back: within 0.26, median 0.08)
+DITHER_START = 1.5
+DITHER_MIN_START_DEG = 4.0
+DITHER_RATIO = 0.85
+DITHER_END_DEG = 0.5
+#: and never more than this (deg): a hub left part way by a restart still reads on its bevel's side
+DITHER_MAX_DEG = 80.0
 #: the approach to a bead the tip pushes ahead of it (issue 21): insert on while the bead seen in
 #: the frame lies more than APPROACH_MIN_MM ahead of the tip (and at most APPROACH_MAX_MM, within
 #: APPROACH_SIDE_MM of the tip's line), at most APPROACH_STEPS times
@@ -108,21 +120,42 @@ def journaled_lag_deg_per_mm(measurements: Any) -> float | None:
     return lag
 
 
-def approach_mm(track_mm: np.ndarray, bead_mm: tuple[float, float]) -> float | None:
-    """How much further to insert to reach a bead that lies ahead of the measured tip (the last
-    point of ``track_mm``) along the tip's direction (from its last 3 mm), or None (not ahead,
-    too far, too far aside, or already reached)."""
+def tip_direction(track_mm: np.ndarray) -> np.ndarray | None:
+    """The measured tip's direction (unit, tissue x y) from the last 3 mm of ``track_mm`` (None: no
+    direction)."""
     pts = np.asarray(track_mm, dtype=float).reshape(-1, 2)
     if len(pts) < 2:
         return None
     tip = pts[-1]
     back = pts[np.hypot(*(pts - tip).T) >= 3.0]
-    ref = back[-1] if len(back) else pts[0]
-    t = tip - ref
+    t = tip - (back[-1] if len(back) else pts[0])
     norm = float(np.hypot(*t))
-    if norm <= 0:
+    return None if norm <= 0 else t / norm
+
+
+def pushed_bead_mm(track_mm: np.ndarray, rest_mm: tuple[float, float],
+                   seen_mm: tuple[float, float]) -> tuple[float, float]:
+    """Where a bead the tip pushes is: the tip pushes the gel ahead of it along its way, so the bead
+    moved from where it was seen before the needle came (``rest_mm``) along the tip's direction by
+    how far it is seen to have moved that way; its sighting aside of that line is the tip lying
+    over it (a 1.5 mm bead is some 3.5 px, the needle 2-3 px: its fit on what is left of it is
+    off by up to a mm, mostly aside)."""
+    t = tip_direction(track_mm)
+    if t is None:
+        return seen_mm
+    rest = np.asarray(rest_mm, dtype=float)
+    moved = max(0.0, float((np.asarray(seen_mm, dtype=float) - rest) @ t))
+    return (float(rest[0] + moved * t[0]), float(rest[1] + moved * t[1]))
+
+
+def approach_mm(track_mm: np.ndarray, bead_mm: tuple[float, float]) -> float | None:
+    """How much further to insert to reach a bead that lies ahead of the measured tip (the last
+    point of ``track_mm``) along the tip's direction (from its last 3 mm), or None (not ahead,
+    too far, too far aside, or already reached)."""
+    t = tip_direction(track_mm)
+    if t is None:
         return None
-    t = t / norm
+    tip = np.asarray(track_mm, dtype=float).reshape(-1, 2)[-1]
     rel = np.asarray(bead_mm, dtype=float) - tip
     along = float(rel @ t)
     side = abs(float(rel[0] * t[1] - rel[1] * t[0]))
@@ -165,11 +198,14 @@ class Correction:
     def set_lag(self, lag_deg: float, depth_mm: float, spread_deg: float = 0.0) -> None:
         """The calibration measured a roll lag ``lag_deg`` (its two branches ``spread_deg`` apart
         either way) after rotations at ``depth_mm`` in the gel: the friction grows with the length
-        in the gel, so later lags scale with their depth. A lag not larger than its spread is not
-        measured (e.g. 1.3 +- 12 deg through a camera mapping without a lens model, where the
-        parallax cancels only in the mean): none is compensated."""
-        lag = max(0.0, float(lag_deg))
-        self.lag_deg_per_mm = (lag if lag > abs(float(spread_deg)) else 0.0) / float(depth_mm)
+        in the gel, so later lags scale with their depth. The estimate is used even when it is
+        not larger than its spread: a tip held by a static friction S lags a hub that turns by a
+        windup w0 <= S; going past by X and coming back leaves it |X - w0| off while X <= w0 + S,
+        and beyond that it follows the hub back and is left behind by at most S, so no X >= 0
+        does worse than none (the 4-10 deg lags at 100 mm of soft gels are measured at 45 mm
+        to within their own size, and were left uncompensated: 2.6 mm out of the plane on a
+        tuning seed). ``spread_deg`` is kept for the record only."""
+        self.lag_deg_per_mm = max(0.0, float(lag_deg)) / float(depth_mm)
 
     def restore_torsion(self, measurements: Any) -> None:
         """The lag from a journaled ``torsion`` measurement (after a restart), if any."""
@@ -189,6 +225,25 @@ class Correction:
         if over < MIN_LAG_DEG:
             return 0.0
         return math.copysign(over, to_deg - from_deg)
+
+    def rotation_path_deg(self, from_deg: float, to_deg: float, depth_mm: float) -> list[float]:
+        """The hub angles (deg) a rotation from ``from_deg`` to ``to_deg`` at ``depth_mm`` in the gel
+        passes through before it ends at ``to_deg`` (not included): with the torsion compensation
+        the settling dither (``torsion_settle`` "dither": swings about ``to_deg``, the first one on
+        past it in the rotation's direction) or the one over-rotation ("over"); none outside the
+        gel, without a measured lag, or for a lag too small to matter."""
+        over = self.over_rotation_deg(from_deg, to_deg, depth_mm)
+        if not over:
+            return []
+        if self.settings.correction.torsion_settle == "over":
+            return [to_deg + over]
+        amp = min(max(DITHER_START * abs(over) / 0.925, DITHER_MIN_START_DEG), DITHER_MAX_DEG)
+        side = math.copysign(1.0, over)
+        path = []
+        while amp >= DITHER_END_DEG:
+            path.append(to_deg + side * amp)
+            side, amp = -side, amp * DITHER_RATIO
+        return path
 
     def constraints(self) -> Constraints:
         s = self.settings

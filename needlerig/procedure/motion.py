@@ -36,7 +36,7 @@ SegmentKind = Literal["depth", "bevel", "measure"]
 @dataclass
 class Segment:
     """One part of a phase: an absolute move (``depth`` mm or ``bevel`` deg to ``value``) or a
-    ``measure`` (``label`` "calibration" or "midcourse", towards ``target``).
+    ``measure`` (``label`` "calibration", "torsion", "midcourse" or "second look", towards ``target``).
 
     ``step`` is the executed plan step a move makes (journaled as an ``executed`` note when it
     ends); ``start_mm`` the depth where that step began (a continued step's length counts from
@@ -51,15 +51,20 @@ class Segment:
 
     def to_dict(self) -> dict[str, Any]:
         """The journal form of a move (absolute target ``value``)."""
-        return {"kind": self.kind, "value": self.value, "start_mm": self.start_mm,
-                "step": None if self.step is None else self.step.to_dict()}
+        out: dict[str, Any] = {"kind": self.kind, "value": self.value, "start_mm": self.start_mm,
+                               "step": None if self.step is None else self.step.to_dict()}
+        if self.kind == "measure":
+            out.update(label=self.label, target=self.target)
+        return out
 
     @classmethod
     def from_dict(cls, d: Any) -> "Segment":
         step = d.get("step")
         start = d.get("start_mm")
+        target = d.get("target")
         return cls(str(d["kind"]), float(d["value"]), step=None if step is None else Step.from_dict(step),  # type: ignore[arg-type]
-                   start_mm=None if start is None else float(start))
+                   start_mm=None if start is None else float(start), label=str(d.get("label") or ""),
+                   target=None if target is None else int(target))
 
 
 StepDone = Callable[[Segment, RigPosition, int], None]

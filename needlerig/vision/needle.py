@@ -365,8 +365,8 @@ class NeedleDetector:
             q = (pix[far] * wf[:, None]).sum(axis=0) / wf.sum()
             step = q - cur
             ls = float(np.hypot(*step))
-            if ls < 1.0:
-                break
+            if ls < 1.0 or ls > p.step_px + p.max_gap_px + p.corridor_px:
+                break  # (a centroid of the pixels within reach lies within reach)
             t_new = step / ls
             if float(t_new @ t) < cos_max:
                 break
@@ -524,6 +524,10 @@ class NeedleDetector:
         return tip, tip_dir, idx, contrast
 
 
+#: the least weight (darkening) a mask pixel has in the walk's centroids
+MIN_PIXEL_WEIGHT = 1e-3
+
+
 def _filled_pixels(mask: np.ndarray, d: np.ndarray, box: tuple[int, int, int, int], value: int = 2,
                    relabel: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Coordinates (N, 2: u, v) and darkening of the mask pixels equal to ``value`` in ``box``."""
@@ -534,7 +538,11 @@ def _filled_pixels(mask: np.ndarray, d: np.ndarray, box: tuple[int, int, int, in
         sub[vv, uu] = relabel
     vv = vv + y0
     uu = uu + x0
-    return np.column_stack([uu, vv]).astype(np.float64), d[vv, uu].astype(np.float64)
+    # the weights of centroids along the walk: a pixel the morphological closing added may be
+    # lighter than the reference (d < 0), and a centroid over weights that nearly cancel lands
+    # anywhere (a walk jumped 100 px past a tip into bare gel): such pixels count for little
+    return (np.column_stack([uu, vv]).astype(np.float64),
+            np.maximum(d[vv, uu].astype(np.float64), MIN_PIXEL_WEIGHT))
 
 
 def _sample(img: np.ndarray, pts: np.ndarray, nrm: np.ndarray, offs: np.ndarray) -> np.ndarray:

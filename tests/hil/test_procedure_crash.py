@@ -203,14 +203,19 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         if point == "measuring":
             assert not sent  # the moves were complete: the insert only measured
         elif point == "retract-executed":  # the retraction is not moved again: the rotation follows
-            assert [r["axis"] for r in sent] == ["rotation"]
+            # (its settling swings about the new angle, issue 21, then the new angle itself)
+            assert {r["axis"] for r in sent} == {"rotation"}
+            assert abs(sent[-1]["target_units"] - st["bevel_deg"]) == pytest.approx(180.0)
         elif point == "measure-first":  # nothing was moving: it measures first, then finishes
             first_move = next(i for i, r in enumerate(new) if r.type == "commanded")
             assert any(r.type == "measurement" and r["kind"] == "midcourse" for r in new[:first_move])
             assert any(r.type == "note" and r.get("text") == FINISH_NOTE for r in new[:first_move])
         elif point in ("rotate", "into-rotating"):  # a fresh rotation by 180 deg
-            assert sent[0]["axis"] == "rotation"
-            assert abs(sent[0]["target_units"] - st["bevel_deg"]) == pytest.approx(180.0)
+            turn = sent
+            assert turn and {r["axis"] for r in turn} == {"rotation"}
+            # the settling swings go on past the new angle first, then end on it
+            assert abs(turn[0]["target_units"] - st["bevel_deg"]) >= 180.0
+            assert abs(turn[-1]["target_units"] - st["bevel_deg"]) == pytest.approx(180.0)
         else:  # the interrupted move again, with the same absolute target (never a relative one)
             first = next(r for r in sent if r["axis"] == "insertion")
             assert first["target_usteps"] == recovered.axes["insertion"].commanded_usteps

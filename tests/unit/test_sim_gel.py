@@ -127,3 +127,39 @@ def test_gel_config_names_a_bad_value_and_the_realistic_gel_is_drawn_in_its_rang
     g = realistic_gel(7)
     assert 0.8 <= g.push_mm <= 1.2 and g.curvature_field_rel == 0.03 and not g.ideal
     assert GelConfig().ideal
+
+
+def _settled_roll_error(lag100, depth, estimate_factor, settle, start_deg=0.0):
+    """The tip's roll error (deg) after the controller's rotation path (correction.rotation_path_deg)
+    from ``start_deg`` to ``start_deg`` + 180 at ``depth`` in a gel of ``lag100``, its lag
+    estimate ``estimate_factor`` times the true kinetic windup."""
+    from needlerig.procedure.correction import Correction
+    from needlerig.rig_config import CorrectionSection, ProcedureSection
+
+    gel = GelConfig(torsion_lag_deg_at_100mm=lag100, torsion_kinetic_ratio=0.85, torsion_release_mm=25.0)
+    d = Driver(gel_config(gel))
+    d.rig.place(100.0, 90.0)
+    d.rotate_to(start_deg)
+    d.insert_to(depth)
+    c = Correction(ProcedureSection(correction=CorrectionSection(torsion_settle=settle)))
+    c.set_lag(estimate_factor * 0.925 * lag100 * 45.0 / 100.0, 45.0)
+    to = start_deg + 180.0
+    for a in c.rotation_path_deg(start_deg, to, depth) + [to]:
+        d.rotate_to(a)
+    t = d.rig.truth().needle
+    assert t.bevel_deg == pytest.approx(to)
+    return abs(t.tip_roll_deg - to), lag100 * depth / 100.0
+
+
+@pytest.mark.parametrize("lag100,depth", [(45.0, 100.0), (30.0, 70.0), (10.0, 90.0), (5.0, 40.0)])
+def test_the_settling_dither_leaves_the_tip_near_the_hub_whatever_the_lag_estimate(lag100, depth):
+    """Issue 21: the stick-slip windup is 0.85-1 of the static one and the calibration's estimate of
+    the lag is some 1-2 deg off at 45 mm; the dither about the new angle leaves the tip within 0.16
+    of the static windup for estimates 0.7-1.4 of the truth, going past once by the estimate and
+    back does not (it is as good as the estimate); an estimate of 0 leaves the whole windup."""
+    dither = [_settled_roll_error(lag100, depth, f, "dither") for f in (0.7, 0.85, 1.0, 1.2, 1.4)]
+    for err, stick in dither:
+        assert err <= 0.16 * stick + 1e-9
+    over = [_settled_roll_error(lag100, depth, f, "over") for f in (0.7, 1.4)]
+    assert max(e for e, _s in over) > 0.2 * over[0][1]
+    assert max(e for e, _s in dither) < max(e for e, _s in over)

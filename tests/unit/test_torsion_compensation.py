@@ -77,8 +77,12 @@ def test_the_over_rotation_scales_with_the_depth_and_goes_the_way_of_the_rotatio
     assert c.over_rotation_deg(0.0, 180.0, 60.0) == 0.0  # below the noise: not compensated
     c.set_lag(9.0, 45.0, spread_deg=3.0)
     assert c.over_rotation_deg(0.0, 180.0, 60.0) == pytest.approx(12.0)
-    c.set_lag(1.3, 45.0, spread_deg=12.2)  # the branches disagree by more than the lag: not measured
-    assert c.lag_deg_per_mm == 0.0 and c.over_rotation_deg(0.0, 180.0, 60.0) == 0.0
+    # the branches disagree by more than the lag: still the best estimate (going past by too much
+    # leaves the tip no farther off than not going past at all)
+    c.set_lag(1.3, 45.0, spread_deg=12.2)
+    assert c.over_rotation_deg(0.0, 180.0, 60.0) == pytest.approx(1.3 * 60.0 / 45.0)
+    c.set_lag(-2.0, 45.0, spread_deg=3.0)  # a tip ahead of the hub is noise: none
+    assert c.lag_deg_per_mm == 0.0
     off = correction(enabled=False)
     off.set_lag(9.0, 45.0)
     assert off.over_rotation_deg(0.0, 180.0, 60.0) == 0.0
@@ -116,3 +120,25 @@ def test_a_restart_rebuilds_the_lag_into_the_knowledge():
     assert found.torsion_lag_deg_per_mm == pytest.approx(0.2)
     assert rebuild(RecoveredState(state=State.calibrated, measurements=journaled[:2]), None,
                    state=State.calibrated, depth_mm=lambda: 0.0).torsion_lag_deg_per_mm is None
+
+
+def test_the_rotation_path_is_a_decaying_dither_about_the_new_angle_or_one_going_past():
+    from needlerig.procedure.correction import DITHER_END_DEG, DITHER_RATIO
+
+    c = correction()
+    assert c.rotation_path_deg(0.0, 180.0, 60.0) == []  # no lag measured: straight there
+    c.set_lag(9.0, 45.0)  # 0.2 deg/mm: 12 deg expected at 60 mm
+    path = c.rotation_path_deg(0.0, 180.0, 60.0)
+    swings = np.array(path) - 180.0
+    assert swings[0] == pytest.approx(1.5 * 12.0 / 0.925)  # first on past the new angle
+    assert np.all(np.sign(swings[1:]) == -np.sign(swings[:-1]))  # then to either side in turn
+    assert np.allclose(np.abs(swings[1:]) / np.abs(swings[:-1]), DITHER_RATIO)
+    assert abs(swings[-1]) >= DITHER_END_DEG > abs(swings[-1]) * DITHER_RATIO
+    back = np.array(c.rotation_path_deg(180.0, 0.0, 60.0))
+    assert back[0] == pytest.approx(-swings[0])  # the other way round: past 0 towards negative
+    assert c.rotation_path_deg(0.0, 180.0, 0.0) == []  # outside the gel
+    over = Correction(ProcedureSection(correction=CorrectionSection(torsion_settle="over")))
+    over.set_lag(9.0, 45.0)
+    assert over.rotation_path_deg(0.0, 180.0, 60.0) == [pytest.approx(192.0)]
+    with pytest.raises(ValueError, match="torsion_settle must be 'dither' or 'over', got 'wiggle'"):
+        CorrectionSection(torsion_settle="wiggle")

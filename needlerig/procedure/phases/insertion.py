@@ -20,9 +20,15 @@ import numpy as np
 from needlerig.errors import RigError, VisionError
 from needlerig.planner import Step
 from needlerig.planner.plan import flip
-from needlerig.procedure.closed_loop import BodyEstimate
+from needlerig.procedure.closed_loop import BodyEstimate, local_tip_pose
 from needlerig.procedure.context import Context, PhaseFunction
-from needlerig.procedure.correction import APPROACH_MAX_MM, APPROACH_MOVED_MM, APPROACH_STEPS, approach_mm
+from needlerig.procedure.correction import (
+    APPROACH_MAX_MM,
+    APPROACH_MOVED_MM,
+    APPROACH_STEPS,
+    approach_mm,
+    pushed_bead_mm,
+)
 from needlerig.procedure.journal import FINISH_NOTE, INSERT_NOTE
 from needlerig.procedure.machine import Firing, phase_name
 from needlerig.procedure.motion import Segment
@@ -55,6 +61,16 @@ def on_enter_inserting(ctx: Context, firing: Firing) -> None:
     if not p.executed:  # outside the tissue: set the initial bevel first
         bevel_deg = ctx.bevel_angle(k.plan.initial_bevel)
         segs.append(Segment("bevel", bevel_deg))
+    else:
+        hub, want = ctx.the_rig().bevel_deg(), ctx.bevel_angle(ctx.current_bevel())
+        off = (hub - want + 180.0) % 360.0 - 180.0
+        if abs(off) > HUB_TOLERANCE_DEG:
+            # a rotation cut short by a restart left the hub part way through its settling swings
+            # (its drive finished the swing it was given): settle again at the bevel's angle
+            bevel_deg = want
+            segs += rotation(ctx, want, None, depth)
+            ctx.say(f"insert: the hub is {off:+.2f} deg off the {ctx.current_bevel()} bevel's angle "
+                    "(a rotation cut short): settling it there first")
     length = float(step.length_mm or 0.0)
     # going on from a reached target without retracting (on its arc, or rotated at the tip):
     # the body up to the tip is measured already
@@ -89,8 +105,21 @@ def run_measure(ctx: Context, seg: Segment) -> None:
         torsion_fit(ctx, seg.target)
     elif seg.label == "midcourse" and seg.target is not None:
         midcourse(ctx, seg.target)
+    elif seg.label == SECOND_LOOK and seg.target is not None:
+        midcourse(ctx, seg.target, second=True)
     else:
         raise RigError(f"unknown measurement segment {seg.label!r}")
+
+
+def branch_length_mm(course: Any) -> float:
+    """How long (mm) the present branch is: the insertions since the last rotation or retraction
+    (retracting goes back along the track, so the branch the tip is on began before it)."""
+    length = 0.0
+    for st in reversed(course.steps):
+        if st.op != "insert":
+            break
+        length += float(st.length_mm or 0.0)
+    return length
 
 
 def estimate_body(ctx: Context, track_mm: np.ndarray, tip_mm: tuple[float, float]) -> BodyEstimate:
@@ -102,8 +131,17 @@ def estimate_body(ctx: Context, track_mm: np.ndarray, tip_mm: tuple[float, float
     return k.body
 
 
-def midcourse(ctx: Context, target: int) -> None:
-    """Measure part way, re-estimate the body, and finish the insertion on the real state."""
+#: the label of the finish's second look (CorrectionSection.second_look_mm)
+SECOND_LOOK = "second look"
+#: a finish's last insertion is split for a second look only when it is at least this much (mm)
+#: longer than the second look's distance
+SECOND_LOOK_MIN_PART_MM = 4.0
+
+
+def midcourse(ctx: Context, target: int, second: bool = False) -> None:
+    """Measure part way, re-estimate the body, and finish the insertion on the real state. The
+    finish's last insertion stops ``second_look_mm`` before the target for a ``second`` look (one
+    more measurement and finish from there) when it is long enough."""
     k = ctx.knowledge
     assert k.targets_mm is not None
     m, track = ctx.measure("midcourse", target)
@@ -112,10 +150,20 @@ def midcourse(ctx: Context, target: int) -> None:
     ctx.record_measurement(m)
     course = k.course()
     pose, bevel = ctx.correction.model_tip(est, course)
+    local = local_tip_pose(track, m.tip_mm, bevel, est.radius_mm, pose, branch_length_mm(course))
+    if local is not None:
+        ctx.note("local tip", model=[pose.x, pose.y, math.degrees(pose.heading_rad)],
+                 local=[local.x, local.y, math.degrees(local.heading_rad)])
+        pose = local
     aim = aim_at_bead(ctx, target)
     finish = ctx.correction.choose_finish(est, course, pose, bevel, target, aim, k.remaining(besides=target))
     last = max(i for i, st in enumerate(finish) if st.op == "insert")
-    finish[last] = replace(finish[last], target=target)  # the finish ends at the target
+    look = ctx.settings.correction.second_look_mm
+    length = float(finish[last].length_mm or 0.0)
+    split = not second and look > 0 and length >= look + SECOND_LOOK_MIN_PART_MM
+    # the finish ends at the target, or short of it for the second look
+    finish[last] = replace(finish[last], target=target) if not split else \
+        replace(finish[last], length_mm=length - look, target=None)
     depth = ctx.depth_now()
     segs: list[Segment] = []
     for st in finish:
@@ -126,16 +174,23 @@ def midcourse(ctx: Context, target: int) -> None:
         else:
             bevel = flip(bevel)
             segs += rotation(ctx, ctx.bevel_angle(bevel), Step("rotate", angle_deg=180.0), depth)
+    if split:
+        segs.append(Segment("measure", label=SECOND_LOOK, target=target))
     flips = sum(1 for s in finish if s.op == "rotate")
     k.extra_turns += flips
     ctx.note(FINISH_NOTE, index=k.progress.active_step, target=target, flips=flips,
-             segments=[sg.to_dict() for sg in segs])
-    ctx.say(f"  mid-course: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, "
+             segments=[sg.to_dict() for sg in segs], second_look=second)
+    ctx.say(f"  {'second look' if second else 'mid-course'}: tip ({m.tip_mm[0]:.2f}, {m.tip_mm[1]:.2f}) mm, "
             f"fit port x {est.entry_x_mm:.2f} "
             f"angle {est.angle_deg:.2f} r {est.radius_mm:.2f} (rms {est.rms_mm:.3f} mm); finish "
-            + ", ".join(describe_step(s) for s in finish) + (f" (+{flips} turn)" if flips else ""))
+            + ", ".join(describe_step(s) for s in finish) + (f" (+{flips} turn)" if flips else "")
+            + (f", then a second look {look:g} mm before it" if split else ""))
     assert not ctx.motion.has_queued
     ctx.motion.run(deque(segs))  # the finishing moves run now, within this phase
+
+
+#: before an insertion the hub must be this close (deg) to its bevel's angle (0.007 deg a microstep)
+HUB_TOLERANCE_DEG = 0.05
 
 
 def rotation(ctx: Context, to_deg: float, step: Step | None, depth_mm: float) -> list[Segment]:
@@ -143,8 +198,8 @@ def rotation(ctx: Context, to_deg: float, step: Step | None, depth_mm: float) ->
     expected at ``depth_mm`` and back (torsion compensation, issue 21), else straight there."""
     left = ctx.bevel_angle("left")
     from_deg = left if to_deg != left else ctx.bevel_angle("right")
-    over = ctx.correction.over_rotation_deg(from_deg, to_deg, depth_mm)
-    return ([Segment("bevel", to_deg + over)] if over else []) + [Segment("bevel", to_deg, step=step)]
+    path = ctx.correction.rotation_path_deg(from_deg, to_deg, depth_mm)
+    return [Segment("bevel", a) for a in path] + [Segment("bevel", to_deg, step=step)]
 
 
 def aim_at_bead(ctx: Context, target: int) -> tuple[float, float]:
@@ -246,9 +301,17 @@ def approach(ctx: Context, target: int, m: Measurement, track: np.ndarray
         seen = beads_seen(ctx)
         k.targets_mm = tuple((nearest(seen, t, BEAD_MATCH_MM) or t) if n != target - 1 else t
                              for n, t in enumerate(k.targets_mm))
-        bead = nearest(seen, k.targets_mm[target - 1], BEAD_MATCH_MM)
-        if bead is not None and math.dist(bead, unoccluded) <= APPROACH_MOVED_MM:
-            bead = unoccluded  # not pushed: the sighting without the tip over it is the better one
+        found = nearest(seen, k.targets_mm[target - 1], BEAD_MATCH_MM)
+        if found is not None and math.dist(found, unoccluded) <= APPROACH_MOVED_MM:
+            found = unoccluded  # not pushed: the sighting without the tip over it is the better one
+        elif found is not None:
+            found = pushed_bead_mm(track, unoccluded, found)  # pushed along the tip's way
+        elif bead is not None:
+            # seen before the last insertion on and not now: the tip lies over it, where it was seen
+            ctx.note("bead hidden", target=target, last_seen_mm=list(bead))
+            ctx.say(f"  approach: P{target}'s bead is hidden under the tip: taken where it was last seen")
+            return m, track, bead
+        bead = found
         more = None if bead is None or i == APPROACH_STEPS else approach_mm(track, bead)
         # the gap must shrink (a bead pushed ahead gains less than the tip), and in all no
         # more than APPROACH_MAX_MM: else what is seen is not a bead the tip pushes

@@ -433,7 +433,8 @@ def _rest_of_insert(index: int, step: Step, after: list[Record], history: list[R
                                                       target=None if split else target), start_mm=start_mm))
             parts.append(f"to depth {to:.3f} mm" + (" (the first part)" if split else ""))
     if split:
-        finish = next((r for r in recs if r.type == "note" and r.get("text") == FINISH_NOTE
+        # the latest finish (a second look writes a second one: it replaces what was left of the first)
+        finish = next((r for r in reversed(recs) if r.type == "note" and r.get("text") == FINISH_NOTE
                        and r.get("index") == index), None)
         if finish is None:
             segs.append(Segment("measure", label="midcourse", target=target))
@@ -451,7 +452,9 @@ def _rest_of_insert(index: int, step: Step, after: list[Record], history: list[R
             if rest and rest[0].kind == "depth":  # it may have moved: its length counts from its start
                 rest[0].start_mm = start_of_move(history, done_notes[-1].seq if done_notes else finish.seq)
             segs += rest
-            parts.append(f"{len(rest)} of {len(finish['segments'])} finishing moves")
+            # counted as the finish's steps (a rotation's settling swings are part of its step)
+            left = sum(sg.step is not None for sg in rest)
+            parts.append(f"{left} of {sum(sg.step is not None for sg in moves)} finishing moves")
     ends = [sg.value for sg in segs if sg.kind == "depth"]
     return Resume(index, step, segs, max([end_mm if split else depth, *ends]),
                   ", then ".join(parts) or "measure at the target")
