@@ -145,12 +145,16 @@ FIT_MIN_RADIUS_MM = 1.0
 
 
 def fit_body(track_mm: np.ndarray, tip_mm: tuple[float, float], steps: list[Step], bevel: Bevel,
-             prior: BodyEstimate, *, radius_prior_mm: float, tip_weight: float = 4.0,
+             prior: BodyEstimate, *, radius_prior_mm: float, tip_weight: float = 1.0,
              prior_sigma: tuple[float, float, float] = (3.0, 3.0, 0.15),
              iterations: int = 30) -> BodyEstimate:
     """Least-squares port x, angle and radius of the arc chain ``steps`` through the observed
     track (distances of track points to the model body) and tip (model tip vs measured),
-    with weak priors (sigma: mm, deg, relative radius). Levenberg-Marquardt, numeric Jacobian."""
+    with weak priors (sigma: mm, deg, relative radius). Levenberg-Marquardt, numeric Jacobian.
+    ``tip_weight`` 1: the tip counts as a track point (at a target a pushed bead under it can
+    shift it some tenths of a mm; at 4 such a tip bent the fitted radius 6 % off and left the
+    remaining targets unreachable on the harsh world's tuning seeds 0, 5, 30 and 31), the finish
+    takes the tip's pose from the track near it (``local_tip_pose``)."""
     from needlerig.planner.steps import simulate
 
     pts = np.asarray(track_mm, dtype=float)

@@ -84,15 +84,19 @@ TORSION_BRANCH_MM = 35.0
 MAX_OVER_ROTATION_DEG = 90.0
 #: a measured lag below this (deg) is not compensated (within the measurement's noise)
 MIN_LAG_DEG = 0.5
-#: the settling dither (``torsion_settle`` "dither"): the first swing goes this many times the
-#: expected static windup past the new angle (the calibration measures the lag after a turn, about
-#: 0.85-1 of the windup), at least DITHER_MIN_START_DEG; each next swing, to the other side, is
-#: DITHER_RATIO of the one before, down to DITHER_END_DEG (measured on the stick-slip of
-#: sim_firmware.needle, windups 2-40 deg, the estimate +-20 % off: the tip ends within 0.15 of
-#: the windup, median 0.04; going past by the estimate and back: within 0.26, median 0.08)
-DITHER_START = 1.5
-DITHER_MIN_START_DEG = 4.0
-DITHER_RATIO = 0.85
+#: the settling dither (``torsion_settle`` "dither"): the hub swings about the new angle, first on
+#: past it by DITHER_START times the expected static windup S (the calibration measures the lag
+#: after a turn, 0.85-1 of it) plus DITHER_START_PLUS_DEG, then to either side in turn, each swing
+#: DITHER_RATIO of the one before, while it is above DITHER_END times S (a swing of less than
+#: 0.85 S no longer turns the tip) and DITHER_END_DEG. Measured on the stick-slip of
+#: sim_firmware.needle (windups 2-40 deg, kinetic 0.85 of the static): the tip ends within 0.124 S
+#: of the new angle, median 0.05 S, in ~17 swings, whether the estimate of S is half or twice
+#: the truth; going past once by the estimate and back: within 0.26 S at +-20 % (as good as the
+#: estimate); 1.5 S, 0.85 and down to 0.5 deg: within 0.25 S at half the truth, ~24 swings
+DITHER_START = 2.0
+DITHER_START_PLUS_DEG = 4.0
+DITHER_RATIO = 0.9
+DITHER_END = 0.4
 DITHER_END_DEG = 0.5
 #: and never more than this (deg): a hub left part way by a restart still reads on its bevel's side
 DITHER_MAX_DEG = 80.0
@@ -237,10 +241,12 @@ class Correction:
             return []
         if self.settings.correction.torsion_settle == "over":
             return [to_deg + over]
-        amp = min(max(DITHER_START * abs(over) / 0.925, DITHER_MIN_START_DEG), DITHER_MAX_DEG)
+        windup = abs(over) / 0.925  # the lag measured after a turn is 0.85-1 of the static windup
+        amp = min(DITHER_START * windup + DITHER_START_PLUS_DEG, DITHER_MAX_DEG)
+        end = max(DITHER_END * windup, DITHER_END_DEG)
         side = math.copysign(1.0, over)
         path = []
-        while amp >= DITHER_END_DEG:
+        while amp > end:
             path.append(to_deg + side * amp)
             side, amp = -side, amp * DITHER_RATIO
         return path

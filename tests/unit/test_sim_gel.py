@@ -154,12 +154,12 @@ def _settled_roll_error(lag100, depth, estimate_factor, settle, start_deg=0.0):
 @pytest.mark.parametrize("lag100,depth", [(45.0, 100.0), (30.0, 70.0), (10.0, 90.0), (5.0, 40.0)])
 def test_the_settling_dither_leaves_the_tip_near_the_hub_whatever_the_lag_estimate(lag100, depth):
     """Issue 21: the stick-slip windup is 0.85-1 of the static one and the calibration's estimate of
-    the lag is some 1-2 deg off at 45 mm; the dither about the new angle leaves the tip within 0.16
-    of the static windup for estimates 0.7-1.4 of the truth, going past once by the estimate and
-    back does not (it is as good as the estimate); an estimate of 0 leaves the whole windup."""
-    dither = [_settled_roll_error(lag100, depth, f, "dither") for f in (0.7, 0.85, 1.0, 1.2, 1.4)]
+    the lag is some 1-2 deg off at 45 mm; the dither about the new angle leaves the tip within 0.13
+    of the static windup for estimates 0.5-2 of the truth, going past once by the estimate and back
+    does not (it is as good as the estimate)."""
+    dither = [_settled_roll_error(lag100, depth, f, "dither") for f in (0.5, 0.7, 1.0, 1.4, 2.0)]
     for err, stick in dither:
-        assert err <= 0.16 * stick + 1e-9
+        assert err <= 0.13 * stick + 1e-9
     over = [_settled_roll_error(lag100, depth, f, "over") for f in (0.7, 1.4)]
     assert max(e for e, _s in over) > 0.2 * over[0][1]
     assert max(e for e, _s in dither) < max(e for e, _s in over)

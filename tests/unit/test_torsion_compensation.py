@@ -123,17 +123,17 @@ def test_a_restart_rebuilds_the_lag_into_the_knowledge():
 
 
 def test_the_rotation_path_is_a_decaying_dither_about_the_new_angle_or_one_going_past():
-    from needlerig.procedure.correction import DITHER_END_DEG, DITHER_RATIO
+    from needlerig.procedure.correction import DITHER_END, DITHER_RATIO
 
     c = correction()
     assert c.rotation_path_deg(0.0, 180.0, 60.0) == []  # no lag measured: straight there
     c.set_lag(9.0, 45.0)  # 0.2 deg/mm: 12 deg expected at 60 mm
     path = c.rotation_path_deg(0.0, 180.0, 60.0)
     swings = np.array(path) - 180.0
-    assert swings[0] == pytest.approx(1.5 * 12.0 / 0.925)  # first on past the new angle
+    assert swings[0] == pytest.approx(2.0 * 12.0 / 0.925 + 4.0)  # first on past the new angle
     assert np.all(np.sign(swings[1:]) == -np.sign(swings[:-1]))  # then to either side in turn
     assert np.allclose(np.abs(swings[1:]) / np.abs(swings[:-1]), DITHER_RATIO)
-    assert abs(swings[-1]) >= DITHER_END_DEG > abs(swings[-1]) * DITHER_RATIO
+    assert abs(swings[-1]) > DITHER_END * 12.0 / 0.925 >= abs(swings[-1]) * DITHER_RATIO
     back = np.array(c.rotation_path_deg(180.0, 0.0, 60.0))
     assert back[0] == pytest.approx(-swings[0])  # the other way round: past 0 towards negative
     assert c.rotation_path_deg(0.0, 180.0, 0.0) == []  # outside the gel
