@@ -31,6 +31,21 @@ def _records_of(path: Path) -> list:
     return list(read_journal(path).records)
 
 
+def _second_look_pending(records: list) -> bool:
+    """The last finish note ends with a second look and every step of its moves was executed."""
+    finishes = [r for r in records if r.type == "note" and r.get("text") == FINISH_NOTE]
+    if not finishes or not finishes[-1]["segments"] or finishes[-1]["segments"][-1]["kind"] != "measure":
+        return False
+    steps = sum(1 for sg in finishes[-1]["segments"] if sg["step"] is not None)
+    done = [r for r in records
+            if r.seq > finishes[-1].seq and r.type == "note" and r.get("text") == "executed"]
+    return len(done) == steps
+
+
+#: the note text that ``in_step`` waits for to find the second look's finish (see _crash_points)
+SECOND_FINISH = "second finish"
+
+
 def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[..., bool]]]:
     """name -> ("clock" | "journal", predicate)."""
 
@@ -43,7 +58,9 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
         start = starts[index_of_insert].seq
         rest = [r for r in records if r.seq > start]
         if after_text is not None:
-            marks = [r for r in rest if r.type == "note" and r.get("text") == after_text]
+            marks = [r for r in rest if r.type == "note" and (
+                r.get("text") == FINISH_NOTE and r.get("second_look") if after_text == SECOND_FINISH
+                else r.get("text") == after_text)]
             if not marks:
                 return False
             rest = [r for r in rest if r.seq > marks[0].seq]
@@ -74,6 +91,12 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
         "finish": ("clock", lambda: in_step(_records_of(path), 0, FINISH_NOTE)),
         # while the last finishing move runs (the earlier ones journaled as executed)
         "finish-late": ("clock", lambda: in_step(_records_of(path), 0, FINISH_NOTE, executed=2)),
+        # right after a second look's measurement was journaled (the first finish's moves
+        # executed, the second finish not yet chosen)
+        "second-look": ("journal", lambda r: (r.type == "measurement" and r["kind"] == "midcourse"
+                                              and _second_look_pending(_records_of(path)))),
+        # while the second look's finishing move runs
+        "second-finish": ("clock", lambda: in_step(_records_of(path), 0, SECOND_FINISH)),
         # right after the target's measurement was journaled (state measuring, step done)
         "measuring": ("journal", lambda r: r.type == "measurement" and r["kind"] == "target"),
         # while the first part of the second target's insertion moves
@@ -104,6 +127,8 @@ EXPECT = {
                    r"and finish towards P\d$"),
     "finish": ("aligned_for_next", "insert", r"^3 of 3 finishing moves$"),
     "finish-late": ("aligned_for_next", "insert", r"^1 of 3 finishing moves$"),
+    "second-look": ("aligned_for_next", "insert", r"^the second look and its finish towards P\d$"),
+    "second-finish": ("aligned_for_next", "insert", r"^1 of 1 finishing moves$"),
     "measuring": ("aligned_for_next", "insert", r"^its moves were complete: measure at the target$"),
     # the second insertion is short (a new branch of ~21 mm): split after min_first_mm
     "second-target": ("aligned_for_next", "insert",
@@ -120,7 +145,9 @@ EXPECT = {
 
 #: the targets of a crash point when not the paper's Example 1 (TARGET_SETS[2]): the crash sweep's,
 #: whose last insertion goes on from the second target's tip and is measured before it moves
-TARGETS = {"measure-first": ((70.0, 40.0), (85.0, 55.0), (100.0, 45.0))}
+TARGETS = {"measure-first": ((70.0, 40.0), (85.0, 55.0), (100.0, 45.0)),
+           "second-look": ((70.0, 40.0), (85.0, 55.0), (100.0, 45.0)),
+           "second-finish": ((70.0, 40.0), (85.0, 55.0), (100.0, 45.0))}
 
 
 @pytest.mark.parametrize("point", list(EXPECT))
@@ -206,7 +233,7 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
             # (its settling swings about the new angle, issue 21, then the new angle itself)
             assert {r["axis"] for r in sent} == {"rotation"}
             assert abs(sent[-1]["target_units"] - st["bevel_deg"]) == pytest.approx(180.0)
-        elif point == "measure-first":  # nothing was moving: it measures first, then finishes
+        elif point in ("measure-first", "second-look"):  # nothing moved: it measures first, then finishes
             first_move = next(i for i, r in enumerate(new) if r.type == "commanded")
             assert any(r.type == "measurement" and r["kind"] == "midcourse" for r in new[:first_move])
             assert any(r.type == "note" and r.get("text") == FINISH_NOTE for r in new[:first_move])

@@ -454,7 +454,10 @@ def _rest_of_insert(index: int, step: Step, after: list[Record], history: list[R
             segs += rest
             # counted as the finish's steps (a rotation's settling swings are part of its step)
             left = sum(sg.step is not None for sg in rest)
-            parts.append(f"{left} of {sum(sg.step is not None for sg in moves)} finishing moves")
+            if not left and any(sg.kind == "measure" for sg in rest):
+                parts.append(f"the second look and its finish towards P{target}")
+            else:
+                parts.append(f"{left} of {sum(sg.step is not None for sg in moves)} finishing moves")
     ends = [sg.value for sg in segs if sg.kind == "depth"]
     return Resume(index, step, segs, max([end_mm if split else depth, *ends]),
                   ", then ".join(parts) or "measure at the target")
