@@ -141,10 +141,6 @@ class Rejections:
             self.counts[(target, reason)] = self.counts.get((target, reason), 0) + int(n)
 
 
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return np.mod(angle, TWO_PI)
-
-
 def band_last_arc(arcs: list[BodyArc], fixed: int, x: np.ndarray, heading0: np.ndarray, radius_mm: float,
                   radius2_mm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The body's last arc when the steps are run by a needle of radius ``radius2_mm`` (per lane):
@@ -308,7 +304,7 @@ def peaks(m: np.ndarray, adj: np.ndarray) -> np.ndarray | None:
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         both = adj[:-1] & adj[1:]
         m0, m1, m2 = m[..., :-2], m[..., 1:-1], m[..., 2:]
-        if not np.any(both & (m1 < 0) & ((m0 < 0) | (m2 < 0))):
+        if not (both & (m1 < 0) & ((m0 < 0) | (m2 < 0))).any():
             return np.zeros(m1.shape, bool)  # no lane fails with a neighbour that fails too
         s2 = m0 - 2.0 * m1 + m2
         slope = 0.5 * (m2 - m0)
@@ -316,8 +312,10 @@ def peaks(m: np.ndarray, adj: np.ndarray) -> np.ndarray | None:
         tv = -slope / np.where(concave, s2, -1.0)  # the vertex, in grid steps from the middle lane
         peak = np.where(concave & (np.abs(tv) <= 1.0), m1 + 0.5 * slope * tv, np.maximum(m0, m2))
         near = both & (m1 < 0) & (peak + PEAK_SLACK * np.abs(s2) + 1e-12 * np.abs(m1) >= 0)
-        if n >= 4 and np.any(near):
-            d3 = np.abs(np.diff(m, 3, axis=-1))  # d3[:, i] spans lanes i .. i + 3
+        if n >= 4 and near.any():
+            d1 = m[..., 1:] - m[..., :-1]
+            d2 = d1[..., 1:] - d1[..., :-1]
+            d3 = np.abs(d2[..., 1:] - d2[..., :-1])  # d3[:, i] spans lanes i .. i + 3
             ok3 = adj[:-2] & adj[1:-1] & adj[2:]
             d3 = np.where(ok3, d3, np.inf)
             # middle lane j (index j - 1 in ``near``): spans j - 2 .. j + 1 (d3[j - 2]) or j - 1 .. j + 2
@@ -371,7 +369,7 @@ def steps(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None = None) -> n
         if exist is not None:
             ea, eb = exist[..., :-1] >= 0, exist[..., 1:] >= 0
             edge = adj & (ea != eb)
-            if np.any(edge):
+            if edge.any():
                 near_end = np.where(ea, a, b)
                 before = np.full(a.shape, np.nan)
                 before[..., 1:] = np.where(adj[:-1], m[..., :-2], np.nan)  # the lane before a step's left end
@@ -430,14 +428,14 @@ def _with_track(keep: np.ndarray, lane: np.ndarray, cols: list[np.ndarray], arcs
     """The kept lane indices (EVERY when every lane is kept) and their margins, with the track check
     (obstacles, band) on the lanes the other conditions keep. ``arcs_of(idx)``: the body (newest arc
     last) on lanes ``idx``."""
-    every = mode == ALL or bool(np.all(keep))
+    every = mode == ALL or bool(keep.all())
     idx: np.ndarray | slice = EVERY if every else np.flatnonzero(keep)
     margins = list(cols) if every else [c[idx] for c in cols]
     if check_track and limits.checks_track and _size(idx, lane.size):
         tcols = track_margins(arcs_of(idx), fixed, x[idx], heading0[idx], radius_mm, limits, target_index,
                               rejections)
         ok = select(lane[idx], tcols, mode)
-        if every and (mode == ALL or np.all(ok)):
+        if every and (mode == ALL or ok.all()):
             return idx, margins + tcols
         idx = np.flatnonzero(ok) if every else idx[ok]  # type: ignore[index]
         margins = [c[ok] for c in margins] + [t[ok] for t in tcols]
@@ -472,7 +470,7 @@ def first_arcs(
         inside = (far >= 0) & (k > 0)
         if rejections is not None:
             rejections.add(target_index, "first_far", int(np.count_nonzero(~inside)) * 2 * len(bevels))
-        if not np.any(inside):
+        if not inside.any():
             return []
         x_i, lane_i, dx_i, k_i, far_i = x[inside], lane[inside], dx[inside], k[inside], far[inside]
     else:
@@ -485,13 +483,13 @@ def first_arcs(
         ox = mx - c * h * uy
         oy = my + c * h * ux
         phi0 = np.arctan2(0.0 - oy, x_i - ox)
-        sweep0 = _wrap(phi0 - np.arctan2(py - oy, px - ox))
+        sweep0 = np.mod(phi0 - np.arctan2(py - oy, px - ox), TWO_PI)
         for s in bevels:
             # heading = s * rot90(P0 - O) / r ; it must point into the tissue (y component > 0)
             hx = s * oy / r
             hy = s * (x_i - ox) / r
             heading = np.arctan2(hy, hx)
-            sweep = sweep0 if s < 0 else _wrap(-sweep0)
+            sweep = sweep0 if s < 0 else np.mod(-sweep0, TWO_PI)
             length = r * sweep
             cols = [far_i, hy, heading - limits.angle_min_rad, limits.angle_max_rad - heading,
                     limits.max_depth_mm - length]
@@ -560,7 +558,7 @@ def next_arcs(
         near_m, far_m = d - r, 3.0 * r - d
         if mode == STRICT:
             reach = (near_m >= 0) & (far_m >= 0)
-            if not np.any(reach):
+            if not reach.any():
                 if rejections is not None:
                     rejections.add(target_index, "far", int(np.count_nonzero(~reach)) * 2)
                 continue
@@ -573,17 +571,17 @@ def next_arcs(
             oy = arc_j.cy + a * uy + c * h * ux
             ty = 0.5 * (arc_j.cy + oy)  # the turning point's depth
             phi_t = np.arctan2(oy - arc_j.cy, ox - arc_j.cx)
-            pos = _wrap(arc_j.sign * (phi_t - arc_j.phi0))
+            pos = np.mod(arc_j.sign * (phi_t - arc_j.phi0), TWO_PI)
             # signed position along arc j: a turning point before the arc's start is negative
             pos = np.where(pos > 0.5 * (arc_j.sweep + TWO_PI), pos - TWO_PI, pos)
             on_track = np.minimum(pos + 1e-12, arc_j.sweep + 1e-12 - pos)
-            pos = np.clip(pos, 0.0, arc_j.sweep)
+            pos = np.minimum(np.maximum(pos, 0.0), arc_j.sweep)
             phi0_new = phi_t + math.pi
             phi_p = np.arctan2(py - oy, px - ox)
-            sweep_new = _wrap(new_sign * (phi_p - phi0_new))
+            sweep_new = np.mod(new_sign * (phi_p - phi0_new), TWO_PI)
             sweep_new = np.where(sweep_new > TWO_PI - 1e-12, 0.0, sweep_new)
             # the new arc must not pass the circle's lowest point when that point is below y = 0
-            to_bottom = _wrap(new_sign * (-0.5 * math.pi - phi0_new))
+            to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
             in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
             depth = depth_before + r * pos + r * sweep_new
             cols = [near_m, far_m, on_track, in_tissue, limits.max_depth_mm - depth,
@@ -635,10 +633,10 @@ def apply_track(chain: Chain, radius_mm: float, limits: Limits,
         tcols = track_margins(chain.arcs, chain.fixed, chain.x, chain.heading0, radius_mm, limits,
                               chain.visited[-1], rejections)
     keep = select(chain.lane, tcols, mode)
-    if not np.any(keep):
+    if not keep.any():
         return None
     chain = replace(chain, margins=chain.margins + tcols, track=None)
-    return chain if np.all(keep) else chain.take(keep)
+    return chain if keep.all() else chain.take(keep)
 
 
 def follow(

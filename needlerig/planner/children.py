@@ -17,15 +17,11 @@ from needlerig.planner.lanes import select_where
 from needlerig.planner.obstacles import arc_point_distance
 
 
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return np.mod(angle, TWO_PI)
-
-
 def _lower_bound(adj: np.ndarray, damage: np.ndarray, margin_mm: float, slack_mm: float) -> np.ndarray:
     """``domains.lower_bound`` along the last axis, the lanes' adjacency ``adj`` shared."""
     if damage.shape[-1] < 2:
         return damage - margin_mm
-    step = np.where(adj, np.abs(np.diff(damage, axis=-1)), np.nan)
+    step = np.where(adj, np.abs(damage[..., 1:] - damage[..., :-1]), np.nan)
     pad = np.full(damage.shape[:-1] + (1,), np.nan)
     both = np.fmax(np.concatenate([pad, step], axis=-1), np.concatenate([step, pad], axis=-1))
     return damage - np.where(np.isnan(both), margin_mm, both + slack_mm)
@@ -80,15 +76,15 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
     oy = (cy + a * uy) + cs * (h * ux)
     ty = 0.5 * (cy + oy)
     phi_t = np.arctan2(oy - cy, ox - cx)
-    pos = _wrap(sign_j * (phi_t - phi0))
+    pos = np.mod(sign_j * (phi_t - phi0), TWO_PI)
     pos = np.where(pos > 0.5 * (sweep_j + TWO_PI), pos - TWO_PI, pos)
     on_track = np.minimum(pos + 1e-12, sweep_j + 1e-12 - pos)
-    pos = np.clip(pos, 0.0, sweep_j)
+    pos = np.minimum(np.maximum(pos, 0.0), sweep_j)
     phi0_new = phi_t + math.pi
     phi_p = np.arctan2(py - oy, px - ox)
-    sweep_new = _wrap(new_sign * (phi_p - phi0_new))
+    sweep_new = np.mod(new_sign * (phi_p - phi0_new), TWO_PI)
     sweep_new = np.where(sweep_new > TWO_PI - 1e-12, 0.0, sweep_new)
-    to_bottom = _wrap(new_sign * (-0.5 * math.pi - phi0_new))
+    to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
     in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
     depth = before + r * pos + r * sweep_new
     full = (n_j, n_t, 2, n_l)
@@ -110,7 +106,7 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
     keep = select_where(lane, cols, mode, exist, need)
     k_all = n_j * n_t * 2
     keep = keep.reshape(k_all, n_l)
-    hit = np.flatnonzero(np.any(keep, axis=1))
+    hit = np.flatnonzero(keep.any(axis=1))
     if not hit.size:
         return []
     flat = [c.reshape(k_all, n_l) for c in (pos, ox, oy, phi0_new, sweep_new, damage)]
@@ -128,7 +124,7 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
         arc_j = arcs[j]
         row = keep[k]
         every = bool(row.all())
-        idx = slice(None) if every else np.flatnonzero(row)
+        idx = slice(None) if every else row.nonzero()[0]
         body = [a_ if every else a_.take(idx) for a_ in arcs[:j]]
         body.append(BodyArc(arc_j.cx[idx], arc_j.cy[idx], arc_j.phi0[idx], pos[k, idx], arc_j.sign))
         body.append(BodyArc(ox[k, idx], oy[k, idx], phi0_new[k, idx], sweep_new[k, idx], new_sign))

@@ -129,7 +129,7 @@ def lower_bound(lane: np.ndarray, damage: np.ndarray, margin_mm: float) -> np.nd
         return damage - margin_mm
     adj = lane[1:] == lane[:-1] + 1
     with np.errstate(invalid="ignore"):
-        step = np.where(adj, np.abs(np.diff(damage)), np.nan)
+        step = np.where(adj, np.abs(damage[1:] - damage[:-1]), np.nan)
     pad = np.array([np.nan])
     both = np.fmax(np.concatenate([pad, step]), np.concatenate([step, pad]))
     return damage - np.where(np.isnan(both), margin_mm, both + BOUND_SLACK_MM)
@@ -296,7 +296,7 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     track = fun.limits.checks_track
     damage, margins = fun.evaluate(grid_x[idx], check_track=False)
     roi = _dilate(lower_bound(idx, damage, margin_mm) <= threshold_mm, 2)
-    if not np.any(roi):
+    if not roi.any():
         return None
     idx = idx[roi]
     xs = grid_x[idx]

@@ -190,7 +190,7 @@ def _extend(chain: Chain, allowed: np.ndarray, targets: np.ndarray, radius_mm: f
     pos = np.mod(sign_j * (phi_t - phi0), TWO_PI)
     pos = np.where(pos > 0.5 * (sweep_j + TWO_PI), pos - TWO_PI, pos)
     on_track = np.minimum(pos + 1e-12, sweep_j + 1e-12 - pos)
-    pos = np.clip(pos, 0.0, sweep_j)
+    pos = np.minimum(np.maximum(pos, 0.0), sweep_j)
     phi0_new = phi_t + math.pi
     phi_p = np.arctan2(py - oy, px - ox)
     sweep_new = np.mod(new_sign * (phi_p - phi0_new), TWO_PI)

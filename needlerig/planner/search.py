@@ -165,9 +165,9 @@ def branch_and_bound(
             keep = lower_bound(chain.lane, ahead, margin_mm) <= state.best
         else:
             keep = chain.damage <= state.best + margin_mm
-        if not np.any(keep):
+        if not keep.any():
             return None
-        chain = chain if np.all(keep) else chain.take(keep)
+        chain = chain if keep.all() else chain.take(keep)
         return apply_track(chain, radius_mm, limits, rej, mode)
 
     def ahead_track(chains: list[Chain]) -> None:
