@@ -291,27 +291,30 @@ PEAK_SLACK = 0.25
 EDGE_FACTOR = 4.0
 
 
-def peaks(m: np.ndarray, adj: np.ndarray) -> np.ndarray | None:
+def peaks(m: np.ndarray, adj: np.ndarray, neg: np.ndarray | None = None) -> np.ndarray | None:
     """Per row of ``m`` (margins on lanes, ``adj``: whether neighbouring lanes are neighbouring grid
     points) and per middle lane j of three neighbours: whether the margin may rise to >= 0 near j
     though it fails at j: the parabola through j - 1, j, j + 1 peaks within one step of j, no lower
     than PEAK_SLACK times its second difference below 0, and the margin is smooth there (its third
     difference, where a fourth neighbour exists, at most half the second: a jump, an angle wrapping
-    round, is no peak). None with fewer than three lanes."""
+    round, is no peak). None with fewer than three lanes. ``neg``: ``m < 0`` when already known."""
     n = m.shape[-1]
     if n < 3:
         return None
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         both = adj[:-1] & adj[1:]
         m0, m1, m2 = m[..., :-2], m[..., 1:-1], m[..., 2:]
-        if not (both & (m1 < 0) & ((m0 < 0) | (m2 < 0))).any():
+        if neg is None:
+            neg = m < 0
+        fails = both & neg[..., 1:-1]
+        if not (fails & (neg[..., :-2] | neg[..., 2:])).any():
             return np.zeros(m1.shape, bool)  # no lane fails with a neighbour that fails too
         s2 = m0 - 2.0 * m1 + m2
         slope = 0.5 * (m2 - m0)
         concave = s2 < 0
         tv = -slope / np.where(concave, s2, -1.0)  # the vertex, in grid steps from the middle lane
         peak = np.where(concave & (np.abs(tv) <= 1.0), m1 + 0.5 * slope * tv, np.maximum(m0, m2))
-        near = both & (m1 < 0) & (peak + PEAK_SLACK * np.abs(s2) + 1e-12 * np.abs(m1) >= 0)
+        near = fails & (peak + PEAK_SLACK * np.abs(s2) + 1e-12 * np.abs(m1) >= 0)
         if n >= 4 and near.any():
             d1 = m[..., 1:] - m[..., :-1]
             d2 = d1[..., 1:] - d1[..., :-1]
@@ -328,19 +331,23 @@ def peaks(m: np.ndarray, adj: np.ndarray) -> np.ndarray | None:
     return near
 
 
-def _near(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None = None) -> np.ndarray:
-    """The lanes to keep: feasible, or bordering a grid step that may be (``steps``)."""
-    feasible = np.all(m >= 0, axis=0)
+def _near(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None = None,
+          ok: np.ndarray | None = None) -> np.ndarray:
+    """The lanes to keep: feasible, or bordering a grid step that may be (``steps``); ``ok``: ``m >= 0``
+    when already known."""
+    if ok is None:
+        ok = m >= 0
+    keep = ok.all(axis=0)
     if lane.size < 2:
-        return feasible
-    step = steps(lane, m, exist)
-    keep = feasible.copy()
+        return keep
+    step = steps(lane, m, exist, ok)
     keep[..., :-1] |= step
     keep[..., 1:] |= step
     return keep
 
 
-def steps(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None = None) -> np.ndarray:
+def steps(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None = None,
+          ok: np.ndarray | None = None) -> np.ndarray:
     """Per grid step between neighbouring lanes (shape (..., lanes - 1)): whether every condition
     margin (rows of ``m``) may be met somewhere in it. Each condition holds on a part of the step:
     the whole step, one side of the root (linear interpolation, up to CELL_SLACK steps), or, where it
@@ -351,21 +358,27 @@ def steps(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None = None) -> n
     ``exist``: the margin of the arc's existence. In a step where the arc stops existing the other
     margins at the far end describe continued geometry only, and near the edge they change like a
     square root: each may hold there unless it fails at the near end by more than EDGE_FACTOR times
-    its change from the lane before (an angle that went round the circle does not come back)."""
+    its change from the lane before (an angle that went round the circle does not come back).
+    ``ok``: ``m >= 0`` when already known."""
     adj = lane[1:] == lane[:-1] + 1
     a, b = m[..., :-1], m[..., 1:]
+    if ok is None:
+        ok = m >= 0
+    oa, ob = ok[..., :-1], ok[..., 1:]
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         t = a / (a - b)  # the linear root in the step, from its left end
-        lo = np.where(a >= 0, 0.0, np.where(b >= 0, t, 1.0))
-        hi = np.where(b >= 0, 1.0, np.where(a >= 0, t, 0.0))
-        near = peaks(m, adj)
+        lo = np.where(oa, 0.0, np.where(ob, t, 1.0))
+        hi = np.where(ob, 1.0, np.where(oa, t, 0.0))
+        neg = m < 0
+        near = peaks(m, adj, neg)
         if near is not None:
             # a possible window around lane j: both steps beside it
             unknown = np.zeros(a.shape, bool)
-            unknown[..., :-1] |= near
+            unknown[..., :-1] = near
             unknown[..., 1:] |= near
-            lo = np.where(unknown & (a < 0) & (b < 0), 0.0, lo)
-            hi = np.where(unknown & (a < 0) & (b < 0), 1.0, hi)
+            unknown &= neg[..., :-1] & neg[..., 1:]
+            np.copyto(lo, 0.0, where=unknown)
+            np.copyto(hi, 1.0, where=unknown)
         if exist is not None:
             ea, eb = exist[..., :-1] >= 0, exist[..., 1:] >= 0
             edge = adj & (ea != eb)
@@ -395,10 +408,13 @@ def select(lane: np.ndarray, cols: list[np.ndarray] | np.ndarray, mode: str,
     if mode == STRICT:
         return np.all(m >= 0, axis=0)
     # conditions met everywhere here (no limit: inf) cannot exclude a lane
-    m = m[~np.all(m >= 0, axis=tuple(range(1, m.ndim)))]
-    if not m.size:
+    ok = m >= 0
+    met = ok.reshape(ok.shape[0], -1).all(axis=1)
+    if met.all():
         return np.ones(np.shape(cols[0]), bool)
-    return _near(lane, m, exist)
+    if met.any():
+        m, ok = m[~met], ok[~met]
+    return _near(lane, m, exist, ok)
 
 
 def _count(rejections: Rejections | None, target_index: int, cols: list[np.ndarray],
