@@ -337,7 +337,7 @@ def _near(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None = None,
     when already known."""
     if ok is None:
         ok = m >= 0
-    keep = ok.all(axis=0)
+    keep = np.logical_and.reduce(ok, axis=0)
     if lane.size < 2:
         return keep
     step = steps(lane, m, exist, ok)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needlerig.planner.chains import ALL, Limits, follow, peaks, steps
+from needlerig.planner.chains import ALL, TWO_PI, BodyArc, Limits, follow, peaks, steps
 from needlerig.planner.lanes import batched_track, nominal_track
 
 X_TOL_MM = 1e-7
@@ -80,6 +80,12 @@ class BranchFunction:
         """(damage, margins) at every x: margins has one row per condition (>= 0: met)."""
         xs = np.atleast_1d(np.asarray(x, dtype=float))
         self.calls += 1
+        if not check_track or self.limits.radius_tolerance <= 0:
+            return self._direct(xs, check_track and bool(self.limits.obstacles))
+        return self._followed(xs, check_track)
+
+    def _followed(self, xs: np.ndarray, check_track: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``evaluate`` by ``chains.follow`` (the radius band's margins too)."""
         # the nominal clearance of every arc in one pass (``lanes.nominal_track``), in its rows' places
         batched = check_track and batched_track(self.limits)
         history = follow(xs, self.targets, self.radius_mm, self.limits, self.branch.visited,
@@ -94,6 +100,80 @@ class BranchFunction:
                 start = len(chain.margins)
         margins = np.array(rows) if rows else np.zeros((0, xs.size))
         return last.damage, margins
+
+    def _direct(self, x: np.ndarray, clearance: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``evaluate`` without the radius band: ``chains.follow``'s numbers (ALL mode: every lane
+        kept) computed straight along the branch, without its chains, and with the nominal clearance
+        of every arc in one pass when ``clearance``."""
+        r = self.radius_mm
+        lim = self.limits
+        visited, choices = self.branch.visited, self.branch.choices
+        # first arc (``chains.first_arcs``, one centre and bevel)
+        px, py = self.targets[visited[0]]
+        c, s = choices[0][1], self.branch.first_bevel
+        dx = px - x
+        k = np.hypot(dx, py)
+        far = 2.0 * r - k
+        k_i = np.maximum(k, 1e-300)
+        h = np.sqrt(np.maximum(r * r - 0.25 * k_i * k_i, 0.0))
+        ux, uy = dx / k_i, py / k_i
+        mx, my = x + 0.5 * dx, 0.5 * py
+        ox = mx - c * h * uy
+        oy = my + c * h * ux
+        phi0 = np.arctan2(0.0 - oy, x - ox)
+        sweep0 = np.mod(phi0 - np.arctan2(py - oy, px - ox), TWO_PI)
+        hx = s * oy / r
+        hy = s * (x - ox) / r
+        heading = np.arctan2(hy, hx)
+        sweep = sweep0 if s < 0 else np.mod(-sweep0, TWO_PI)
+        length = r * sweep
+        arcs = [BodyArc(ox, oy, phi0, sweep, s)]
+        groups = [[far, hy, heading - lim.angle_min_rad, lim.angle_max_rad - heading,
+                   lim.max_depth_mm - length]]
+        newest = [arcs[0]]
+        damage = length
+        bevel = s
+        # every next arc (``chains.next_arcs`` with its choice, rotating)
+        for t, (j, c) in zip(visited[1:], choices[1:]):
+            px, py = self.targets[t]
+            new_sign = -bevel
+            depth_before = np.zeros(x.shape)
+            for i in range(1, j + 1):
+                depth_before = depth_before + r * arcs[i - 1].sweep
+            arc_j = arcs[j]
+            vx, vy = px - arc_j.cx, py - arc_j.cy
+            d = np.hypot(vx, vy)
+            near_m, far_m = d - r, 3.0 * r - d
+            d_safe = np.where(d > 0, d, 2.0 * r)
+            a = (d_safe * d_safe + 3.0 * r * r) / (2.0 * d_safe)
+            h = np.sqrt(np.maximum(4.0 * r * r - a * a, 0.0))
+            ux, uy = vx / d_safe, vy / d_safe
+            ox = arc_j.cx + a * ux - c * h * uy
+            oy = arc_j.cy + a * uy + c * h * ux
+            ty = 0.5 * (arc_j.cy + oy)
+            phi_t = np.arctan2(oy - arc_j.cy, ox - arc_j.cx)
+            pos = np.mod(arc_j.sign * (phi_t - arc_j.phi0), TWO_PI)
+            pos = np.where(pos > 0.5 * (arc_j.sweep + TWO_PI), pos - TWO_PI, pos)
+            on_track = np.minimum(pos + 1e-12, arc_j.sweep + 1e-12 - pos)
+            pos = np.minimum(np.maximum(pos, 0.0), arc_j.sweep)
+            phi0_new = phi_t + math.pi
+            phi_p = np.arctan2(py - oy, px - ox)
+            sweep_new = np.mod(new_sign * (phi_p - phi0_new), TWO_PI)
+            sweep_new = np.where(sweep_new > TWO_PI - 1e-12, 0.0, sweep_new)
+            to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
+            in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
+            depth = depth_before + r * pos + r * sweep_new
+            groups.append([near_m, far_m, on_track, in_tissue, lim.max_depth_mm - depth,
+                           ty - lim.min_turn_y_mm])
+            new = BodyArc(ox, oy, phi0_new, sweep_new, new_sign)
+            arcs = arcs[:j] + [BodyArc(arc_j.cx, arc_j.cy, arc_j.phi0, pos, arc_j.sign), new]
+            newest.append(new)
+            damage = damage + r * sweep_new
+            bevel = new_sign
+        if clearance:
+            for g, nominal in zip(groups, nominal_track(newest, r, lim)):
+                g.append(nominal)
+        return damage, np.array([row for g in groups for row in g])
 
     def exist_rows(self, check_track: bool = True) -> list[int]:
         """The rows of ``evaluate``'s margins that say whether an arc exists at all (within 2r of

@@ -33,10 +33,10 @@ def select_where(lane: np.ndarray, cols: np.ndarray, mode: str, exist: np.ndarra
     shape = m.shape[1:]
     n_l = shape[-1]
     need2 = need.reshape(-1, n_l)
-    rows = need2.any(axis=1).nonzero()[0]
+    rows = np.logical_or.reduce(need2, axis=1).nonzero()[0]
     if not rows.size:
         return np.zeros(shape, bool)
-    lanes = dilate(need2[rows].any(axis=0), SELECT_REACH).nonzero()[0]
+    lanes = dilate(np.logical_or.reduce(need2[rows], axis=0), SELECT_REACH).nonzero()[0]
     if rows.size == need2.shape[0] and lanes.size == n_l:
         return select(lane, m, mode, exist) & need
     m2 = m.reshape(m.shape[0], -1, n_l)[:, rows][:, :, lanes]

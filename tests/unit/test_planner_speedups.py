@@ -157,3 +157,27 @@ def test_branch_function_clearance_in_one_pass_is_arc_by_arc(monkeypatch):
     d2, m2 = fun.evaluate(xs)
     assert m1.shape == m2.shape == (5 + 1 + 2 * (6 + 1), xs.size)
     assert np.array_equal(d1, d2) and np.array_equal(m1, m2)
+
+
+@pytest.mark.parametrize("obstacles", [(), (Circle((80.0, 60.0), 4.0),
+                                           Polygon(((100.0, 30.0), (115.0, 35.0), (108.0, 50.0))))])
+def test_branch_function_direct_evaluation_is_follow(obstacles):
+    """``BranchFunction.evaluate`` straight along the branch gives ``chains.follow``'s numbers bit for bit
+    (every branch the search leaves, with and without the track check, on the grid and off it)."""
+    from needlerig.planner.domains import BranchFunction
+
+    targets = np.array([[60.0, 40.0], [95.0, 70.0], [130.0, 55.0], [110.0, 90.0]])
+    cons = Constraints(obstacles=obstacles, clearance_mm=1.0, max_depth_mm=400.0, min_turn_depth_mm=5.0)
+    problem = search.make_problem(targets, 150.0, entry_range_mm=(-100.0, 300.0), constraints=cons)
+    grid = problem.grid()
+    result = search.branch_and_bound(problem.targets, problem.radius_mm, problem.limits, grid, None,
+                                     problem.bevels, 10.0, mode=SOFT)
+    assert result.leaves
+    xs = np.concatenate([grid, np.random.default_rng(1).uniform(-100.0, 300.0, 57)])
+    for branch, _lanes, _damage in result.leaves:
+        fun = BranchFunction(branch, problem.targets, problem.radius_mm, problem.limits)
+        for check_track in (True, False):
+            d1, m1 = fun.evaluate(xs, check_track)
+            d2, m2 = fun._followed(xs, check_track)
+            assert m1.shape == m2.shape
+            assert np.array_equal(d1, d2) and np.array_equal(m1, m2)
