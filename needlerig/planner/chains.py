@@ -316,9 +316,7 @@ def peaks(m: np.ndarray, adj: np.ndarray, neg: np.ndarray | None = None) -> np.n
         peak = np.where(concave & (np.abs(tv) <= 1.0), m1 + 0.5 * slope * tv, np.maximum(m0, m2))
         near = fails & (peak + PEAK_SLACK * np.abs(s2) + 1e-12 * np.abs(m1) >= 0)
         if n >= 4 and near.any():
-            d1 = m[..., 1:] - m[..., :-1]
-            d2 = d1[..., 1:] - d1[..., :-1]
-            d3 = np.abs(d2[..., 1:] - d2[..., :-1])  # d3[:, i] spans lanes i .. i + 3
+            d3 = np.abs(np.diff(m, 3, axis=-1))  # d3[:, i] spans lanes i .. i + 3
             ok3 = adj[:-2] & adj[1:-1] & adj[2:]
             d3 = np.where(ok3, d3, np.inf)
             # middle lane j (index j - 1 in ``near``): spans j - 2 .. j + 1 (d3[j - 2]) or j - 1 .. j + 2
@@ -377,8 +375,8 @@ def steps(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None = None,
             unknown[..., :-1] = near
             unknown[..., 1:] |= near
             unknown &= neg[..., :-1] & neg[..., 1:]
-            np.copyto(lo, 0.0, where=unknown)
-            np.copyto(hi, 1.0, where=unknown)
+            np.putmask(lo, unknown, 0.0)
+            np.putmask(hi, unknown, 1.0)
         if exist is not None:
             ea, eb = exist[..., :-1] >= 0, exist[..., 1:] >= 0
             edge = adj & (ea != eb)

@@ -74,7 +74,6 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
     ux, uy = vx / d_safe, vy / d_safe
     ox = (cx + a * ux) - cs * (h * uy)
     oy = (cy + a * uy) + cs * (h * ux)
-    ty = 0.5 * (cy + oy)
     phi_t = np.arctan2(oy - cy, ox - cx)
     pos = np.mod(sign_j * (phi_t - phi0), TWO_PI)
     pos = np.where(pos > 0.5 * (sweep_j + TWO_PI), pos - TWO_PI, pos)
@@ -86,12 +85,17 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
     sweep_new = np.where(sweep_new > TWO_PI - 1e-12, 0.0, sweep_new)
     to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
     in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
-    depth = before + r * pos + r * sweep_new
     full = (n_j, n_t, 2, n_l)
     exist = np.minimum(near_m, far_m)
-    cols = np.empty((6,) + full)
-    for i, c in enumerate((near_m, far_m, on_track, in_tissue, limits.max_depth_mm - depth,
-                           ty - limits.min_turn_y_mm)):
+    rows = [near_m, far_m, on_track, in_tissue]
+    # a condition without a limit (inf) is met everywhere: with the margins folded it changes nothing
+    # (the geometry is finite), so it is left out (``select`` would drop it)
+    if not fold_margins or math.isfinite(limits.max_depth_mm):
+        rows.append(limits.max_depth_mm - (before + r * pos + r * sweep_new))
+    if not fold_margins or math.isfinite(limits.min_turn_y_mm):
+        rows.append((0.5 * (cy + oy)) - limits.min_turn_y_mm)
+    cols = np.empty((len(rows),) + full)
+    for i, c in enumerate(rows):
         cols[i] = c
     if mode == STRICT:
         reach = (cols[0] >= 0) & (cols[1] >= 0)
@@ -111,7 +115,7 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
         return []
     flat = [c.reshape(k_all, n_l) for c in (pos, ox, oy, phi0_new, sweep_new, damage)]
     pos, ox, oy, phi0_new, sweep_new, damage = flat
-    cols = cols.reshape(6, k_all, n_l)
+    cols = cols.reshape(len(rows), k_all, n_l)
     if fold_margins:
         least = np.min(cols, axis=0)
         if chain.margins:
