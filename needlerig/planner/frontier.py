@@ -198,13 +198,13 @@ def _extend(chain: Chain, allowed: np.ndarray, targets: np.ndarray, radius_mm: f
     to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
     in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
     depth = before + r * pos + r * sweep_new
-    rows = [near_m, far_m, on_track, in_tissue]
+    conds = [near_m, far_m, on_track, in_tissue]
     # a condition without a limit (inf) is met everywhere: folded, it changes nothing (``children``)
     if math.isfinite(limits.max_depth_mm):
-        rows.append(limits.max_depth_mm - depth)
+        conds.append(limits.max_depth_mm - depth)
     if math.isfinite(limits.min_turn_y_mm):
-        rows.append(ty - limits.min_turn_y_mm)
-    cols = np.array(rows)
+        conds.append(ty - limits.min_turn_y_mm)
+    cols = np.array(conds)
     damage = chain.damage[el] + r * sweep_new
     # the damage bound first: the lane selection is computed only where it leaves something
     need = lower_bound(key, damage, margin_mm) <= best if math.isfinite(best) else np.ones(key.shape, bool)
