@@ -101,10 +101,12 @@ class BranchFunction:
         margins = np.array(rows) if rows else np.zeros((0, xs.size))
         return last.damage, margins
 
-    def _direct(self, x: np.ndarray, clearance: bool) -> tuple[np.ndarray, np.ndarray]:
+    def _direct(self, x: np.ndarray, clearance: bool,
+                need_row: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``evaluate`` without the radius band: ``chains.follow``'s numbers (ALL mode: every lane
         kept) computed straight along the branch, without its chains, and with the nominal clearance
-        of every arc in one pass when ``clearance``."""
+        of every arc in one pass when ``clearance``: with ``need_row`` (per point, the one row wanted
+        there) an arc's clearance row only at the points that want it (NaN elsewhere)."""
         r = self.radius_mm
         lim = self.limits
         visited, choices = self.branch.visited, self.branch.choices
@@ -170,9 +172,19 @@ class BranchFunction:
             newest.append(new)
             damage = damage + r * sweep_new
             bevel = new_sign
-        if clearance:
+        if clearance and need_row is None:
             for g, nominal in zip(groups, nominal_track(newest, r, lim)):
                 g.append(nominal)
+        elif clearance:
+            # the clearance row of arc i is row 5 + 7 i (after its conditions, 5 for the first arc, 6 on)
+            wanted = [np.flatnonzero(need_row == 5 + 7 * i) for i in range(len(groups))]
+            arcs_wanted = [a.take(w) for a, w in zip(newest, wanted) if w.size]
+            values = iter(nominal_track(arcs_wanted, r, lim))
+            for g, w in zip(groups, wanted):
+                row = np.full(x.shape, np.nan)
+                if w.size:
+                    row[w] = next(values)
+                g.append(row)
         return damage, np.array([row for g in groups for row in g])
 
     def exist_rows(self, check_track: bool = True) -> list[int]:
@@ -267,8 +279,14 @@ class _Points:
         self.fun = fun
 
     def margin_rows(self, xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """Margin ``rows[k]`` at ``xs[k, :]`` for every candidate k."""
-        _d, m = self.fun.evaluate(xs.ravel())
+        """Margin ``rows[k]`` at ``xs[k, :]`` for every candidate k (the clearance of an arc only where
+        it is wanted)."""
+        fun = self.fun
+        if fun.limits.obstacles and fun.limits.radius_tolerance <= 0:
+            fun.calls += 1
+            _d, m = fun._direct(xs.ravel(), True, np.repeat(rows, xs.shape[1]))
+        else:
+            _d, m = fun.evaluate(xs.ravel())
         m = m.reshape(m.shape[0], *xs.shape)
         return m[rows, np.arange(xs.shape[0])]
 

@@ -181,3 +181,22 @@ def test_branch_function_direct_evaluation_is_follow(obstacles):
             d2, m2 = fun._followed(xs, check_track)
             assert m1.shape == m2.shape
             assert np.array_equal(d1, d2) and np.array_equal(m1, m2)
+
+
+def test_margin_rows_clearance_only_where_wanted_is_the_full_evaluation():
+    """``domains._Points.margin_rows`` computes an arc's clearance only for the candidates that want
+    that row: the rows it returns are the full evaluation's, bit for bit, whichever rows are asked."""
+    from needlerig.planner.domains import Branch, BranchFunction, _Points
+
+    targets = np.array([[60.0, 40.0], [95.0, 70.0], [130.0, 55.0]])
+    obstacles = (Circle((80.0, 60.0), 4.0), Polygon(((100.0, 30.0), (115.0, 35.0), (108.0, 50.0))))
+    fun = BranchFunction(Branch((0, 1, 2), 1, ((-1, 1), (0, 1), (1, -1))), targets, 150.0,
+                         Limits(obstacles=obstacles, clearance_mm=1.0))
+    rng = np.random.default_rng(2)
+    xs = np.sort(rng.uniform(-100.0, 300.0, (40, 9)), axis=1)
+    rows = rng.integers(0, 5 + 1 + 2 * (6 + 1), 40)
+    rows[:6] = [5, 12, 19, 5, 0, 19]  # every clearance row asked for
+    _d, full = fun.evaluate(xs.ravel())
+    want = full.reshape(full.shape[0], *xs.shape)[rows, np.arange(xs.shape[0])]
+    got = _Points(fun).margin_rows(xs, rows)
+    assert np.array_equal(got, want)
