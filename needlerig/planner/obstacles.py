@@ -233,9 +233,11 @@ def point_segment_distance(px, py, ax, ay, bx, by) -> np.ndarray:
     return np.hypot(px - (ax + t * ux), py - (ay + t * uy))
 
 
-def arc_segment_distance(cx, cy, r, phi0, sweep, sign, ax, ay, bx, by) -> np.ndarray:
-    """Exact distance between arcs and segments (broadcast); see the module doc for the cases."""
-    ends = arc_ends(cx, cy, r, phi0, sweep, sign)
+def arc_segment_distance(cx, cy, r, phi0, sweep, sign, ax, ay, bx, by, ends=None) -> np.ndarray:
+    """Exact distance between arcs and segments (broadcast); see the module doc for the cases
+    (``ends``: the arcs' ``arc_ends`` when already known)."""
+    if ends is None:
+        ends = arc_ends(cx, cy, r, phi0, sweep, sign)
     sx, sy, ex, ey = ends
     d = np.minimum(point_segment_distance(sx, sy, ax, ay, bx, by),
                    point_segment_distance(ex, ey, ax, ay, bx, by))
@@ -334,7 +336,8 @@ def arc_clearance(obstacles, cx, cy, r, phi0, sweep, sign,
         if rows.size:
             c = sc.circle_xyr
             exact = np.maximum(arc_point_distance(c[:, 0], c[:, 1], cx[rows], cy[rows], r[rows], phi0[rows],
-                                                  sweep[rows], sign[rows]) - c[:, 2], 0.0)
+                                                  sweep[rows], sign[rows],
+                                                  (sx[rows], sy[rows], ex[rows], ey[rows])) - c[:, 2], 0.0)
             dist[np.ix_(rows, sc.circles)] = exact
     if sc.polygons.size:
         # every (arc, polygon) pair whose first bound is within ``within``, in one pass
@@ -342,11 +345,13 @@ def arc_clearance(obstacles, cx, cy, r, phi0, sweep, sign,
         if rows.size:
             j = sc.polygons[k]
             a_ = [v[rows, 0] for v in (cx, cy, r, phi0, sweep, sign)]
+            ends_ = tuple(v[rows, 0] for v in (sx, sy, ex, ey))
             # tighter, still cheap: the exact distance from the arc to the bounding circle
-            bound = np.maximum(arc_point_distance(qx[j], qy[j], *a_) - rad[j], 0.0)
+            bound = np.maximum(arc_point_distance(qx[j], qy[j], *a_, ends_) - rad[j], 0.0)
             dist[rows, j] = np.maximum(dist[rows, j], bound)
             close = bound < within
             rows, k, j = rows[close], k[close], j[close]
+            ends_ = tuple(v[close] for v in ends_)
             if rows.size:
                 cx_, cy_, r_, phi0_, sweep_, sign_ = (v[rows] for v in (cx, cy, r, phi0, sweep, sign))
                 ax, ay, bx, by = (e[k] for e in sc.padded)
@@ -359,10 +364,11 @@ def arc_clearance(obstacles, cx, cy, r, phi0, sweep, sign,
                     pi, ei = np.nonzero(near_e)
                     c0, c1, c2, c3, c4, c5 = (v[pi, 0] for v in (cx_, cy_, r_, phi0_, sweep_, sign_))
                     e0, e1, e2, e3 = (e[pi, ei] for e in (ax, ay, bx, by))
-                    per[pi, ei] = arc_segment_distance(c0, c1, c2, c3, c4, c5, e0, e1, e2, e3)
+                    per[pi, ei] = arc_segment_distance(c0, c1, c2, c3, c4, c5, e0, e1, e2, e3,
+                                                       tuple(v[pi] for v in ends_))
                 per = per.min(axis=1)
                 # an arc that touches no edge lies wholly inside or outside: its start point tells
-                px, py = sx[rows], sy[rows]
+                px, py = ends_[0][:, None], ends_[1][:, None]
                 straddle = ((ay > py) != (by > py)) & sc.real[k]
                 with np.errstate(divide="ignore", invalid="ignore"):
                     xi = ax + (py - ay) * (bx - ax) / (by - ay)
