@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from needlerig.planner.chains import CLEAR_EPS_MM, BodyArc, Limits, select
+from needlerig.planner.chains import CLEAR_EPS_MM, SOFT, BodyArc, Limits, select
 from needlerig.planner.obstacles import arc_clearance
 
 #: how many lanes either side of a lane ``select``'s answer there depends on (``steps``: the step on each
@@ -22,14 +22,36 @@ def dilate(mask: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+#: from this many margin entries on, ``select_where`` narrows ``need`` first by the conditions that fail
+#: most there, one at a time (``CASCADE_ROWS`` of them)
+CASCADE_MIN = 30000
+CASCADE_ROWS = 2
+
+
 def select_where(lane: np.ndarray, cols: np.ndarray, mode: str, exist: np.ndarray | None,
                  need: np.ndarray) -> np.ndarray:
     """``select(lane, cols, mode, exist) & need`` (``need``: the shape of ``cols`` less its first axis),
     computed only on the branches (leading axes) where ``need`` holds anywhere and on the lanes within
     SELECT_REACH of one where it does: ``select``'s answer at a lane depends on no lane farther, and a
     condition left out because it is met everywhere on that part changes nothing (see ``select``), so
-    the answer is the same as on the whole, at a fraction of the cost where the bound prunes most."""
+    the answer is the same as on the whole, at a fraction of the cost where the bound prunes most.
+
+    On large inputs (SOFT) ``need`` is narrowed first by ``select`` of the conditions that fail on the
+    most needed lanes, alone: a lane the whole selection keeps, each condition alone keeps (a lane is
+    kept where every condition holds or in a grid step where all may: each alone then may), so the
+    answer is the same, and the selection on all conditions runs on what is left."""
     m = np.asarray(cols)
+    if mode == SOFT and m.size >= CASCADE_MIN and m.shape[0] > 1:
+        fails = np.count_nonzero((m < 0) & need, axis=tuple(range(1, m.ndim)))
+        for r in np.argsort(-fails, kind="stable")[:CASCADE_ROWS].tolist():
+            if fails[r] == 0:
+                break
+            need = _select_where(lane, m[r:r + 1], mode, exist, need)
+    return _select_where(lane, m, mode, exist, need)
+
+
+def _select_where(lane: np.ndarray, m: np.ndarray, mode: str, exist: np.ndarray | None,
+                  need: np.ndarray) -> np.ndarray:
     shape = m.shape[1:]
     n_l = shape[-1]
     need2 = need.reshape(-1, n_l)
@@ -70,4 +92,5 @@ def nominal_track(newest: list[BodyArc], radius_mm: float, limits: Limits) -> li
     return np.split(nominal, np.cumsum(sizes)[:-1])
 
 
-__all__ = ["SELECT_REACH", "batched_track", "dilate", "nominal_track", "select_where"]
+__all__ = ["CASCADE_MIN", "CASCADE_ROWS", "SELECT_REACH", "batched_track", "dilate", "nominal_track",
+           "select_where"]

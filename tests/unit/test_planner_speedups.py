@@ -57,6 +57,24 @@ def test_select_where_is_select_and_need(seed, mode):
     assert np.array_equal(every, select(lanes, m, mode, exist))
 
 
+@pytest.mark.parametrize("seed", range(40))
+def test_select_where_narrowed_condition_by_condition_is_the_same(monkeypatch, seed):
+    """On large inputs ``select_where`` first narrows ``need`` by the conditions failing most, each
+    alone (``lanes.CASCADE_MIN``): the lanes kept are those of the plain selection."""
+    import needlerig.planner.lanes as lanes_mod
+
+    rng = np.random.default_rng(seed)
+    lanes = np.sort(rng.choice(400, size=240, replace=False))
+    m = margins(rng, 4, 6, lanes)
+    exist = m[0] + 0.5
+    need = rng.random(m.shape[1:]) < rng.uniform(0.2, 1.0)
+    want = select(lanes, m, SOFT, exist) & need
+    for rows in (1, 2, 4):
+        monkeypatch.setattr(lanes_mod, "CASCADE_MIN", 0)
+        monkeypatch.setattr(lanes_mod, "CASCADE_ROWS", rows)
+        assert np.array_equal(select_where(lanes, m, SOFT, exist, need), want)
+
+
 def random_arc(rng, n: int, sign: int) -> BodyArc:
     return BodyArc(rng.uniform(0, 200, n), rng.uniform(-100, 150, n), rng.uniform(-math.pi, math.pi, n),
                    rng.uniform(0, 1.5, n), sign)
