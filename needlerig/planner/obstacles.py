@@ -347,7 +347,7 @@ def arc_clearance(obstacles, cx, cy, r, phi0, sweep, sign,
             a_ = [v[rows, 0] for v in (cx, cy, r, phi0, sweep, sign)]
             ends_ = tuple(v[rows, 0] for v in (sx, sy, ex, ey))
             # tighter, still cheap: the exact distance from the arc to the bounding circle
-            bound = np.maximum(arc_point_distance(qx[j], qy[j], *a_, ends_) - rad[j], 0.0)
+            bound = np.maximum(arc_point_distance(qx[j], qy[j], *a_, ends=ends_) - rad[j], 0.0)
             dist[rows, j] = np.maximum(dist[rows, j], bound)
             close = bound < within
             rows, k, j = rows[close], k[close], j[close]
