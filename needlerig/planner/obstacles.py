@@ -344,10 +344,10 @@ def arc_clearance(obstacles, cx, cy, r, phi0, sweep, sign,
         rows, k = np.nonzero(near[:, sc.polygons])
         if rows.size:
             j = sc.polygons[k]
-            a_ = [v[rows, 0] for v in (cx, cy, r, phi0, sweep, sign)]
+            c0, c1, c2, c3, c4, c5 = (v[rows, 0] for v in (cx, cy, r, phi0, sweep, sign))
             ends_ = tuple(v[rows, 0] for v in (sx, sy, ex, ey))
             # tighter, still cheap: the exact distance from the arc to the bounding circle
-            bound = np.maximum(arc_point_distance(qx[j], qy[j], *a_, ends=ends_) - rad[j], 0.0)
+            bound = np.maximum(arc_point_distance(qx[j], qy[j], c0, c1, c2, c3, c4, c5, ends_) - rad[j], 0.0)
             dist[rows, j] = np.maximum(dist[rows, j], bound)
             close = bound < within
             rows, k, j = rows[close], k[close], j[close]
