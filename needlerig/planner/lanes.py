@@ -26,6 +26,9 @@ def dilate(mask: np.ndarray, k: int) -> np.ndarray:
 #: most there, one at a time (``CASCADE_ROWS`` of them)
 CASCADE_MIN = 30000
 CASCADE_ROWS = 2
+#: from this many margin entries on, several branches' lanes are selected as one row of entries, each
+#: branch only on its own needed lanes (``_select_flat``)
+FLAT_MIN = 0
 
 
 def select_where(lane: np.ndarray, cols: np.ndarray, mode: str, exist: np.ndarray | None,
@@ -41,6 +44,8 @@ def select_where(lane: np.ndarray, cols: np.ndarray, mode: str, exist: np.ndarra
     kept where every condition holds or in a grid step where all may: each alone then may), so the
     answer is the same, and the selection on all conditions runs on what is left."""
     m = np.asarray(cols)
+    if m.size >= FLAT_MIN and m.ndim > 2 and m.shape[0] > 1:
+        return _select_flat(lane, m, mode, exist, need)
     if mode == SOFT and m.size >= CASCADE_MIN and m.shape[0] > 1:
         fails = np.count_nonzero((m < 0) & need, axis=tuple(range(1, m.ndim)))
         for r in np.argsort(-fails, kind="stable")[:CASCADE_ROWS].tolist():
@@ -48,6 +53,36 @@ def select_where(lane: np.ndarray, cols: np.ndarray, mode: str, exist: np.ndarra
                 break
             need = _select_where(lane, m[r:r + 1], mode, exist, need)
     return _select_where(lane, m, mode, exist, need)
+
+
+def _select_flat(lane: np.ndarray, m: np.ndarray, mode: str, exist: np.ndarray | None,
+                 need: np.ndarray) -> np.ndarray:
+    """``select_where`` with the branches (leading axes) laid end to end as one row of entries, each
+    branch only on the lanes within SELECT_REACH of its own needed ones, keyed ``branch * stride +
+    lane`` (no two branches' entries neighbours): the answer of each branch alone. Narrowed first
+    condition by condition where the input is large (SOFT, see ``select_where``)."""
+    shape = m.shape[1:]
+    n_l = shape[-1]
+    need2 = need.reshape(-1, n_l)
+    m3 = m.reshape(m.shape[0], -1, n_l)
+    e3 = None if exist is None else np.broadcast_to(exist, shape).reshape(-1, n_l)
+    stride = int(lane.max()) + 2
+    cascade = mode == SOFT and m.size >= CASCADE_MIN
+    out = np.zeros(need2.shape, bool)
+    order: list[int] = []
+    if cascade:
+        fails = np.count_nonzero((m3 < 0) & need2, axis=(1, 2))
+        order = [r for r in np.argsort(-fails, kind="stable")[:CASCADE_ROWS].tolist() if fails[r] > 0]
+    for stage in order + [-1]:
+        kk, ll = dilate(need2, SELECT_REACH).nonzero()
+        if not kk.size:
+            return out.reshape(shape)
+        keys = kk * stride + lane[ll]
+        sub = m3[:, kk, ll] if stage < 0 else m3[stage:stage + 1, kk, ll]
+        kept = select(keys, sub, mode, None if e3 is None else e3[kk, ll]) & need2[kk, ll]
+        need2 = np.zeros(need2.shape, bool)
+        need2[kk, ll] = kept
+    return need2.reshape(shape)
 
 
 def _select_where(lane: np.ndarray, m: np.ndarray, mode: str, exist: np.ndarray | None,

@@ -60,7 +60,8 @@ def test_select_where_is_select_and_need(seed, mode):
 @pytest.mark.parametrize("seed", range(40))
 def test_select_where_narrowed_condition_by_condition_is_the_same(monkeypatch, seed):
     """On large inputs ``select_where`` first narrows ``need`` by the conditions failing most, each
-    alone (``lanes.CASCADE_MIN``): the lanes kept are those of the plain selection."""
+    alone (``lanes.CASCADE_MIN``), with the branches laid end to end or not (``lanes.FLAT_MIN``): the
+    lanes kept are those of the plain selection."""
     import needlerig.planner.lanes as lanes_mod
 
     rng = np.random.default_rng(seed)
@@ -69,10 +70,18 @@ def test_select_where_narrowed_condition_by_condition_is_the_same(monkeypatch, s
     exist = m[0] + 0.5
     need = rng.random(m.shape[1:]) < rng.uniform(0.2, 1.0)
     want = select(lanes, m, SOFT, exist) & need
+    # the same branches as one row of entries keyed branch * 1000 + lane (as ``frontier`` stacks them)
+    keys = (np.arange(m.shape[1])[:, None] * 1000 + lanes[None, :]).ravel()
+    flat_m, flat_e, flat_need = m.reshape(m.shape[0], -1), exist.ravel(), need.ravel()
+    flat_want = select(keys, flat_m, SOFT, flat_e) & flat_need
+    assert np.array_equal(flat_want.reshape(need.shape), want)
     for rows in (1, 2, 4):
-        monkeypatch.setattr(lanes_mod, "CASCADE_MIN", 0)
-        monkeypatch.setattr(lanes_mod, "CASCADE_ROWS", rows)
-        assert np.array_equal(select_where(lanes, m, SOFT, exist, need), want)
+        for flat_min in (0, 1 << 62):
+            monkeypatch.setattr(lanes_mod, "CASCADE_MIN", 0)
+            monkeypatch.setattr(lanes_mod, "CASCADE_ROWS", rows)
+            monkeypatch.setattr(lanes_mod, "FLAT_MIN", flat_min)
+            assert np.array_equal(select_where(lanes, m, SOFT, exist, need), want)
+            assert np.array_equal(select_where(keys, flat_m, SOFT, flat_e, flat_need), flat_want)
 
 
 def random_arc(rng, n: int, sign: int) -> BodyArc:
