@@ -73,15 +73,19 @@ def _select_flat(lane: np.ndarray, m: np.ndarray, mode: str, exist: np.ndarray |
     if cascade:
         fails = np.count_nonzero((m3 < 0) & need2, axis=(1, 2))
         order = [r for r in np.argsort(-fails, kind="stable")[:CASCADE_ROWS].tolist() if fails[r] > 0]
+    # np.take: the same entries as fancy indexing, several times faster
+    m_flat = m3.reshape(m3.shape[0], -1)
     for stage in order + [-1]:
         kk, ll = dilate(need2, SELECT_REACH).nonzero()
         if not kk.size:
             return out.reshape(shape)
-        keys = kk * stride + lane[ll]
-        sub = m3[:, kk, ll] if stage < 0 else m3[stage:stage + 1, kk, ll]
-        kept = select(keys, sub, mode, None if e3 is None else e3[kk, ll]) & need2[kk, ll]
+        keys = kk * stride + np.take(lane, ll)
+        f = kk * n_l + ll
+        sub = np.take(m_flat if stage < 0 else m_flat[stage:stage + 1], f, axis=1)
+        kept = (select(keys, sub, mode, None if e3 is None else np.take(e3, f))
+                & np.take(need2, f))
         need2 = np.zeros(need2.shape, bool)
-        need2[kk, ll] = kept
+        need2.reshape(-1)[f] = kept
     return need2.reshape(shape)
 
 
@@ -96,8 +100,13 @@ def _select_where(lane: np.ndarray, m: np.ndarray, mode: str, exist: np.ndarray 
     lanes = dilate(np.logical_or.reduce(need2[rows], axis=0), SELECT_REACH).nonzero()[0]
     if rows.size == need2.shape[0] and lanes.size == n_l:
         return select(lane, m, mode, exist) & need
-    m2 = m.reshape(m.shape[0], -1, n_l)[:, rows][:, :, lanes]
-    e2 = None if exist is None else np.broadcast_to(exist, shape).reshape(-1, n_l)[rows][:, lanes]
+    # np.take: the same entries as fancy indexing, several times faster
+    m3 = m.reshape(m.shape[0], -1, n_l)
+    m2 = np.take(m3 if rows.size == need2.shape[0] else np.take(m3, rows, axis=1), lanes, axis=2)
+    e2 = None
+    if exist is not None:
+        e3 = np.broadcast_to(exist, shape).reshape(-1, n_l)
+        e2 = np.take(e3 if rows.size == need2.shape[0] else np.take(e3, rows, axis=0), lanes, axis=1)
     out = np.zeros(need2.shape, bool)
     out[np.ix_(rows, lanes)] = select(lane[lanes], m2, mode, e2) & need2[np.ix_(rows, lanes)]
     return out.reshape(shape)
