@@ -101,12 +101,13 @@ class BranchFunction:
         margins = np.array(rows) if rows else np.zeros((0, xs.size))
         return last.damage, margins
 
-    def _direct(self, x: np.ndarray, clearance: bool,
-                need_row: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def _direct(self, x: np.ndarray, clearance: bool, need_row: np.ndarray | None = None,
+                sign_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``evaluate`` without the radius band: ``chains.follow``'s numbers (ALL mode: every lane
         kept) computed straight along the branch, without its chains, and with the nominal clearance
         of every arc in one pass when ``clearance``: with ``need_row`` (per point, the one row wanted
-        there) an arc's clearance row only at the points that want it (NaN elsewhere)."""
+        there) an arc's clearance row only at the points that want it (NaN elsewhere); with
+        ``sign_only`` the clearance rows only as far as their signs (``lanes.nominal_track``)."""
         r = self.radius_mm
         lim = self.limits
         visited, choices = self.branch.visited, self.branch.choices
@@ -173,7 +174,7 @@ class BranchFunction:
             damage = damage + r * sweep_new
             bevel = new_sign
         if clearance and need_row is None:
-            for g, nominal in zip(groups, nominal_track(newest, r, lim)):
+            for g, nominal in zip(groups, nominal_track(newest, r, lim, sign_only)):
                 g.append(nominal)
         elif clearance:
             # the clearance row of arc i is row 5 + 7 i (after its conditions, 5 for the first arc, 6 on)
@@ -291,8 +292,20 @@ class _Points:
         return m[rows, np.arange(xs.shape[0])]
 
     def damage(self, xs: np.ndarray) -> np.ndarray:
-        d, m = self.fun.evaluate(xs.ravel())
-        return np.where(np.all(m >= 0, axis=0), d, np.inf).reshape(xs.shape)
+        """The damage at ``xs`` where every condition holds, else inf (the margins' signs only)."""
+        d, m = self.feasible(xs.ravel())
+        return np.where(m, d, np.inf).reshape(xs.shape)
+
+    def feasible(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(damage, whether every condition holds) at ``xs``: with obstacles (no radius band) the
+        clearance measured only as far as its sign (``nominal_track``), the same answers."""
+        fun = self.fun
+        if fun.limits.obstacles and fun.limits.radius_tolerance <= 0:
+            fun.calls += 1
+            d, m = fun._direct(xs, True, sign_only=True)
+        else:
+            d, m = fun.evaluate(xs)
+        return d, np.all(m >= 0, axis=0)
 
 
 def _peak_brackets(pts: _Points, margins: np.ndarray, xs: np.ndarray, adj: np.ndarray):
@@ -417,10 +430,10 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     if lo.size:
         r_lo, r_hi = _roots(pts, lo, hi, f_lo, f_hi, rows)
         extra = np.concatenate([r_lo, r_hi])
-        d_e, m_e = fun.evaluate(extra)
+        d_e, ok_e = pts.feasible(extra)
         all_x = np.concatenate([xs, extra])
         all_d = np.concatenate([damage, d_e])
-        all_ok = np.concatenate([feasible, np.all(m_e >= 0, axis=0)])
+        all_ok = np.concatenate([feasible, ok_e])
     # runs of grid points (a gap: lanes the search never met, or beyond the threshold)
     run_of_sample = np.concatenate([[0], np.cumsum(~adj)])
     cell = np.clip(np.searchsorted(xs, all_x, side="right") - 1, 0, xs.size - 1)

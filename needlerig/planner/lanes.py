@@ -118,9 +118,12 @@ def batched_track(limits: Limits) -> bool:
     return bool(limits.obstacles) and limits.radius_tolerance <= 0
 
 
-def nominal_track(newest: list[BodyArc], radius_mm: float, limits: Limits) -> list[np.ndarray]:
+def nominal_track(newest: list[BodyArc], radius_mm: float, limits: Limits,
+                  sign_only: bool = False) -> list[np.ndarray]:
     """``track_margins``' nominal clearance margin of each arc in ``newest`` (with ``batched_track``),
-    all in one ``arc_clearance`` pass: the same numbers as one call per arc."""
+    all in one ``arc_clearance`` pass: the same numbers as one call per arc. ``sign_only``: only
+    whether each margin is >= 0 is wanted: distances from the clearance on may be lower bounds (not
+    below it: the sign is that of the exact margin), so fewer arc-obstacle pairs are measured."""
     if not newest:
         return []
     sizes = [a.cx.size for a in newest]
@@ -131,7 +134,8 @@ def nominal_track(newest: list[BodyArc], radius_mm: float, limits: Limits) -> li
     sign = cat([np.full(n, float(a.sign)) for a, n in zip(newest, sizes)])
     d, _which = arc_clearance(limits.obstacles, cat([a.cx for a in newest]), cat([a.cy for a in newest]),
                               radius_mm, cat([a.phi0 for a in newest]), cat([a.sweep for a in newest]), sign,
-                              2.0 * limits.clearance_mm + 1.0)
+                              max(limits.clearance_mm, CLEAR_EPS_MM) if sign_only
+                              else 2.0 * limits.clearance_mm + 1.0)
     nominal = d - max(limits.clearance_mm, CLEAR_EPS_MM)
     return np.split(nominal, np.cumsum(sizes)[:-1])
 

@@ -15,6 +15,7 @@ from needlerig.planner.chains import (
     BodyArc,
     Chain,
     Limits,
+    follow,
     select,
     track_margins,
 )
@@ -101,6 +102,29 @@ def test_nominal_track_is_track_margins_arc_by_arc():
         x = np.zeros(arc.cx.size)
         (want,) = track_margins([arc], 1, x, x, 150.0, limits, 0, None)
         assert np.array_equal(got, want)
+
+
+def test_nominal_track_signs_only_keeps_the_signs():
+    """``nominal_track(sign_only=True)`` may return lower bounds from the clearance on: every margin
+    has the exact one's sign, and the failing ones are exact (arcs passing obstacles at -2 to 4 mm,
+    their nearest circle point on the arc or beyond its ends, where the cheap bounds are loose)."""
+    rng = np.random.default_rng(5)
+    obstacles = (Circle((80.0, 40.0), 4.0), Polygon(((100.0, 20.0), (115.0, 25.0), (108.0, 40.0))),
+                 Polygon(((40.0, 60.0), (60.0, 60.0), (60.0, 80.0), (50.0, 70.0), (40.0, 80.0))),
+                 Circle((140.0, 70.0), 6.0))
+    limits = Limits(obstacles=obstacles, clearance_mm=1.0)
+    bound = np.array([ob.bounding_circle() for ob in obstacles])
+    arcs = []
+    for sign in (1, -1):
+        k = rng.integers(0, len(obstacles), 3000)
+        u = rng.uniform(-math.pi, math.pi, k.size)
+        dist = 150.0 + bound[k, 2] * rng.uniform(0.3, 1.0, k.size) + rng.uniform(-2.0, 4.0, k.size)
+        arcs.append(BodyArc(bound[k, 0] - dist * np.cos(u), bound[k, 1] - dist * np.sin(u),
+                            u + rng.uniform(-0.15, 0.15, k.size), rng.uniform(0.0, 0.3, k.size), sign))
+    for exact, fast in zip(nominal_track(arcs, 150.0, limits), nominal_track(arcs, 150.0, limits, True)):
+        assert 0 < np.count_nonzero(exact < 0) < exact.size and np.any(exact != fast)
+        assert np.array_equal(exact >= 0, fast >= 0)
+        assert np.array_equal(exact[exact < 0], fast[exact < 0])
 
 
 class Fake:
@@ -227,3 +251,34 @@ def test_margin_rows_clearance_only_where_wanted_is_the_full_evaluation():
     want = full.reshape(full.shape[0], *xs.shape)[rows, np.arange(xs.shape[0])]
     got = _Points(fun).margin_rows(xs, rows)
     assert np.array_equal(got, want)
+
+
+def test_feasibility_from_the_clearance_signs_is_the_full_evaluation():
+    """``domains._Points.feasible`` measures the clearance only as far as its sign: the damage and
+    feasibility are the full evaluation's at every point, tracks grazing the obstacles included."""
+    from needlerig.planner.domains import BranchFunction, _Points
+
+    targets = np.array([[60.0, 40.0], [95.0, 70.0], [130.0, 55.0]])
+    problem = search.make_problem(targets, 150.0, entry_range_mm=(-100.0, 300.0))
+    _result, best = search.solve(problem)
+    b = best.branch
+    xs = np.linspace(best.x_mm - 4.0, best.x_mm + 4.0, 4001)
+    _d, free = BranchFunction(b, problem.targets, 150.0, Limits()).evaluate(xs)
+    ok = np.all(free >= 0, axis=0)
+    # small discs 1 - 3 mm from the branch's own tracks, so that the clearance decides some ports
+    history = follow(xs[ok][::1000], problem.targets, 150.0, Limits(), b.visited, b.first_bevel, b.choices)
+    arcs = history[-1].arcs
+    rng = np.random.default_rng(4)
+    obstacles = []
+    for a in arcs:
+        for lane in range(a.cx.size):
+            phi = a.phi0[lane] + a.sign * 0.5 * a.sweep[lane]
+            off = 150.0 + rng.uniform(2.0, 4.0) * rng.choice([-1.0, 1.0])
+            centre = (float(a.cx[lane] + off * np.cos(phi)), float(a.cy[lane] + off * np.sin(phi)))
+            obstacles.append(Circle(centre, 1.0))
+    fun = BranchFunction(b, problem.targets, 150.0, Limits(obstacles=tuple(obstacles), clearance_mm=1.0))
+    d_full, m_full = fun.evaluate(xs)
+    d, feasible = _Points(fun).feasible(xs)
+    want = np.all(m_full >= 0, axis=0)
+    assert 0 < np.count_nonzero(want) < np.count_nonzero(ok)  # the clearance decides some ports
+    assert np.array_equal(d, d_full) and np.array_equal(feasible, want)
