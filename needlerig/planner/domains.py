@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needlerig.planner.chains import ALL, Limits, follow, peaks, steps
+from needlerig.planner.chains import ALL, TWO_PI, BodyArc, Limits, follow, peaks, steps
 from needlerig.planner.lanes import batched_track, nominal_track
 
 X_TOL_MM = 1e-7
@@ -80,6 +80,12 @@ class BranchFunction:
         """(damage, margins) at every x: margins has one row per condition (>= 0: met)."""
         xs = np.atleast_1d(np.asarray(x, dtype=float))
         self.calls += 1
+        if not check_track or self.limits.radius_tolerance <= 0:
+            return self._direct(xs, check_track and bool(self.limits.obstacles))
+        return self._followed(xs, check_track)
+
+    def _followed(self, xs: np.ndarray, check_track: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``evaluate`` by ``chains.follow`` (the radius band's margins too)."""
         # the nominal clearance of every arc in one pass (``lanes.nominal_track``), in its rows' places
         batched = check_track and batched_track(self.limits)
         history = follow(xs, self.targets, self.radius_mm, self.limits, self.branch.visited,
@@ -94,6 +100,93 @@ class BranchFunction:
                 start = len(chain.margins)
         margins = np.array(rows) if rows else np.zeros((0, xs.size))
         return last.damage, margins
+
+    def _direct(self, x: np.ndarray, clearance: bool, need_row: np.ndarray | None = None,
+                sign_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """``evaluate`` without the radius band: ``chains.follow``'s numbers (ALL mode: every lane
+        kept) computed straight along the branch, without its chains, and with the nominal clearance
+        of every arc in one pass when ``clearance``: with ``need_row`` (per point, the one row wanted
+        there) an arc's clearance row only at the points that want it (NaN elsewhere); with
+        ``sign_only`` the clearance rows only as far as their signs (``lanes.nominal_track``)."""
+        r = self.radius_mm
+        lim = self.limits
+        visited, choices = self.branch.visited, self.branch.choices
+        # first arc (``chains.first_arcs``, one centre and bevel)
+        px, py = self.targets[visited[0]]
+        c, s = choices[0][1], self.branch.first_bevel
+        dx = px - x
+        k = np.hypot(dx, py)
+        far = 2.0 * r - k
+        k_i = np.maximum(k, 1e-300)
+        h = np.sqrt(np.maximum(r * r - 0.25 * k_i * k_i, 0.0))
+        ux, uy = dx / k_i, py / k_i
+        mx, my = x + 0.5 * dx, 0.5 * py
+        ox = mx - c * h * uy
+        oy = my + c * h * ux
+        phi0 = np.arctan2(0.0 - oy, x - ox)
+        sweep0 = np.mod(phi0 - np.arctan2(py - oy, px - ox), TWO_PI)
+        hx = s * oy / r
+        hy = s * (x - ox) / r
+        heading = np.arctan2(hy, hx)
+        sweep = sweep0 if s < 0 else np.mod(-sweep0, TWO_PI)
+        length = r * sweep
+        arcs = [BodyArc(ox, oy, phi0, sweep, s)]
+        groups = [[far, hy, heading - lim.angle_min_rad, lim.angle_max_rad - heading,
+                   lim.max_depth_mm - length]]
+        newest = [arcs[0]]
+        damage = length
+        bevel = s
+        # every next arc (``chains.next_arcs`` with its choice, rotating)
+        for t, (j, c) in zip(visited[1:], choices[1:]):
+            px, py = self.targets[t]
+            new_sign = -bevel
+            depth_before = np.zeros(x.shape)
+            for i in range(1, j + 1):
+                depth_before = depth_before + r * arcs[i - 1].sweep
+            arc_j = arcs[j]
+            vx, vy = px - arc_j.cx, py - arc_j.cy
+            d = np.hypot(vx, vy)
+            near_m, far_m = d - r, 3.0 * r - d
+            d_safe = np.where(d > 0, d, 2.0 * r)
+            a = (d_safe * d_safe + 3.0 * r * r) / (2.0 * d_safe)
+            h = np.sqrt(np.maximum(4.0 * r * r - a * a, 0.0))
+            ux, uy = vx / d_safe, vy / d_safe
+            ox = arc_j.cx + a * ux - c * h * uy
+            oy = arc_j.cy + a * uy + c * h * ux
+            ty = 0.5 * (arc_j.cy + oy)
+            phi_t = np.arctan2(oy - arc_j.cy, ox - arc_j.cx)
+            pos = np.mod(arc_j.sign * (phi_t - arc_j.phi0), TWO_PI)
+            pos = np.where(pos > 0.5 * (arc_j.sweep + TWO_PI), pos - TWO_PI, pos)
+            on_track = np.minimum(pos + 1e-12, arc_j.sweep + 1e-12 - pos)
+            pos = np.minimum(np.maximum(pos, 0.0), arc_j.sweep)
+            phi0_new = phi_t + math.pi
+            phi_p = np.arctan2(py - oy, px - ox)
+            sweep_new = np.mod(new_sign * (phi_p - phi0_new), TWO_PI)
+            sweep_new = np.where(sweep_new > TWO_PI - 1e-12, 0.0, sweep_new)
+            to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
+            in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
+            depth = depth_before + r * pos + r * sweep_new
+            groups.append([near_m, far_m, on_track, in_tissue, lim.max_depth_mm - depth,
+                           ty - lim.min_turn_y_mm])
+            new = BodyArc(ox, oy, phi0_new, sweep_new, new_sign)
+            arcs = arcs[:j] + [BodyArc(arc_j.cx, arc_j.cy, arc_j.phi0, pos, arc_j.sign), new]
+            newest.append(new)
+            damage = damage + r * sweep_new
+            bevel = new_sign
+        if clearance and need_row is None:
+            for g, nominal in zip(groups, nominal_track(newest, r, lim, sign_only)):
+                g.append(nominal)
+        elif clearance:
+            # the clearance row of arc i is row 5 + 7 i (after its conditions, 5 for the first arc, 6 on)
+            wanted = [np.flatnonzero(need_row == 5 + 7 * i) for i in range(len(groups))]
+            arcs_wanted = [a.take(w) for a, w in zip(newest, wanted) if w.size]
+            values = iter(nominal_track(arcs_wanted, r, lim))
+            for g, w in zip(groups, wanted):
+                row = np.full(x.shape, np.nan)
+                if w.size:
+                    row[w] = next(values)
+                g.append(row)
+        return damage, np.array([row for g in groups for row in g])
 
     def exist_rows(self, check_track: bool = True) -> list[int]:
         """The rows of ``evaluate``'s margins that say whether an arc exists at all (within 2r of
@@ -129,7 +222,7 @@ def lower_bound(lane: np.ndarray, damage: np.ndarray, margin_mm: float) -> np.nd
         return damage - margin_mm
     adj = lane[1:] == lane[:-1] + 1
     with np.errstate(invalid="ignore"):
-        step = np.where(adj, np.abs(np.diff(damage)), np.nan)
+        step = np.where(adj, np.abs(damage[1:] - damage[:-1]), np.nan)
     pad = np.array([np.nan])
     both = np.fmax(np.concatenate([pad, step]), np.concatenate([step, pad]))
     return damage - np.where(np.isnan(both), margin_mm, both + BOUND_SLACK_MM)
@@ -187,14 +280,32 @@ class _Points:
         self.fun = fun
 
     def margin_rows(self, xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """Margin ``rows[k]`` at ``xs[k, :]`` for every candidate k."""
-        _d, m = self.fun.evaluate(xs.ravel())
+        """Margin ``rows[k]`` at ``xs[k, :]`` for every candidate k (the clearance of an arc only where
+        it is wanted)."""
+        fun = self.fun
+        if fun.limits.obstacles and fun.limits.radius_tolerance <= 0:
+            fun.calls += 1
+            _d, m = fun._direct(xs.ravel(), True, np.repeat(rows, xs.shape[1]))
+        else:
+            _d, m = fun.evaluate(xs.ravel())
         m = m.reshape(m.shape[0], *xs.shape)
         return m[rows, np.arange(xs.shape[0])]
 
     def damage(self, xs: np.ndarray) -> np.ndarray:
-        d, m = self.fun.evaluate(xs.ravel())
-        return np.where(np.all(m >= 0, axis=0), d, np.inf).reshape(xs.shape)
+        """The damage at ``xs`` where every condition holds, else inf (the margins' signs only)."""
+        d, m = self.feasible(xs.ravel())
+        return np.where(m, d, np.inf).reshape(xs.shape)
+
+    def feasible(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(damage, whether every condition holds) at ``xs``: with obstacles (no radius band) the
+        clearance measured only as far as its sign (``nominal_track``), the same answers."""
+        fun = self.fun
+        if fun.limits.obstacles and fun.limits.radius_tolerance <= 0:
+            fun.calls += 1
+            d, m = fun._direct(xs, True, sign_only=True)
+        else:
+            d, m = fun.evaluate(xs)
+        return d, np.all(m >= 0, axis=0)
 
 
 def _peak_brackets(pts: _Points, margins: np.ndarray, xs: np.ndarray, adj: np.ndarray):
@@ -296,7 +407,7 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     track = fun.limits.checks_track
     damage, margins = fun.evaluate(grid_x[idx], check_track=False)
     roi = _dilate(lower_bound(idx, damage, margin_mm) <= threshold_mm, 2)
-    if not np.any(roi):
+    if not roi.any():
         return None
     idx = idx[roi]
     xs = grid_x[idx]
@@ -319,10 +430,10 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     if lo.size:
         r_lo, r_hi = _roots(pts, lo, hi, f_lo, f_hi, rows)
         extra = np.concatenate([r_lo, r_hi])
-        d_e, m_e = fun.evaluate(extra)
+        d_e, ok_e = pts.feasible(extra)
         all_x = np.concatenate([xs, extra])
         all_d = np.concatenate([damage, d_e])
-        all_ok = np.concatenate([feasible, np.all(m_e >= 0, axis=0)])
+        all_ok = np.concatenate([feasible, ok_e])
     # runs of grid points (a gap: lanes the search never met, or beyond the threshold)
     run_of_sample = np.concatenate([[0], np.cumsum(~adj)])
     cell = np.clip(np.searchsorted(xs, all_x, side="right") - 1, 0, xs.size - 1)

@@ -190,7 +190,7 @@ def _extend(chain: Chain, allowed: np.ndarray, targets: np.ndarray, radius_mm: f
     pos = np.mod(sign_j * (phi_t - phi0), TWO_PI)
     pos = np.where(pos > 0.5 * (sweep_j + TWO_PI), pos - TWO_PI, pos)
     on_track = np.minimum(pos + 1e-12, sweep_j + 1e-12 - pos)
-    pos = np.clip(pos, 0.0, sweep_j)
+    pos = np.minimum(np.maximum(pos, 0.0), sweep_j)
     phi0_new = phi_t + math.pi
     phi_p = np.arctan2(py - oy, px - ox)
     sweep_new = np.mod(new_sign * (phi_p - phi0_new), TWO_PI)
@@ -198,8 +198,13 @@ def _extend(chain: Chain, allowed: np.ndarray, targets: np.ndarray, radius_mm: f
     to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
     in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
     depth = before + r * pos + r * sweep_new
-    cols = np.array([near_m, far_m, on_track, in_tissue, limits.max_depth_mm - depth,
-                     ty - limits.min_turn_y_mm])
+    conds = [near_m, far_m, on_track, in_tissue]
+    # a condition without a limit (inf) is met everywhere: folded, it changes nothing (``children``)
+    if math.isfinite(limits.max_depth_mm):
+        conds.append(limits.max_depth_mm - depth)
+    if math.isfinite(limits.min_turn_y_mm):
+        conds.append(ty - limits.min_turn_y_mm)
+    cols = np.array(conds)
     damage = chain.damage[el] + r * sweep_new
     # the damage bound first: the lane selection is computed only where it leaves something
     need = lower_bound(key, damage, margin_mm) <= best if math.isfinite(best) else np.ones(key.shape, bool)
