@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from needlerig.planner.chains import STRICT, TWO_PI, BodyArc, Chain, Limits
+from needlerig.planner.chains import STRICT, BodyArc, Chain, Limits, turn, turn_reach
 from needlerig.planner.lanes import select_where
 from needlerig.planner.obstacles import arc_point_distance
 
@@ -65,26 +65,11 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
         before_all[1:] = np.cumsum(r * sweeps[:-1], axis=0)
     before = before_all[js].reshape(n_j, 1, 1, n_l)
     sign_j = -new_sign
-    vx, vy = px - cx, py - cy
-    d = np.hypot(vx, vy)
-    near_m, far_m = d - r, 3.0 * r - d
-    d_safe = np.where(d > 0, d, 2.0 * r)
-    a = (d_safe * d_safe + 3.0 * r * r) / (2.0 * d_safe)
-    h = np.sqrt(np.maximum(4.0 * r * r - a * a, 0.0))
-    ux, uy = vx / d_safe, vy / d_safe
-    ox = (cx + a * ux) - cs * (h * uy)
-    oy = (cy + a * uy) + cs * (h * ux)
-    phi_t = np.arctan2(oy - cy, ox - cx)
-    pos = np.mod(sign_j * (phi_t - phi0), TWO_PI)
-    pos = np.where(pos > 0.5 * (sweep_j + TWO_PI), pos - TWO_PI, pos)
-    on_track = np.minimum(pos + 1e-12, sweep_j + 1e-12 - pos)
-    pos = np.minimum(np.maximum(pos, 0.0), sweep_j)
-    phi0_new = phi_t + math.pi
-    phi_p = np.arctan2(py - oy, px - ox)
-    sweep_new = np.mod(new_sign * (phi_p - phi0_new), TWO_PI)
-    sweep_new = np.where(sweep_new > TWO_PI - 1e-12, 0.0, sweep_new)
-    to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
-    in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
+    geo = turn_reach(cx, cy, px, py, r)
+    near_m, far_m = geo[0], geo[1]
+    tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, cs, px, py, r, new_sign)
+    ox, oy, pos, on_track = tn.ox, tn.oy, tn.pos, tn.on_track
+    phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
     full = (n_j, n_t, 2, n_l)
     exist = np.minimum(near_m, far_m)
     rows = [near_m, far_m, on_track, in_tissue]
@@ -93,7 +78,7 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
     if not fold_margins or math.isfinite(limits.max_depth_mm):
         rows.append(limits.max_depth_mm - (before + r * pos + r * sweep_new))
     if not fold_margins or math.isfinite(limits.min_turn_y_mm):
-        rows.append((0.5 * (cy + oy)) - limits.min_turn_y_mm)
+        rows.append(tn.ty - limits.min_turn_y_mm)
     cols = np.empty((len(rows),) + full)
     for i, c in enumerate(rows):
         cols[i] = c

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needlerig.planner.chains import ALL, TWO_PI, BodyArc, Limits, follow, peaks, steps
+from needlerig.planner.chains import ALL, TWO_PI, BodyArc, Limits, follow, peaks, steps, turn, turn_reach
 from needlerig.planner.lanes import batched_track, nominal_track
 
 X_TOL_MM = 1e-7
@@ -144,27 +144,11 @@ class BranchFunction:
             for i in range(1, j + 1):
                 depth_before = depth_before + r * arcs[i - 1].sweep
             arc_j = arcs[j]
-            vx, vy = px - arc_j.cx, py - arc_j.cy
-            d = np.hypot(vx, vy)
-            near_m, far_m = d - r, 3.0 * r - d
-            d_safe = np.where(d > 0, d, 2.0 * r)
-            a = (d_safe * d_safe + 3.0 * r * r) / (2.0 * d_safe)
-            h = np.sqrt(np.maximum(4.0 * r * r - a * a, 0.0))
-            ux, uy = vx / d_safe, vy / d_safe
-            ox = arc_j.cx + a * ux - c * h * uy
-            oy = arc_j.cy + a * uy + c * h * ux
-            ty = 0.5 * (arc_j.cy + oy)
-            phi_t = np.arctan2(oy - arc_j.cy, ox - arc_j.cx)
-            pos = np.mod(arc_j.sign * (phi_t - arc_j.phi0), TWO_PI)
-            pos = np.where(pos > 0.5 * (arc_j.sweep + TWO_PI), pos - TWO_PI, pos)
-            on_track = np.minimum(pos + 1e-12, arc_j.sweep + 1e-12 - pos)
-            pos = np.minimum(np.maximum(pos, 0.0), arc_j.sweep)
-            phi0_new = phi_t + math.pi
-            phi_p = np.arctan2(py - oy, px - ox)
-            sweep_new = np.mod(new_sign * (phi_p - phi0_new), TWO_PI)
-            sweep_new = np.where(sweep_new > TWO_PI - 1e-12, 0.0, sweep_new)
-            to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
-            in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
+            geo = turn_reach(arc_j.cx, arc_j.cy, px, py, r)
+            near_m, far_m = geo[0], geo[1]
+            tn = turn(arc_j.cx, arc_j.cy, arc_j.phi0, arc_j.sweep, arc_j.sign, geo, c, px, py, r, new_sign)
+            ox, oy, ty, pos, on_track = tn.ox, tn.oy, tn.ty, tn.pos, tn.on_track
+            phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
             depth = depth_before + r * pos + r * sweep_new
             groups.append([near_m, far_m, on_track, in_tissue, lim.max_depth_mm - depth,
                            ty - lim.min_turn_y_mm])

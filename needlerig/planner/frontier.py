@@ -22,13 +22,14 @@ import numpy as np
 
 from needlerig.planner.chains import (
     SOFT,
-    TWO_PI,
     BodyArc,
     Chain,
     Limits,
     first_arcs,
     select,
     track_margins,
+    turn,
+    turn_reach,
 )
 from needlerig.planner.domains import Branch, lower_bound
 from needlerig.planner.lanes import select_where
@@ -176,27 +177,11 @@ def _extend(chain: Chain, allowed: np.ndarray, targets: np.ndarray, radius_mm: f
     before = before_all[jsa][ej, el]
     px, py = targets[et, 0], targets[et, 1]
     sign_j = -new_sign
-    vx, vy = px - cx, py - cy
-    d = np.hypot(vx, vy)
-    near_m, far_m = d - r, 3.0 * r - d
-    d_safe = np.where(d > 0, d, 2.0 * r)
-    a = (d_safe * d_safe + 3.0 * r * r) / (2.0 * d_safe)
-    h = np.sqrt(np.maximum(4.0 * r * r - a * a, 0.0))
-    ux, uy = vx / d_safe, vy / d_safe
-    ox = (cx + a * ux) - ec * (h * uy)
-    oy = (cy + a * uy) + ec * (h * ux)
-    ty = 0.5 * (cy + oy)
-    phi_t = np.arctan2(oy - cy, ox - cx)
-    pos = np.mod(sign_j * (phi_t - phi0), TWO_PI)
-    pos = np.where(pos > 0.5 * (sweep_j + TWO_PI), pos - TWO_PI, pos)
-    on_track = np.minimum(pos + 1e-12, sweep_j + 1e-12 - pos)
-    pos = np.minimum(np.maximum(pos, 0.0), sweep_j)
-    phi0_new = phi_t + math.pi
-    phi_p = np.arctan2(py - oy, px - ox)
-    sweep_new = np.mod(new_sign * (phi_p - phi0_new), TWO_PI)
-    sweep_new = np.where(sweep_new > TWO_PI - 1e-12, 0.0, sweep_new)
-    to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
-    in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
+    geo = turn_reach(cx, cy, px, py, r)
+    near_m, far_m = geo[0], geo[1]
+    tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, ec, px, py, r, new_sign)
+    ox, oy, ty, pos, on_track = tn.ox, tn.oy, tn.ty, tn.pos, tn.on_track
+    phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
     depth = before + r * pos + r * sweep_new
     conds = [near_m, far_m, on_track, in_tissue]
     # a condition without a limit (inf) is met everywhere: folded, it changes nothing (``children``)
