@@ -392,3 +392,74 @@ def test_a_rotation_that_completes_while_the_controller_is_down_counts_as_execut
     finally:
         sim.stop()
     _assert_finished(report)
+
+
+def _mid_swing(records: list) -> bool:
+    """While the rotation axis moves on the second (or a later) settling swing of the last plan's
+    first rotation step (issue 21's dither)."""
+    last_plan = max((r.seq for r in records if r.type == "plan"), default=0)
+    started = [r for r in records if r.seq > last_plan and r.type == "step" and r["op"] == "rotate"
+               and r["status"] == "started"]
+    if not started:
+        return False
+    rest = [r for r in records if r.seq > started[0].seq]
+    sent = [r for r in rest if r.type == "commanded" and r["axis"] == "rotation"]
+    done = [r for r in rest if r.type == "confirmed" and r["axis"] == "rotation"]
+    return len(sent) >= 2 and len(done) < len(sent)
+
+
+def test_a_kill_mid_swing_leaves_the_hub_off_and_the_next_insertion_settles_it_first(tmp_path: Path) -> None:
+    """Issue 21: a rotation in the gel is a series of settling swings; a controller killed during one
+    of them leaves the hub where its drive finished that swing, and the restart counts the rotation
+    as done (its step had started and the rotation axis moved: the journal cannot tell which swing
+    was last). The next insertion finds the hub off its bevel's angle and settles it there first."""
+    config = sim_config(closed_loop=True)
+    path = tmp_path / "journal.jsonl"
+    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
+    try:
+        armed = {"on": False}
+        clock = CrashingClock(sim.clock, lambda: armed["on"] and _mid_swing(_records_of(path)))
+        journal = Journal.open(path)
+        proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal)
+        for name in ("connect", "setup", "calibrate"):
+            proc.trigger(name)
+        assert (proc.ctx.correction.lag_deg_per_mm or 0.0) > 0  # the gel's torsion was measured
+        proc.set_targets(TARGET_SETS[2])
+        proc.trigger("plan")
+        proc.trigger("align")
+        armed["on"] = True
+        with pytest.raises(Crash):
+            while True:
+                proc.trigger(proc.next_trigger())
+        proc._bus.close()
+        journal.close()
+        sim.clock.advance(30.0)  # the drive finishes the swing it was given
+        hub = sim.truth().needle.bevel_deg
+        recovered = recover(read_journal(path).records)
+        assert recovered.state is State.rotating
+
+        journal = Journal.open(path)
+        journal.session_start("sha256:test")
+        bus = TmclBus(sim.url, clock=sim.clock)
+        d = decide_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, journal=journal)
+        assert d.positions_trusted and not d.position_lost, d.reason
+        restarted = Procedure(config.with_port(sim.url), bus=bus, clock=sim.clock, sim=sim, journal=journal,
+                              initial=State(d.state))
+        restarted.restore(recovered, journal.existing.records)
+        if d.complete_move:
+            restarted.complete_move()
+        want = config.axes.rotation.bevel_deg(restarted.ctx.current_bevel())
+        assert abs(hub - want) > 1.0  # left part way through the swings
+        start = len(read_journal(path).records)
+        report = restarted.run_all()
+        restarted.close()
+        bus.close()
+    finally:
+        sim.stop()
+    assert report.state == "done" and report.complete, report.table()
+    new = read_journal(path).records[start:]
+    first_insert = next(i for i, r in enumerate(new) if r.type == "commanded" and r["axis"] == "insertion")
+    settle = [r for r in new[:first_insert] if r.type == "commanded" and r["axis"] == "rotation"]
+    assert len(settle) >= 2 and settle[-1]["target_units"] == pytest.approx(want, abs=0.01)
+    for t in report.targets:
+        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
