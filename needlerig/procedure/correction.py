@@ -137,21 +137,6 @@ def tip_direction(track_mm: np.ndarray) -> np.ndarray | None:
     return None if norm <= 0 else t / norm
 
 
-def pushed_bead_mm(track_mm: np.ndarray, rest_mm: tuple[float, float],
-                   seen_mm: tuple[float, float]) -> tuple[float, float]:
-    """Where a bead the tip pushes is: the tip pushes the gel ahead of it along its way, so the bead
-    moved from where it was seen before the needle came (``rest_mm``) along the tip's direction by
-    how far it is seen to have moved that way; its sighting aside of that line is the tip lying
-    over it (a 1.5 mm bead is some 3.5 px, the needle 2-3 px: its fit on what is left of it is
-    off by up to a mm, mostly aside)."""
-    t = tip_direction(track_mm)
-    if t is None:
-        return seen_mm
-    rest = np.asarray(rest_mm, dtype=float)
-    moved = max(0.0, float((np.asarray(seen_mm, dtype=float) - rest) @ t))
-    return (float(rest[0] + moved * t[0]), float(rest[1] + moved * t[1]))
-
-
 def approach_mm(track_mm: np.ndarray, bead_mm: tuple[float, float]) -> float | None:
     """How much further to insert to reach a bead that lies ahead of the measured tip (the last
     point of ``track_mm``) along the tip's direction (from its last 3 mm), or None (not ahead,
@@ -392,8 +377,10 @@ class Correction:
         configured ``margin_mm``, PASS_MARGIN_MM when the branch goes on to another target
         without retracting (a larger aim there spoils the way on), nothing for a branch
         shorter than ``lead_mm + min_first_mm`` (it is measured and corrected only if it must);
-        half the margin if the full one costs more than BIAS_MAX_COST_MM of insertion, else
-        unbiased (None)."""
+        half the margin (then a quarter) if the full one costs more than BIAS_MAX_COST_MM of insertion
+        or is not found (the turning point it needs is off the track), else unbiased (None): an
+        unbiased branch arrives with its target inside its circle about every other time, where
+        no flip reaches it (harsh tuning seed 18: a 66 mm branch found with 0.4 mm only)."""
         corr = self.settings.correction
         head = new_branch(steps)
         if not corr.enabled or corr.margin_mm <= 0 or head is None:
@@ -406,7 +393,7 @@ class Correction:
         target = steps[head].target
         if target is None:  # a branch that reaches no target is not aimed
             return None
-        for m in (margin, 0.5 * margin):
+        for m in (margin, 0.5 * margin, 0.25 * margin):
             biased = biased_branch(args, steps, remaining[target], m,
                                    min_turn_y_mm=-math.inf if min_turn_y is None else min_turn_y)
             if biased is None or float(biased[head].length_mm or 0.0) - length > BIAS_MAX_COST_MM:

@@ -1,5 +1,5 @@
-"""Issue 21's closed-loop pieces (pure): the tip's pose from the track near it, a pushed bead taken
-along the tip's way, and the journal form of a second look."""
+"""Issue 21's closed-loop pieces (pure): the tip's pose from the track near it, the tip's direction,
+and the journal form of a second look."""
 from __future__ import annotations
 
 import math
@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from needlerig.planner.geometry import Pose
 from needlerig.procedure.closed_loop import LOCAL_MAX_TURN_DEG, local_tip_pose
-from needlerig.procedure.correction import pushed_bead_mm, tip_direction
+from needlerig.procedure.correction import tip_direction
 from needlerig.procedure.motion import Segment
 
 
@@ -65,13 +65,10 @@ def test_the_local_pose_needs_a_branch_and_keeps_close_to_the_body():
     assert found is not None and math.hypot(found.x - truth.x, found.y - truth.y) < 1e-3
 
 
-def test_a_pushed_bead_is_taken_along_the_tips_way():
+def test_the_tips_direction_is_read_off_its_last_3_mm():
     track = np.column_stack([np.zeros(21), np.linspace(30.0, 40.0, 21)])  # heading +y, tip (0, 40)
     assert tip_direction(track) == pytest.approx([0.0, 1.0])
-    # seen 0.8 ahead and 0.3 aside of where it was: the aside part is the tip lying over it
-    assert pushed_bead_mm(track, (0.0, 40.2), (0.3, 41.0)) == pytest.approx((0.0, 41.0))
-    assert pushed_bead_mm(track, (0.1, 40.2), (0.1, 39.9)) == pytest.approx((0.1, 40.2))  # never back
-    assert pushed_bead_mm(track[:1], (0.0, 40.2), (0.3, 41.0)) == (0.3, 41.0)  # no direction: as seen
+    assert tip_direction(track[:1]) is None
 
 
 def test_a_measure_segment_keeps_its_label_and_target_in_the_journal():

@@ -27,7 +27,6 @@ from needlerig.procedure.correction import (
     APPROACH_MOVED_MM,
     APPROACH_STEPS,
     approach_mm,
-    pushed_bead_mm,
 )
 from needlerig.procedure.journal import FINISH_NOTE, INSERT_NOTE
 from needlerig.procedure.machine import Firing, phase_name
@@ -304,8 +303,6 @@ def approach(ctx: Context, target: int, m: Measurement, track: np.ndarray
         found = nearest(seen, k.targets_mm[target - 1], BEAD_MATCH_MM)
         if found is not None and math.dist(found, unoccluded) <= APPROACH_MOVED_MM:
             found = unoccluded  # not pushed: the sighting without the tip over it is the better one
-        elif found is not None:
-            found = pushed_bead_mm(track, unoccluded, found)  # pushed along the tip's way
         elif bead is not None:
             # seen before the last insertion on and not now: the tip lies over it, where it was seen
             ctx.note("bead hidden", target=target, last_seen_mm=list(bead))
