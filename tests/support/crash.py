@@ -245,7 +245,9 @@ def after(record_type: str, nth: int = 1, *, label: str | None = None, delay_s: 
 #: split first insertion, to its mid-course measurement), finish (the mid-course finish's insertions)
 #: and rotate-flip (its turn), retract, insert-next (the insertion towards a later target), rotate
 #: (the turn at the tip after the second target), then finish #3/#4 and rotate-flip #2: the last
-#: target's insertion, measured before it moves (it goes on from the tip) and finished, withdraw
+#: target's insertion, measured before it moves (it goes on from the tip) and finished, withdraw.
+#: With the torsion compensation (issue 21) a rotation in the gel is a series of settling swings,
+#: each a commanded move of its kind: "rotate-flip #2" is then the first flip's second swing
 MOVES: tuple[tuple[str, int], ...] = (
     ("calibrate-in", 1), ("calibrate-out", 1), ("rotate-bevel", 1), ("insert-first-part", 1), ("finish", 1),
     ("rotate-flip", 1), ("finish", 2), ("retract", 1), ("insert-next", 1), ("rotate", 1),
