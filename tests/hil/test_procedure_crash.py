@@ -150,6 +150,23 @@ TARGETS = {"measure-first": ((70.0, 40.0), (85.0, 55.0), (100.0, 45.0)),
            "second-finish": ((70.0, 40.0), (85.0, 55.0), (100.0, 45.0))}
 
 
+def _calibrate_plan_align(proc: Procedure, targets: Any) -> None:
+    for name in ("connect", "setup", "calibrate"):
+        proc.trigger(name)
+    proc.set_targets(targets)
+    proc.trigger("plan")
+    proc.trigger("align")
+
+
+def _run_to_the_crash(proc: Procedure, targets: Any, armed: dict[str, bool]) -> None:
+    """Calibrate, plan and align, then arm the crash and fire the offered triggers until it comes."""
+    _calibrate_plan_align(proc, targets)
+    armed["on"] = True
+    with pytest.raises(Crash):
+        while True:
+            proc.trigger(proc.next_trigger())
+
+
 @pytest.mark.parametrize("point", list(EXPECT))
 def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path: Path) -> None:
     config = sim_config(closed_loop=True)
@@ -166,15 +183,7 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
         else:
             journal = CrashingJournal(journal, lambda r: armed["on"] and when(r))
         proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal)
-        for name in ("connect", "setup", "calibrate"):
-            proc.trigger(name)
-        proc.set_targets(TARGETS.get(point, TARGET_SETS[2]))
-        proc.trigger("plan")
-        proc.trigger("align")
-        armed["on"] = True
-        with pytest.raises(Crash):
-            while True:
-                proc.trigger(proc.next_trigger())
+        _run_to_the_crash(proc, TARGETS.get(point, TARGET_SETS[2]), armed)
         # the controller is gone; the drives finish the move they were given
         proc._bus.close()
         (journal._j if isinstance(journal, CrashingJournal) else journal).close()
@@ -298,11 +307,7 @@ def _aligned(config: Any, sim: SimRig, path: Path, targets: Any, crash_when: Cal
     armed = {"on": False}
     proc = Procedure(config.with_port(sim.url), sim=sim, journal=Journal.open(path),
                      clock=CrashingClock(sim.clock, lambda: armed["on"] and crash_when()))
-    for name in ("connect", "setup", "calibrate"):
-        proc.trigger(name)
-    proc.set_targets(targets)
-    proc.trigger("plan")
-    proc.trigger("align")
+    _calibrate_plan_align(proc, targets)
     armed["on"] = True
     return proc
 
@@ -421,16 +426,8 @@ def test_a_kill_mid_swing_leaves_the_hub_off_and_the_next_insertion_settles_it_f
         clock = CrashingClock(sim.clock, lambda: armed["on"] and _mid_swing(_records_of(path)))
         journal = Journal.open(path)
         proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal)
-        for name in ("connect", "setup", "calibrate"):
-            proc.trigger(name)
+        _run_to_the_crash(proc, TARGET_SETS[2], armed)
         assert (proc.ctx.correction.lag_deg_per_mm or 0.0) > 0  # the gel's torsion was measured
-        proc.set_targets(TARGET_SETS[2])
-        proc.trigger("plan")
-        proc.trigger("align")
-        armed["on"] = True
-        with pytest.raises(Crash):
-            while True:
-                proc.trigger(proc.next_trigger())
         proc._bus.close()
         journal.close()
         sim.clock.advance(30.0)  # the drive finishes the swing it was given
