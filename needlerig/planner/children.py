@@ -12,9 +12,10 @@ import math
 
 import numpy as np
 
-from needlerig.planner.chains import STRICT, BodyArc, Chain, Limits, turn, turn_reach
+from needlerig.planner.chains import STRICT, BodyArc, Chain, Limits
 from needlerig.planner.lanes import select_where
 from needlerig.planner.obstacles import arc_point_distance
+from needlerig.planner.turns import turn, turn_reach
 
 
 def _lower_bound(adj: np.ndarray, damage: np.ndarray, margin_mm: float, slack_mm: float) -> np.ndarray:

@@ -30,8 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needlerig.planner.chains import ALL, TWO_PI, BodyArc, Limits, follow, peaks, steps, turn, turn_reach
+from needlerig.planner.chains import ALL, TWO_PI, BodyArc, Limits, follow, peaks, steps
 from needlerig.planner.lanes import batched_track, nominal_track
+from needlerig.planner.turns import turn, turn_reach
 
 X_TOL_MM = 1e-7
 ROOT_TOL_MM = 1e-10

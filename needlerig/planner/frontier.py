@@ -28,12 +28,11 @@ from needlerig.planner.chains import (
     first_arcs,
     select,
     track_margins,
-    turn,
-    turn_reach,
 )
 from needlerig.planner.domains import Branch, lower_bound
 from needlerig.planner.lanes import select_where
 from needlerig.planner.obstacles import arc_point_distance
+from needlerig.planner.turns import turn, turn_reach
 
 
 @dataclass
