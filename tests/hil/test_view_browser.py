@@ -169,8 +169,18 @@ def test_the_page_shows_fires_aborts_and_renders(browser, short_dir: Path) -> No
         assert pixels is not None and pixels.shape[0] > 200 and pixels.shape[1] > 200
         assert float(pixels.std()) > 20.0
         assert len(np.unique(pixels.reshape(-1, 3)[::97], axis=0)) > 50  # camera, text, buttons
-        rows = browser.find_elements(By.CSS_SELECTOR, "#journal li")
-        assert rows and any("transition" in r.text or "commanded" in r.text for r in rows)
+        from selenium.common.exceptions import StaleElementReferenceException
+
+        def journal_shown() -> bool:
+            """The journal's list shows a transition or a command (it is redrawn on every pushed
+            update: rows found just before a redraw are stale, so find them again)."""
+            try:
+                rows = browser.find_elements(By.CSS_SELECTOR, "#journal li")
+                return bool(rows) and any("transition" in r.text or "commanded" in r.text for r in rows)
+            except StaleElementReferenceException:
+                return False
+
+        _wait(journal_shown, timeout_s=10.0, what="the journal's rows")
         if os.environ.get("NEEDLERIG_SCREENSHOT"):
             shutil.copy(shot, os.environ["NEEDLERIG_SCREENSHOT"])
     finally:
