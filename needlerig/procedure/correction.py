@@ -298,9 +298,9 @@ class Correction:
         """How far an insertion goes before its mid-course measurement (None: in one go): all
         but ``lead_mm`` of it; one shorter than ``lead_mm + min_first_mm`` goes ``min_first_mm``
         when at least MIN_SHORT_LEAD_MM are then left to correct over. ``continuing``: it goes
-        on from a reached target without retracting (on its arc, or rotated at the tip): the
-        body up to the tip is measured already, so a short one (at least MIN_CONTINUE_LEAD_MM)
-        is measured before it moves (first part 0) and finished from there."""
+        on from a reached target (on its arc, or rotated at the tip) or from a turning point it
+        retracted to: the body up to the tip is in view, so a short one (at least
+        MIN_CONTINUE_LEAD_MM) is measured before it moves (first part 0) and finished from there."""
         corr = self.settings.correction
         length = float(step.length_mm or 0.0)
         if not corr.enabled or step.target is None:
@@ -423,7 +423,11 @@ class Correction:
         keeps = self.clear_of_obstacles(body, course)
         options = [(m, st) for m, st in options if keeps(st)]
         tol = self.settings.correction.continue_tolerance_mm
-        if not options or min(m for m, _ in options) > REBRANCH_MISS_MM:
+        # at a turning point (retracted to it): moving the branch point along the track costs
+        # nothing yet, so the re-planned branch is weighed against a finish that would miss
+        moved = [st.op for st in course.steps if st.op != "rotate"]
+        at_turn = bool(moved) and moved[-1] == "retract"
+        if not options or min(m for m, _ in options) > (tol if at_turn else REBRANCH_MISS_MM):
             options += self._rebranch_options(body, course, target, target_mm, tol)
         if not options:
             raise PlanError(f"P{target} cannot be reached from the measured needle state"

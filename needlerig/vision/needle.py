@@ -203,7 +203,10 @@ class NeedleDetector:
                 # there is brighter than the bead was: no darkening)
                 d[self._ref_red & ~red & (cur > 0.6 * self.ref)] = 0.0
             else:
-                moved = ~self._bead_zone if self._bead_zone is not None else np.ones(d.shape, bool)
+                # wherever the reference shows no bead: a bead pushed 1 mm still lies mostly within
+                # the zone kept round its old place, and there its darkening (a bead is darker than
+                # the gel in luma) read as needle, carrying the tip on to the bead's far edge
+                moved = ~self._ref_red
                 more_red = np.maximum(redness - gain * self._ref_redness, 0.0)
                 d[moved] -= self._bead_dark_per_red * more_red[moved]
         return d, lit, cur

@@ -28,6 +28,9 @@ class TrackScene:
     size: tuple[int, int] = (640, 480)
     needle_width_mm: float = 0.71
     beads_mm: tuple[tuple[float, float], ...] = ()
+    #: how far (mm) each bead of ``beads_mm`` was pushed since the reference (the frame draws it
+    #: there; the reference where it was)
+    pushed_mm: tuple[tuple[float, float], ...] = ()
     bead_diameter_mm: float = 1.5
     inclusion: tuple[float, float, float] | None = None  # (x, y, r) mm
     channel: tuple[tuple[float, float], ...] = ()  # arcs of an earlier branch from the end of arcs[0]
@@ -127,23 +130,32 @@ def render_track(scene: TrackScene) -> dict:
         d = np.hypot(xmm - cx, ymm - cy) - r
         cover = np.clip(0.5 - d / scene.mm_per_px, 0.0, 1.0)[..., None]
         img = img * (1 - cover) + cover * np.array([212.0, 220.0, 226.0], np.float32)
-    for bx, by in scene.beads_mm:
-        rho2 = ((xmm - bx) ** 2 + (ymm - by) ** 2) / (0.5 * scene.bead_diameter_mm) ** 2
-        on = np.clip((1.0 - rho2) * 6.0, 0.0, 1.0)[..., None]
-        shade = (0.55 + 0.45 * np.sqrt(np.clip(1.0 - rho2, 0.0, 1.0)))[..., None]
-        colour = shade * np.array([42.0, 45.0, 185.0], np.float32) + 40.0 * np.exp(-rho2 / 0.1)[..., None]
-        img = img * (1 - on) + on * colour
+    gel_img = img
+
+    def with_beads(beads) -> np.ndarray:
+        out_img = gel_img
+        for bx, by in beads:
+            rho2 = ((xmm - bx) ** 2 + (ymm - by) ** 2) / (0.5 * scene.bead_diameter_mm) ** 2
+            on = np.clip((1.0 - rho2) * 6.0, 0.0, 1.0)[..., None]
+            shade = (0.55 + 0.45 * np.sqrt(np.clip(1.0 - rho2, 0.0, 1.0)))[..., None]
+            colour = shade * np.array([42.0, 45.0, 185.0], np.float32) + 40.0 * np.exp(-rho2 / 0.1)[..., None]
+            out_img = out_img * (1 - on) + on * colour
+        return out_img
+
+    pushes = list(scene.pushed_mm) + [(0.0, 0.0)] * (len(scene.beads_mm) - len(scene.pushed_mm))
+    img = with_beads(scene.beads_mm)
+    now_img = with_beads([(bx + dx, by + dy) for (bx, by), (dx, dy) in zip(scene.beads_mm, pushes)])
     pts = chain_points(scene.port_x_mm, scene.angle_deg, scene.arcs, step_mm=0.25)
     pts_px = _to_px(scene, pts)
     half = 0.5 * scene.needle_width_mm / scene.mm_per_px
-    channel_img = img
+    channel_img, now_channel = img, now_img
     if scene.channel:
         start = end_pose(scene.port_x_mm, scene.angle_deg, scene.arcs[:1])
         ch = _to_px(scene, chain_points(0, 0, scene.channel, step_mm=0.25, start=start))
         c = cv2.GaussianBlur(_line_coverage(scene, ch, half), (0, 0), 0.6)[..., None]
-        channel_img = img * (1.0 - 0.12 * c)
+        channel_img, now_channel = img * (1.0 - 0.12 * c), now_img * (1.0 - 0.12 * c)
     needle = cv2.GaussianBlur(_line_coverage(scene, pts_px, half), (0, 0), 0.6)[..., None]
-    cur = channel_img * (1 - needle) + needle * np.array([36.0, 35.0, 33.0], np.float32)
+    cur = now_channel * (1 - needle) + needle * np.array([36.0, 35.0, 33.0], np.float32)
     ref = channel_img if scene.channel else img
 
     def out(a: np.ndarray) -> np.ndarray:

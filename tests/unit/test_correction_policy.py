@@ -130,3 +130,29 @@ def test_a_slight_inside_miss_is_not_worth_a_re_branch() -> None:
     body, course, pose, bevel, target = _inside_case(0.2)
     steps = _correction().choose_finish(body, course, pose, bevel, 1, target, {})
     assert [s.op for s in steps] == ["insert"]
+
+
+def test_at_a_turning_point_a_slight_inside_miss_is_re_branched() -> None:
+    """Retracted to a turning point (the bevel flipped for the next branch), moving the branch point
+    back along the track costs no damage yet: a finish that would miss by 0.2 mm (inside the new
+    arc, where no flip turns) is re-branched instead (a straight-on insertion from a turning point
+    missed by 0.6 mm in the realistic world where the model said 0.29)."""
+    course = Course((Step("insert", length_mm=30.0), Step("rotate", angle_deg=180.0),
+                     Step("insert", length_mm=40.0), Step("retract", length_mm=22.0),
+                     Step("rotate", angle_deg=180.0)), "left")
+    body = BodyEstimate(100.0, 80.0, R, 0.0, 0)
+    pose, bevel = Correction.model_tip(body, course)
+    q = along(pose, 22.0, R, bevel)
+    c = arc_centre(pose, bevel, R)
+    n = math.hypot(q.x - c[0], q.y - c[1])
+    target = (q.x - 0.2 * (q.x - c[0]) / n, q.y - 0.2 * (q.y - c[1]) / n)
+    corr = _correction()
+    steps = corr.choose_finish(body, course, pose, bevel, 1, target, {})
+    assert steps[0].op == "retract" and steps[-1].op == "insert", steps
+    end = pose_after((body.entry_x_mm, 0.0), body.angle_deg, course.start_bevel, list(course.steps) + steps,
+                     R)[0]
+    tol = corr.settings.correction.continue_tolerance_mm
+    assert math.hypot(end.x - target[0], end.y - target[1]) <= tol + 1e-6
+    # not at a turning point (the tip at the end of an insertion): the straight-on finish stays
+    body, course, pose, bevel, target = _inside_case(0.2)
+    assert [s.op for s in corr.choose_finish(body, course, pose, bevel, 1, target, {})] == ["insert"]

@@ -17,10 +17,10 @@ MM_PER_PX = 0.4265
 TIP_TOL_PX = 0.15 / MM_PER_PX
 
 
-def tip_of(scene: TrackScene) -> tuple[np.ndarray, np.ndarray]:
+def tip_of(scene: TrackScene, grey: str = "max") -> tuple[np.ndarray, np.ndarray]:
     r = render_track(scene)
     det = detect_needle(r["frame"], r["reference"], r["port_px"], into_tissue_px=r["into_tissue_px"],
-                        params=DetectorParams(grey="max"))
+                        params=DetectorParams(grey=grey))
     return np.asarray(det.tip_px), np.asarray(r["tip_px"])
 
 
@@ -63,3 +63,25 @@ def test_the_tip_is_found_over_an_inclusion():
     x, y, _ = end_pose(100.0, 90.0, arcs)
     found, truth = tip_of(TrackScene(arcs=arcs, inclusion=(x + 1.0, y + 2.0, 3.5)))
     assert float(np.hypot(*(found - truth))) < TIP_TOL_PX
+
+
+
+@pytest.mark.parametrize("arcs, ahead_mm, push_mm", [
+    (((40.0, R), (12.0, -R)), 0.0, 0.5),
+    (((30.0, -R),), 0.0, 0.5),
+    (((40.0, R), (12.0, -R)), 0.4, 1.0),
+])
+def test_the_tip_is_found_at_a_bead_it_pushed(arcs, ahead_mm, push_mm):
+    """The tip pushes its bead along its way (issue 21): the frame shows the bead ``push_mm``
+    further on than the reference did, its centre ``ahead_mm`` ahead of the tip. Where the bead
+    lies now and did not lie before (inside the zone kept round the reference's bead, too) its
+    darkening is the bead's, not the needle's: the tip must not be found at the bead's far edge
+    (without this, +0.7..+1.2 mm here, and 2.6 px past the tip in the emulated realistic world).
+    Not solved: a tip that ends over the bead's old place with the bead pushed 1 mm is found
+    0.4-1.7 mm short in this renderer (its bead is much darker than the gel in luma)."""
+    x, y, h = end_pose(100.0, 90.0, arcs)
+    u = (math.cos(h), math.sin(h))
+    was = (x + (ahead_mm - push_mm) * u[0], y + (ahead_mm - push_mm) * u[1])
+    scene = TrackScene(arcs=arcs, beads_mm=(was,), pushed_mm=((push_mm * u[0], push_mm * u[1]),))
+    found, truth = tip_of(scene, "luma")  # the procedure's grey (Sensing.GREY)
+    assert float(np.hypot(*(found - truth))) < TIP_TOL_PX, f"tip {found} vs {truth}"

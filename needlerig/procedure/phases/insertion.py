@@ -19,6 +19,7 @@ import numpy as np
 
 from needlerig.errors import RigError, VisionError
 from needlerig.planner import Step
+from needlerig.planner.geometry import Bevel
 from needlerig.planner.plan import flip
 from needlerig.procedure.closed_loop import BodyEstimate, local_tip_pose
 from needlerig.procedure.context import Context, PhaseFunction
@@ -71,10 +72,11 @@ def on_enter_inserting(ctx: Context, firing: Firing) -> None:
             ctx.say(f"insert: the hub is {off:+.2f} deg off the {ctx.current_bevel()} bevel's angle "
                     "(a rotation cut short): settling it there first")
     length = float(step.length_mm or 0.0)
-    # going on from a reached target without retracting (on its arc, or rotated at the tip):
-    # the body up to the tip is measured already
+    # going on from a reached target (on its arc, or rotated at the tip), or from a turning point it
+    # retracted to: the needle's body up to the tip is in view, so a short insertion is measured
+    # before it moves and finished from where the tip really is (its branch point found on the track)
     moved = [st for st in p.executed if st.op != "rotate"]
-    continuing = bool(moved) and moved[-1].op == "insert"
+    continuing = bool(moved) and moved[-1].op in ("insert", "retract")
     first = ctx.correction.first_part_mm(step, continuing=continuing) if ctx.closed_loop else None
     first_depth = None if first is None else depth + first
     if first is not None:
@@ -110,15 +112,29 @@ def run_measure(ctx: Context, seg: Segment) -> None:
         raise RigError(f"unknown measurement segment {seg.label!r}")
 
 
+def tip_branch(course: Any) -> tuple[float, Bevel]:
+    """The branch the tip lies on: how long (mm) it is up to the tip and the bevel that cut it.
+    A rotation starts a new branch where the tip is; a retraction goes back along the track, onto
+    the branch that cut that part of it."""
+    depth, bevel = 0.0, course.start_bevel
+    starts: list[tuple[float, Bevel]] = [(0.0, bevel)]  # (depth where a branch began, its bevel)
+    for st in course.steps:
+        if st.op == "insert":
+            if starts[-1][1] != bevel:  # the first insertion after a rotation: a new branch
+                starts.append((depth, bevel))
+            depth += float(st.length_mm or 0.0)
+        elif st.op == "retract":
+            depth -= float(st.length_mm or 0.0)
+            while len(starts) > 1 and starts[-1][0] >= depth:
+                starts.pop()
+        elif st.op == "rotate":
+            bevel = flip(bevel)
+    return depth - starts[-1][0], starts[-1][1]
+
+
 def branch_length_mm(course: Any) -> float:
-    """How long (mm) the present branch is: the insertions since the last rotation or retraction
-    (retracting goes back along the track, so the branch the tip is on began before it)."""
-    length = 0.0
-    for st in reversed(course.steps):
-        if st.op != "insert":
-            break
-        length += float(st.length_mm or 0.0)
-    return length
+    """How long (mm) the branch the tip lies on is (:func:`tip_branch`)."""
+    return tip_branch(course)[0]
 
 
 def estimate_body(ctx: Context, track_mm: np.ndarray, tip_mm: tuple[float, float]) -> BodyEstimate:
@@ -149,7 +165,8 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     ctx.record_measurement(m)
     course = k.course()
     pose, bevel = ctx.correction.model_tip(est, course)
-    local = local_tip_pose(track, m.tip_mm, bevel, est.radius_mm, pose, branch_length_mm(course))
+    branch_mm, cut_by = tip_branch(course)  # the branch the tip lies on, and the bevel that cut it
+    local = local_tip_pose(track, m.tip_mm, cut_by, est.radius_mm, pose, branch_mm)
     if local is not None:
         ctx.note("local tip", model=[pose.x, pose.y, math.degrees(pose.heading_rad)],
                  local=[local.x, local.y, math.degrees(local.heading_rad)])
