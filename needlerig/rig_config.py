@@ -305,8 +305,16 @@ class CorrectionSection:
     #: (0: one look): the curvature's variation along the track bends the path by about
     #: l^2 / 2r times its few %, l the length finished blind (issue 21)
     second_look_mm: float = 10.0
+    #: a compensated rotation that follows a retraction (to a turning point) is made before it,
+    #: where the retraction starts: the tip then rides back along its track, and moving along
+    #: itself releases part of the windup that the settling leaves (issue 21). False: rotate at the
+    #: turning point, after the retraction
+    rotate_before_retract: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.rotate_before_retract, bool):
+            raise ValueError(f"rotate_before_retract must be true or false, "
+                             f"got {self.rotate_before_retract!r}")
         if not (math.isfinite(self.second_look_mm) and self.second_look_mm >= 0):
             raise ValueError(f"second_look_mm must be >= 0, got {self.second_look_mm}")
         if self.torsion_settle not in ("dither", "over"):

@@ -58,7 +58,7 @@ def test_every_crash_point_occurs_in_an_uninterrupted_procedure() -> None:
     assert not missing, missing
     moves = {m.move for m in marks if m.record.type == "commanded"}
     assert {"calibrate-in", "calibrate-out", "rotate-bevel", "insert-first-part", "finish", "rotate-flip",
-            "retract", "insert-next", "withdraw"} <= moves, moves
+            "retract", "rotate", "withdraw"} <= moves, moves
     assert len(SWEEP_TARGETS_MM) == 3
 
 

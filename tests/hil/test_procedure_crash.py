@@ -7,6 +7,7 @@ every target within the closed-loop tolerance on the true tip."""
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -83,6 +84,19 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
         return any(r.type == "commanded" and r["axis"] == "insertion" for r in rest) and \
             not any(r.type == "confirmed" and r["axis"] == "insertion" for r in rest)
 
+    def swinging_before_retract(records: list) -> bool:
+        """While the rotation axis moves on the second (or a later) swing in the first retract step."""
+        last_plan = max((r.seq for r in records if r.type == "plan"), default=0)
+        started = [r for r in records if r.seq > last_plan and r.type == "step" and r["op"] == "retract"
+                   and r["status"] == "started"]
+        if not started:
+            return False
+        rest = [r for r in records if r.seq > started[0].seq]
+        swings = [r for r in rest if r.type == "commanded" and r["axis"] == "rotation"]
+        return (len(swings) >= 2 and not any(r.type == "commanded" and r["axis"] == "insertion" for r in rest)
+                and not any(r.type == "confirmed" and r["axis"] == "rotation" and r.seq > swings[-1].seq
+                            for r in rest))
+
     return {
         # while the first part of the first (split) insertion moves
         "first-part": ("clock", lambda: (in_step(_records_of(path), 0, None)
@@ -99,15 +113,19 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
         "second-finish": ("clock", lambda: in_step(_records_of(path), 0, SECOND_FINISH)),
         # right after the target's measurement was journaled (state measuring, step done)
         "measuring": ("journal", lambda r: r.type == "measurement" and r["kind"] == "target"),
-        # while the first part of the second target's insertion moves
+        # while the second target's insertion moves (it goes on from a turning point: measured
+        # before it moves, then finished)
         "second-target": ("clock", lambda: in_step(_records_of(path), 1, None)),
         # right after the segments of an insertion measured before it moves (first part 0: it
         # goes on from a reached target) were journaled
         "measure-first": ("journal", lambda r: (r.type == "note" and r.get("text") == INSERT_NOTE
                                                 and r.get("split")
                                                 and r["first_depth_mm"] == r["start_depth_mm"])),
-        # while the retraction to the turning point moves
+        # while the retraction to the turning point moves (the hub turned and settled before it)
         "retract": ("clock", lambda: moving_in(_records_of(path), "retract")),
+        # while the hub's settling swings run before the retraction (the insertion axis not yet
+        # commanded in the retract step)
+        "retract-swing": ("clock", lambda: swinging_before_retract(_records_of(path))),
         # right after the rotation step was journaled as started, before its move was commanded
         "rotate": ("journal", lambda r: (r.type == "step" and r["op"] == "rotate"
                                          and r["status"] == "started")),
@@ -130,13 +148,13 @@ EXPECT = {
     "second-look": ("aligned_for_next", "insert", r"^the second look and its finish towards P\d$"),
     "second-finish": ("aligned_for_next", "insert", r"^1 of 1 finishing moves$"),
     "measuring": ("aligned_for_next", "insert", r"^its moves were complete: measure at the target$"),
-    # the second insertion is short (a new branch of ~21 mm): split after min_first_mm
-    "second-target": ("aligned_for_next", "insert",
-                      r"^to depth [\d.]+ mm \(the first part\), then the mid-course measurement "
-                      r"and finish towards P\d$"),
+    # the second insertion is short (a new branch of ~21 mm from a turning point): measured before
+    # it moves, then finished (with a second look)
+    "second-target": ("aligned_for_next", "insert", r"^\d of \d finishing moves$"),
     "measure-first": ("aligned_for_next", "insert",
                       r"^the mid-course measurement and finish towards P\d$"),
     "retract": ("at_target", "retract", r"^to depth [\d.]+ mm$"),
+    "retract-swing": ("at_target", "retract", None),
     "rotate": ("at_target", "rotate", None),
     "retract-executed": ("at_target", "retract", r"^its move was complete$"),
     "into-rotating": ("at_target", "rotate", None),
@@ -167,9 +185,21 @@ def _run_to_the_crash(proc: Procedure, targets: Any, armed: dict[str, bool]) -> 
             proc.trigger(proc.next_trigger())
 
 
+def at_the_turning_point(config: Any) -> Any:
+    """``config`` with the rotation after a retraction made at the turning point, after it."""
+    return config.with_procedure(correction=replace(config.procedure.correction, rotate_before_retract=False))
+
+
+#: the crash points of the rotation made at the turning point, after the retraction
+#: (correction.rotate_before_retract off); with it on the rotation is made before the retraction
+AT_TURNING_POINT = {"rotate", "into-rotating", "retract-executed"}
+
+
 @pytest.mark.parametrize("point", list(EXPECT))
 def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path: Path) -> None:
     config = sim_config(closed_loop=True)
+    if point in AT_TURNING_POINT:
+        config = at_the_turning_point(config)
     assert config.procedure.correction.enabled  # the insertions are split for a mid-course measurement
     path = tmp_path / "journal.jsonl"
     sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
@@ -246,6 +276,14 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
             first_move = next(i for i, r in enumerate(new) if r.type == "commanded")
             assert any(r.type == "measurement" and r["kind"] == "midcourse" for r in new[:first_move])
             assert any(r.type == "note" and r.get("text") == FINISH_NOTE for r in new[:first_move])
+        elif point == "retract-swing":  # a fresh retract step: the swings again, then the retraction
+            first = next(i for i, r in enumerate(sent) if r["axis"] == "insertion")
+            assert first >= 2 and {r["axis"] for r in sent[:first]} == {"rotation"}
+            # (the hub was left part way through a swing: they end on a bevel's angle)
+            bevels = [config.axes.rotation.bevel_deg(b) for b in ("left", "right")]
+            assert min(abs(sent[first - 1]["target_units"] - b) for b in bevels) < 0.01
+            length = recovered.plan["steps"][k]["length_mm"]
+            assert sent[first]["target_units"] == pytest.approx(st["depth_mm"] - length, abs=1e-3)
         elif point in ("rotate", "into-rotating"):  # a fresh rotation by 180 deg
             turn = sent
             assert turn and {r["axis"] for r in turn} == {"rotation"}
@@ -363,8 +401,9 @@ def test_a_rotation_that_completes_while_the_controller_is_down_counts_as_execut
     """The controller dies while a plan's rotation moves (after a retraction, or at the tip between
     two targets); the 180 deg move ends unwatched, the restart fires its completion, and the
     rotation is an executed step: the later fits and finishes use the bevel the needle has (before,
-    the model kept the old bevel and the next target was missed by millimetres)."""
-    config = sim_config(closed_loop=True)
+    the model kept the old bevel and the next target was missed by millimetres). The rotation is
+    made at the turning point (rotate_before_retract off: with it, "retract-swing" above)."""
+    config = at_the_turning_point(sim_config(closed_loop=True))
     path = tmp_path / "journal.jsonl"
     sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
     chosen = TARGET_SETS[2] if targets == "retract-rotate" else TARGETS["measure-first"]
@@ -417,8 +456,9 @@ def test_a_kill_mid_swing_leaves_the_hub_off_and_the_next_insertion_settles_it_f
     """Issue 21: a rotation in the gel is a series of settling swings; a controller killed during one
     of them leaves the hub where its drive finished that swing, and the restart counts the rotation
     as done (its step had started and the rotation axis moved: the journal cannot tell which swing
-    was last). The next insertion finds the hub off its bevel's angle and settles it there first."""
-    config = sim_config(closed_loop=True)
+    was last). The next insertion finds the hub off its bevel's angle and settles it there first.
+    The rotation is made at the turning point (rotate_before_retract off)."""
+    config = at_the_turning_point(sim_config(closed_loop=True))
     path = tmp_path / "journal.jsonl"
     sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
     try:

@@ -243,15 +243,17 @@ def after(record_type: str, nth: int = 1, *, label: str | None = None, delay_s: 
 #: (move kind, nth): every move of the procedure on the sweep's targets. Kinds (:func:`move_kind`):
 #: calibrate-in/-out, rotate-bevel (the bevel set before the first part), insert-first-part (of the
 #: split first insertion, to its mid-course measurement), finish (the mid-course finish's insertions)
-#: and rotate-flip (its turn), retract, insert-next (the insertion towards a later target), rotate
-#: (the turn at the tip after the second target), then finish #3/#4 and rotate-flip #2: the last
-#: target's insertion, measured before it moves (it goes on from the tip) and finished, withdraw.
+#: and rotate-flip (its turn), retract, finish #3 (the insertion towards the second target: it goes
+#: on from the turning point, measured before it moves and finished), rotate (the turn at the tip
+#: after the second target), then finish #4/#5 and rotate-flip #2: the last target's insertion,
+#: measured before it moves (it goes on from the tip) and finished, withdraw. (insert-next, an
+#: insertion made in one go towards a later target, does not occur on these targets.)
 #: With the torsion compensation (issue 21) a rotation in the gel is a series of settling swings,
 #: each a commanded move of its kind: "rotate-flip #2" is then the first flip's second swing
 MOVES: tuple[tuple[str, int], ...] = (
     ("calibrate-in", 1), ("calibrate-out", 1), ("rotate-bevel", 1), ("insert-first-part", 1), ("finish", 1),
-    ("rotate-flip", 1), ("finish", 2), ("retract", 1), ("insert-next", 1), ("rotate", 1),
-    ("finish", 3), ("rotate-flip", 2), ("finish", 4),
+    ("rotate-flip", 1), ("finish", 2), ("retract", 1), ("finish", 3), ("rotate", 1),
+    ("finish", 4), ("rotate-flip", 2), ("finish", 5),
     ("withdraw", 1),
 )
 
@@ -300,15 +302,17 @@ RECORDS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("aligned_for_next", dict(record_type="transition", to="aligned_for_next")),
     ("inserting #2", dict(record_type="transition", to="inserting", nth=2)),
     ("insert segments #2", dict(record_type="note", text=INSERT_NOTE, nth=2)),
-    ("insert-next commanded", dict(record_type="commanded", move="insert-next")),
+    ("midcourse measurement at the turning point", dict(record_type="measurement", kind="midcourse", nth=2)),
+    ("turning point's finish", dict(record_type="note", text=FINISH_NOTE, nth=2)),
+    ("turning point's finish commanded", dict(record_type="commanded", move="finish", nth=3)),
     ("measuring #2", dict(record_type="transition", to="measuring", nth=2)),
     ("target measurement #2", dict(record_type="measurement", kind="target", nth=2)),
     ("re-plan #2", dict(record_type="plan", state="measuring", nth=2)),
     ("rotate commanded", dict(record_type="commanded", move="rotate")),
     ("inserting #3", dict(record_type="transition", to="inserting", nth=3)),
     ("insert segments #3", dict(record_type="note", text=INSERT_NOTE, nth=3)),
-    ("midcourse measurement #2", dict(record_type="measurement", kind="midcourse", nth=2)),
-    ("mid-course finish #2", dict(record_type="note", text=FINISH_NOTE, nth=2)),
+    ("midcourse measurement #3", dict(record_type="measurement", kind="midcourse", nth=3)),
+    ("mid-course finish #3", dict(record_type="note", text=FINISH_NOTE, nth=3)),
     ("target measurement #3", dict(record_type="measurement", kind="target", nth=3)),
     ("withdrawing", dict(record_type="transition", to="withdrawing")),
     ("withdraw commanded", dict(record_type="commanded", move="withdraw")),
@@ -346,7 +350,7 @@ def build_points(seed: int = 1) -> dict[str, Point]:
                                    ("insert-first-part", 1, "late", "late"),
                                    ("finish", 1, "early", "late"), ("rotate-bevel", 1, "late", "early"),
                                    ("retract", 1, "early", "early"), ("retract", 1, "late", "late"),
-                                   ("insert-next", 1, "late", "early"), ("finish", 3, "early", "late"),
+                                   ("finish", 3, "late", "early"), ("finish", 4, "early", "late"),
                                    ("calibrate-in", 1, "late", "early")):
         name = f"{move}{'' if nth == 1 else f'#{nth}'} {when} + 2nd kill {again}"
         add(name, move_moment(move, nth, when, seed, name=name),

@@ -366,7 +366,41 @@ def on_enter_retracting(ctx: Context, firing: Firing) -> None:
         return
     depth = ctx.depth_now() - float(step.length_mm or 0.0)
     ctx.say(f"retract: {step.length_mm:.2f} mm to depth {depth:.2f} mm")
-    ctx.motion.start([Segment("depth", depth, step=step)], "reached")
+    ctx.motion.start(turn_before_retract(ctx, depth) + [Segment("depth", depth, step=step)], "reached")
+
+
+def turn_before_retract(ctx: Context, to_depth_mm: float) -> list[Segment]:
+    """When the retraction leads to a rotation (the plan's next step) that the torsion compensation
+    settles (``correction.rotate_before_retract``): the hub moves, here, to the next bevel's angle
+    through its settling swings, and the retraction follows. Moving along itself releases part of
+    the windup the settling leaves (issue 21; ~0.1 of the static windup, whose sign and size no
+    overhead camera sees), so the tip starts its new branch closer to the hub's roll; the rotation
+    step then finds the hub there (:func:`on_enter_rotating`). None of it without the compensation,
+    or when the rotation is not next."""
+    queue = ctx.knowledge.progress.queue
+    here = ctx.depth_now()
+    if not (ctx.settings.correction.rotate_before_retract and queue and queue[0].op == "rotate"
+            and here > to_depth_mm):
+        return []
+    old = course_bevel(ctx)
+    to = ctx.bevel_angle(flip(old))
+    path = ctx.correction.rotation_path_deg(ctx.bevel_angle(old), to, here)
+    if not path:
+        return []
+    ctx.say(f"  retract: the bevel turned {flip(old)} first, {here:.2f} mm in the gel (its settling "
+            f"swings), so that the way back releases what they leave of the windup")
+    return [Segment("bevel", a) for a in path] + [Segment("bevel", to)]
+
+
+def course_bevel(ctx: Context) -> Bevel:
+    """The bevel of the executed course (the plan's start flipped by each rotation step): the hub's
+    angle can be the next bevel's already (turned before a retraction, or by a restart mid-swing)."""
+    c = ctx.knowledge.course()
+    bevel = c.start_bevel
+    for st in c.steps:
+        if st.op == "rotate":
+            bevel = flip(bevel)
+    return bevel
 
 
 def on_enter_rotating(ctx: Context, firing: Firing) -> None:
@@ -374,9 +408,15 @@ def on_enter_rotating(ctx: Context, firing: Firing) -> None:
     queue = ctx.knowledge.progress.queue
     if queue and queue[0].op == "rotate":
         step = pop_step(ctx)
-        new = flip(ctx.current_bevel())
-        ctx.say(f"rotate: 180 deg (bevel {new})")
-        ctx.motion.start(rotation(ctx, ctx.bevel_angle(new), step, ctx.depth_now()), "reached")
+        new = flip(course_bevel(ctx))
+        to = ctx.bevel_angle(new)
+        off = (ctx.the_rig().bevel_deg() - to + 180.0) % 360.0 - 180.0
+        if abs(off) <= HUB_TOLERANCE_DEG:  # turned and settled before the retraction
+            ctx.say(f"rotate: 180 deg (bevel {new}): made before the retraction")
+            ctx.motion.start([Segment("bevel", to, step=step)], "reached")
+        else:
+            ctx.say(f"rotate: 180 deg (bevel {new})")
+            ctx.motion.start(rotation(ctx, to, step, ctx.depth_now()), "reached")
     else:  # a plan may retract without flipping: nothing to turn
         ctx.motion.start([], "reached")
 
