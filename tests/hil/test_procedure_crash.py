@@ -47,6 +47,14 @@ def _second_look_pending(records: list) -> bool:
 SECOND_FINISH = "second finish"
 
 
+def _in_first_step(records: list, op: str) -> list | None:
+    """The records after the first ``op`` step of the last plan started (None: not yet)."""
+    last_plan = max((r.seq for r in records if r.type == "plan"), default=0)
+    started = next((r for r in records if r.seq > last_plan and r.type == "step" and r["op"] == op
+                    and r["status"] == "started"), None)
+    return None if started is None else [r for r in records if r.seq > started.seq]
+
+
 def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[..., bool]]]:
     """name -> ("clock" | "journal", predicate)."""
 
@@ -75,23 +83,15 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
 
     def moving_in(records: list, op: str) -> bool:
         """While the insertion axis moves in the first ``op`` step of the last plan."""
-        last_plan = max((r.seq for r in records if r.type == "plan"), default=0)
-        started = [r for r in records if r.seq > last_plan and r.type == "step" and r["op"] == op
-                   and r["status"] == "started"]
-        if not started:
-            return False
-        rest = [r for r in records if r.seq > started[0].seq]
-        return any(r.type == "commanded" and r["axis"] == "insertion" for r in rest) and \
-            not any(r.type == "confirmed" and r["axis"] == "insertion" for r in rest)
+        rest = _in_first_step(records, op)
+        return rest is not None and any(r.type == "commanded" and r["axis"] == "insertion" for r in rest) \
+            and not any(r.type == "confirmed" and r["axis"] == "insertion" for r in rest)
 
     def swinging_before_retract(records: list) -> bool:
         """While the rotation axis moves on the second (or a later) swing in the first retract step."""
-        last_plan = max((r.seq for r in records if r.type == "plan"), default=0)
-        started = [r for r in records if r.seq > last_plan and r.type == "step" and r["op"] == "retract"
-                   and r["status"] == "started"]
-        if not started:
+        rest = _in_first_step(records, "retract")
+        if rest is None:
             return False
-        rest = [r for r in records if r.seq > started[0].seq]
         swings = [r for r in rest if r.type == "commanded" and r["axis"] == "rotation"]
         return (len(swings) >= 2 and not any(r.type == "commanded" and r["axis"] == "insertion" for r in rest)
                 and not any(r.type == "confirmed" and r["axis"] == "rotation" and r.seq > swings[-1].seq
@@ -441,12 +441,9 @@ def test_a_rotation_that_completes_while_the_controller_is_down_counts_as_execut
 def _mid_swing(records: list) -> bool:
     """While the rotation axis moves on the second (or a later) settling swing of the last plan's
     first rotation step (issue 21's dither)."""
-    last_plan = max((r.seq for r in records if r.type == "plan"), default=0)
-    started = [r for r in records if r.seq > last_plan and r.type == "step" and r["op"] == "rotate"
-               and r["status"] == "started"]
-    if not started:
+    rest = _in_first_step(records, "rotate")
+    if rest is None:
         return False
-    rest = [r for r in records if r.seq > started[0].seq]
     sent = [r for r in rest if r.type == "commanded" and r["axis"] == "rotation"]
     done = [r for r in rest if r.type == "confirmed" and r["axis"] == "rotation"]
     return len(sent) >= 2 and len(done) < len(sent)
