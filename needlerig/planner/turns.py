@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 TWO_PI = 2.0 * math.pi
+
+
 @dataclass
 class Turn:
     """A new arc after a retraction to a turning point on arc j and a rotation (see the module doc),
@@ -63,4 +65,3 @@ def turn(cx, cy, phi0, sweep, sign: int, reach: tuple[np.ndarray, ...], c, px, p
     to_bottom = np.mod(new_sign * (-0.5 * math.pi - phi0_new), TWO_PI)
     in_tissue = np.maximum(oy - r, to_bottom - sweep_new)
     return Turn(ox, oy, 0.5 * (cy + oy), pos, on_track, phi0_new, sweep_new, in_tissue)
-

@@ -26,7 +26,7 @@ import numpy as np
 from needlerig.errors import PlanError
 from needlerig.planner import Constraints, Plan, Step, search
 from needlerig.planner.geometry import Pose
-from needlerig.planner.plan import Bevel
+from needlerig.planner.plan import Bevel, flip
 from needlerig.procedure.closed_loop import (
     BodyEstimate,
     biased_branch,
@@ -159,6 +159,12 @@ class Course:
 
     steps: tuple[Step, ...]
     start_bevel: Bevel
+
+    @property
+    def end_bevel(self) -> Bevel:
+        """The bevel after the steps (the start bevel flipped by each rotation)."""
+        flips = sum(1 for st in self.steps if st.op == "rotate")
+        return self.start_bevel if flips % 2 == 0 else flip(self.start_bevel)
 
     def args(self, body: BodyEstimate) -> tuple[tuple[float, float], float, Bevel, list[Step], float]:
         """The ``planner.replan`` arguments for this course on ``body``."""

@@ -62,8 +62,8 @@ def on_enter_inserting(ctx: Context, firing: Firing) -> None:
         bevel_deg = ctx.bevel_angle(k.plan.initial_bevel)
         segs.append(Segment("bevel", bevel_deg))
     else:
-        hub, want = ctx.the_rig().bevel_deg(), ctx.bevel_angle(ctx.current_bevel())
-        off = (hub - want + 180.0) % 360.0 - 180.0
+        want = ctx.bevel_angle(ctx.current_bevel())
+        off = hub_off_deg(ctx, want)
         if abs(off) > HUB_TOLERANCE_DEG:
             # a rotation cut short by a restart left the hub part way through its settling swings
             # (its drive finished the swing it was given): settle again at the bevel's angle
@@ -130,11 +130,6 @@ def tip_branch(course: Any) -> tuple[float, Bevel]:
         elif st.op == "rotate":
             bevel = flip(bevel)
     return depth - starts[-1][0], starts[-1][1]
-
-
-def branch_length_mm(course: Any) -> float:
-    """How long (mm) the branch the tip lies on is (:func:`tip_branch`)."""
-    return tip_branch(course)[0]
 
 
 def estimate_body(ctx: Context, track_mm: np.ndarray, tip_mm: tuple[float, float]) -> BodyEstimate:
@@ -393,14 +388,14 @@ def turn_before_retract(ctx: Context, to_depth_mm: float) -> list[Segment]:
 
 
 def course_bevel(ctx: Context) -> Bevel:
-    """The bevel of the executed course (the plan's start flipped by each rotation step): the hub's
-    angle can be the next bevel's already (turned before a retraction, or by a restart mid-swing)."""
-    c = ctx.knowledge.course()
-    bevel = c.start_bevel
-    for st in c.steps:
-        if st.op == "rotate":
-            bevel = flip(bevel)
-    return bevel
+    """The bevel of the executed course, not the hub's: the hub's angle can be the next bevel's
+    already (turned before a retraction, or by a restart mid-swing)."""
+    return ctx.knowledge.course().end_bevel
+
+
+def hub_off_deg(ctx: Context, angle_deg: float) -> float:
+    """How far (deg, -180..180) the hub is from ``angle_deg``."""
+    return (ctx.the_rig().bevel_deg() - angle_deg + 180.0) % 360.0 - 180.0
 
 
 def on_enter_rotating(ctx: Context, firing: Firing) -> None:
@@ -410,8 +405,7 @@ def on_enter_rotating(ctx: Context, firing: Firing) -> None:
         step = pop_step(ctx)
         new = flip(course_bevel(ctx))
         to = ctx.bevel_angle(new)
-        off = (ctx.the_rig().bevel_deg() - to + 180.0) % 360.0 - 180.0
-        if abs(off) <= HUB_TOLERANCE_DEG:  # turned and settled before the retraction
+        if abs(hub_off_deg(ctx, to)) <= HUB_TOLERANCE_DEG:  # turned and settled before the retraction
             ctx.say(f"rotate: 180 deg (bevel {new}): made before the retraction")
             ctx.motion.start([Segment("bevel", to, step=step)], "reached")
         else:
