@@ -461,6 +461,27 @@ class Correction:
                             f"misses it by {miss:.2f} mm)")
         return steps
 
+    def go_on(self, body: BodyEstimate, course: Course, pose: Pose, bevel: Bevel,
+              remaining: dict[int, tuple[float, float]], order: list[int]) -> tuple[int, list[Step]]:
+        """When no plan from the track reaches the ``remaining`` targets (one lies a little
+        inside the present circle, where no flip turns, and no branch point behind the tip leads
+        to it): the finish from the tip ``pose`` (:meth:`choose_finish`: on along the arc, one
+        flip or two) to the first target in ``order`` that one reaches within the tolerance,
+        its last insertion aimed at it. The rest is re-planned once it is reached. Returns
+        (target, steps); raises PlanError naming each target's reason when none is reached."""
+        why = []
+        for t in order:
+            rest = {n: xy for n, xy in remaining.items() if n != t}
+            try:
+                finish = self.choose_finish(body, course, pose, bevel, t, remaining[t], rest)
+            except PlanError as exc:
+                why.append(str(exc))
+                continue
+            last = max(i for i, st in enumerate(finish) if st.op == "insert")
+            finish[last] = replace(finish[last], target=t)
+            return t, finish[:last + 1]
+        raise PlanError("no finish from the tip either: " + "; ".join(why))
+
     def _rebranch_options(self, body: BodyEstimate, course: Course, target: int,
                           target_mm: tuple[float, float], tol_mm: float) -> list[tuple[float, list[Step]]]:
         """When no finish from the tip reaches ``target`` (it lies inside the present arc, where

@@ -156,3 +156,42 @@ def test_at_a_turning_point_a_slight_inside_miss_is_re_branched() -> None:
     # not at a turning point (the tip at the end of an insertion): the straight-on finish stays
     body, course, pose, bevel, target = _inside_case(0.2)
     assert [s.op for s in corr.choose_finish(body, course, pose, bevel, 1, target, {})] == ["insert"]
+
+
+def _beyond_case(inside_mm: float):
+    """A needle 80 mm in (bevel left) at target 1, and target 2 on 22 mm further, ``inside_mm``
+    towards the centre of the present arc: on the first branch, with no branch point behind the
+    tip to go back to, and inside the circle, where no flip turns."""
+    course = Course((Step("insert", length_mm=80.0, target=1),), "left")
+    body = BodyEstimate(100.0, 80.0, R, 0.0, 0)
+    pose, bevel = Correction.model_tip(body, course)
+    q = along(pose, 22.0, R, bevel)
+    c = arc_centre(pose, bevel, R)
+    n = math.hypot(q.x - c[0], q.y - c[1])
+    target = (q.x - inside_mm * (q.x - c[0]) / n, q.y - inside_mm * (q.y - c[1]) / n)
+    return body, course, pose, bevel, target
+
+
+def test_when_no_replan_reaches_a_target_just_inside_the_arc_it_goes_on_from_the_tip() -> None:
+    """Harsh tuning seed 112: after P1, P2 (planned on the same arc) lay 0.26 mm inside the
+    measured circle. The re-plan allows CONTINUE_INSIDE_MM only, and had faulted; going on along
+    the arc misses by 0.26 mm, within the tolerance."""
+    from needlerig.errors import PlanError
+
+    c = _correction()
+    body, course, pose, bevel, target = _beyond_case(0.26)
+    with pytest.raises(PlanError):
+        c.replan(body, course, {2: target})
+    t, steps = c.go_on(body, course, pose, bevel, {2: target}, [2])
+    assert t == 2 and [(s.op, s.target) for s in steps] == [("insert", 2)]
+    assert steps[0].length_mm == pytest.approx(22.0, abs=1e-6)
+
+
+def test_going_on_from_the_tip_refuses_a_miss_beyond_the_tolerance() -> None:
+    from needlerig.errors import PlanError
+
+    c = _correction()
+    inside = c.settings.tolerance_mm + 0.2
+    body, course, pose, bevel, target = _beyond_case(inside)
+    with pytest.raises(PlanError, match=r"P2 cannot be reached .* misses it by"):
+        c.go_on(body, course, pose, bevel, {2: target}, [2])

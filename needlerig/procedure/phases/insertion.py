@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from needlerig.errors import RigError, VisionError
+from needlerig.errors import PlanError, RigError, VisionError
 from needlerig.planner import Step
-from needlerig.planner.geometry import Bevel
+from needlerig.planner.geometry import Bevel, Pose
 from needlerig.planner.plan import flip
 from needlerig.procedure.closed_loop import BodyEstimate, local_tip_pose
 from needlerig.procedure.context import Context, PhaseFunction
@@ -39,7 +39,7 @@ from needlerig.procedure.states import State
 from needlerig.text import describe_step
 
 __all__ = ["BEAD_MATCH_MM", "CALLBACKS", "approach", "beads_seen", "midcourse", "nearest", "replan_remaining",
-           "rotation", "run_measure"]
+           "go_on_from_tip", "rotation", "run_measure", "tip_pose"]
 
 #: the closed loop's last correction aims at the bead seen within this distance of its target (mm)
 BEAD_MATCH_MM = 2.0
@@ -141,6 +141,22 @@ def estimate_body(ctx: Context, track_mm: np.ndarray, tip_mm: tuple[float, float
     return k.body
 
 
+def tip_pose(ctx: Context, est: BodyEstimate, track: np.ndarray, tip_mm: tuple[float, float]
+             ) -> tuple[Pose, Bevel]:
+    """Where the tip is and the bevel it has now: the course run on the fitted body, its heading
+    and place then fitted on the track's last part, on the branch the tip lies on (cut by that
+    branch's bevel), when that fit holds."""
+    course = ctx.knowledge.course()
+    pose, bevel = ctx.correction.model_tip(est, course)
+    branch_mm, cut_by = tip_branch(course)
+    local = local_tip_pose(track, tip_mm, cut_by, est.radius_mm, pose, branch_mm)
+    if local is not None:
+        ctx.note("local tip", model=[pose.x, pose.y, math.degrees(pose.heading_rad)],
+                 local=[local.x, local.y, math.degrees(local.heading_rad)])
+        pose = local
+    return pose, bevel
+
+
 #: the label of the finish's second look (CorrectionSection.second_look_mm)
 SECOND_LOOK = "second look"
 #: a finish's last insertion is split for a second look only when it is at least this much (mm)
@@ -159,13 +175,7 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     m = replace(m, fit=est.to_dict())
     ctx.record_measurement(m)
     course = k.course()
-    pose, bevel = ctx.correction.model_tip(est, course)
-    branch_mm, cut_by = tip_branch(course)  # the branch the tip lies on, and the bevel that cut it
-    local = local_tip_pose(track, m.tip_mm, cut_by, est.radius_mm, pose, branch_mm)
-    if local is not None:
-        ctx.note("local tip", model=[pose.x, pose.y, math.degrees(pose.heading_rad)],
-                 local=[local.x, local.y, math.degrees(local.heading_rad)])
-        pose = local
+    pose, bevel = tip_pose(ctx, est, track, m.tip_mm)
     aim = aim_at_bead(ctx, target)
     finish = ctx.correction.choose_finish(est, course, pose, bevel, target, aim, k.remaining(besides=target))
     last = max(i for i, st in enumerate(finish) if st.op == "insert")
@@ -241,8 +251,12 @@ def aim_at_bead(ctx: Context, target: int) -> tuple[float, float]:
     return seen
 
 
-def replan_remaining(ctx: Context) -> None:
-    """Re-plan the remaining targets on the body the needle really made (closed loop)."""
+def replan_remaining(ctx: Context, track: np.ndarray | None = None,
+                     tip_mm: tuple[float, float] | None = None) -> None:
+    """Re-plan the remaining targets on the body the needle really made (closed loop). When no
+    plan from the track reaches them (a target a little inside the present circle, where no flip
+    turns, with no branch point behind the tip to go back to), go on from the tip seen in
+    ``track`` to the next target that a finish reaches within the tolerance (:func:`go_on_from_tip`)."""
     k = ctx.knowledge
     remaining = k.remaining()
     if not remaining:
@@ -251,7 +265,12 @@ def replan_remaining(ctx: Context) -> None:
     if k.body is None:
         return
     est = k.body
-    steps = ctx.correction.replan(est, k.course(), remaining)
+    try:
+        steps = ctx.correction.replan(est, k.course(), remaining)
+    except PlanError as exc:
+        if track is None or tip_mm is None:
+            raise
+        steps = go_on_from_tip(ctx, est, track, tip_mm, remaining, exc)
     k.progress.queue = steps
     ctx.replans += 1
     ctx.note("re-plan", steps=[s.to_dict() for s in steps], entry_x_mm=est.entry_x_mm,
@@ -260,6 +279,22 @@ def replan_remaining(ctx: Context) -> None:
     k.radius_mm = est.radius_mm
     ctx.say("  re-plan on the measured body (port x %.2f, angle %.2f deg, r %.2f mm): %s"
             % (est.entry_x_mm, est.angle_deg, est.radius_mm, ", ".join(describe_step(s) for s in steps)))
+
+
+def go_on_from_tip(ctx: Context, est: BodyEstimate, track: np.ndarray, tip_mm: tuple[float, float],
+                   remaining: dict[int, tuple[float, float]], failed: PlanError) -> list[Step]:
+    """When the re-plan ``failed``: ``Correction.go_on`` from the tip seen, the remaining targets
+    tried in the order of the plan's queue."""
+    k = ctx.knowledge
+    pose, bevel = tip_pose(ctx, est, track, tip_mm)
+    queued = [st.target for st in k.progress.queue if st.target in remaining]
+    order = list(dict.fromkeys([*queued, *sorted(remaining)]))
+    try:
+        target, steps = ctx.correction.go_on(est, k.course(), pose, bevel, remaining, order)
+    except PlanError as exc:
+        raise PlanError(f"{failed}; {exc}") from None
+    ctx.say(f"  re-plan: {failed}; going on from the tip to P{target}")
+    return steps
 
 
 def on_enter_measuring(ctx: Context, firing: Firing) -> None:
@@ -293,7 +328,7 @@ def on_enter_measuring(ctx: Context, firing: Firing) -> None:
             raise RigError(f"P{target} missed: the measured tip is {err:.2f} mm from it (tolerance "
                            f"{tolerance:g} mm): both axes stopped, the operator decides")
     if ctx.closed_loop:
-        replan_remaining(ctx)
+        replan_remaining(ctx, track, m.tip_mm)
     ctx.fire("measured")
 
 
