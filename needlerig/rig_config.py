@@ -310,11 +310,16 @@ class CorrectionSection:
     #: itself releases part of the windup that the settling leaves (issue 21). False: rotate at the
     #: turning point, after the retraction
     rotate_before_retract: bool = True
+    #: before any target is reached, a first target that no finish from the needle's track reaches
+    #: (it entered off its plan: the target inside its arc's circle, where no flip turns) is
+    #: reached by entering again: the needle withdrawn, the targets planned again, the operator
+    #: aligns once more (the withdrawn insertion's damage counts). False: a fault
+    reenter: bool = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.rotate_before_retract, bool):
-            raise ValueError(f"rotate_before_retract must be true or false, "
-                             f"got {self.rotate_before_retract!r}")
+        for name in ("rotate_before_retract", "reenter"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if not (math.isfinite(self.second_look_mm) and self.second_look_mm >= 0):
             raise ValueError(f"second_look_mm must be >= 0, got {self.second_look_mm}")
         if self.torsion_settle not in ("dither", "over"):

@@ -52,7 +52,7 @@ from needlerig.procedure.machine import Refusal, StateChange
 from needlerig.procedure.states import State
 
 __all__ = [
-    "CAMERA_NOTE", "EXECUTED_NOTE", "FINISH_NOTE", "INSERT_NOTE", "REFERENCE_NOTE", "Journal",
+    "CAMERA_NOTE", "EXECUTED_NOTE", "FINISH_NOTE", "INSERT_NOTE", "REENTRY_NOTE", "REFERENCE_NOTE", "Journal",
     "JournalContents", "JournalTail", "Record", "Tail", "config_digest", "parse_journal", "read_journal",
     "tail",
 ]
@@ -83,6 +83,9 @@ REFERENCE_NOTE = "reference frame saved"
 #: the note of a measured camera calibration: ``file`` (camera.yaml), ``rms_px``, ``rms_mm``,
 #: ``poses``, ``port_line``: a restarted controller loads the camera from ``file``
 CAMERA_NOTE = "camera calibrated"
+#: the note of a re-entry decided at a mid-course measurement (``reason``, ``damage_mm`` of the
+#: insertion withdrawn): a restarted controller plans again once the needle is out
+REENTRY_NOTE = "re-entry"
 
 
 def _check_fields(kind: str, fields: Mapping[str, Any]) -> str | None:

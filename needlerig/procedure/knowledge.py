@@ -83,7 +83,9 @@ class Knowledge:
     each reached target (by number); ``extra_turns``: the mid-course finishes' flips; ``port_mm``:
     where the needle enters now (the calibration's port, then the plan's);
     ``torsion_lag_deg_per_mm``: the tip's roll lag per mm in the gel that the calibration measured
-    (issue 21; None: not measured, no torsion compensation)."""
+    (issue 21; None: not measured, no torsion compensation); ``reentry``: a re-entry decided and
+    not yet planned (``reason``, ``damage_mm`` of the insertion withdrawn); ``earlier_damage_mm``:
+    the damage of the insertions withdrawn for a re-entry in this procedure."""
 
     targets_mm: tuple[tuple[float, float], ...] | None = None
     obstacles: tuple[dict[str, Any], ...] = ()
@@ -99,6 +101,8 @@ class Knowledge:
     port_mm: tuple[float, float] | None = None
     torsion_lag_deg_per_mm: float | None = None
     progress: Progress = field(default_factory=Progress)
+    reentry: dict[str, Any] | None = None
+    earlier_damage_mm: float = 0.0
 
     def remaining(self, *, besides: int | None = None) -> dict[int, tuple[float, float]]:
         """The targets not yet reached (and not ``besides``), by number."""
@@ -127,6 +131,7 @@ class Knowledge:
         d["body"] = None if self.body is None else self.body.to_dict()
         d["reached"] = {str(k): m.to_dict() for k, m in self.reached.items()}
         d["extra_turns"] = self.extra_turns
+        d["earlier_damage_mm"] = self.earlier_damage_mm
         return d
 
     def executed_plan(self) -> Plan:

@@ -37,7 +37,8 @@ def build_report(ctx: Context, *, state: str, fault_reason: str | None,
                                  nearest(at_arrival, t, TRUE_BEAD_MATCH_MM),
                                  0.0 if m is None or m.true_tip_z_mm is None else m.true_tip_z_mm))
     executed = k.progress.executed
-    damage = float(sum(s.length_mm or 0.0 for s in executed if s.op == "insert"))
+    # an insertion withdrawn for a re-entry counts (knowledge.earlier_damage_mm)
+    damage = k.earlier_damage_mm + float(sum(s.length_mm or 0.0 for s in executed if s.op == "insert"))
     turns = sum(1 for s in executed if s.op == "rotate")
     plan = k.plan
     x = None if ctx.placement is None else ctx.placement.get("entry_x_mm")

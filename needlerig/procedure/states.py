@@ -130,6 +130,11 @@ TRANSITIONS: tuple[TransitionSpec, ...] = (
     # a needle left in the gel (a fault, a reset, setup keeping its depth): out before anything else
     TransitionSpec("withdraw", (State.ready,), State.withdrawing, ("at_rest", "needle_inside")),
     TransitionSpec("reached", (State.withdrawing,), State.done, by="procedure"),
+    # re-entry: no target reached yet and the first one out of reach from the needle's track (it
+    # entered off its plan, the target inside its circle, where no flip turns): withdrawn, the
+    # same targets planned again for the operator to align once more
+    TransitionSpec("reenter", (State.measuring,), State.withdrawing, by="procedure"),
+    TransitionSpec("replan", (State.done,), State.planned, ("reentering",), by="procedure"),
     TransitionSpec("release", (State.stopping,), State.idle, ("at_rest",)),
     TransitionSpec("jog", tuple(s for s in _ALL if s in REST_STATES), None,
                    ("at_rest", "jog_within_limits"), action="jog"),

@@ -230,6 +230,9 @@ class FakePhases:
     def needle_inside(self, f: Firing) -> bool:
         return self._guard("needle_inside", f, self.depth_mm > 0.0)
 
+    def reentering(self, f: Firing) -> bool:
+        return self._guard("reentering", f, False)
+
     def obstacles_valid(self, f: Firing) -> bool:
         shapes = f.kwargs.get("obstacles", ())
         ok = all(("circle" in o and o["circle"][2] > 0) or "polygon" in o for o in shapes)

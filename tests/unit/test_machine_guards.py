@@ -19,7 +19,7 @@ def test_every_guard_of_the_table_is_exercised_below() -> None:
                                           "depth_within_limits", "retract_not_past_port", "plan_complete",
                                           "jog_within_limits", "needle_outside", "obstacles_valid",
                                           "board_configured", "camera_calibrated", "plan_possible",
-                                          "needle_inside"}
+                                          "needle_inside", "reentering"}
 
 
 def test_a_guard_s_reason_is_in_the_refusal() -> None:

@@ -145,6 +145,11 @@ def plan_complete(ctx: Context, firing: Firing) -> bool:
     return bool(k.targets_mm) and not k.remaining() and not k.progress.queue
 
 
+def reentering(ctx: Context, firing: Firing) -> bool:
+    """A re-entry was decided (the needle withdrawn for it): the targets are planned again."""
+    return ctx.knowledge.reentry is not None
+
+
 def jog_within_limits(ctx: Context, firing: Firing) -> bool:
     """The requested jog ends within the soft limits."""
     rig = ctx.rig
@@ -198,7 +203,8 @@ def follows_plan(ctx: Context, firing: Firing) -> bool:
 CALLBACKS: dict[str, PhaseFunction] = {
     g.__name__: g for g in (at_rest, radius_calibrated, needle_outside, board_configured, camera_calibrated,
                             targets_valid, obstacles_valid, depth_within_limits, retract_not_past_port,
-                            plan_complete, jog_within_limits, follows_plan, plan_possible, needle_inside)
+                            plan_complete, jog_within_limits, follows_plan, plan_possible, needle_inside,
+                            reentering)
 }
 
 
@@ -307,5 +313,6 @@ REASONS: dict[str, Any] = {
     "obstacles_valid": _why_obstacles, "depth_within_limits": _why_depth,
     "retract_not_past_port": _why_retract, "plan_complete": _why_complete, "jog_within_limits": _why_jog,
     "follows_plan": _why_follows, "plan_possible": _why_plan,
+    "reentering": lambda ctx, firing: "no re-entry was decided",
     "needle_inside": lambda ctx, firing: "the needle is at the port already: nothing to withdraw",
 }

@@ -29,7 +29,7 @@ from needlerig.procedure.correction import (
     APPROACH_STEPS,
     approach_mm,
 )
-from needlerig.procedure.journal import FINISH_NOTE, INSERT_NOTE
+from needlerig.procedure.journal import FINISH_NOTE, INSERT_NOTE, REENTRY_NOTE
 from needlerig.procedure.machine import Firing, phase_name
 from needlerig.procedure.motion import Segment
 from needlerig.procedure.phases.calibration import calibration_fit, torsion_fit
@@ -38,7 +38,8 @@ from needlerig.procedure.sensing import Measurement
 from needlerig.procedure.states import State
 from needlerig.text import describe_step
 
-__all__ = ["BEAD_MATCH_MM", "CALLBACKS", "approach", "beads_seen", "midcourse", "nearest", "replan_remaining",
+__all__ = ["BEAD_MATCH_MM", "CALLBACKS", "approach", "beads_seen", "decide_reentry", "midcourse", "nearest",
+           "replan_remaining",
            "go_on_from_tip", "rotation", "run_measure", "tip_pose"]
 
 #: the closed loop's last correction aims at the bead seen within this distance of its target (mm)
@@ -177,7 +178,14 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     course = k.course()
     pose, bevel = tip_pose(ctx, est, track, m.tip_mm)
     aim = aim_at_bead(ctx, target)
-    finish = ctx.correction.choose_finish(est, course, pose, bevel, target, aim, k.remaining(besides=target))
+    try:
+        finish = ctx.correction.choose_finish(est, course, pose, bevel, target, aim,
+                                              k.remaining(besides=target))
+    except PlanError as exc:
+        if k.reached or not ctx.settings.correction.reenter:
+            raise
+        decide_reentry(ctx, est, exc)
+        return  # the insertion ends here; measuring withdraws the needle (trigger reenter)
     last = max(i for i, st in enumerate(finish) if st.op == "insert")
     look = ctx.settings.correction.second_look_mm
     length = float(finish[last].length_mm or 0.0)
@@ -212,6 +220,25 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
 
 #: before an insertion the hub must be this close (deg) to its bevel's angle (0.007 deg a microstep)
 HUB_TOLERANCE_DEG = 0.05
+
+
+def decide_reentry(ctx: Context, est: BodyEstimate, why: PlanError) -> None:
+    """No target reached yet and the first one out of reach from the needle's track: its whole
+    body is one arc from where it entered, and the target lies inside that arc's circle, where
+    no flip turns (the needle entered off its plan: placed off the port or at another angle than
+    set). Only another entry reaches it: journaled (a restart plans again once the needle is out),
+    the needle withdrawn, the targets planned again for the operator to align once more
+    (``correction.reenter``; the withdrawn insertion's damage counts)."""
+    k = ctx.knowledge
+    assert k.plan is not None
+    damage = float(sum(st.length_mm or 0.0 for st in k.progress.executed if st.op == "insert"))
+    k.reentry = {"reason": str(why), "damage_mm": damage}
+    ctx.note(REENTRY_NOTE, reason=str(why), damage_mm=damage, entry_x_mm=est.entry_x_mm,
+             angle_deg=est.angle_deg)
+    ctx.say(f"  mid-course: {why}: the needle entered at port x {est.entry_x_mm:.2f} mm, angle "
+            f"{est.angle_deg:.2f} deg (planned {k.plan.entry_mm[0]:.2f} mm, "
+            f"{k.aim_angle_deg or k.plan.insertion_angle_deg:.2f} deg): withdrawing it to align again "
+            f"({damage:.2f} mm inserted)")
 
 
 def rotation(ctx: Context, to_deg: float, step: Step | None, depth_mm: float) -> list[Segment]:
@@ -301,6 +328,9 @@ def on_enter_measuring(ctx: Context, firing: Firing) -> None:
     k = ctx.knowledge
     target = k.progress.current_target
     finish_step(ctx)
+    if k.reentry is not None:  # decided at the mid-course measurement (decide_reentry)
+        ctx.fire("reenter")
+        return
     m, track = ctx.measure("target" if target is not None else "waypoint", target)
     aim = None
     if ctx.closed_loop and target is not None:
@@ -456,7 +486,7 @@ def on_enter_aligned_for_next(ctx: Context, firing: Firing) -> None:
 
 def on_enter_withdrawing(ctx: Context, firing: Firing) -> None:
     ctx.knowledge.progress.resume = None
-    ctx.say("withdraw: back to the port")
+    ctx.say("withdraw: back to the port" + (", to enter again" if firing.trigger == "reenter" else ""))
     depth = ctx.depth_now()
     ctx.motion.start([Segment("depth", 0.0, step=Step("retract", length_mm=depth) if depth > 0 else None)],
                      "reached")
@@ -477,6 +507,8 @@ def on_enter_done(ctx: Context, firing: Firing) -> None:
             # an aborted move made part of a step that is not an executed step: the withdrawal then
             # retracts more than the recorded insertions. A drawing never faults the rig.
             ctx.say(f"done: no result plot ({exc}: the procedure was interrupted)")
+    if k.reentry is not None:
+        ctx.fire("replan")
 
 
 def nearest(points: Any, to: Any, within_mm: float) -> tuple[float, float] | None:

@@ -46,6 +46,7 @@ def on_enter_targeted(ctx: Context, firing: Firing) -> None:
     chosen = targets if targets is not None else ctx.settings.targets_mm
     k.targets_mm = tuple((float(x), float(y)) for x, y in chosen)
     k.plan, k.progress.queue, k.progress.resume = None, [], None
+    k.reentry, k.earlier_damage_mm = None, 0.0  # new targets: a new procedure
     ctx.say("targets: " + ", ".join(f"P{i} ({x:g}, {y:g})" for i, (x, y) in enumerate(k.targets_mm, 1)))
 
 
@@ -60,6 +61,13 @@ def on_enter_planned(ctx: Context, firing: Firing) -> None:
                                                     closed_loop=ctx.closed_loop)
     p.queue = list(plan.steps)
     p.resume = None
+    if k.reentry is not None:  # a re-entry: the withdrawn insertion's damage counts
+        k.earlier_damage_mm += float(k.reentry["damage_mm"])
+        ctx.say(f"re-entry: {k.reentry['reason']}; the targets planned again, the needle to be aligned "
+                f"once more ({k.earlier_damage_mm:.2f} mm inserted before)")
+    else:
+        k.earlier_damage_mm = 0.0
+    k.reentry = None
     p.executed, p.executed_start_bevel, k.reached = [], None, {}
     # a new plan inserts from outside the tissue: the body measured on an earlier plan (its port
     # x and angle) is not this insertion's, nor a prior for its first fit; its counts start anew

@@ -37,6 +37,7 @@ def on_enter_fault(ctx: Context, firing: Firing) -> None:
 
 
 def on_enter_stopping(ctx: Context, firing: Firing) -> None:
+    ctx.knowledge.reentry = None  # an abort ends a re-entry too: the operator decides
     ctx.motion.abort()
     ctx.stop_quietly()
     ctx.say("abort: both axes stopped")

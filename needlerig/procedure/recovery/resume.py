@@ -30,6 +30,7 @@ from needlerig.procedure.journal import (
     EXECUTED_NOTE,
     FINISH_NOTE,
     INSERT_NOTE,
+    REENTRY_NOTE,
     REFERENCE_NOTE,
     Record,
 )
@@ -89,6 +90,8 @@ class RecoveredState:
     obstacles: tuple[Mapping[str, Any], ...] | None = None
     clearance_mm: float | None = None
     camera: Mapping[str, Any] | None = None  # the last measured camera calibration (CAMERA_NOTE's fields)
+    #: a re-entry decided (REENTRY_NOTE's reason and damage_mm) whose new plan is not yet journaled
+    reentry: Mapping[str, Any] | None = None
 
     @property
     def unconfirmed_axes(self) -> tuple[str, ...]:
@@ -121,6 +124,7 @@ def recover(records: Iterable[Record]) -> RecoveredState:
     obstacles: tuple[Mapping[str, Any], ...] | None = None
     clearance: float | None = None
     camera: Mapping[str, Any] | None = None
+    reentry: Mapping[str, Any] | None = None
     for r in records:
         last_seq = r.seq
         kind = r.type
@@ -148,6 +152,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                     given = (r.get("kwargs") or {}).get("targets_mm")
                     targets = None if given is None else tuple((float(x), float(y)) for x, y in given)
                 plan, next_step, in_progress = None, None, None
+            if dest in (State.targeted, State.stopping, State.ready):
+                reentry = None  # new targets, an abort or a new setup end a re-entry
             if dest is State.aligned:
                 reference_saved = False  # every alignment takes (and saves) a new reference frame
             if dest is State.calibrating:  # a new calibration replaces the radius (if it finishes)
@@ -156,6 +162,9 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                 radius = measured_radius  # an interrupted calibration's radius is not taken
         elif kind == "note" and r.get("text") == REFERENCE_NOTE:
             reference_saved = True
+        elif kind == "note" and r.get("text") == REENTRY_NOTE:
+            reentry = types.MappingProxyType({"reason": str(r.get("reason", "")),
+                                              "damage_mm": float(r.get("damage_mm") or 0.0)})
         elif kind == "note" and r.get("text") == CAMERA_NOTE:
             camera = types.MappingProxyType({k: v for k, v in r.fields.items() if k != "text"})
         elif kind == "fault":
@@ -183,6 +192,7 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                 measured_radius = float(fit["radius_mm"])
         elif kind == "plan":
             plan = r["plan"]
+            reentry = None  # the re-entry's new plan (or any later plan) is made
             next_step, in_progress = r["first_step"], None
         elif kind == "step":
             if r["status"] == "started":
@@ -197,7 +207,7 @@ def recover(records: Iterable[Record]) -> RecoveredState:
                           step_in_progress=in_progress, measurements=tuple(measurements),
                           axes_moved_in_state=tuple(moved), last_seq=last_seq, targets_mm=targets,
                           reference_saved=reference_saved, radius_mm=radius, obstacles=obstacles,
-                          clearance_mm=clearance, camera=camera)
+                          clearance_mm=clearance, camera=camera, reentry=reentry)
 
 
 
@@ -309,6 +319,8 @@ def rebuild(recovered: RecoveredState, records: Iterable[Record] | None, *, stat
     p.executed_start_bevel = d.get("executed_start_bevel")
     out.aim_angle_deg = d.get("aim_angle_deg") or plan.insertion_angle_deg
     out.extra_turns = int(d.get("extra_turns", 0))
+    out.earlier_damage_mm = float(d.get("earlier_damage_mm") or 0.0)
+    out.reentry = None if recovered.reentry is None else dict(recovered.reentry)
     body = d.get("body")
     out.body = None if not body else BodyEstimate.from_dict(body)
     for k, md in (d.get("reached") or {}).items():

@@ -330,6 +330,9 @@ def _unfinished_rest_state(recovered: RecoveredState, state: State) -> tuple[Sta
     journaled what it made (the needle is outside in both): a plan, an alignment's reference frame."""
     if state in (State.planned, State.aligned) and recovered.plan is None:
         return State.targeted, "the plan was not journaled: resumed in targeted (plan again)"
+    if state in (State.done, State.planned) and recovered.reentry is not None:
+        return State.targeted, ("the re-entry's new plan was not journaled: resumed in targeted (plan again; "
+                                "the withdrawn insertion's damage counts)")
     if state is State.aligned and not recovered.reference_saved:
         return State.planned, ("the alignment had not saved its reference frame: resumed in planned "
                                "(align again)")

@@ -1,0 +1,192 @@
+"""Issue 21: a needle that entered off its plan (placed at another angle than set) leaves its first
+target inside its arc's circle, where no flip turns: no finish from its track reaches it. The
+closed loop withdraws it, plans the targets again and the operator aligns once more
+(``correction.reenter``); the withdrawn insertion's damage counts. A controller killed at every kind
+of point of the re-entry restarts and completes it. The serial code path against the emulator on
+a pty, with a stepped clock; the operator's hands place the needle 3 deg off at the plan's
+alignment (the emulator's truth, which the controller learns only from the frames)."""
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable
+
+import pytest
+
+from needlerig.clock import FakeClock
+from needlerig.procedure.journal import REENTRY_NOTE, Journal, read_journal
+from needlerig.procedure.procedure import Procedure
+from needlerig.procedure.recovery.resume import recover
+from needlerig.procedure.recovery.startup import decide_start
+from needlerig.procedure.rig import Rig
+from needlerig.procedure.states import State
+from needlerig.protocol.bus import TmclBus
+from needlerig.sim_firmware import SimRig
+from tests.hil.test_procedure_walk import CLOSED_TOLERANCE_MM, TARGET_SETS, sim_config
+from tests.support.crashing import Crash, CrashingClock, CrashingJournal
+
+pytestmark = pytest.mark.hil
+
+#: the angle (deg) the operator's hands are off at the plan's (first) alignment: the second call of
+#: the emulator's place (the first is the calibration insertion's)
+OFF_DEG = -3.0
+
+
+def _off_at_first_alignment(sim: SimRig) -> None:
+    calls: list[tuple[float, float]] = []
+    place = sim.place
+
+    def placed(x_mm: float, angle_deg: float) -> Any:
+        calls.append((x_mm, angle_deg))
+        return place(x_mm, angle_deg + (OFF_DEG if len(calls) == 2 else 0.0))
+
+    sim.place = placed  # type: ignore[method-assign]
+
+
+def _to_aligned(proc: Procedure) -> None:
+    for name in ("connect", "setup", "calibrate"):
+        proc.trigger(name)
+    proc.set_targets(TARGET_SETS[2])
+    proc.trigger("plan")
+    proc.trigger("align")
+
+
+def _entries(records: list) -> list[float]:
+    """The damage (mm) of each insertion the journal says was withdrawn for a re-entry."""
+    return [float(r["damage_mm"]) for r in records if r.type == "note" and r.get("text") == REENTRY_NOTE]
+
+
+def _assert_complete(report: Any, records: list) -> None:
+    assert report.state == "done" and report.complete, report.table()
+    for t in report.targets:
+        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
+    withdrawn = _entries(records)
+    assert withdrawn and withdrawn[-1] > 20.0  # the first insertion went in part way before the look
+    # the damage counts the withdrawn insertion and every insertion since the last plan
+    last_plan = max(r.seq for r in records if r.type == "plan" and not r["plan"]["executed_steps"]
+                    and r["plan"]["earlier_damage_mm"] > 0)
+    since = sum(r["step"]["length_mm"] for r in records if r.seq > last_plan and r.type == "note"
+                and r.get("text") == "executed" and r["step"]["op"] == "insert")
+    assert report.tissue_damage_mm == pytest.approx(withdrawn[-1] + since, abs=1e-6)
+
+
+def test_a_needle_aligned_off_its_angle_is_withdrawn_and_enters_again(tmp_path: Path) -> None:
+    config = sim_config(closed_loop=True)
+    path = tmp_path / "journal.jsonl"
+    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
+    try:
+        _off_at_first_alignment(sim)
+        proc = Procedure(config.with_port(sim.url), clock=sim.clock, sim=sim, journal=Journal.open(path))
+        _to_aligned(proc)
+        report = proc.run_all()
+        proc.close()
+    finally:
+        sim.stop()
+    records = list(read_journal(path).records)
+    _assert_complete(report, records)
+    moves = [(r["trigger"], r["from"], r["to"]) for r in records if r.type == "transition"]
+    assert ("reenter", "measuring", "withdrawing") in moves and ("replan", "done", "planned") in moves
+    assert sum(1 for m in moves if m[2] == "aligned") == 2  # the operator aligned twice
+    i = moves.index(("reenter", "measuring", "withdrawing"))
+    assert moves[i + 1] == ("reached", "withdrawing", "done")
+    # the withdrawal ended at the port: what went in came out before the second alignment
+    note = next(r for r in records if r.type == "note" and r.get("text") == REENTRY_NOTE)
+    assert "cannot be reached" in note["reason"]
+    # the body fitted at the look found the angle the hands really set (the aim, OFF_DEG off)
+    aim = next(r for r in records if r.type == "plan")["plan"]["aim_angle_deg"]
+    assert note["angle_deg"] == pytest.approx(aim + OFF_DEG, abs=0.5)
+    assert not any(r.type == "measurement" and r["kind"] == "target" and r.seq < note.seq for r in records)
+
+
+def test_without_reentry_the_same_needle_faults(tmp_path: Path) -> None:
+    config = sim_config(closed_loop=True)
+    config = config.with_procedure(correction=replace(config.procedure.correction, reenter=False))
+    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
+    try:
+        _off_at_first_alignment(sim)
+        proc = Procedure(config.with_port(sim.url), clock=sim.clock, sim=sim)
+        _to_aligned(proc)
+        report = proc.run_all()
+        proc.close()
+    finally:
+        sim.stop()
+    assert report.state == "fault" and "cannot be reached" in (report.fault_reason or ""), report.table()
+
+
+def _note(text: str) -> Callable[[Any], bool]:
+    return lambda r: r.type == "note" and r.get("text") == text
+
+
+#: the kinds of point of a re-entry at which the controller dies: right after a journal record
+#: ("journal", predicate of the record) or while the insertion axis moves ("clock", predicate of
+#: the journal so far); the state the restart resumes in
+POINTS: dict[str, tuple[str, Callable[..., bool], str]] = {
+    # the re-entry decided at the mid-course look (still in inserting, the needle at rest in the gel)
+    "decided": ("journal", _note(REENTRY_NOTE), "aligned_for_next"),
+    # right after reenter entered withdrawing (the withdrawal not yet commanded): as for any
+    # withdrawal that had not started, the restart stops and the operator withdraws
+    "into-withdrawing": ("journal", lambda r: r.type == "transition" and r["trigger"] == "reenter",
+                         "stopping"),
+    # while the withdrawal moves
+    "withdrawing": ("clock", lambda records: (
+        bool(records) and any(r.type == "transition" and r["trigger"] == "reenter" for r in records)
+        and records[-1].type == "commanded" and records[-1]["axis"] == "insertion"), "withdrawing"),
+    # out at the port, right after done was entered (replan not yet fired)
+    "done": ("journal", lambda r: (r.type == "transition" and r["to"] == "done"), "targeted"),
+    # right after replan entered planned, before the new plan was journaled
+    "replanned": ("journal", lambda r: r.type == "transition" and r["trigger"] == "replan", "targeted"),
+    # right after the new plan was journaled
+    "new-plan": ("journal", lambda r: r.type == "plan" and r["plan"].get("earlier_damage_mm", 0) > 0,
+                 "planned"),
+}
+
+
+@pytest.mark.parametrize("point", list(POINTS))
+def test_a_crash_in_a_reentry_restarts_and_completes_it(point: str, tmp_path: Path) -> None:
+    kind, when, resume_in = POINTS[point]
+    config = sim_config(closed_loop=True)
+    path = tmp_path / "journal.jsonl"
+    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
+    try:
+        _off_at_first_alignment(sim)
+        armed = {"on": False}
+        journal: Any = Journal.open(path)
+        clock: Any = sim.clock
+        if kind == "clock":
+            clock = CrashingClock(sim.clock, lambda: armed["on"] and when(list(read_journal(path).records)))
+        else:
+            journal = CrashingJournal(journal, lambda r: armed["on"] and when(r))
+        proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal)
+        _to_aligned(proc)
+        armed["on"] = True
+        with pytest.raises(Crash):
+            proc.run_all()
+        # the controller is gone; the drives finish the move they were given
+        proc._bus.close()
+        (journal._j if isinstance(journal, CrashingJournal) else journal).close()
+        sim.clock.advance(30.0)
+        before = path.read_bytes()
+        old = list(read_journal(path).records)
+        recovered = recover(old)
+
+        # --- the restart, as the daemon does it (build_service, then Restarted.complete_move)
+        journal = Journal.open(path)
+        journal.session_start("sha256:test")
+        bus = TmclBus(sim.url, clock=sim.clock)
+        d = decide_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, journal=journal)
+        assert d.positions_trusted and not d.position_lost, d.reason
+        assert d.state == resume_in, d.reason
+        restarted = Procedure(config.with_port(sim.url), bus=bus, clock=sim.clock, sim=sim, journal=journal,
+                              initial=State(d.state))
+        restarted.restore(recovered, journal.existing.records)
+        if d.complete_move:
+            restarted.complete_move()
+        report = restarted.run_all()
+        restarted.close()
+        bus.close()
+        after = path.read_bytes()
+    finally:
+        sim.stop()
+    assert after.startswith(before)  # nothing lost: the old journal is a prefix of the new one
+    records = list(read_journal(path).records)
+    _assert_complete(report, records)
