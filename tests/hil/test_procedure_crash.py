@@ -103,7 +103,8 @@ def _crash_points(path: Path, sim: SimRig) -> dict[str, tuple[str, Callable[...,
                                          and sim.truth().needle.depth_mm > 10.0)),
         # while a finishing move after the mid-course measurement runs
         "finish": ("clock", lambda: in_step(_records_of(path), 0, FINISH_NOTE)),
-        # while the last finishing move runs (the earlier ones journaled as executed)
+        # while the last finishing move of a finish with a flip runs (the earlier ones journaled as
+        # executed: the first finish's move to its second look, then the second look's insert and flip)
         "finish-late": ("clock", lambda: in_step(_records_of(path), 0, FINISH_NOTE, executed=2)),
         # right after a second look's measurement was journaled (the first finish's moves
         # executed, the second finish not yet chosen)
@@ -143,10 +144,11 @@ EXPECT = {
     "first-part": ("aligned_for_next", "insert",
                    r"^to depth [\d.]+ mm \(the first part\), then the mid-course measurement "
                    r"and finish towards P\d$"),
-    "finish": ("aligned_for_next", "insert", r"^3 of 3 finishing moves$"),
+    # the mid-course finish (insert, flip, insert) stops for its second look before its flip
+    "finish": ("aligned_for_next", "insert", r"^1 of 1 finishing moves$"),
     "finish-late": ("aligned_for_next", "insert", r"^1 of 3 finishing moves$"),
     "second-look": ("aligned_for_next", "insert", r"^the second look and its finish towards P\d$"),
-    "second-finish": ("aligned_for_next", "insert", r"^1 of 1 finishing moves$"),
+    "second-finish": ("aligned_for_next", "insert", r"^3 of 3 finishing moves$"),
     "measuring": ("aligned_for_next", "insert", r"^its moves were complete: measure at the target$"),
     # the second insertion is short (a new branch of ~21 mm from a turning point): measured before
     # it moves, then finished (with a second look)
@@ -391,7 +393,10 @@ def test_a_second_crash_while_the_step_is_continued_is_continued_too(tmp_path: P
     _assert_finished(report)
     records = read_journal(path).records
     finishes = [r for r in records if r.type == "note" and r.get("text") == FINISH_NOTE and r["target"] == 2]
-    assert len(finishes) == 1  # the finish chosen before the second crash was carried out, not re-chosen
+    # the finish chosen before the second crash was carried out, not re-chosen (its second look's
+    # finish, if it stopped for one, comes after it)
+    firsts = [r for r in finishes if not r.get("second_look")]
+    assert len(firsts) == 1 and len(finishes) - len(firsts) <= 1, finishes
     assert sum(1 for r in records if r.type == "note" and r.get("text") == INSERT_NOTE) == 2  # P2, then P1
 
 

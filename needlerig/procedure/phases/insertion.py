@@ -165,6 +165,24 @@ SECOND_LOOK = "second look"
 SECOND_LOOK_MIN_PART_MM = 4.0
 
 
+def second_look_cut(finish: list[Step], look_mm: float) -> tuple[int, float] | None:
+    """Where a finish stops for its second look, ``look_mm`` before its target along its
+    insertions: (index of the insertion it falls on, how far that one goes first), the steps after
+    it left to the second look's finish (a flip ahead of it too: the look then sees the needle
+    before it flips, not only after). None: no second look (``look_mm`` 0, or the insertions
+    shorter than ``look_mm + SECOND_LOOK_MIN_PART_MM``)."""
+    lengths = [(i, float(st.length_mm or 0.0)) for i, st in enumerate(finish) if st.op == "insert"]
+    total = sum(n for _, n in lengths)
+    if look_mm <= 0 or total < look_mm + SECOND_LOOK_MIN_PART_MM:
+        return None
+    stop, run = total - look_mm, 0.0
+    for i, n in lengths:
+        if run + n >= stop - 1e-9:
+            return i, max(0.0, stop - run)
+        run += n
+    return None
+
+
 def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     """Measure part way, re-estimate the body, and finish the insertion on the real state. The
     finish's last insertion stops ``second_look_mm`` before the target for a ``second`` look (one
@@ -186,13 +204,15 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
             raise
         decide_reentry(ctx, est, exc)
         return  # the insertion ends here; measuring withdraws the needle (trigger reenter)
-    last = max(i for i, st in enumerate(finish) if st.op == "insert")
     look = ctx.settings.correction.second_look_mm
-    length = float(finish[last].length_mm or 0.0)
-    split = not second and look > 0 and length >= look + SECOND_LOOK_MIN_PART_MM
-    # the finish ends at the target, or short of it for the second look
-    finish[last] = replace(finish[last], target=target) if not split else \
-        replace(finish[last], length_mm=length - look, target=None)
+    cut = None if second else second_look_cut(finish, look)
+    split = cut is not None
+    if cut is None:  # the finish ends at the target
+        last = max(i for i, st in enumerate(finish) if st.op == "insert")
+        finish[last] = replace(finish[last], target=target)
+    else:  # or stops short of it for the second look, on whichever of its insertions that falls
+        i, part = cut
+        finish = finish[:i] + ([replace(finish[i], length_mm=part, target=None)] if part > 0 else [])
     depth = ctx.depth_now()
     segs: list[Segment] = []
     for st in finish:
