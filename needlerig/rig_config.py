@@ -305,6 +305,10 @@ class CorrectionSection:
     #: (0: one look): the curvature's variation along the track bends the path by about
     #: l^2 / 2r times its few %, l the length finished blind (issue 21)
     second_look_mm: float = 10.0
+    #: a finish that stops for a second look is aimed this far (mm) inside its target (towards the
+    #: centre of the arc it arrives on), so that the look's flip, which corrects outwards only,
+    #: corrects the drift either way (0: at the target)
+    look_margin_mm: float = 0.0
     #: a compensated rotation that follows a retraction (to a turning point) is made before it,
     #: where the retraction starts: the tip then rides back along its track, and moving along
     #: itself releases part of the windup that the settling leaves (issue 21). False: rotate at the
@@ -315,11 +319,17 @@ class CorrectionSection:
     #: reached by entering again: the needle withdrawn, the targets planned again, the operator
     #: aligns once more (the withdrawn insertion's damage counts). False: a fault
     reenter: bool = True
+    #: ... and so is one that the best finish from the track would miss by more than this (mm)
+    reenter_miss_mm: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("rotate_before_retract", "reenter"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.reenter_miss_mm) and self.reenter_miss_mm >= 0):
+            raise ValueError(f"reenter_miss_mm must be >= 0, got {self.reenter_miss_mm}")
+        if not (math.isfinite(self.look_margin_mm) and self.look_margin_mm >= 0):
+            raise ValueError(f"look_margin_mm must be >= 0, got {self.look_margin_mm}")
         if not (math.isfinite(self.second_look_mm) and self.second_look_mm >= 0):
             raise ValueError(f"second_look_mm must be >= 0, got {self.second_look_mm}")
         if self.torsion_settle not in ("dither", "over"):

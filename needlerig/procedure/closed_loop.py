@@ -361,6 +361,26 @@ def z_options(pose: Pose, bevel: Bevel, r: float, target: tuple[float, float], *
     return [(f[0], f[2]) for f in chosen]
 
 
+def inner_aim(pose: Pose, bevel: Bevel, r: float, finish: list[Step], target: tuple[float, float],
+              margin_mm: float) -> tuple[float, float]:
+    """``target`` moved ``margin_mm`` towards the centre of the arc on which ``finish`` (insertions
+    and rotations from ``pose``) arrives at it: a finish aimed there passes inside the target, where
+    a flip at the next look corrects outwards (none corrects inwards)."""
+    p, b = pose, bevel
+    for st in finish:
+        if st.op == "insert":
+            p = advance(p, float(st.length_mm or 0.0), r, b)
+        elif st.op == "rotate":
+            b = flip(b)
+        else:
+            raise ValueError(f"inner_aim: a finish of insertions and rotations only, got {st.op}")
+    c = arc_centre(p, b, r)
+    T = np.asarray(target, dtype=float)
+    d = float(np.hypot(*(c - T)))
+    u = (c - T) / d if d > 1e-9 else np.zeros(2)
+    return float(T[0] + margin_mm * u[0]), float(T[1] + margin_mm * u[1])
+
+
 def grid_roots(f: Callable[[float], float], lo: float, hi: float, samples: int,
                iterations: int = 50) -> list[float]:
     """Every root of ``f`` on [lo, hi] that a sign change between ``samples`` evenly spaced
@@ -554,4 +574,4 @@ def roll_lag_deg(branches: list[np.ndarray], turn_mm: tuple[float, float], headi
 
 __all__ = ["EXTENSIONS_MM", "BodyEstimate", "arc_centre", "biased_branch", "biased_first_arc", "body_points",
            "branch_offsets", "camera_centre_mm", "finish_options", "fit_body", "grid_roots", "new_branch",
-           "local_tip_pose", "replan_or_extend", "roll_lag_deg", "z_options"]
+           "inner_aim", "local_tip_pose", "replan_or_extend", "roll_lag_deg", "z_options"]

@@ -420,8 +420,15 @@ class Correction:
 
     def choose_finish(self, body: BodyEstimate, course: Course, pose: Pose, bevel: Bevel, target: int,
                       target_mm: tuple[float, float], rest: dict[int, tuple[float, float]]) -> list[Step]:
+        """The finishing steps that pay (:meth:`finish_and_miss`)."""
+        return self.finish_and_miss(body, course, pose, bevel, target, target_mm, rest)[0]
+
+    def finish_and_miss(self, body: BodyEstimate, course: Course, pose: Pose, bevel: Bevel, target: int,
+                        target_mm: tuple[float, float], rest: dict[int, tuple[float, float]]
+                        ) -> tuple[list[Step], float]:
         """The finishing steps that pay: the smallest miss first, then the least damage for this and
-        the remaining targets ``rest`` (each option is tried by re-planning the rest on its body)."""
+        the remaining targets ``rest`` (each option is tried by re-planning the rest on its body);
+        and the miss (mm) the model predicts for them."""
         last = course.steps[-1] if course.steps and course.steps[-1].op == "insert" else None
         back = 0.0 if last is None else max(0.0, (last.length_mm or 0.0) - BACK_MARGIN_MM)
         options = finish_options(pose, bevel, body.radius_mm, target_mm, max_back_mm=back)
@@ -459,7 +466,7 @@ class Correction:
         if miss > self.settings.tolerance_mm:
             raise PlanError(f"P{target} cannot be reached from the measured needle state (the best finish "
                             f"misses it by {miss:.2f} mm)")
-        return steps
+        return steps, float(miss)
 
     def go_on(self, body: BodyEstimate, course: Course, pose: Pose, bevel: Bevel,
               remaining: dict[int, tuple[float, float]], order: list[int]) -> tuple[int, list[Step]]:

@@ -32,13 +32,13 @@ pytestmark = pytest.mark.hil
 OFF_DEG = -3.0
 
 
-def _off_at_first_alignment(sim: SimRig) -> None:
+def _off_at_first_alignment(sim: SimRig, off_deg: float = OFF_DEG) -> None:
     calls: list[tuple[float, float]] = []
     place = sim.place
 
     def placed(x_mm: float, angle_deg: float) -> Any:
         calls.append((x_mm, angle_deg))
-        return place(x_mm, angle_deg + (OFF_DEG if len(calls) == 2 else 0.0))
+        return place(x_mm, angle_deg + (off_deg if len(calls) == 2 else 0.0))
 
     sim.place = placed  # type: ignore[method-assign]
 
@@ -70,19 +70,28 @@ def _assert_complete(report: Any, records: list) -> None:
     assert report.tissue_damage_mm == pytest.approx(withdrawn[-1] + since, abs=1e-6)
 
 
-def test_a_needle_aligned_off_its_angle_is_withdrawn_and_enters_again(tmp_path: Path) -> None:
+def _run(tmp_path: Path, off_deg: float, **correction: Any) -> tuple[Any, list, list[str]]:
+    """The procedure with the hands ``off_deg`` off at the first alignment: (report, journal
+    records, what it said)."""
     config = sim_config(closed_loop=True)
+    config = config.with_procedure(correction=replace(config.procedure.correction, **correction))
     path = tmp_path / "journal.jsonl"
+    said: list[str] = []
     sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
     try:
-        _off_at_first_alignment(sim)
-        proc = Procedure(config.with_port(sim.url), clock=sim.clock, sim=sim, journal=Journal.open(path))
+        _off_at_first_alignment(sim, off_deg)
+        proc = Procedure(config.with_port(sim.url), clock=sim.clock, sim=sim, journal=Journal.open(path),
+                         on_progress=said.append)
         _to_aligned(proc)
         report = proc.run_all()
         proc.close()
     finally:
         sim.stop()
-    records = list(read_journal(path).records)
+    return report, list(read_journal(path).records), said
+
+
+def test_a_needle_aligned_off_its_angle_is_withdrawn_and_enters_again(tmp_path: Path) -> None:
+    report, records, _ = _run(tmp_path, OFF_DEG)
     _assert_complete(report, records)
     moves = [(r["trigger"], r["from"], r["to"]) for r in records if r.type == "transition"]
     assert ("reenter", "measuring", "withdrawing") in moves and ("replan", "done", "planned") in moves
@@ -99,18 +108,37 @@ def test_a_needle_aligned_off_its_angle_is_withdrawn_and_enters_again(tmp_path: 
 
 
 def test_without_reentry_the_same_needle_faults(tmp_path: Path) -> None:
-    config = sim_config(closed_loop=True)
-    config = config.with_procedure(correction=replace(config.procedure.correction, reenter=False))
-    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
-    try:
-        _off_at_first_alignment(sim)
-        proc = Procedure(config.with_port(sim.url), clock=sim.clock, sim=sim)
-        _to_aligned(proc)
-        report = proc.run_all()
-        proc.close()
-    finally:
-        sim.stop()
+    report, _, _ = _run(tmp_path, OFF_DEG, reenter=False)
     assert report.state == "fault" and "cannot be reached" in (report.fault_reason or ""), report.table()
+
+
+@pytest.mark.parametrize("limit_mm", [0.5, 5.0])
+def test_a_first_target_the_finish_would_miss_by_more_than_the_limit_is_entered_again(
+        tmp_path: Path, limit_mm: float) -> None:
+    """2 deg off: the best finish from the track would miss the first target by about 0.6 mm, within
+    the tolerance (1 mm) but beyond ``reenter_miss_mm`` (0.5): entered again; with a limit of 5 mm
+    it goes on and arrives that far off."""
+    report, records, _ = _run(tmp_path, -2.0, reenter_miss_mm=limit_mm)
+    if limit_mm < 1.0:
+        _assert_complete(report, records)
+        note = next(r for r in records if r.type == "note" and r.get("text") == REENTRY_NOTE)
+        assert "reenter_miss_mm" in note["reason"] and "misses it by" in note["reason"]
+    else:
+        assert not _entries(records) and report.complete, report.table()
+        assert max(t.error_mm for t in report.targets) > 0.4, report.table()
+
+
+def test_a_target_just_inside_the_arc_after_another_is_reached_by_going_on_from_the_tip(
+        tmp_path: Path) -> None:
+    """1.7 deg off: after P2, P1 (planned on the same arc) lies a little inside the needle's circle;
+    no re-plan from the track reaches it (no flip turns inwards, no branch point behind the tip),
+    and going on from the tip does, within the tolerance (Correction.go_on)."""
+    report, records, said = _run(tmp_path, -1.7)
+    assert report.state == "done" and report.complete, report.table()
+    assert not _entries(records)
+    assert any("going on from the tip to P1" in line for line in said), said
+    for t in report.targets:
+        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
 
 
 def _note(text: str) -> Callable[[Any], bool]:

@@ -195,3 +195,27 @@ def test_going_on_from_the_tip_refuses_a_miss_beyond_the_tolerance() -> None:
     body, course, pose, bevel, target = _beyond_case(inside)
     with pytest.raises(PlanError, match=r"P2 cannot be reached .* misses it by"):
         c.go_on(body, course, pose, bevel, {2: target}, [2])
+
+
+@pytest.mark.parametrize("flips", [False, True])
+def test_the_look_margin_aims_inside_on_the_arc_the_finish_arrives_on(flips: bool) -> None:
+    """inner_aim: the target moved margin_mm towards the centre of the finish's last arc (after its
+    flip, the flipped one's), so the finish passes inside it and the look's flip corrects outwards."""
+    from needlerig.planner.plan import flip
+    from needlerig.procedure.closed_loop import inner_aim
+
+    _, _, pose, bevel, _ = _inside_case(0.0)
+    finish = [Step("insert", length_mm=12.0)] + (
+        [Step("rotate", angle_deg=180.0), Step("insert", length_mm=9.0)] if flips else [])
+    end = along(pose, 12.0, R, bevel)
+    last = bevel
+    if flips:
+        last = flip(bevel)
+        end = along(end, 9.0, R, last)
+    target = (end.x, end.y)
+    c = arc_centre(end, last, R)
+    inner = inner_aim(pose, bevel, R, finish, target, 0.25)
+    assert math.dist(inner, target) == pytest.approx(0.25, abs=1e-9)
+    assert math.dist(inner, c) == pytest.approx(R - 0.25, abs=1e-9)
+    with pytest.raises(ValueError, match="retract"):
+        inner_aim(pose, bevel, R, [Step("retract", length_mm=3.0), *finish], target, 0.25)

@@ -21,7 +21,7 @@ from needlerig.errors import PlanError, RigError, VisionError
 from needlerig.planner import Step
 from needlerig.planner.geometry import Bevel, Pose
 from needlerig.planner.plan import flip
-from needlerig.procedure.closed_loop import BodyEstimate, local_tip_pose
+from needlerig.procedure.closed_loop import BodyEstimate, inner_aim, local_tip_pose
 from needlerig.procedure.context import Context, PhaseFunction
 from needlerig.procedure.correction import (
     APPROACH_MAX_MM,
@@ -196,16 +196,32 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     course = k.course()
     pose, bevel = tip_pose(ctx, est, track, m.tip_mm)
     aim = aim_at_bead(ctx, target)
+    corr = ctx.settings.correction
     try:
-        finish = ctx.correction.choose_finish(est, course, pose, bevel, target, aim,
-                                              k.remaining(besides=target))
+        finish, miss = ctx.correction.finish_and_miss(est, course, pose, bevel, target, aim,
+                                                      k.remaining(besides=target))
+        if not k.reached and corr.reenter and miss > corr.reenter_miss_mm:
+            raise PlanError(f"P{target}: the best finish from the needle's track misses it by {miss:.2f} mm "
+                            f"(more than reenter_miss_mm {corr.reenter_miss_mm:g})")
     except PlanError as exc:
-        if k.reached or not ctx.settings.correction.reenter:
+        if k.reached or not corr.reenter:
             raise
         decide_reentry(ctx, est, exc)
         return  # the insertion ends here; measuring withdraws the needle (trigger reenter)
     look = ctx.settings.correction.second_look_mm
     cut = None if second else second_look_cut(finish, look)
+    margin = ctx.settings.correction.look_margin_mm
+    if cut is not None and margin > 0 and all(st.op != "retract" for st in finish):
+        # a second look follows: aim inside the target, which the look's flip corrects outwards
+        # whichever way the needle drifts meanwhile (no flip corrects inwards)
+        inner = inner_aim(pose, bevel, est.radius_mm, finish, aim, margin)
+        try:
+            biased = ctx.correction.choose_finish(est, course, pose, bevel, target, inner,
+                                                  k.remaining(besides=target))
+        except PlanError:
+            biased = None
+        if biased is not None and second_look_cut(biased, look) is not None:
+            finish, cut = biased, second_look_cut(biased, look)
     split = cut is not None
     if cut is None:  # the finish ends at the target
         last = max(i for i, st in enumerate(finish) if st.op == "insert")
