@@ -16,12 +16,8 @@ import pytest
 from needlerig.clock import FakeClock
 from needlerig.procedure.journal import REENTRY_NOTE, Journal, read_journal
 from needlerig.procedure.procedure import Procedure
-from needlerig.procedure.recovery.resume import recover
-from needlerig.procedure.recovery.startup import decide_start
-from needlerig.procedure.rig import Rig
-from needlerig.procedure.states import State
-from needlerig.protocol.bus import TmclBus
 from needlerig.sim_firmware import SimRig
+from tests.hil.test_procedure_crash import _die, _restart
 from tests.hil.test_procedure_walk import CLOSED_TOLERANCE_MM, TARGET_SETS, sim_config
 from tests.support.crashing import Crash, CrashingClock, CrashingJournal
 
@@ -189,24 +185,12 @@ def test_a_crash_in_a_reentry_restarts_and_completes_it(point: str, tmp_path: Pa
         armed["on"] = True
         with pytest.raises(Crash):
             proc.run_all()
-        # the controller is gone; the drives finish the move they were given
-        proc._bus.close()
-        (journal._j if isinstance(journal, CrashingJournal) else journal).close()
-        sim.clock.advance(30.0)
+        _die(proc, proc._bus, sim)  # the controller is gone; the drives finish the move they were given
         before = path.read_bytes()
-        old = list(read_journal(path).records)
-        recovered = recover(old)
-
-        # --- the restart, as the daemon does it (build_service, then Restarted.complete_move)
-        journal = Journal.open(path)
-        journal.session_start("sha256:test")
-        bus = TmclBus(sim.url, clock=sim.clock)
-        d = decide_start(recovered, Rig(bus, config.axes, journal=journal), clock=sim.clock, journal=journal)
+        # the restart, as the daemon does it (build_service, then Restarted.complete_move)
+        restarted, bus, d, _ = _restart(config, sim, path)
         assert d.positions_trusted and not d.position_lost, d.reason
         assert d.state == resume_in, d.reason
-        restarted = Procedure(config.with_port(sim.url), bus=bus, clock=sim.clock, sim=sim, journal=journal,
-                              initial=State(d.state))
-        restarted.restore(recovered, journal.existing.records)
         if d.complete_move:
             restarted.complete_move()
         report = restarted.run_all()
