@@ -38,9 +38,9 @@ from needlerig.procedure.sensing import Measurement
 from needlerig.procedure.states import State
 from needlerig.text import describe_step
 
-__all__ = ["BEAD_MATCH_MM", "CALLBACKS", "approach", "beads_seen", "decide_reentry", "midcourse", "nearest",
-           "replan_remaining",
-           "go_on_from_tip", "rotation", "run_measure", "tip_pose"]
+__all__ = ["BEAD_MATCH_MM", "CALLBACKS", "approach", "beads_seen", "decide_reentry", "go_on_from_tip",
+           "midcourse", "nearest", "replan_remaining", "rotation", "run_measure", "second_look_cut",
+           "tip_pose"]
 
 #: the closed loop's last correction aims at the bead seen within this distance of its target (mm)
 BEAD_MATCH_MM = 2.0
@@ -185,8 +185,10 @@ def second_look_cut(finish: list[Step], look_mm: float) -> tuple[int, float] | N
 
 def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     """Measure part way, re-estimate the body, and finish the insertion on the real state. The
-    finish's last insertion stops ``second_look_mm`` before the target for a ``second`` look (one
-    more measurement and finish from there) when it is long enough."""
+    finish stops ``second_look_mm`` before the target for a ``second`` look (one more measurement
+    and finish from there) when it is long enough (:func:`second_look_cut`). Before any target is
+    reached, a first target that no finish reaches, or only with a miss beyond ``reenter_miss_mm``,
+    is entered again (:func:`decide_reentry`)."""
     k = ctx.knowledge
     assert k.targets_mm is not None
     m, track = ctx.measure("midcourse", target)
@@ -208,9 +210,9 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
             raise
         decide_reentry(ctx, est, exc)
         return  # the insertion ends here; measuring withdraws the needle (trigger reenter)
-    look = ctx.settings.correction.second_look_mm
+    look = corr.second_look_mm
     cut = None if second else second_look_cut(finish, look)
-    margin = ctx.settings.correction.look_margin_mm
+    margin = corr.look_margin_mm
     if cut is not None and margin > 0 and all(st.op != "retract" for st in finish):
         # a second look follows: aim inside the target, which the look's flip corrects outwards
         # whichever way the needle drifts meanwhile (no flip corrects inwards)
@@ -259,10 +261,11 @@ HUB_TOLERANCE_DEG = 0.05
 
 
 def decide_reentry(ctx: Context, est: BodyEstimate, why: PlanError) -> None:
-    """No target reached yet and the first one out of reach from the needle's track: its whole
-    body is one arc from where it entered, and the target lies inside that arc's circle, where
-    no flip turns (the needle entered off its plan: placed off the port or at another angle than
-    set). Only another entry reaches it: journaled (a restart plans again once the needle is out),
+    """No target reached yet and the first one out of reach from the needle's track (``why``): its
+    whole body is one arc from where it entered, and the target lies inside that arc's circle,
+    where no flip turns, or the best finish would miss it by more than ``reenter_miss_mm`` (the
+    needle entered off its plan: placed off the port or at another angle than set). Only another
+    entry reaches it: journaled (a restart plans again once the needle is out),
     the needle withdrawn, the targets planned again for the operator to align once more
     (``correction.reenter``; the withdrawn insertion's damage counts)."""
     k = ctx.knowledge
