@@ -321,11 +321,17 @@ class CorrectionSection:
     reenter: bool = True
     #: ... and so is one that the best finish from the track would miss by more than this (mm)
     reenter_miss_mm: float = 0.5
+    #: at most this many re-entries a procedure (then the miss is taken, or the target faults): a
+    #: cause the new entry meets again (the gel's curvature along the same way) ends there
+    max_reentries: int = 1
 
     def __post_init__(self) -> None:
         for name in ("rotate_before_retract", "reenter"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if isinstance(self.max_reentries, bool) or not isinstance(self.max_reentries, int) \
+                or self.max_reentries < 0:
+            raise ValueError(f"max_reentries must be an integer >= 0, got {self.max_reentries!r}")
         if not (math.isfinite(self.reenter_miss_mm) and self.reenter_miss_mm >= 0):
             raise ValueError(f"reenter_miss_mm must be >= 0, got {self.reenter_miss_mm}")
         if not (math.isfinite(self.look_margin_mm) and self.look_margin_mm >= 0):

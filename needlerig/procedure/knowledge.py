@@ -84,8 +84,9 @@ class Knowledge:
     where the needle enters now (the calibration's port, then the plan's);
     ``torsion_lag_deg_per_mm``: the tip's roll lag per mm in the gel that the calibration measured
     (issue 21; None: not measured, no torsion compensation); ``reentry``: a re-entry decided and
-    not yet planned (``reason``, ``damage_mm`` of the insertion withdrawn); ``earlier_damage_mm``:
-    the damage of the insertions withdrawn for a re-entry in this procedure."""
+    not yet planned (``reason``, ``damage_mm`` of the insertion withdrawn, ``radius_mm`` fitted to
+    its track); ``earlier_damage_mm``: the damage of the insertions withdrawn for a re-entry in this
+    procedure, ``reentries`` how many."""
 
     targets_mm: tuple[tuple[float, float], ...] | None = None
     obstacles: tuple[dict[str, Any], ...] = ()
@@ -103,6 +104,7 @@ class Knowledge:
     progress: Progress = field(default_factory=Progress)
     reentry: dict[str, Any] | None = None
     earlier_damage_mm: float = 0.0
+    reentries: int = 0
 
     def remaining(self, *, besides: int | None = None) -> dict[int, tuple[float, float]]:
         """The targets not yet reached (and not ``besides``), by number."""
@@ -132,6 +134,7 @@ class Knowledge:
         d["reached"] = {str(k): m.to_dict() for k, m in self.reached.items()}
         d["extra_turns"] = self.extra_turns
         d["earlier_damage_mm"] = self.earlier_damage_mm
+        d["reentries"] = self.reentries
         return d
 
     def executed_plan(self) -> Plan:

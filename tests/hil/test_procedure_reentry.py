@@ -28,13 +28,14 @@ pytestmark = pytest.mark.hil
 OFF_DEG = -3.0
 
 
-def _off_at_first_alignment(sim: SimRig, off_deg: float = OFF_DEG) -> None:
+def _off_at_first_alignment(sim: SimRig, off_deg: float = OFF_DEG, alignments: int = 1) -> None:
+    """The hands ``off_deg`` off at the first ``alignments`` alignments of the plan."""
     calls: list[tuple[float, float]] = []
     place = sim.place
 
     def placed(x_mm: float, angle_deg: float) -> Any:
         calls.append((x_mm, angle_deg))
-        return place(x_mm, angle_deg + (off_deg if len(calls) == 2 else 0.0))
+        return place(x_mm, angle_deg + (off_deg if 2 <= len(calls) <= 1 + alignments else 0.0))
 
     sim.place = placed  # type: ignore[method-assign]
 
@@ -66,16 +67,17 @@ def _assert_complete(report: Any, records: list) -> None:
     assert report.tissue_damage_mm == pytest.approx(withdrawn[-1] + since, abs=1e-6)
 
 
-def _run(tmp_path: Path, off_deg: float, **correction: Any) -> tuple[Any, list, list[str]]:
-    """The procedure with the hands ``off_deg`` off at the first alignment: (report, journal
-    records, what it said)."""
+def _run(tmp_path: Path, off_deg: float, alignments: int = 1,
+         **correction: Any) -> tuple[Any, list, list[str]]:
+    """The procedure with the hands ``off_deg`` off at the first ``alignments`` alignments:
+    (report, journal records, what it said)."""
     config = sim_config(closed_loop=True)
     config = config.with_procedure(correction=replace(config.procedure.correction, **correction))
     path = tmp_path / "journal.jsonl"
     said: list[str] = []
     sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
     try:
-        _off_at_first_alignment(sim, off_deg)
+        _off_at_first_alignment(sim, off_deg, alignments)
         proc = Procedure(config.with_port(sim.url), clock=sim.clock, sim=sim, journal=Journal.open(path),
                          on_progress=said.append)
         _to_aligned(proc)
@@ -101,6 +103,27 @@ def test_a_needle_aligned_off_its_angle_is_withdrawn_and_enters_again(tmp_path: 
     aim = next(r for r in records if r.type == "plan")["plan"]["aim_angle_deg"]
     assert note["angle_deg"] == pytest.approx(aim + OFF_DEG, abs=0.5)
     assert not any(r.type == "measurement" and r["kind"] == "target" and r.seq < note.seq for r in records)
+
+
+def test_the_new_entry_is_planned_on_the_radius_the_withdrawn_track_showed(tmp_path: Path) -> None:
+    _, records, _ = _run(tmp_path, OFF_DEG)
+    note = next(r for r in records if r.type == "note" and r.get("text") == REENTRY_NOTE)
+    plans = [r["plan"] for r in records if r.type == "plan" and r.seq > note.seq]
+    assert plans and plans[0]["radius_mm"] == pytest.approx(note["radius_mm"])
+    assert plans[0]["reentries"] == 1 and plans[0]["earlier_damage_mm"] == pytest.approx(note["damage_mm"])
+
+
+def test_a_needle_off_again_at_its_new_entry_faults_after_max_reentries(tmp_path: Path) -> None:
+    """The hands off again at the second alignment: one re-entry (max_reentries 1), then the miss is
+    taken (within the tolerance) or the target faults, not a loop of entries (a cause the new entry
+    meets again, as the gel's curvature along the same way, would repeat it without end)."""
+    report, records, _ = _run(tmp_path, OFF_DEG, alignments=2)
+    assert len(_entries(records)) == 1
+    assert sum(1 for r in records if r.type == "transition" and r["to"] == "aligned") == 2
+    if report.state == "fault":
+        assert "cannot be reached" in (report.fault_reason or ""), report.fault_reason
+    else:  # gone on at the second entry (planned on the radius the first one showed)
+        assert report.complete and all(t.error_mm < 1.0 for t in report.targets), report.table()
 
 
 def test_without_reentry_the_same_needle_faults(tmp_path: Path) -> None:

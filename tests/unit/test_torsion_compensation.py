@@ -137,8 +137,16 @@ def test_the_rotation_path_is_a_decaying_dither_about_the_new_angle_or_one_going
     back = np.array(c.rotation_path_deg(180.0, 0.0, 60.0))
     assert back[0] == pytest.approx(-swings[0])  # the other way round: past 0 towards negative
     assert c.rotation_path_deg(0.0, 180.0, 0.0) == []  # outside the gel
+    # a lag within the measurement's noise (0.1 deg at 45 mm): the dither still settles the tip,
+    # from 4 deg past down to 0.5 deg (a real 5 deg at 100 mm had been left uncompensated)
+    c.set_lag(0.1, 45.0)
+    small = np.array(c.rotation_path_deg(0.0, 180.0, 60.0)) - 180.0
+    assert small[0] == pytest.approx(2.0 * 0.1 * 60.0 / 45.0 / 0.925 + 4.0)
+    assert abs(small[-1]) > 0.5 >= abs(small[-1]) * DITHER_RATIO and len(small) > 10
     over = Correction(ProcedureSection(correction=CorrectionSection(torsion_settle="over")))
     over.set_lag(9.0, 45.0)
     assert over.rotation_path_deg(0.0, 180.0, 60.0) == [pytest.approx(192.0)]
+    over.set_lag(0.1, 45.0)
+    assert over.rotation_path_deg(0.0, 180.0, 60.0) == []  # going past once: not for a lag in the noise
     with pytest.raises(ValueError, match="torsion_settle must be 'dither' or 'over', got 'wiggle'"):
         CorrectionSection(torsion_settle="wiggle")

@@ -199,14 +199,15 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     pose, bevel = tip_pose(ctx, est, track, m.tip_mm)
     aim = aim_at_bead(ctx, target)
     corr = ctx.settings.correction
+    reenter = corr.reenter and not k.reached and k.reentries < corr.max_reentries
     try:
         finish, miss = ctx.correction.finish_and_miss(est, course, pose, bevel, target, aim,
                                                       k.remaining(besides=target))
-        if not k.reached and corr.reenter and miss > corr.reenter_miss_mm:
+        if reenter and miss > corr.reenter_miss_mm:
             raise PlanError(f"P{target}: the best finish from the needle's track misses it by {miss:.2f} mm "
                             f"(more than reenter_miss_mm {corr.reenter_miss_mm:g})")
     except PlanError as exc:
-        if k.reached or not corr.reenter:
+        if not reenter:
             raise
         decide_reentry(ctx, est, exc)
         return  # the insertion ends here; measuring withdraws the needle (trigger reenter)
@@ -271,9 +272,9 @@ def decide_reentry(ctx: Context, est: BodyEstimate, why: PlanError) -> None:
     k = ctx.knowledge
     assert k.plan is not None
     damage = float(sum(st.length_mm or 0.0 for st in k.progress.executed if st.op == "insert"))
-    k.reentry = {"reason": str(why), "damage_mm": damage}
+    k.reentry = {"reason": str(why), "damage_mm": damage, "radius_mm": est.radius_mm}
     ctx.note(REENTRY_NOTE, reason=str(why), damage_mm=damage, entry_x_mm=est.entry_x_mm,
-             angle_deg=est.angle_deg)
+             angle_deg=est.angle_deg, radius_mm=est.radius_mm)
     ctx.say(f"  mid-course: {why}: the needle entered at port x {est.entry_x_mm:.2f} mm, angle "
             f"{est.angle_deg:.2f} deg (planned {k.plan.entry_mm[0]:.2f} mm, "
             f"{k.aim_angle_deg or k.plan.insertion_angle_deg:.2f} deg): withdrawing it to align again "

@@ -46,7 +46,7 @@ def on_enter_targeted(ctx: Context, firing: Firing) -> None:
     chosen = targets if targets is not None else ctx.settings.targets_mm
     k.targets_mm = tuple((float(x), float(y)) for x, y in chosen)
     k.plan, k.progress.queue, k.progress.resume = None, [], None
-    k.reentry, k.earlier_damage_mm = None, 0.0  # new targets: a new procedure
+    k.reentry, k.earlier_damage_mm, k.reentries = None, 0.0, 0  # new targets: a new procedure
     ctx.say("targets: " + ", ".join(f"P{i} ({x:g}, {y:g})" for i, (x, y) in enumerate(k.targets_mm, 1)))
 
 
@@ -54,6 +54,8 @@ def on_enter_planned(ctx: Context, firing: Firing) -> None:
     k, p = ctx.knowledge, ctx.knowledge.progress
     assert k.targets_mm and k.radius_mm
     pending, ctx.pending_plan = ctx.pending_plan, None
+    if k.reentry is not None and k.reentry.get("radius_mm"):
+        k.radius_mm = float(k.reentry["radius_mm"])  # the withdrawn insertion's track showed it
     if pending is not None and pending[0] == plan_inputs(ctx) and not isinstance(pending[1], PlanError):
         k.plan = plan = pending[1]  # made by the guard plan_possible for this very trigger
     else:
@@ -63,10 +65,12 @@ def on_enter_planned(ctx: Context, firing: Firing) -> None:
     p.resume = None
     if k.reentry is not None:  # a re-entry: the withdrawn insertion's damage counts
         k.earlier_damage_mm += float(k.reentry["damage_mm"])
-        ctx.say(f"re-entry: {k.reentry['reason']}; the targets planned again, the needle to be aligned "
-                f"once more ({k.earlier_damage_mm:.2f} mm inserted before)")
+        k.reentries += 1
+        ctx.say(f"re-entry: {k.reentry['reason']}; the targets planned again on the radius its track "
+                f"showed, {k.radius_mm:.2f} mm, the needle to be aligned once more "
+                f"({k.earlier_damage_mm:.2f} mm inserted before)")
     else:
-        k.earlier_damage_mm = 0.0
+        k.earlier_damage_mm, k.reentries = 0.0, 0
     k.reentry = None
     p.executed, p.executed_start_bevel, k.reached = [], None, {}
     # a new plan inserts from outside the tissue: the body measured on an earlier plan (its port

@@ -164,7 +164,8 @@ def recover(records: Iterable[Record]) -> RecoveredState:
             reference_saved = True
         elif kind == "note" and r.get("text") == REENTRY_NOTE:
             reentry = types.MappingProxyType({"reason": str(r.get("reason", "")),
-                                              "damage_mm": float(r.get("damage_mm") or 0.0)})
+                                              "damage_mm": float(r.get("damage_mm") or 0.0),
+                                              "radius_mm": r.get("radius_mm")})
         elif kind == "note" and r.get("text") == CAMERA_NOTE:
             camera = types.MappingProxyType({k: v for k, v in r.fields.items() if k != "text"})
         elif kind == "fault":
@@ -320,6 +321,7 @@ def rebuild(recovered: RecoveredState, records: Iterable[Record] | None, *, stat
     out.aim_angle_deg = d.get("aim_angle_deg") or plan.insertion_angle_deg
     out.extra_turns = int(d.get("extra_turns", 0))
     out.earlier_damage_mm = float(d.get("earlier_damage_mm") or 0.0)
+    out.reentries = int(d.get("reentries") or 0)
     out.reentry = None if recovered.reentry is None else dict(recovered.reentry)
     body = d.get("body")
     out.body = None if not body else BodyEstimate.from_dict(body)
