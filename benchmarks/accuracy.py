@@ -178,7 +178,8 @@ def run_case(case: dict, torsion_compensation: bool = True, correction: dict | N
             "damage_mm": report.tissue_damage_mm, "planned_damage_mm": report.planned_damage_mm,
             "camera_rms_px": None if report.camera is None else report.camera["rms_px"],
             "lag_deg_at_100mm": config.sim.gel.torsion_lag_deg_at_100mm,
-            "targets": len(report.targets), "wall_s": time.perf_counter() - t0}
+            "targets": len(report.targets), "reentries": report.reentries, "seed": case.get("seed"),
+            "wall_s": time.perf_counter() - t0}
 
 
 def _job(args: tuple[dict, bool, dict, bool, float]) -> dict:
@@ -200,7 +201,9 @@ def summarise(name: str, results: list[dict]) -> str:
             f"{statistics.median(errs):6.3f}  p95 {float(np.percentile(errs, 95)):6.3f} mm  "
             f"(|z| max {max(zs):.3f})  turns {statistics.fmean([r['turns'] for r in done] or [0]):.2f} "
             f"(+{extra / max(ok, 1):.2f} by correction)  extra damage "
-            f"{statistics.fmean(pct) if pct else 0.0:5.2f} % ({statistics.fmean(mm) if mm else 0.0:.2f} mm)")
+            f"{statistics.fmean(pct) if pct else 0.0:5.2f} % ({statistics.fmean(mm) if mm else 0.0:.2f} mm)"
+            + "".join(f"  re-entered: seed(s) {', '.join(str(r.get('seed')) for r in again)}"
+                      for again in [[r for r in results if r.get("reentries")]] if again))
 
 
 def _seeds(text: str) -> range:

@@ -92,6 +92,7 @@ class ProcedureReport:
     min_clearance_mm: float | None = None
     obstacle_contacts: int | None = None
     camera: dict[str, Any] | None = None  # the measured camera: rms_px, rms_mm, poses (None: not measured)
+    reentries: int = 0  # insertions withdrawn to enter again (their damage is in tissue_damage_mm)
 
     @property
     def errors_mm(self) -> list[float | None]:
@@ -154,7 +155,8 @@ class ProcedureReport:
         lines.append(f"tissue damage {self.tissue_damage_mm:.2f} mm (planned {f(self.planned_damage_mm)}), "
                      f"turns {self.turns} (planned "
                      f"{self.planned_turns if self.planned_turns is not None else '-'}, "
-                     f"+{self.extra_turns} by mid-course corrections), re-plans {self.replans}")
+                     f"+{self.extra_turns} by mid-course corrections), re-plans {self.replans}"
+                     + (f", re-entries {self.reentries}" if self.reentries else ""))
         if self.camera is not None:
             lines.append(f"camera: measured from {self.camera['poses']} board poses, reprojection rms "
                          f"{self.camera['rms_px']:.3f} px, {self.camera['rms_mm']:.3f} mm on the phantom")

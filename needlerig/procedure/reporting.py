@@ -48,7 +48,7 @@ def build_report(ctx: Context, *, state: str, fault_reason: str | None,
         turns=turns, planned_turns=None if plan is None else plan.turns, extra_turns=k.extra_turns,
         phases=phases, state=state, fault_reason=fault_reason,
         entry_mm=None if plan is None else plan.entry_mm,
-        true_entry_mm=None if x is None else (float(x), 0.0), replans=ctx.replans,
+        true_entry_mm=None if x is None else (float(x), 0.0), replans=ctx.replans, reentries=k.reentries,
         camera=None if k.camera is None else {key: k.camera[key] for key in ("rms_px", "rms_mm", "poses")},
         **_true_contacts(ctx))
 

@@ -59,6 +59,7 @@ def _assert_complete(report: Any, records: list) -> None:
         assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
     withdrawn = _entries(records)
     assert withdrawn and withdrawn[-1] > 20.0  # the first insertion went in part way before the look
+    assert report.reentries == 1 and "re-entries 1" in report.table()
     # the damage counts the withdrawn insertion and every insertion since the last plan
     last_plan = max(r.seq for r in records if r.type == "plan" and not r["plan"]["executed_steps"]
                     and r["plan"]["earlier_damage_mm"] > 0)
