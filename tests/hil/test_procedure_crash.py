@@ -297,10 +297,7 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
             assert first["target_usteps"] == recovered.axes["insertion"].commanded_usteps
             assert all(r["target_usteps"] == recovered.axes["rotation"].commanded_usteps
                        for r in sent[: sent.index(first)])
-        report = restarted.run_all()
-        restarted.close()
-        bus.close()
-        after = path.read_bytes()
+        report, after = run_out(restarted, bus, path)
     finally:
         sim.stop()
     assert after.startswith(before)  # nothing lost: the old journal is a prefix of the new one
@@ -317,6 +314,15 @@ def test_crash_mid_insertion_then_restart_finishes_the_step(point: str, tmp_path
     assert {s["target"] for s in inserts if s["target"]} == set(range(1, n + 1))  # each finish ends there
     assert (sum(1 for r in records if r.type == "measurement" and r["kind"] == "target")
             == n + (point == "measuring"))
+
+
+def run_out(proc: Procedure, bus: Any, path: Path) -> tuple[Any, bytes]:
+    """The rest of the procedure after a restart, then the controller closed: (its report, the
+    journal's bytes then)."""
+    report = proc.run_all()
+    proc.close()
+    bus.close()
+    return report, path.read_bytes()
 
 
 def _restart(config: Any, sim: SimRig, path: Path, clock: Any = None) -> tuple[Procedure, Any, Any, Any]:

@@ -17,7 +17,7 @@ from needlerig.clock import FakeClock
 from needlerig.procedure.journal import REENTRY_NOTE, Journal, read_journal
 from needlerig.procedure.procedure import Procedure
 from needlerig.sim_firmware import SimRig
-from tests.hil.test_procedure_crash import _die, _restart
+from tests.hil.test_procedure_crash import _die, _restart, run_out
 from tests.hil.test_procedure_walk import CLOSED_TOLERANCE_MM, TARGET_SETS, sim_config
 from tests.support.crashing import Crash, CrashingClock, CrashingJournal
 
@@ -217,10 +217,7 @@ def test_a_crash_in_a_reentry_restarts_and_completes_it(point: str, tmp_path: Pa
         assert d.state == resume_in, d.reason
         if d.complete_move:
             restarted.complete_move()
-        report = restarted.run_all()
-        restarted.close()
-        bus.close()
-        after = path.read_bytes()
+        report, after = run_out(restarted, bus, path)
     finally:
         sim.stop()
     assert after.startswith(before)  # nothing lost: the old journal is a prefix of the new one
