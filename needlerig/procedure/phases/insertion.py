@@ -223,8 +223,9 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
                                                   k.remaining(besides=target))
         except PlanError:
             biased = None
-        if biased is not None and second_look_cut(biased, look) is not None:
-            finish, cut = biased, second_look_cut(biased, look)
+        biased_cut = None if biased is None else second_look_cut(biased, look)
+        if biased is not None and biased_cut is not None:
+            finish, cut = biased, biased_cut
     split = cut is not None
     if cut is None:  # the finish ends at the target
         last = max(i for i, st in enumerate(finish) if st.op == "insert")

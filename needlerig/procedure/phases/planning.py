@@ -54,16 +54,9 @@ def on_enter_planned(ctx: Context, firing: Firing) -> None:
     k, p = ctx.knowledge, ctx.knowledge.progress
     assert k.targets_mm and k.radius_mm
     pending, ctx.pending_plan = ctx.pending_plan, None
-    if k.reentry is not None and k.reentry.get("radius_mm"):
-        k.radius_mm = float(k.reentry["radius_mm"])  # the withdrawn insertion's track showed it
-    if pending is not None and pending[0] == plan_inputs(ctx) and not isinstance(pending[1], PlanError):
-        k.plan = plan = pending[1]  # made by the guard plan_possible for this very trigger
-    else:
-        k.plan = plan = ctx.correction.initial_plan(list(k.targets_mm), k.radius_mm,
-                                                    closed_loop=ctx.closed_loop)
-    p.queue = list(plan.steps)
-    p.resume = None
     if k.reentry is not None:  # a re-entry: the withdrawn insertion's damage counts
+        if k.reentry.get("radius_mm"):
+            k.radius_mm = float(k.reentry["radius_mm"])  # the withdrawn insertion's track showed it
         k.earlier_damage_mm += float(k.reentry["damage_mm"])
         k.reentries += 1
         ctx.say(f"re-entry: {k.reentry['reason']}; the targets planned again on the radius its track "
@@ -72,6 +65,13 @@ def on_enter_planned(ctx: Context, firing: Firing) -> None:
     else:
         k.earlier_damage_mm, k.reentries = 0.0, 0
     k.reentry = None
+    if pending is not None and pending[0] == plan_inputs(ctx) and not isinstance(pending[1], PlanError):
+        k.plan = plan = pending[1]  # made by the guard plan_possible for this very trigger
+    else:
+        k.plan = plan = ctx.correction.initial_plan(list(k.targets_mm), k.radius_mm,
+                                                    closed_loop=ctx.closed_loop)
+    p.queue = list(plan.steps)
+    p.resume = None
     p.executed, p.executed_start_bevel, k.reached = [], None, {}
     # a new plan inserts from outside the tissue: the body measured on an earlier plan (its port
     # x and angle) is not this insertion's, nor a prior for its first fit; its counts start anew
