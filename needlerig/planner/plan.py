@@ -7,7 +7,7 @@ angles in degrees counter-clockwise from +x. Bevel "left" curves counter-clockwi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from needlerig.errors import PlanError
@@ -122,6 +122,20 @@ class Plan:
                 arcs.append(Arc((start.x, start.y), math.degrees(start.heading_rad), length, bevel,
                                 center_of(start, self.radius_mm, bevel), self.radius_mm))
         return arcs
+
+    def renumbered(self, numbers: tuple[int, ...], targets_mm: tuple[tuple[float, float], ...]) -> "Plan":
+        """This plan, made for a subset of ``targets_mm`` (its target i is number ``numbers[i - 1]``
+        of them), with its order and steps in their numbers and ``targets_mm`` all of them (the
+        targets it does not visit are in no step)."""
+        if len(numbers) != len(self.targets_mm):
+            raise PlanError(f"{len(numbers)} target numbers for a plan of {len(self.targets_mm)} targets")
+        for n, t in zip(numbers, self.targets_mm):
+            if not 1 <= n <= len(targets_mm) or tuple(targets_mm[n - 1]) != tuple(t):
+                raise PlanError(f"target number {n} is not the plan's target {t}")
+        steps = tuple(s if s.target is None else Step(s.op, s.length_mm, numbers[s.target - 1], s.angle_deg)
+                      for s in self.steps)
+        return replace(self, targets_mm=tuple(targets_mm), order=tuple(numbers[i - 1] for i in self.order),
+                       steps=steps, extras=dict(self.extras))
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -199,7 +199,7 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     pose, bevel = tip_pose(ctx, est, track, m.tip_mm)
     aim = aim_at_bead(ctx, target)
     corr = ctx.settings.correction
-    reenter = corr.reenter and not k.reached and k.reentries < corr.max_reentries
+    reenter = may_reenter(ctx) and not entry_reached(ctx)
     try:
         finish, miss = ctx.correction.finish_and_miss(est, course, pose, bevel, target, aim,
                                                       k.remaining(besides=target))
@@ -262,24 +262,41 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
 HUB_TOLERANCE_DEG = 0.05
 
 
+def may_reenter(ctx: Context) -> bool:
+    """Whether a target out of reach from the track may be entered again (``correction.reenter``,
+    fewer than ``max_reentries`` re-entries so far)."""
+    corr = ctx.settings.correction
+    return corr.reenter and ctx.knowledge.reentries < corr.max_reentries
+
+
+def entry_reached(ctx: Context) -> bool:
+    """Whether this entry of the needle reached a target already (a re-entry's plan visits only
+    the targets the withdrawn insertion had not reached)."""
+    k = ctx.knowledge
+    assert k.plan is not None
+    return any(t in k.reached for t in k.plan.order)
+
+
 def decide_reentry(ctx: Context, est: BodyEstimate, why: PlanError) -> None:
-    """No target reached yet and the first one out of reach from the needle's track (``why``): its
+    """A target out of reach from the needle's track (``why``). Before this entry reached any: its
     whole body is one arc from where it entered, and the target lies inside that arc's circle,
     where no flip turns, or the best finish would miss it by more than ``reenter_miss_mm`` (the
-    needle entered off its plan: placed off the port or at another angle than set). Only another
-    entry reaches it: journaled (a restart plans again once the needle is out),
-    the needle withdrawn, the targets planned again for the operator to align once more
-    (``correction.reenter``; the withdrawn insertion's damage counts)."""
+    needle entered off its plan: placed off the port or at another angle than set). After a
+    target: no plan from the track and no finish from the tip reaches the rest. Only another
+    entry reaches them: journaled (a restart plans again once the needle is out), the needle
+    withdrawn, the targets not yet reached planned again for the operator to align once more
+    (``correction.reenter``; the withdrawn insertion's damage counts, its targets stay reached)."""
     k = ctx.knowledge
     assert k.plan is not None
     damage = float(sum(st.length_mm or 0.0 for st in k.progress.executed if st.op == "insert"))
     k.reentry = {"reason": str(why), "damage_mm": damage, "radius_mm": est.radius_mm}
     ctx.note(REENTRY_NOTE, reason=str(why), damage_mm=damage, entry_x_mm=est.entry_x_mm,
-             angle_deg=est.angle_deg, radius_mm=est.radius_mm)
-    ctx.say(f"  mid-course: {why}: the needle entered at port x {est.entry_x_mm:.2f} mm, angle "
+             angle_deg=est.angle_deg, radius_mm=est.radius_mm, reached=sorted(k.reached))
+    where = "re-plan" if entry_reached(ctx) else "mid-course"
+    ctx.say(f"  {where}: {why}: the needle entered at port x {est.entry_x_mm:.2f} mm, angle "
             f"{est.angle_deg:.2f} deg (planned {k.plan.entry_mm[0]:.2f} mm, "
-            f"{k.aim_angle_deg or k.plan.insertion_angle_deg:.2f} deg): withdrawing it to align again "
-            f"({damage:.2f} mm inserted)")
+            f"{k.aim_angle_deg or k.plan.insertion_angle_deg:.2f} deg): withdrawing it to enter again for "
+            + ", ".join(f"P{n}" for n in k.remaining()) + f" ({damage:.2f} mm inserted)")
 
 
 def rotation(ctx: Context, to_deg: float, step: Step | None, depth_mm: float) -> list[Segment]:
@@ -399,7 +416,14 @@ def on_enter_measuring(ctx: Context, firing: Firing) -> None:
             raise RigError(f"P{target} missed: the measured tip is {err:.2f} mm from it (tolerance "
                            f"{tolerance:g} mm): both axes stopped, the operator decides")
     if ctx.closed_loop:
-        replan_remaining(ctx, track, m.tip_mm)
+        try:
+            replan_remaining(ctx, track, m.tip_mm)
+        except PlanError as exc:
+            if target is None or k.body is None or not may_reenter(ctx):
+                raise
+            decide_reentry(ctx, k.body, exc)  # no way on reaches the rest: enter again for them
+            ctx.fire("reenter")
+            return
     ctx.fire("measured")
 
 

@@ -54,25 +54,36 @@ def on_enter_planned(ctx: Context, firing: Firing) -> None:
     k, p = ctx.knowledge, ctx.knowledge.progress
     assert k.targets_mm and k.radius_mm
     pending, ctx.pending_plan = ctx.pending_plan, None
+    reentering = k.reentry is not None
+    # a re-entry plans the targets not yet reached (all of them when none was), and keeps what
+    # the withdrawn insertion reached; any other plan starts the targets anew
+    rest = k.remaining() if reentering else {n: t for n, t in enumerate(k.targets_mm, 1)}
     if k.reentry is not None:  # a re-entry: the withdrawn insertion's damage counts
         if k.reentry.get("radius_mm"):
             k.radius_mm = float(k.reentry["radius_mm"])  # the withdrawn insertion's track showed it
         k.earlier_damage_mm += float(k.reentry["damage_mm"])
         k.reentries += 1
-        ctx.say(f"re-entry: {k.reentry['reason']}; the targets planned again on the radius its track "
+        ctx.say(f"re-entry: {k.reentry['reason']}; "
+                + ", ".join(f"P{n}" for n in rest) + " planned again on the radius its track "
                 f"showed, {k.radius_mm:.2f} mm, the needle to be aligned once more "
-                f"({k.earlier_damage_mm:.2f} mm inserted before)")
+                f"({k.earlier_damage_mm:.2f} mm inserted before"
+                + ("".join(f", P{n}" for n in sorted(k.reached)) + " reached" if k.reached else "") + ")")
     else:
         k.earlier_damage_mm, k.reentries = 0.0, 0
     k.reentry = None
-    if pending is not None and pending[0] == plan_inputs(ctx) and not isinstance(pending[1], PlanError):
+    if not reentering and pending is not None and pending[0] == plan_inputs(ctx) \
+            and not isinstance(pending[1], PlanError):
         k.plan = plan = pending[1]  # made by the guard plan_possible for this very trigger
     else:
-        k.plan = plan = ctx.correction.initial_plan(list(k.targets_mm), k.radius_mm,
-                                                    closed_loop=ctx.closed_loop)
+        numbers = tuple(rest)
+        plan = ctx.correction.initial_plan([rest[n] for n in numbers], k.radius_mm,
+                                           closed_loop=ctx.closed_loop)
+        k.plan = plan = plan if len(numbers) == len(k.targets_mm) else plan.renumbered(numbers, k.targets_mm)
     p.queue = list(plan.steps)
     p.resume = None
-    p.executed, p.executed_start_bevel, k.reached = [], None, {}
+    p.executed, p.executed_start_bevel = [], None
+    if not reentering:
+        k.reached = {}
     # a new plan inserts from outside the tissue: the body measured on an earlier plan (its port
     # x and angle) is not this insertion's, nor a prior for its first fit; its counts start anew
     k.body, k.extra_turns, ctx.replans = None, 0, 0
