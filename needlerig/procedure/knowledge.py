@@ -86,7 +86,9 @@ class Knowledge:
     (issue 21; None: not measured, no torsion compensation); ``reentry``: a re-entry decided and
     not yet planned (``reason``, ``damage_mm`` of the insertion withdrawn, ``radius_mm`` fitted to
     its track); ``earlier_damage_mm``: the damage of the insertions withdrawn for a re-entry in this
-    procedure, ``reentries`` how many."""
+    procedure, ``reentries`` how many; ``planned_damage_mm``: the damage of the last plan for all the
+    targets (a re-entry for the rest after a target plans only those: the report's planned damage
+    stays its predecessor's, for all of them)."""
 
     targets_mm: tuple[tuple[float, float], ...] | None = None
     obstacles: tuple[dict[str, Any], ...] = ()
@@ -105,6 +107,7 @@ class Knowledge:
     reentry: dict[str, Any] | None = None
     earlier_damage_mm: float = 0.0
     reentries: int = 0
+    planned_damage_mm: float | None = None
 
     def remaining(self, *, besides: int | None = None) -> dict[int, tuple[float, float]]:
         """The targets not yet reached (and not ``besides``), by number."""
@@ -135,6 +138,7 @@ class Knowledge:
         d["extra_turns"] = self.extra_turns
         d["earlier_damage_mm"] = self.earlier_damage_mm
         d["reentries"] = self.reentries
+        d["planned_damage_mm"] = self.planned_damage_mm
         return d
 
     def executed_plan(self) -> Plan:

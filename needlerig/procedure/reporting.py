@@ -44,7 +44,8 @@ def build_report(ctx: Context, *, state: str, fault_reason: str | None,
     x = None if ctx.placement is None else ctx.placement.get("entry_x_mm")
     return ProcedureReport(
         targets=tuple(rows), closed_loop=ctx.closed_loop, radius_estimate_mm=k.radius_mm,
-        tissue_damage_mm=damage, planned_damage_mm=None if plan is None else plan.tissue_damage_mm,
+        tissue_damage_mm=damage,
+        planned_damage_mm=None if plan is None else (k.planned_damage_mm or plan.tissue_damage_mm),
         turns=turns, planned_turns=None if plan is None else plan.turns, extra_turns=k.extra_turns,
         phases=phases, state=state, fault_reason=fault_reason,
         entry_mm=None if plan is None else plan.entry_mm,

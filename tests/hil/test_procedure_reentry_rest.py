@@ -113,6 +113,10 @@ def _assert_complete(report: Any, records: list) -> None:
     since = sum(r["step"]["length_mm"] for r in records if r.seq > note.seq and r.type == "note"
                 and r.get("text") == "executed" and r["step"]["op"] == "insert")
     assert report.tissue_damage_mm == pytest.approx(sum(_entries(records)) + since, abs=1e-6)
+    # planned: the last plan for both targets (the new one plans P1 alone)
+    full = [r["plan"] for r in records if r.type == "plan" and r.seq < note.seq][-1]
+    assert report.planned_damage_mm == pytest.approx(full["tissue_damage_mm"])
+    assert new["tissue_damage_mm"] < full["tissue_damage_mm"] == new["planned_damage_mm"]
 
 
 def test_no_way_on_after_a_target_enters_again_for_the_rest(tmp_path: Path) -> None:

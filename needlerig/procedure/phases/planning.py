@@ -79,6 +79,8 @@ def on_enter_planned(ctx: Context, firing: Firing) -> None:
         plan = ctx.correction.initial_plan([rest[n] for n in numbers], k.radius_mm,
                                            closed_loop=ctx.closed_loop)
         k.plan = plan = plan if len(numbers) == len(k.targets_mm) else plan.renumbered(numbers, k.targets_mm)
+    if len(plan.order) == len(k.targets_mm):
+        k.planned_damage_mm = plan.tissue_damage_mm
     p.queue = list(plan.steps)
     p.resume = None
     p.executed, p.executed_start_bevel = [], None

@@ -322,6 +322,8 @@ def rebuild(recovered: RecoveredState, records: Iterable[Record] | None, *, stat
     out.extra_turns = int(d.get("extra_turns", 0))
     out.earlier_damage_mm = float(d.get("earlier_damage_mm") or 0.0)
     out.reentries = int(d.get("reentries") or 0)
+    planned = d.get("planned_damage_mm")
+    out.planned_damage_mm = plan.tissue_damage_mm if planned is None else float(planned)
     out.reentry = None if recovered.reentry is None else dict(recovered.reentry)
     body = d.get("body")
     out.body = None if not body else BodyEstimate.from_dict(body)
