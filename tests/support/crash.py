@@ -240,16 +240,16 @@ def after(record_type: str, nth: int = 1, *, label: str | None = None, delay_s: 
                   fresh=fresh, phase=phase)
 
 
-#: (move kind, nth): every move of the procedure on the sweep's targets. Kinds (:func:`move_kind`):
+#: (move kind, nth): moves of the procedure on the sweep's targets. Kinds (:func:`move_kind`):
 #: calibrate-in/-out, rotate-bevel (the bevel set before the first part), insert-first-part (of the
-#: split first insertion, to its mid-course measurement), finish (the mid-course finish's insertions)
-#: and rotate-flip (its turn), retract, finish #3 (the insertion towards the second target: it goes
-#: on from the turning point, measured before it moves and finished), rotate (the turn at the tip
-#: after the second target), then finish #4/#5 and rotate-flip #2: the last target's insertion,
-#: measured before it moves (it goes on from the tip) and finished, withdraw. (insert-next, an
-#: insertion made in one go towards a later target, does not occur on these targets.)
-#: With the torsion compensation (issue 21) a rotation in the gel is a series of settling swings,
-#: each a commanded move of its kind: "rotate-flip #2" is then the first flip's second swing
+#: split first insertion, to its mid-course measurement), finish (any insertion of a mid-course
+#: finish, a second look's or an insertion measured before it moves), rotate-flip (a finish's
+#: turn), retract, rotate (a planned turn), withdraw. The realistic world's uninterrupted run (git
+#: d7c7d82) commands, in order: insert-first-part, finish #1, rotate-flip, finish #2 and #3, retract,
+#: finish #4, rotate-flip, finish #5, rotate, finish #6, rotate-flip, finish #7 and #8, withdraw
+#: (a finish stopped for its second look makes two commands). With the torsion compensation
+#: (issue 21) a rotation in the gel is a series of settling swings (17-18 here), each a commanded
+#: move of its kind: "rotate-flip #2" is then the first flip's second swing
 MOVES: tuple[tuple[str, int], ...] = (
     ("calibrate-in", 1), ("calibrate-out", 1), ("rotate-bevel", 1), ("insert-first-part", 1), ("finish", 1),
     ("rotate-flip", 1), ("finish", 2), ("retract", 1), ("finish", 3), ("rotate", 1),
