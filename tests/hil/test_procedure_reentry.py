@@ -28,14 +28,16 @@ pytestmark = pytest.mark.hil
 OFF_DEG = -3.0
 
 
-def _off_at_first_alignment(sim: SimRig, off_deg: float = OFF_DEG, alignments: int = 1) -> None:
-    """The hands ``off_deg`` off at the first ``alignments`` alignments of the plan."""
+def off_at_alignments(sim: SimRig, offs_deg: tuple[float, ...]) -> None:
+    """The hands ``offs_deg[i]`` off at the plan's alignment i (the emulator's place call i + 2:
+    the first is the calibration insertion's), on the plan's angle after the last."""
     calls: list[tuple[float, float]] = []
     place = sim.place
 
     def placed(x_mm: float, angle_deg: float) -> Any:
         calls.append((x_mm, angle_deg))
-        return place(x_mm, angle_deg + (off_deg if 2 <= len(calls) <= 1 + alignments else 0.0))
+        i = len(calls) - 2
+        return place(x_mm, angle_deg + (offs_deg[i] if 0 <= i < len(offs_deg) else 0.0))
 
     sim.place = placed  # type: ignore[method-assign]
 
@@ -68,25 +70,39 @@ def _assert_complete(report: Any, records: list) -> None:
     assert report.tissue_damage_mm == pytest.approx(withdrawn[-1] + since, abs=1e-6)
 
 
-def _run(tmp_path: Path, off_deg: float, alignments: int = 1,
-         **correction: Any) -> tuple[Any, list, list[str]]:
-    """The procedure with the hands ``off_deg`` off at the first ``alignments`` alignments:
-    (report, journal records, what it said)."""
+def reentry_config(**correction: Any) -> Any:
+    """The closed loop on the emulator, ``correction`` overriding its settings."""
     config = sim_config(closed_loop=True)
-    config = config.with_procedure(correction=replace(config.procedure.correction, **correction))
+    return config.with_procedure(correction=replace(config.procedure.correction, **correction))
+
+
+def run_off(tmp_path: Path, offs_deg: tuple[float, ...], prepare: Callable[[Procedure], None] | None = None,
+            **correction: Any) -> tuple[Any, list, list[str]]:
+    """The procedure with the hands ``offs_deg`` off at the plan's alignments (``off_at_alignments``),
+    ``prepare`` run on the controller before it starts: (report, journal records, what it said)."""
+    config = reentry_config(**correction)
+    tmp_path.mkdir(parents=True, exist_ok=True)
     path = tmp_path / "journal.jsonl"
     said: list[str] = []
     sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
     try:
-        _off_at_first_alignment(sim, off_deg, alignments)
+        off_at_alignments(sim, offs_deg)
         proc = Procedure(config.with_port(sim.url), clock=sim.clock, sim=sim, journal=Journal.open(path),
                          on_progress=said.append)
+        if prepare is not None:
+            prepare(proc)
         _to_aligned(proc)
         report = proc.run_all()
         proc.close()
     finally:
         sim.stop()
     return report, list(read_journal(path).records), said
+
+
+def _run(tmp_path: Path, off_deg: float, alignments: int = 1,
+         **correction: Any) -> tuple[Any, list, list[str]]:
+    """The hands ``off_deg`` off at the first ``alignments`` alignments (``run_off``)."""
+    return run_off(tmp_path, (off_deg,) * alignments, **correction)
 
 
 def test_a_needle_aligned_off_its_angle_is_withdrawn_and_enters_again(tmp_path: Path) -> None:
@@ -189,14 +205,17 @@ POINTS: dict[str, tuple[str, Callable[..., bool], str]] = {
 }
 
 
-@pytest.mark.parametrize("point", list(POINTS))
-def test_a_crash_in_a_reentry_restarts_and_completes_it(point: str, tmp_path: Path) -> None:
-    kind, when, resume_in = POINTS[point]
-    config = sim_config(closed_loop=True)
+def crash_and_restart(tmp_path: Path, config: Any, offs_deg: tuple[float, ...], kind: str,
+                      when: Callable[..., bool], resume_in: str,
+                      prepare: Callable[[Procedure], None] | None = None) -> tuple[Any, list]:
+    """The procedure killed at the point ``when`` picks (``kind`` "journal": right after that record;
+    "clock": while the journal so far is such), restarted as the daemon does it, and run to the end;
+    ``prepare`` run on both controllers (the same needle in the same gel). Checks that it resumed in
+    ``resume_in`` and lost nothing of the journal. Returns (report, journal records)."""
     path = tmp_path / "journal.jsonl"
     sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
     try:
-        _off_at_first_alignment(sim)
+        off_at_alignments(sim, offs_deg)
         armed = {"on": False}
         journal: Any = Journal.open(path)
         clock: Any = sim.clock
@@ -205,6 +224,8 @@ def test_a_crash_in_a_reentry_restarts_and_completes_it(point: str, tmp_path: Pa
         else:
             journal = CrashingJournal(journal, lambda r: armed["on"] and when(r))
         proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal)
+        if prepare is not None:
+            prepare(proc)
         _to_aligned(proc)
         armed["on"] = True
         with pytest.raises(Crash):
@@ -213,6 +234,8 @@ def test_a_crash_in_a_reentry_restarts_and_completes_it(point: str, tmp_path: Pa
         before = path.read_bytes()
         # the restart, as the daemon does it (build_service, then Restarted.complete_move)
         restarted, bus, d, _ = _restart(config, sim, path)
+        if prepare is not None:
+            prepare(restarted)
         assert d.positions_trusted and not d.position_lost, d.reason
         assert d.state == resume_in, d.reason
         if d.complete_move:
@@ -221,5 +244,11 @@ def test_a_crash_in_a_reentry_restarts_and_completes_it(point: str, tmp_path: Pa
     finally:
         sim.stop()
     assert after.startswith(before)  # nothing lost: the old journal is a prefix of the new one
-    records = list(read_journal(path).records)
+    return report, list(read_journal(path).records)
+
+
+@pytest.mark.parametrize("point", list(POINTS))
+def test_a_crash_in_a_reentry_restarts_and_completes_it(point: str, tmp_path: Path) -> None:
+    kind, when, resume_in = POINTS[point]
+    report, records = crash_and_restart(tmp_path, reentry_config(), (OFF_DEG,), kind, when, resume_in)
     _assert_complete(report, records)

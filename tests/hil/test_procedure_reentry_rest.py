@@ -13,21 +13,16 @@ is made by failing the re-plan and the tip's way on (``Correction.replan``, ``Co
 with the errors they raise there (harsh tuning seed 279 meets it in the accuracy benchmark's world)."""
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
 import pytest
 
-from needlerig.clock import FakeClock
 from needlerig.errors import PlanError
-from needlerig.procedure.journal import REENTRY_NOTE, Journal, read_journal
+from needlerig.procedure.journal import REENTRY_NOTE
 from needlerig.procedure.procedure import Procedure
-from needlerig.sim_firmware import SimRig
-from tests.hil.test_procedure_crash import _die, _restart, run_out
-from tests.hil.test_procedure_reentry import _entries, _to_aligned
-from tests.hil.test_procedure_walk import CLOSED_TOLERANCE_MM, sim_config
-from tests.support.crashing import Crash, CrashingClock, CrashingJournal
+from tests.hil.test_procedure_reentry import _entries, crash_and_restart, reentry_config, run_off
+from tests.hil.test_procedure_walk import CLOSED_TOLERANCE_MM
 
 pytestmark = pytest.mark.hil
 
@@ -51,43 +46,9 @@ def _no_way_on_from_the_tip(proc: Procedure) -> None:
     proc.correction.go_on = go_on  # type: ignore[method-assign]
 
 
-def _config(**correction: Any) -> Any:
-    config = sim_config(closed_loop=True)
-    return config.with_procedure(correction=replace(config.procedure.correction, **correction))
-
-
-def _off_at_alignments(sim: SimRig, offs_deg: tuple[float, ...]) -> None:
-    """The hands ``offs_deg[i]`` off at the plan's alignment i (the emulator's place call i + 2:
-    the first is the calibration insertion's)."""
-    calls: list[int] = []
-    place = sim.place
-
-    def placed(x_mm: float, angle_deg: float) -> Any:
-        calls.append(1)
-        i = len(calls) - 2
-        return place(x_mm, angle_deg + (offs_deg[i] if 0 <= i < len(offs_deg) else 0.0))
-
-    sim.place = placed  # type: ignore[method-assign]
-
-
 def _run(tmp_path: Path, *, offs_deg: tuple[float, ...] = (OFF_DEG,),
          **correction: Any) -> tuple[Any, list, list[str]]:
-    config = _config(**correction)
-    tmp_path.mkdir(parents=True, exist_ok=True)
-    path = tmp_path / "journal.jsonl"
-    said: list[str] = []
-    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
-    try:
-        _off_at_alignments(sim, offs_deg)
-        proc = Procedure(config.with_port(sim.url), clock=sim.clock, sim=sim, journal=Journal.open(path),
-                         on_progress=said.append)
-        _no_way_on_from_the_tip(proc)
-        _to_aligned(proc)
-        report = proc.run_all()
-        proc.close()
-    finally:
-        sim.stop()
-    return report, list(read_journal(path).records), said
+    return run_off(tmp_path, offs_deg, _no_way_on_from_the_tip, **correction)
 
 
 def _note(records: list) -> Any:
@@ -177,34 +138,6 @@ POINTS: dict[str, tuple[str, Callable[..., bool], str]] = {
 @pytest.mark.parametrize("point", list(POINTS))
 def test_a_crash_in_a_reentry_for_the_rest_restarts_and_completes_it(point: str, tmp_path: Path) -> None:
     kind, when, resume_in = POINTS[point]
-    config = _config()
-    path = tmp_path / "journal.jsonl"
-    sim = SimRig.start(config.sim, transport="pty", clock=FakeClock())
-    try:
-        _off_at_alignments(sim, (OFF_DEG,))
-        armed = {"on": False}
-        journal: Any = Journal.open(path)
-        clock: Any = sim.clock
-        if kind == "clock":
-            clock = CrashingClock(sim.clock, lambda: armed["on"] and when(list(read_journal(path).records)))
-        else:
-            journal = CrashingJournal(journal, lambda r: armed["on"] and when(r))
-        proc = Procedure(config.with_port(sim.url), clock=clock, sim=sim, journal=journal)
-        _no_way_on_from_the_tip(proc)
-        _to_aligned(proc)
-        armed["on"] = True
-        with pytest.raises(Crash):
-            proc.run_all()
-        _die(proc, proc._bus, sim)
-        before = path.read_bytes()
-        restarted, bus, d, _ = _restart(config, sim, path)
-        _no_way_on_from_the_tip(restarted)  # the same needle in the same gel
-        assert d.state == resume_in, d.reason
-        assert d.positions_trusted and not d.position_lost, d.reason
-        if d.complete_move:
-            restarted.complete_move()
-        report, after = run_out(restarted, bus, path)
-    finally:
-        sim.stop()
-    assert after.startswith(before)  # nothing lost: the old journal is a prefix of the new one
-    _assert_complete(report, list(read_journal(path).records))
+    report, records = crash_and_restart(tmp_path, reentry_config(), (OFF_DEG,), kind, when, resume_in,
+                                        prepare=_no_way_on_from_the_tip)
+    _assert_complete(report, records)
