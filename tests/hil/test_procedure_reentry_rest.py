@@ -94,6 +94,41 @@ def test_no_way_on_after_a_target_enters_again_for_the_rest(tmp_path: Path) -> N
                for line in said), said
 
 
+def _p1_finish_fails_once(proc: Procedure) -> None:
+    """P1's first mid-course finish (after P2, going on from the tip) finds none within the
+    tolerance (as Correction.finish_and_miss says it); the later ones are the controller's own. The
+    first finish for P1 is the way on's (Correction.go_on, at P2), the second the mid-course's."""
+    finish_and_miss = proc.correction.finish_and_miss
+    calls: list[int] = []
+
+    def once(body: Any, course: Any, pose: Any, bevel: Any, target: int, *args: Any) -> Any:
+        calls.extend([target] if target == 1 else [])
+        if target == 1 and len(calls) == 2:
+            raise PlanError("P1 cannot be reached from the measured needle state (the best finish misses "
+                            "it by 1.69 mm)")
+        return finish_and_miss(body, course, pose, bevel, target, *args)
+
+    proc.correction.finish_and_miss = once  # type: ignore[method-assign]
+
+
+def test_a_mid_course_finish_after_a_target_that_reaches_nothing_enters_again_for_the_rest(
+        tmp_path: Path) -> None:
+    """After P2 the controller goes on from the tip to P1; P1's mid-course finish then reaches it
+    within no tolerance (the realistic world without torsion compensation, held-out seed 5026, faults
+    so): entered again for P1, as after a target with no way on."""
+    report, records, said = run_off(tmp_path, (OFF_DEG,), _p1_finish_fails_once)
+    assert report.state == "done" and report.complete and report.reentries == 1, report.table()
+    note = _note(records)
+    assert note["reached"] == [2] and "misses it by 1.69 mm" in note["reason"]
+    assert any("mid-course" in line and "withdrawing it to enter again for P1" in line for line in said), said
+    # no P1 measurement before the re-entry: the look was part way, the target not reached there
+    hits = [(r["target"], r.seq > note.seq) for r in records
+            if r.type == "measurement" and r["kind"] == "target"]
+    assert hits == [(2, False), (1, True)], hits
+    for t in report.targets:
+        assert t.error_mm is not None and t.error_mm <= CLOSED_TOLERANCE_MM, report.table()
+
+
 def test_without_reentry_it_faults_as_before(tmp_path: Path) -> None:
     report, records, _ = _run(tmp_path, reenter=False)
     assert report.state == "fault" and "no finish from the tip either" in (report.fault_reason or "")

@@ -188,7 +188,8 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     finish stops ``second_look_mm`` before the target for a ``second`` look (one more measurement
     and finish from there) when it is long enough (:func:`second_look_cut`). Before any target is
     reached, a first target that no finish reaches, or only with a miss beyond ``reenter_miss_mm``,
-    is entered again (:func:`decide_reentry`)."""
+    is entered again (:func:`decide_reentry`); after one, a target that no finish reaches (within
+    the tolerance) is entered again with the rest."""
     k = ctx.knowledge
     assert k.targets_mm is not None
     m, track = ctx.measure("midcourse", target)
@@ -199,15 +200,14 @@ def midcourse(ctx: Context, target: int, second: bool = False) -> None:
     pose, bevel = tip_pose(ctx, est, track, m.tip_mm)
     aim = aim_at_bead(ctx, target)
     corr = ctx.settings.correction
-    reenter = may_reenter(ctx) and not entry_reached(ctx)
     try:
         finish, miss = ctx.correction.finish_and_miss(est, course, pose, bevel, target, aim,
                                                       k.remaining(besides=target))
-        if reenter and miss > corr.reenter_miss_mm:
+        if may_reenter(ctx) and not entry_reached(ctx) and miss > corr.reenter_miss_mm:
             raise PlanError(f"P{target}: the best finish from the needle's track misses it by {miss:.2f} mm "
                             f"(more than reenter_miss_mm {corr.reenter_miss_mm:g})")
     except PlanError as exc:
-        if not reenter:
+        if not may_reenter(ctx):
             raise
         decide_reentry(ctx, est, exc)
         return  # the insertion ends here; measuring withdraws the needle (trigger reenter)
@@ -277,7 +277,7 @@ def entry_reached(ctx: Context) -> bool:
     return any(t in k.reached for t in k.plan.order)
 
 
-def decide_reentry(ctx: Context, est: BodyEstimate, why: PlanError) -> None:
+def decide_reentry(ctx: Context, est: BodyEstimate, why: PlanError, at: str = "mid-course") -> None:
     """A target out of reach from the needle's track (``why``). Before this entry reached any: its
     whole body is one arc from where it entered, and the target lies inside that arc's circle,
     where no flip turns, or the best finish would miss it by more than ``reenter_miss_mm`` (the
@@ -285,15 +285,15 @@ def decide_reentry(ctx: Context, est: BodyEstimate, why: PlanError) -> None:
     target: no plan from the track and no finish from the tip reaches the rest. Only another
     entry reaches them: journaled (a restart plans again once the needle is out), the needle
     withdrawn, the targets not yet reached planned again for the operator to align once more
-    (``correction.reenter``; the withdrawn insertion's damage counts, its targets stay reached)."""
+    (``correction.reenter``; the withdrawn insertion's damage counts, its targets stay reached).
+    ``at``: where it was decided (what the operator is told)."""
     k = ctx.knowledge
     assert k.plan is not None
     damage = float(sum(st.length_mm or 0.0 for st in k.progress.executed if st.op == "insert"))
     k.reentry = {"reason": str(why), "damage_mm": damage, "radius_mm": est.radius_mm}
     ctx.note(REENTRY_NOTE, reason=str(why), damage_mm=damage, entry_x_mm=est.entry_x_mm,
              angle_deg=est.angle_deg, radius_mm=est.radius_mm, reached=sorted(k.reached))
-    where = "re-plan" if entry_reached(ctx) else "mid-course"
-    ctx.say(f"  {where}: {why}: the needle entered at port x {est.entry_x_mm:.2f} mm, angle "
+    ctx.say(f"  {at}: {why}: the needle entered at port x {est.entry_x_mm:.2f} mm, angle "
             f"{est.angle_deg:.2f} deg (planned {k.plan.entry_mm[0]:.2f} mm, "
             f"{k.aim_angle_deg or k.plan.insertion_angle_deg:.2f} deg): withdrawing it to enter again for "
             + ", ".join(f"P{n}" for n in k.remaining()) + f" ({damage:.2f} mm inserted)")
@@ -421,7 +421,7 @@ def on_enter_measuring(ctx: Context, firing: Firing) -> None:
         except PlanError as exc:
             if target is None or k.body is None or not may_reenter(ctx):
                 raise
-            decide_reentry(ctx, k.body, exc)  # no way on reaches the rest: enter again for them
+            decide_reentry(ctx, k.body, exc, "re-plan")  # no way on reaches the rest: enter again for them
             ctx.fire("reenter")
             return
     ctx.fire("measured")
