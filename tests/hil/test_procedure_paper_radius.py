@@ -44,13 +44,30 @@ def test_closed_loop_paper_radius_completes_within_half_a_millimetre():
     assert turning and min(y for _x, y in turning) >= min_turn + correction.PLAN_TURN_MARGIN_MM - 1e-6
 
 
-def test_without_margin_the_plan_turns_at_the_limit_and_the_re_plan_faults(monkeypatch):
-    """The cause, kept visible: with no margin the optimal plan turns exactly at min_turn_depth_mm."""
+@pytest.mark.parametrize("reenter", [False, True])
+def test_without_margin_the_plan_turns_at_the_limit_and_the_re_plan_fails(monkeypatch, reenter):
+    """The cause, kept visible: with no margin the optimal plan turns exactly at min_turn_depth_mm,
+    and after the first target no re-plan from the real track reaches the rest. Without re-entry it
+    faults; with it (the default) the needle is withdrawn and enters again for the rest, at the cost
+    of the withdrawn insertion, which the margin saves."""
     monkeypatch.setattr(correction, "PLAN_TURN_MARGIN_MM", 0.0)
+    plans = []
+    initial_plan = correction.Correction.initial_plan
+
+    def recorded(self, *args, **kwargs):
+        plans.append(initial_plan(self, *args, **kwargs))
+        return plans[-1]
+
+    monkeypatch.setattr(correction.Correction, "initial_plan", recorded)
     config = paper_config()
-    report, proc, _ = run_on_emulator(config, targets_mm=TARGETS_MM, transport="inprocess")
-    assert min(y for _x, y in proc.plan.turning_points_mm) < config.procedure.min_turn_depth_mm + 0.5
-    assert not report.complete and "re-plan" in (report.fault_reason or "")
+    config = config.with_procedure(correction=replace(config.procedure.correction, reenter=reenter))
+    report, _proc, _ = run_on_emulator(config, targets_mm=TARGETS_MM, transport="inprocess")
+    assert min(y for _x, y in plans[0].turning_points_mm) < config.procedure.min_turn_depth_mm + 0.5
+    if not reenter:
+        assert not report.complete and "re-plan" in (report.fault_reason or "")
+    else:
+        assert report.complete and report.reentries == 1, report.table()
+        assert len(plans) == 2 and len(plans[1].order) < len(TARGETS_MM)  # the rest only
 
 
 def test_open_loop_plan_is_the_unconstrained_optimum():
