@@ -32,6 +32,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from needlerig.planner import kernels
 from needlerig.planner.obstacles import arc_clearance, arc_min_y
 from needlerig.planner.turns import turn, turn_reach
 
@@ -406,6 +407,8 @@ def select(lane: np.ndarray, cols: list[np.ndarray] | np.ndarray, mode: str,
     m = np.asarray(cols)
     if mode == STRICT:
         return np.all(m >= 0, axis=0)
+    if kernels.ENABLED:
+        return kernels.select_soft(lane, m, exist)
     # conditions met everywhere here (no limit: inf) cannot exclude a lane
     ok = m >= 0
     met = ok.reshape(ok.shape[0], -1).all(axis=1)

@@ -12,16 +12,21 @@ import math
 
 import numpy as np
 
+from needlerig.planner import kernels
 from needlerig.planner.chains import STRICT, BodyArc, Chain, Limits
 from needlerig.planner.lanes import select_where
 from needlerig.planner.obstacles import arc_point_distance
 from needlerig.planner.turns import turn, turn_reach
 
 
-def _lower_bound(adj: np.ndarray, damage: np.ndarray, margin_mm: float, slack_mm: float) -> np.ndarray:
-    """``domains.lower_bound`` along the last axis, the lanes' adjacency ``adj`` shared."""
+def _lower_bound(adj: np.ndarray, damage: np.ndarray, margin_mm: float, slack_mm: float,
+                 lane: np.ndarray | None = None) -> np.ndarray:
+    """``domains.lower_bound`` along the last axis, the lanes' adjacency ``adj`` shared (``lane``: the
+    lanes, for the kernel)."""
     if damage.shape[-1] < 2:
         return damage - margin_mm
+    if lane is not None and kernels.ENABLED:
+        return kernels.lower_bound_of(lane, damage, margin_mm, slack_mm)
     step = np.where(adj, np.abs(damage[..., 1:] - damage[..., :-1]), np.nan)
     pad = np.full(damage.shape[:-1] + (1,), np.nan)
     both = np.fmax(np.concatenate([pad, step], axis=-1), np.concatenate([step, pad], axis=-1))
@@ -90,7 +95,7 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
     # the damage bound first: the lane selection is computed only where it leaves something
     need = np.ones(full, bool)
     if math.isfinite(best_mm):
-        need &= _lower_bound(adj, damage, margin_mm, slack_mm) <= best_mm
+        need &= _lower_bound(adj, damage, margin_mm, slack_mm, lane) <= best_mm
     if allowed is not None:
         need &= allowed[None, :, None, :]
     keep = select_where(lane, cols, mode, exist, need)

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from needlerig.planner import kernels
 from needlerig.planner.chains import ALL, TWO_PI, BodyArc, Limits, follow, peaks, steps
 from needlerig.planner.lanes import batched_track, nominal_track
 from needlerig.planner.turns import turn, turn_reach
@@ -205,6 +206,8 @@ def lower_bound(lane: np.ndarray, damage: np.ndarray, margin_mm: float) -> np.nd
     n = lane.size
     if n < 2:
         return damage - margin_mm
+    if kernels.ENABLED:
+        return kernels.lower_bound_of(lane, damage, margin_mm, BOUND_SLACK_MM)
     adj = lane[1:] == lane[:-1] + 1
     with np.errstate(invalid="ignore"):
         step = np.where(adj, np.abs(damage[1:] - damage[:-1]), np.nan)
@@ -403,7 +406,7 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     adj = idx[1:] == idx[:-1] + 1
     # only the grid steps where every condition may hold somewhere matter (chains.steps)
     exist = np.min(margins[fun.exist_rows(track)], axis=0)
-    adj = adj & steps(idx, margins, exist)
+    adj = adj & (kernels.steps_soft(idx, margins, exist) if kernels.ENABLED else steps(idx, margins, exist))
     pts = _Points(fun)
     parts = [_sign_brackets(margins, xs, adj)]
     peaks = _peak_brackets(pts, margins, xs, adj)

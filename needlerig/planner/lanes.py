@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from needlerig.planner import kernels
 from needlerig.planner.chains import CLEAR_EPS_MM, SOFT, BodyArc, Limits, select
 from needlerig.planner.obstacles import arc_clearance
 
@@ -44,6 +45,8 @@ def select_where(lane: np.ndarray, cols: np.ndarray, mode: str, exist: np.ndarra
     kept where every condition holds or in a grid step where all may: each alone then may), so the
     answer is the same, and the selection on all conditions runs on what is left."""
     m = np.asarray(cols)
+    if mode == SOFT and kernels.ENABLED and m.ndim > 1 and m.shape[0] > 0:
+        return kernels.select_soft(lane, m, exist, need)
     if m.size >= FLAT_MIN and m.ndim > 2 and m.shape[0] > 1:
         return _select_flat(lane, m, mode, exist, need)
     if mode == SOFT and m.size >= CASCADE_MIN and m.shape[0] > 1:
