@@ -71,27 +71,40 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
         before_all[1:] = np.cumsum(r * sweeps[:-1], axis=0)
     before = before_all[js].reshape(n_j, 1, 1, n_l)
     sign_j = -new_sign
-    geo = turn_reach(cx, cy, px, py, r)
-    near_m, far_m = geo[0], geo[1]
-    tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, cs, px, py, r, new_sign)
-    ox, oy, pos, on_track = tn.ox, tn.oy, tn.pos, tn.on_track
-    phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
     full = (n_j, n_t, 2, n_l)
-    exist = np.minimum(near_m, far_m)
-    rows = [near_m, far_m, on_track, in_tissue]
     # a condition without a limit (inf) is met everywhere: with the margins folded it changes nothing
     # (the geometry is finite), so it is left out (``select`` would drop it)
+    use = [0, 1, 2, 3]
     if not fold_margins or math.isfinite(limits.max_depth_mm):
-        rows.append(limits.max_depth_mm - (before + r * pos + r * sweep_new))
+        use.append(4)
     if not fold_margins or math.isfinite(limits.min_turn_y_mm):
-        rows.append(tn.ty - limits.min_turn_y_mm)
-    cols = np.empty((len(rows),) + full)
-    for i, c in enumerate(rows):
-        cols[i] = c
+        use.append(5)
+    if kernels.ENABLED:
+        all_cols, geo5, damage = kernels.kernel("turn_grid")(
+            cx.reshape(n_j, n_l), cy.reshape(n_j, n_l), phi0.reshape(n_j, n_l), sweep_j.reshape(n_j, n_l),
+            before.reshape(n_j, n_l), np.asarray(chain.damage, float), float(sign_j),
+            np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), r, float(new_sign),
+            float(limits.max_depth_mm),
+            float(limits.min_turn_y_mm))
+        ox, oy, pos, phi0_new, sweep_new = geo5
+        near_m, far_m = all_cols[0], all_cols[1]
+        cols = all_cols if len(use) == 6 else all_cols[use]
+    else:
+        geo = turn_reach(cx, cy, px, py, r)
+        near_m, far_m = geo[0], geo[1]
+        tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, cs, px, py, r, new_sign)
+        ox, oy, pos, on_track = tn.ox, tn.oy, tn.pos, tn.on_track
+        phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
+        rows = [near_m, far_m, on_track, in_tissue,
+                limits.max_depth_mm - (before + r * pos + r * sweep_new), tn.ty - limits.min_turn_y_mm]
+        cols = np.empty((len(use),) + full)
+        for i, k in enumerate(use):
+            cols[i] = rows[k]
+        damage = chain.damage + r * sweep_new
+    exist = np.minimum(near_m, far_m)
     if mode == STRICT:
         reach = (cols[0] >= 0) & (cols[1] >= 0)
         cols[:2] = np.where(reach, cols[:2], -1.0)
-    damage = chain.damage + r * sweep_new
     # the damage bound first: the lane selection is computed only where it leaves something
     need = np.ones(full, bool)
     if math.isfinite(best_mm):
@@ -106,7 +119,7 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
         return []
     flat = [c.reshape(k_all, n_l) for c in (pos, ox, oy, phi0_new, sweep_new, damage)]
     pos, ox, oy, phi0_new, sweep_new, damage = flat
-    cols = cols.reshape(len(rows), k_all, n_l)
+    cols = cols.reshape(len(use), k_all, n_l)
     if fold_margins:
         least = np.min(cols, axis=0)
         if chain.margins:
@@ -147,6 +160,10 @@ def to_go(chain: Chain, target_indices: list[int], targets: np.ndarray, radius_m
     if not target_indices:
         return np.zeros(chain.x.shape)
     arcs = chain.arcs
+    if kernels.ENABLED:
+        pts = targets[np.asarray(target_indices)]
+        every = np.ones((len(pts), chain.x.size), bool)
+        return kernels.to_go_of(pts[:, 0], pts[:, 1], every, arcs, radius_mm)
     cx = np.array([a.cx for a in arcs])
     cy = np.array([a.cy for a in arcs])
     phi0 = np.array([a.phi0 for a in arcs])

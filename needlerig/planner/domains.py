@@ -77,6 +77,7 @@ class BranchFunction:
         self.radius_mm = radius_mm
         self.limits = limits
         self.calls = 0
+        self._arrays: tuple[np.ndarray, ...] | None = None  # the branch as arrays (``_direct_kernel``)
 
     def evaluate(self, x: np.ndarray | float, check_track: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(damage, margins) at every x: margins has one row per condition (>= 0: met)."""
@@ -110,6 +111,8 @@ class BranchFunction:
         of every arc in one pass when ``clearance``: with ``need_row`` (per point, the one row wanted
         there) an arc's clearance row only at the points that want it (NaN elsewhere); with
         ``sign_only`` the clearance rows only as far as their signs (``lanes.nominal_track``)."""
+        if kernels.ENABLED:
+            return self._direct_kernel(x, clearance, need_row, sign_only)
         r = self.radius_mm
         lim = self.limits
         visited, choices = self.branch.visited, self.branch.choices
@@ -159,6 +162,37 @@ class BranchFunction:
             newest.append(new)
             damage = damage + r * sweep_new
             bevel = new_sign
+        return self._with_clearance(damage, groups, newest, x, clearance, need_row, sign_only)
+
+    def _direct_kernel(self, x: np.ndarray, clearance: bool, need_row: np.ndarray | None,
+                       sign_only: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``_direct`` by ``kernels.direct_eval`` (the clearance rows as there)."""
+        r, lim, b = self.radius_mm, self.limits, self.branch
+        if self._arrays is None:
+            self._arrays = (np.ascontiguousarray(self.targets[:, 0], dtype=float),
+                            np.ascontiguousarray(self.targets[:, 1], dtype=float),
+                            np.array(b.visited, dtype=np.int64),
+                            np.array([j for j, _c in b.choices], np.int64),
+                            np.array([float(c) for _j, c in b.choices]))
+        tx, ty, visited, cj, cc = self._arrays
+        damage, margins, arcs = kernels.kernel("direct_eval")(
+            np.ascontiguousarray(x, dtype=float), tx, ty, visited, cj, cc, int(b.first_bevel), float(r),
+            float(lim.angle_min_rad), float(lim.angle_max_rad), float(lim.max_depth_mm),
+            float(lim.min_turn_y_mm))
+        if not clearance:
+            return damage, margins
+        groups = [list(margins[:5])] + [list(margins[5 + 6 * q:11 + 6 * q]) for q in range(len(visited) - 1)]
+        newest, sign = [], b.first_bevel
+        for q in range(len(visited)):
+            newest.append(BodyArc(arcs[q, 0], arcs[q, 1], arcs[q, 2], arcs[q, 3], sign))
+            sign = -sign
+        return self._with_clearance(damage, groups, newest, x, clearance, need_row, sign_only)
+
+    def _with_clearance(self, damage: np.ndarray, groups: list[list[np.ndarray]], newest: list[BodyArc],
+                        x: np.ndarray, clearance: bool, need_row: np.ndarray | None,
+                        sign_only: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``_direct``'s (damage, margins) with the clearance row of each arc after its conditions."""
+        r, lim = self.radius_mm, self.limits
         if clearance and need_row is None:
             for g, nominal in zip(groups, nominal_track(newest, r, lim, sign_only)):
                 g.append(nominal)

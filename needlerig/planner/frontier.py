@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from needlerig.planner import kernels
 from needlerig.planner.chains import (
     SOFT,
     BodyArc,
@@ -96,6 +97,8 @@ def _to_go(chain: Chain, seen: np.ndarray, targets: np.ndarray, radius_mm: float
     if not np.any(left):
         return np.zeros(chain.x.shape)
     arcs = chain.arcs
+    if kernels.ENABLED:
+        return kernels.to_go_of(targets[:, 0], targets[:, 1], left, arcs, radius_mm)
     cx = np.array([a.cx for a in arcs])
     cy = np.array([a.cy for a in arcs])
     phi0 = np.array([a.phi0 for a in arcs])
@@ -176,11 +179,15 @@ def _extend(chain: Chain, allowed: np.ndarray, targets: np.ndarray, radius_mm: f
     before = before_all[jsa][ej, el]
     px, py = targets[et, 0], targets[et, 1]
     sign_j = -new_sign
-    geo = turn_reach(cx, cy, px, py, r)
-    near_m, far_m = geo[0], geo[1]
-    tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, ec, px, py, r, new_sign)
-    ox, oy, ty, pos, on_track = tn.ox, tn.oy, tn.ty, tn.pos, tn.on_track
-    phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
+    if kernels.ENABLED:
+        near_m, far_m, ox, oy, ty, pos, on_track, phi0_new, sweep_new, in_tissue = kernels.turn_of(
+            cx, cy, phi0, sweep_j, sign_j, ec, px, py, r, new_sign)
+    else:
+        geo = turn_reach(cx, cy, px, py, r)
+        near_m, far_m = geo[0], geo[1]
+        tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, ec, px, py, r, new_sign)
+        ox, oy, ty, pos, on_track = tn.ox, tn.oy, tn.ty, tn.pos, tn.on_track
+        phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
     depth = before + r * pos + r * sweep_new
     conds = [near_m, far_m, on_track, in_tissue]
     # a condition without a limit (inf) is met everywhere: folded, it changes nothing (``children``)

@@ -40,6 +40,7 @@ CELL_SLACK = 0.25
 PEAK_SLACK = 0.25
 EDGE_FACTOR = 4.0
 BOUND_SLACK_MM = 0.1
+ANGLE_EPS = 1e-12  # ``obstacles.ANGLE_EPS``
 
 _compiled: dict[str, Callable[..., Any]] = {}
 _PLAIN: dict[str, Callable[..., Any]] = {}
@@ -135,7 +136,6 @@ def _step_ok(m, lane, exist, has_exist, b, i):
         edge = ea != eb
     lo_max = -math.inf
     hi_min = math.inf
-    nan = False
     for r in range(m.shape[0]):
         a = m[r, b, i]
         bb = m[r, b, i + 1]
@@ -167,15 +167,14 @@ def _step_ok(m, lane, exist, has_exist, b, i):
             else:
                 hi = 0.0
         if lo != lo or hi != hi:
-            nan = True
-        else:
-            if lo > lo_max:
-                lo_max = lo
-            if hi < hi_min:
-                hi_min = hi
-    if nan:
-        return False
-    return lo_max <= hi_min + CELL_SLACK
+            return False  # np.max / np.min propagate NaN: the comparison fails
+        if lo > lo_max:
+            lo_max = lo
+        if hi < hi_min:
+            hi_min = hi
+        if not (lo_max <= hi_min + CELL_SLACK):
+            return False  # fails whatever the other rows hold
+    return True
 
 
 @_plain
@@ -191,23 +190,28 @@ def _div(a, b):
 @_plain
 def soft_select(lane, m, exist, has_exist, need):
     """``chains.select(lane, m, SOFT, exist) & need`` for m of shape (rows, branches, lanes), exist and
-    need (branches, lanes); lanes where ``need`` is False are not computed."""
+    need (branches, lanes); only the lanes where ``need`` holds are computed, each grid step once."""
     n_r, n_b, n = m.shape
     out = np.zeros((n_b, n), np.bool_)
+    ok = np.zeros(n, np.bool_)
     for b in range(n_b):
         for i in range(n):
-            if not need[b, i]:
-                continue
-            ok = True
-            for r in range(n_r):
-                if not (m[r, b, i] >= 0):
-                    ok = False
-                    break
-            if not ok and i >= 1 and _step_ok(m, lane, exist, has_exist, b, i - 1):
-                ok = True
-            if not ok and i + 1 < n and _step_ok(m, lane, exist, has_exist, b, i):
-                ok = True
-            out[b, i] = ok
+            good = True
+            if need[b, i]:
+                for r in range(n_r):
+                    if not (m[r, b, i] >= 0):
+                        good = False
+                        break
+            ok[i] = good
+        step_before = False  # the step between lanes i - 1 and i
+        for i in range(n):
+            want_here = need[b, i] and not ok[i]
+            step_after = False
+            if i + 1 < n and (want_here or (need[b, i + 1] and not ok[i + 1])):
+                step_after = _step_ok(m, lane, exist, has_exist, b, i)
+            if need[b, i]:
+                out[b, i] = ok[i] or step_before or step_after
+            step_before = step_after
     return out
 
 
@@ -247,7 +251,220 @@ def lower_bound_rows(lane, damage, margin_mm, slack_mm):
     return out
 
 
-_ORDER = ["_div", "_near_at", "_step_ok", "soft_select", "soft_steps", "lower_bound_rows"]
+# ---------------------------------------------------------------------------------------------------
+# geometry (``turns.turn_reach`` + ``turns.turn``, ``obstacles.arc_point_distance``, ``children.to_go``,
+# ``domains.BranchFunction._direct``); np.minimum / np.maximum propagate NaN, so do these
+
+
+@_plain
+def _nmin(a, b):
+    if a != a or b != b:
+        return math.nan
+    return a if a < b else b
+
+
+@_plain
+def _nmax(a, b):
+    if a != a or b != b:
+        return math.nan
+    return a if a > b else b
+
+
+@_plain
+def _mod2pi(a):
+    """np.mod(a, 2 pi): Python's float % (numba's too) is numpy's (C fmod, then + 2 pi if negative)."""
+    return a % (2.0 * math.pi)
+
+
+@_plain
+def _turn1(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign):
+    """``turns.turn_reach`` and ``turns.turn`` at one point: (near, far, ox, oy, ty, pos, on_track,
+    phi0_new, sweep_new, in_tissue)."""
+    two_pi = 2.0 * math.pi
+    vx, vy = px - cx, py - cy
+    d = math.hypot(vx, vy)
+    d_safe = d if d > 0 else 2.0 * r
+    a = (d_safe * d_safe + 3.0 * r * r) / (2.0 * d_safe)
+    h = math.sqrt(_nmax(4.0 * r * r - a * a, 0.0))
+    ux, uy = vx / d_safe, vy / d_safe
+    ox = (cx + a * ux) - c * (h * uy)
+    oy = (cy + a * uy) + c * (h * ux)
+    phi_t = math.atan2(oy - cy, ox - cx)
+    pos = _mod2pi(sign * (phi_t - phi0))
+    if pos > 0.5 * (sweep + two_pi):
+        pos = pos - two_pi
+    on_track = _nmin(pos + 1e-12, sweep + 1e-12 - pos)
+    pos = _nmin(_nmax(pos, 0.0), sweep)
+    phi0_new = phi_t + math.pi
+    sweep_new = _mod2pi(new_sign * (math.atan2(py - oy, px - ox) - phi0_new))
+    if sweep_new > two_pi - 1e-12:
+        sweep_new = 0.0
+    to_bottom = _mod2pi(new_sign * (-0.5 * math.pi - phi0_new))
+    in_tissue = _nmax(oy - r, to_bottom - sweep_new)
+    return d - r, 3.0 * r - d, ox, oy, 0.5 * (cy + oy), pos, on_track, phi0_new, sweep_new, in_tissue
+
+
+@_plain
+def turn_grid(cx, cy, phi0, sweep, before, damage, sign, px, py, r, new_sign, max_depth_mm, min_turn_y_mm):
+    """``children.next_arcs_all``'s geometry: turning arcs j (rows of cx, cy, phi0, sweep, before: the
+    body length before them; (J, lanes)), targets (px, py) and centres +1 / -1, as (J, T, 2, lanes):
+    margins (6, ...: near, far, on_track, in_tissue, depth, turn depth), the new arcs (5, ...: ox, oy,
+    pos, phi0_new, sweep_new) and the damage (``damage``: the chain's, per lane)."""
+    n_j, n = cx.shape
+    n_t = px.shape[0]
+    cols = np.empty((6, n_j, n_t, 2, n))
+    geo = np.empty((5, n_j, n_t, 2, n))
+    dmg = np.empty((n_j, n_t, 2, n))
+    for j in range(n_j):
+        for t in range(n_t):
+            for ci in range(2):
+                c = 1.0 if ci == 0 else -1.0
+                for i in range(n):
+                    near, far, ox, oy, ty, pos, on_track, phi0_new, sweep_new, in_tissue = _turn1(
+                        cx[j, i], cy[j, i], phi0[j, i], sweep[j, i], sign, c, px[t], py[t], r, new_sign)
+                    cols[0, j, t, ci, i] = near
+                    cols[1, j, t, ci, i] = far
+                    cols[2, j, t, ci, i] = on_track
+                    cols[3, j, t, ci, i] = in_tissue
+                    cols[4, j, t, ci, i] = max_depth_mm - (before[j, i] + r * pos + r * sweep_new)
+                    cols[5, j, t, ci, i] = ty - min_turn_y_mm
+                    geo[0, j, t, ci, i] = ox
+                    geo[1, j, t, ci, i] = oy
+                    geo[2, j, t, ci, i] = pos
+                    geo[3, j, t, ci, i] = phi0_new
+                    geo[4, j, t, ci, i] = sweep_new
+                    dmg[j, t, ci, i] = damage[i] + r * sweep_new
+    return cols, geo, dmg
+
+
+@_plain
+def turn_flat(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign):
+    """``turns.turn_reach`` + ``turns.turn`` on flat arrays (c, px, py per entry too): (10, entries) in
+    ``_turn1``'s order."""
+    n = cx.shape[0]
+    out = np.empty((10, n))
+    for i in range(n):
+        v = _turn1(cx[i], cy[i], phi0[i], sweep[i], sign, c[i], px[i], py[i], r, new_sign)
+        for k in range(10):
+            out[k, i] = v[k]
+    return out
+
+
+@_plain
+def _arc_point1(qx, qy, cx, cy, r, phi0, sweep, sign):
+    """``obstacles.arc_point_distance`` at one point."""
+    two_pi = 2.0 * math.pi
+    dx, dy = qx - cx, qy - cy
+    rho = math.hypot(dx, dy)
+    phi = math.atan2(dy, dx)
+    radial = abs(rho - r)
+    sx, sy = cx + r * math.cos(phi0), cy + r * math.sin(phi0)
+    phi1 = phi0 + sign * sweep
+    ex, ey = cx + r * math.cos(phi1), cy + r * math.sin(phi1)
+    ends = _nmin(math.hypot(qx - sx, qy - sy), math.hypot(qx - ex, qy - ey))
+    pos = _mod2pi(sign * (phi - phi0))
+    on = pos <= sweep + ANGLE_EPS or pos >= two_pi - ANGLE_EPS
+    return _nmin(radial, ends) if on or rho == 0 else ends
+
+
+@_plain
+def to_go_rows(qx, qy, left, cx, cy, phi0, sweep, sign, r):
+    """``frontier._to_go`` / ``children.to_go``: per lane the largest over the targets (qx, qy) it has
+    ``left`` ((T, lanes)) of their least distance to the body's arcs ((A, lanes), ``sign`` (A,)), 0 with
+    none left."""
+    n_a, n = cx.shape
+    out = np.zeros(n)
+    for i in range(n):
+        best = 0.0
+        for t in range(qx.shape[0]):
+            if not left[t, i]:
+                continue
+            near = math.inf
+            for a in range(n_a):
+                near = _nmin(near, _arc_point1(qx[t], qy[t], cx[a, i], cy[a, i], r, phi0[a, i], sweep[a, i],
+                                               sign[a]))
+            best = _nmax(best, near)
+        out[i] = best
+    return out
+
+
+@_plain
+def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
+                min_turn_y_mm):
+    """``domains.BranchFunction._direct`` without the clearance: the branch (order ``visited``, per step
+    the turning arc ``cj`` and centre ``cc``; step 0's centre is the first arc's) at every port x.
+    Returns the damage (lanes,), the margins (5 + 6 (steps - 1), lanes) in ``_direct``'s row order and
+    the newest arc of each step (steps, 4: cx, cy, phi0, sweep; lanes)."""
+    n = x.shape[0]
+    n_s = visited.shape[0]
+    damage = np.empty(n)
+    margins = np.empty((5 + 6 * (n_s - 1), n))
+    newest = np.empty((n_s, 4, n))
+    bcx = np.empty(n_s)
+    bcy = np.empty(n_s)
+    bphi = np.empty(n_s)
+    bsw = np.empty(n_s)
+    bsg = np.empty(n_s)
+    for i in range(n):
+        xi = x[i]
+        px, py = tx[visited[0]], ty[visited[0]]
+        c, s = cc[0], first_bevel
+        dx = px - xi
+        k = math.hypot(dx, py)
+        far = 2.0 * r - k
+        k_i = _nmax(k, 1e-300)
+        h = math.sqrt(_nmax(r * r - 0.25 * k_i * k_i, 0.0))
+        ux, uy = dx / k_i, py / k_i
+        mx, my = xi + 0.5 * dx, 0.5 * py
+        ox = mx - c * h * uy
+        oy = my + c * h * ux
+        phi0 = math.atan2(0.0 - oy, xi - ox)
+        sweep0 = _mod2pi(phi0 - math.atan2(py - oy, px - ox))
+        hx = s * oy / r
+        hy = s * (xi - ox) / r
+        heading = math.atan2(hy, hx)
+        sweep = sweep0 if s < 0 else _mod2pi(-sweep0)
+        length = r * sweep
+        margins[0, i] = far
+        margins[1, i] = hy
+        margins[2, i] = heading - angle_min_rad
+        margins[3, i] = angle_max_rad - heading
+        margins[4, i] = max_depth_mm - length
+        bcx[0], bcy[0], bphi[0], bsw[0], bsg[0] = ox, oy, phi0, sweep, s
+        newest[0, 0, i], newest[0, 1, i], newest[0, 2, i], newest[0, 3, i] = ox, oy, phi0, sweep
+        dmg = length
+        bevel = s
+        row = 5
+        for q in range(1, n_s):
+            px, py = tx[visited[q]], ty[visited[q]]
+            j, c = cj[q], cc[q]
+            new_sign = -bevel
+            depth_before = 0.0
+            for b in range(1, j + 1):
+                depth_before = depth_before + r * bsw[b - 1]
+            near, far, ox, oy, tyy, pos, on_track, phi0_new, sweep_new, in_tissue = _turn1(
+                bcx[j], bcy[j], bphi[j], bsw[j], bsg[j], c, px, py, r, new_sign)
+            depth = depth_before + r * pos + r * sweep_new
+            margins[row, i] = near
+            margins[row + 1, i] = far
+            margins[row + 2, i] = on_track
+            margins[row + 3, i] = in_tissue
+            margins[row + 4, i] = max_depth_mm - depth
+            margins[row + 5, i] = tyy - min_turn_y_mm
+            row += 6
+            bsw[j] = pos
+            bcx[j + 1], bcy[j + 1], bphi[j + 1] = ox, oy, phi0_new
+            bsw[j + 1], bsg[j + 1] = sweep_new, new_sign
+            newest[q, 0, i], newest[q, 1, i], newest[q, 2, i], newest[q, 3, i] = ox, oy, phi0_new, sweep_new
+            dmg = dmg + r * sweep_new
+            bevel = new_sign
+        damage[i] = dmg
+    return damage, margins, newest
+
+
+_ORDER = ["_div", "_near_at", "_step_ok", "soft_select", "soft_steps", "lower_bound_rows",
+          "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "turn_flat", "_arc_point1", "to_go_rows",
+          "direct_eval"]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -293,3 +510,26 @@ def lower_bound_of(lane: np.ndarray, damage: np.ndarray, margin_mm: float,
     out = kernel("lower_bound_rows")(np.ascontiguousarray(lane, dtype=np.int64), d2, float(margin_mm),
                                      float(slack_mm))
     return out.reshape(damage.shape)
+
+
+def turn_of(cx, cy, phi0, sweep, sign: int, c, px, py, r: float, new_sign: int) -> np.ndarray:
+    """``turns.turn_reach`` + ``turns.turn`` by the kernel, every input broadcast to one shape: (10,
+    shape) in ``_turn1``'s order."""
+    arrays = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (cx, cy, phi0, sweep, c, px, py)))
+    shape = arrays[0].shape
+    flat = [np.ascontiguousarray(a).reshape(-1) for a in arrays]
+    out = kernel("turn_flat")(flat[0], flat[1], flat[2], flat[3], float(sign), flat[4], flat[5], flat[6],
+                              float(r), float(new_sign))
+    return out.reshape((10,) + shape)
+
+
+def to_go_of(qx: np.ndarray, qy: np.ndarray, left: np.ndarray, arcs, r: float) -> np.ndarray:
+    """``to_go_rows`` on a chain's body arcs (``chains.BodyArc``)."""
+    cx = np.array([a.cx for a in arcs], dtype=np.float64)
+    cy = np.array([a.cy for a in arcs], dtype=np.float64)
+    phi0 = np.array([a.phi0 for a in arcs], dtype=np.float64)
+    sweep = np.array([a.sweep for a in arcs], dtype=np.float64)
+    sign = np.array([float(a.sign) for a in arcs])
+    return kernel("to_go_rows")(np.ascontiguousarray(qx, dtype=np.float64),
+                                np.ascontiguousarray(qy, dtype=np.float64), np.ascontiguousarray(left),
+                                cx, cy, phi0, sweep, sign, float(r))
