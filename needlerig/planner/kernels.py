@@ -272,8 +272,22 @@ def _nmax(a, b):
 
 @_plain
 def _mod2pi(a):
-    """np.mod(a, 2 pi): Python's float % (numba's too) is numpy's (C fmod, then + 2 pi if negative)."""
-    return a % (2.0 * math.pi)
+    """np.mod(a, 2 pi): numpy's C fmod, then + 2 pi if negative (Python's float %, numba's too). Within
+    two turns of 0 without fmod (slow): there a - 2 pi and a + 2 pi are exact (Sterbenz), so fmod's
+    result is found exactly."""
+    b = 2.0 * math.pi
+    if a >= 0:
+        if a < b:
+            return a if a != 0 else 0.0
+        if a < 2.0 * b:
+            return a - b
+    elif a < 0:
+        if a > -b:
+            return a + b
+        if a > -2.0 * b:
+            m = a + b
+            return m + b if m != 0 else 0.0
+    return a % b
 
 
 @_plain
