@@ -136,11 +136,16 @@ def _step_ok(m, lane, exist, has_exist, b, i):
         edge = ea != eb
     lo_max = -math.inf
     hi_min = math.inf
-    for r in range(m.shape[0]):
+    for k in range(2 * m.shape[0]):
+        stage, r = divmod(k, m.shape[0])
         a = m[r, b, i]
         bb = m[r, b, i + 1]
         oa = a >= 0
         ob = bb >= 0
+        # the rows failing at both ends (peaks: slow) after the others: the answer is a conjunction
+        both_fail = not edge and a < 0 and bb < 0
+        if both_fail != (stage == 1):
+            continue
         if edge:
             near_end = a if ea else bb
             if ea:
@@ -150,8 +155,10 @@ def _step_ok(m, lane, exist, has_exist, b, i):
             may = near_end >= 0 or prev != prev or abs(near_end) <= EDGE_FACTOR * abs(near_end - prev)
             lo = 0.0 if may else 1.0
             hi = 1.0 if may else 0.0
-        elif a < 0 and bb < 0 and ((i + 1 <= n - 2 and _near_at(m, lane, r, b, i + 1))
-                                    or (i >= 1 and _near_at(m, lane, r, b, i))):
+        elif both_fail:
+            if not ((i + 1 <= n - 2 and _near_at(m, lane, r, b, i + 1))
+                    or (i >= 1 and _near_at(m, lane, r, b, i))):
+                return False  # lo 1, hi 0
             lo, hi = 0.0, 1.0  # a possible narrow window (``peaks``)
         else:
             if oa:
@@ -365,39 +372,41 @@ def turn_flat(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign):
 
 
 @_plain
-def _arc_point1(qx, qy, cx, cy, r, phi0, sweep, sign):
-    """``obstacles.arc_point_distance`` at one point."""
-    two_pi = 2.0 * math.pi
-    dx, dy = qx - cx, qy - cy
-    rho = math.hypot(dx, dy)
-    phi = math.atan2(dy, dx)
-    radial = abs(rho - r)
-    sx, sy = cx + r * math.cos(phi0), cy + r * math.sin(phi0)
-    phi1 = phi0 + sign * sweep
-    ex, ey = cx + r * math.cos(phi1), cy + r * math.sin(phi1)
-    ends = _nmin(math.hypot(qx - sx, qy - sy), math.hypot(qx - ex, qy - ey))
-    pos = _mod2pi(sign * (phi - phi0))
-    on = pos <= sweep + ANGLE_EPS or pos >= two_pi - ANGLE_EPS
-    return _nmin(radial, ends) if on or rho == 0 else ends
-
-
-@_plain
 def to_go_rows(qx, qy, left, cx, cy, phi0, sweep, sign, r):
     """``frontier._to_go`` / ``children.to_go``: per lane the largest over the targets (qx, qy) it has
-    ``left`` ((T, lanes)) of their least distance to the body's arcs ((A, lanes), ``sign`` (A,)), 0 with
-    none left."""
+    ``left`` ((T, lanes)) of their least distance (``obstacles.arc_point_distance``) to the body's arcs
+    ((A, lanes), ``sign`` (A,)), 0 with none left."""
+    two_pi = 2.0 * math.pi
     n_a, n = cx.shape
+    n_t = qx.shape[0]
     out = np.zeros(n)
+    near = np.empty(n_t)
     for i in range(n):
+        for t in range(n_t):
+            near[t] = math.inf
+        for a in range(n_a):
+            c_x, c_y, p0, sw, sg = cx[a, i], cy[a, i], phi0[a, i], sweep[a, i], sign[a]
+            sx, sy = c_x + r * math.cos(p0), c_y + r * math.sin(p0)
+            phi1 = p0 + sg * sw
+            ex, ey = c_x + r * math.cos(phi1), c_y + r * math.sin(phi1)
+            for t in range(n_t):
+                if not left[t, i]:
+                    continue
+                dx, dy = qx[t] - c_x, qy[t] - c_y
+                rho = math.hypot(dx, dy)
+                radial = abs(rho - r)
+                ends = _nmin(math.hypot(qx[t] - sx, qy[t] - sy), math.hypot(qx[t] - ex, qy[t] - ey))
+                if radial >= ends:
+                    d = ends  # min(radial, ends) or ends: the same
+                else:
+                    pos = _mod2pi(sg * (math.atan2(dy, dx) - p0))
+                    on = pos <= sw + ANGLE_EPS or pos >= two_pi - ANGLE_EPS
+                    d = _nmin(radial, ends) if on or rho == 0 else ends
+                near[t] = _nmin(near[t], d)
         best = 0.0
-        for t in range(qx.shape[0]):
-            if not left[t, i]:
-                continue
-            near = math.inf
-            for a in range(n_a):
-                near = _nmin(near, _arc_point1(qx[t], qy[t], cx[a, i], cy[a, i], r, phi0[a, i], sweep[a, i],
-                                               sign[a]))
-            best = _nmax(best, near)
+        for t in range(n_t):
+            if left[t, i]:
+                best = _nmax(best, near[t])
         out[i] = best
     return out
 
@@ -477,7 +486,7 @@ def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle
 
 
 _ORDER = ["_div", "_near_at", "_step_ok", "soft_select", "soft_steps", "lower_bound_rows",
-          "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "turn_flat", "_arc_point1", "to_go_rows",
+          "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "turn_flat", "to_go_rows",
           "direct_eval"]
 
 
