@@ -123,68 +123,6 @@ def _near_at(m, lane, r, b, j):
 
 
 @_plain
-def _step_ok(m, lane, exist, has_exist, b, i):
-    """``chains.steps`` for the grid step between lanes i and i + 1 of branch b."""
-    n = m.shape[2]
-    if lane[i + 1] != lane[i] + 1:
-        return False
-    edge = False
-    ea = True
-    if has_exist:
-        ea = exist[b, i] >= 0
-        eb = exist[b, i + 1] >= 0
-        edge = ea != eb
-    lo_max = -math.inf
-    hi_min = math.inf
-    for k in range(2 * m.shape[0]):
-        stage, r = divmod(k, m.shape[0])
-        a = m[r, b, i]
-        bb = m[r, b, i + 1]
-        oa = a >= 0
-        ob = bb >= 0
-        # the rows failing at both ends (peaks: slow) after the others: the answer is a conjunction
-        both_fail = not edge and a < 0 and bb < 0
-        if both_fail != (stage == 1):
-            continue
-        if edge:
-            near_end = a if ea else bb
-            if ea:
-                prev = m[r, b, i - 1] if i >= 1 and lane[i] == lane[i - 1] + 1 else math.nan
-            else:
-                prev = m[r, b, i + 2] if i + 2 <= n - 1 and lane[i + 2] == lane[i + 1] + 1 else math.nan
-            may = near_end >= 0 or prev != prev or abs(near_end) <= EDGE_FACTOR * abs(near_end - prev)
-            lo = 0.0 if may else 1.0
-            hi = 1.0 if may else 0.0
-        elif both_fail:
-            if not ((i + 1 <= n - 2 and _near_at(m, lane, r, b, i + 1))
-                    or (i >= 1 and _near_at(m, lane, r, b, i))):
-                return False  # lo 1, hi 0
-            lo, hi = 0.0, 1.0  # a possible narrow window (``peaks``)
-        else:
-            if oa:
-                lo = 0.0
-            elif ob:
-                lo = _div(a, a - bb)
-            else:
-                lo = 1.0
-            if ob:
-                hi = 1.0
-            elif oa:
-                hi = _div(a, a - bb)
-            else:
-                hi = 0.0
-        if lo != lo or hi != hi:
-            return False  # np.max / np.min propagate NaN: the comparison fails
-        if lo > lo_max:
-            lo_max = lo
-        if hi < hi_min:
-            hi_min = hi
-        if not (lo_max <= hi_min + CELL_SLACK):
-            return False  # fails whatever the other rows hold
-    return True
-
-
-@_plain
 def _div(a, b):
     """a / b as numpy divides with the errors ignored (inf, nan)."""
     if b == 0.0:
@@ -195,30 +133,116 @@ def _div(a, b):
 
 
 @_plain
+def _steps_row_outer(m, lane, exist, has_exist, b, want, cache, lo_max, hi_min, bad, both, step):
+    """``chains.steps`` for every grid step i (between lanes i and i + 1) of branch b where ``want[i]``,
+    into ``step``; ``cache`` (rows, lanes; int8): ``_near_at`` of branch b where known (-1: not yet)."""
+    n_r, _n_b, n = m.shape
+    for i in range(n - 1):
+        lo_max[i] = -math.inf
+        hi_min[i] = math.inf
+        bad[i] = not want[i] or lane[i + 1] != lane[i] + 1
+        both[i] = False
+    for r in range(n_r):
+        for i in range(n - 1):
+            if bad[i]:
+                continue
+            a = m[r, b, i]
+            bb = m[r, b, i + 1]
+            ea = True
+            edge = False
+            if has_exist:
+                ea = exist[b, i] >= 0
+                edge = ea != (exist[b, i + 1] >= 0)
+            if edge:
+                near_end = a if ea else bb
+                if ea:
+                    prev = m[r, b, i - 1] if i >= 1 and lane[i] == lane[i - 1] + 1 else math.nan
+                else:
+                    prev = m[r, b, i + 2] if i + 2 <= n - 1 and lane[i + 2] == lane[i + 1] + 1 else math.nan
+                may = near_end >= 0 or prev != prev or abs(near_end) <= EDGE_FACTOR * abs(near_end - prev)
+                lo = 0.0 if may else 1.0
+                hi = 1.0 if may else 0.0
+            elif a >= 0:
+                lo = 0.0
+                hi = 1.0 if bb >= 0 else _div(a, a - bb)
+            elif bb >= 0:
+                lo = _div(a, a - bb)
+                hi = 1.0
+            elif a < 0 and bb < 0:
+                both[i] = True  # judged below, by ``peaks``
+                continue
+            else:
+                lo, hi = 1.0, 0.0  # NaN at an end
+            if lo != lo or hi != hi:
+                bad[i] = True  # np.max / np.min propagate NaN: the comparison fails
+                continue
+            if lo > lo_max[i]:
+                lo_max[i] = lo
+            if hi < hi_min[i]:
+                hi_min[i] = hi
+            if not (lo_max[i] <= hi_min[i] + CELL_SLACK):
+                bad[i] = True  # fails whatever the other rows hold
+    for r in range(n_r):
+        for i in range(n - 1):
+            if bad[i] or not both[i]:
+                continue
+            if has_exist and (exist[b, i] >= 0) != (exist[b, i + 1] >= 0):
+                continue
+            if not (m[r, b, i] < 0 and m[r, b, i + 1] < 0):
+                continue
+            # a possible narrow window (lo 0, hi 1: changes nothing here) or none (lo 1, hi 0)
+            near = False
+            if i + 1 <= n - 2:
+                if cache[r, i + 1] < 0:
+                    cache[r, i + 1] = 1 if _near_at(m, lane, r, b, i + 1) else 0
+                near = cache[r, i + 1] == 1
+            if not near and i >= 1:
+                if cache[r, i] < 0:
+                    cache[r, i] = 1 if _near_at(m, lane, r, b, i) else 0
+                near = cache[r, i] == 1
+            if not near:
+                bad[i] = True
+    for i in range(n - 1):
+        step[i] = not bad[i]
+
+
+@_plain
 def soft_select(lane, m, exist, has_exist, need):
     """``chains.select(lane, m, SOFT, exist) & need`` for m of shape (rows, branches, lanes), exist and
     need (branches, lanes); only the lanes where ``need`` holds are computed, each grid step once."""
     n_r, n_b, n = m.shape
     out = np.zeros((n_b, n), np.bool_)
-    ok = np.zeros(n, np.bool_)
+    ok = np.empty(n, np.bool_)
+    want = np.zeros(max(n - 1, 1), np.bool_)
+    lo_max = np.empty(max(n - 1, 1))
+    hi_min = np.empty(max(n - 1, 1))
+    bad = np.empty(max(n - 1, 1), np.bool_)
+    both = np.empty(max(n - 1, 1), np.bool_)
+    step = np.zeros(max(n - 1, 1), np.bool_)
+    cache = np.empty((n_r, n), np.int8)
     for b in range(n_b):
+        any_need = False
         for i in range(n):
-            good = True
-            if need[b, i]:
-                for r in range(n_r):
-                    if not (m[r, b, i] >= 0):
-                        good = False
-                        break
-            ok[i] = good
-        step_before = False  # the step between lanes i - 1 and i
+            ok[i] = need[b, i]
+            any_need = any_need or need[b, i]
+        if not any_need:
+            continue
+        for r in range(n_r):
+            for i in range(n):
+                if ok[i] and not (m[r, b, i] >= 0):
+                    ok[i] = False
         for i in range(n):
-            want_here = need[b, i] and not ok[i]
-            step_after = False
-            if i + 1 < n and (want_here or (need[b, i + 1] and not ok[i + 1])):
-                step_after = _step_ok(m, lane, exist, has_exist, b, i)
-            if need[b, i]:
-                out[b, i] = ok[i] or step_before or step_after
-            step_before = step_after
+            if ok[i]:
+                out[b, i] = True
+        if n < 2:
+            continue
+        for i in range(n - 1):
+            want[i] = (need[b, i] and not ok[i]) or (need[b, i + 1] and not ok[i + 1])
+        cache[:] = -1
+        _steps_row_outer(m, lane, exist, has_exist, b, want, cache, lo_max, hi_min, bad, both, step)
+        for i in range(n):
+            if need[b, i] and not ok[i]:
+                out[b, i] = (i >= 1 and step[i - 1]) or (i + 1 < n and step[i])
     return out
 
 
@@ -227,9 +251,20 @@ def soft_steps(lane, m, exist, has_exist):
     """``chains.steps(lane, m, exist)`` for m of shape (rows, branches, lanes): (branches, lanes - 1)."""
     n_r, n_b, n = m.shape
     out = np.zeros((n_b, max(n - 1, 0)), np.bool_)
+    if n < 2:
+        return out
+    want = np.ones(n - 1, np.bool_)
+    lo_max = np.empty(n - 1)
+    hi_min = np.empty(n - 1)
+    bad = np.empty(n - 1, np.bool_)
+    both = np.empty(n - 1, np.bool_)
+    step = np.zeros(n - 1, np.bool_)
+    cache = np.empty((n_r, n), np.int8)
     for b in range(n_b):
+        cache[:] = -1
+        _steps_row_outer(m, lane, exist, has_exist, b, want, cache, lo_max, hi_min, bad, both, step)
         for i in range(n - 1):
-            out[b, i] = _step_ok(m, lane, exist, has_exist, b, i)
+            out[b, i] = step[i]
     return out
 
 
@@ -485,7 +520,7 @@ def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle
     return damage, margins, newest
 
 
-_ORDER = ["_div", "_near_at", "_step_ok", "soft_select", "soft_steps", "lower_bound_rows",
+_ORDER = ["_div", "_near_at", "_steps_row_outer", "soft_select", "soft_steps", "lower_bound_rows",
           "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "turn_flat", "to_go_rows",
           "direct_eval"]
 
