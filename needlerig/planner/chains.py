@@ -498,17 +498,21 @@ def first_arcs(
     ux, uy = dx_i / k_i, py / k_i
     mx, my = x_i + 0.5 * dx_i, 0.5 * py
     for c in centres:
-        ox = mx - c * h * uy
-        oy = my + c * h * ux
-        phi0 = np.arctan2(0.0 - oy, x_i - ox)
-        sweep0 = np.mod(phi0 - np.arctan2(py - oy, px - ox), TWO_PI)
+        if not kernels.ENABLED:
+            ox = mx - c * h * uy
+            oy = my + c * h * ux
+            phi0 = np.arctan2(0.0 - oy, x_i - ox)
+            sweep0 = np.mod(phi0 - np.arctan2(py - oy, px - ox), TWO_PI)
         for s in bevels:
-            # heading = s * rot90(P0 - O) / r ; it must point into the tissue (y component > 0)
-            hx = s * oy / r
-            hy = s * (x_i - ox) / r
-            heading = np.arctan2(hy, hx)
-            sweep = sweep0 if s < 0 else np.mod(-sweep0, TWO_PI)
-            length = r * sweep
+            if kernels.ENABLED:  # the kernel's numbers (its atan2): those of the direct evaluation's kernel
+                _far, ox, oy, phi0, hy, heading, sweep, length = kernels.first_arc(x_i, px, py, r, c, s)
+            else:
+                # heading = s * rot90(P0 - O) / r ; it must point into the tissue (y component > 0)
+                hx = s * oy / r
+                hy = s * (x_i - ox) / r
+                heading = np.arctan2(hy, hx)
+                sweep = sweep0 if s < 0 else np.mod(-sweep0, TWO_PI)
+                length = r * sweep
             cols = [far_i, hy, heading - limits.angle_min_rad, limits.angle_max_rad - heading,
                     limits.max_depth_mm - length]
             _count(rejections, target_index, cols[1:],

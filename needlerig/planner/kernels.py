@@ -447,6 +447,39 @@ def to_go_rows(qx, qy, left, cx, cy, phi0, sweep, sign, r):
 
 
 @_plain
+def _first1(xi, px, py, r, c, s):
+    """``chains.first_arcs`` at one port x (centre side c, bevel s): (far, ox, oy, phi0, hy, heading,
+    sweep, length)."""
+    dx = px - xi
+    k = math.hypot(dx, py)
+    far = 2.0 * r - k
+    k_i = _nmax(k, 1e-300)
+    h = math.sqrt(_nmax(r * r - 0.25 * k_i * k_i, 0.0))
+    ux, uy = dx / k_i, py / k_i
+    mx, my = xi + 0.5 * dx, 0.5 * py
+    ox = mx - c * h * uy
+    oy = my + c * h * ux
+    phi0 = math.atan2(0.0 - oy, xi - ox)
+    sweep0 = _mod2pi(phi0 - math.atan2(py - oy, px - ox))
+    hx = s * oy / r
+    hy = s * (xi - ox) / r
+    heading = math.atan2(hy, hx)
+    sweep = sweep0 if s < 0 else _mod2pi(-sweep0)
+    return far, ox, oy, phi0, hy, heading, sweep, r * sweep
+
+
+@_plain
+def first_arc_rows(x, px, py, r, c, s):
+    """``_first1`` at every port x: (8, lanes)."""
+    out = np.empty((8, x.shape[0]))
+    for i in range(x.shape[0]):
+        v = _first1(x[i], px, py, r, c, s)
+        for k in range(8):
+            out[k, i] = v[k]
+    return out
+
+
+@_plain
 def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
                 min_turn_y_mm):
     """``domains.BranchFunction._direct`` without the clearance: the branch (order ``visited``, per step
@@ -465,24 +498,9 @@ def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle
     bsg = np.empty(n_s)
     for i in range(n):
         xi = x[i]
-        px, py = tx[visited[0]], ty[visited[0]]
-        c, s = cc[0], first_bevel
-        dx = px - xi
-        k = math.hypot(dx, py)
-        far = 2.0 * r - k
-        k_i = _nmax(k, 1e-300)
-        h = math.sqrt(_nmax(r * r - 0.25 * k_i * k_i, 0.0))
-        ux, uy = dx / k_i, py / k_i
-        mx, my = xi + 0.5 * dx, 0.5 * py
-        ox = mx - c * h * uy
-        oy = my + c * h * ux
-        phi0 = math.atan2(0.0 - oy, xi - ox)
-        sweep0 = _mod2pi(phi0 - math.atan2(py - oy, px - ox))
-        hx = s * oy / r
-        hy = s * (xi - ox) / r
-        heading = math.atan2(hy, hx)
-        sweep = sweep0 if s < 0 else _mod2pi(-sweep0)
-        length = r * sweep
+        s = first_bevel
+        p0 = visited[0]
+        far, ox, oy, phi0, hy, heading, sweep, length = _first1(xi, tx[p0], ty[p0], r, cc[0], s)
         margins[0, i] = far
         margins[1, i] = hy
         margins[2, i] = heading - angle_min_rad
@@ -522,7 +540,7 @@ def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle
 
 _ORDER = ["_div", "_near_at", "_steps_row_outer", "soft_select", "soft_steps", "lower_bound_rows",
           "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "turn_flat", "to_go_rows",
-          "direct_eval"]
+          "_first1", "first_arc_rows", "direct_eval"]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -573,9 +591,11 @@ def lower_bound_of(lane: np.ndarray, damage: np.ndarray, margin_mm: float,
 def turn_of(cx, cy, phi0, sweep, sign: int, c, px, py, r: float, new_sign: int) -> np.ndarray:
     """``turns.turn_reach`` + ``turns.turn`` by the kernel, every input broadcast to one shape: (10,
     shape) in ``_turn1``'s order."""
-    arrays = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (cx, cy, phi0, sweep, c, px, py)))
-    shape = arrays[0].shape
-    flat = [np.ascontiguousarray(a).reshape(-1) for a in arrays]
+    values = [np.asarray(v, dtype=np.float64) for v in (cx, cy, phi0, sweep, c, px, py)]
+    shape = np.broadcast_shapes(*(v.shape for v in values))
+    # fresh writeable arrays (numba warns on every call about np.broadcast_arrays' views)
+    flat = [np.ascontiguousarray(v).reshape(-1) if v.shape == shape
+            else np.array(np.broadcast_to(v, shape)).reshape(-1) for v in values]
     out = kernel("turn_flat")(flat[0], flat[1], flat[2], flat[3], float(sign), flat[4], flat[5], flat[6],
                               float(r), float(new_sign))
     return out.reshape((10,) + shape)
@@ -591,3 +611,10 @@ def to_go_of(qx: np.ndarray, qy: np.ndarray, left: np.ndarray, arcs, r: float) -
     return kernel("to_go_rows")(np.ascontiguousarray(qx, dtype=np.float64),
                                 np.ascontiguousarray(qy, dtype=np.float64), np.ascontiguousarray(left),
                                 cx, cy, phi0, sweep, sign, float(r))
+
+
+def first_arc(x: np.ndarray, px: float, py: float, r: float, c: int, s: int) -> np.ndarray:
+    """``chains.first_arcs``' geometry for one centre side and bevel by the kernel: (8, lanes), see
+    ``_first1``."""
+    return kernel("first_arc_rows")(np.ascontiguousarray(x, dtype=np.float64), float(px), float(py), float(r),
+                                    float(c), float(s))
