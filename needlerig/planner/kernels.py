@@ -66,14 +66,17 @@ def plain(name: str) -> Callable[..., Any]:
 
 
 def _compile_all() -> None:
+    """The kernels (names without a leading underscore) as numba dispatchers, cached on disk; the helpers
+    they call (a leading underscore) compiled into them (``register_jitable``: no dispatcher or cache
+    file of their own, which halves the time a new process takes to load the kernels)."""
     from numba import njit
+    from numba.extending import register_jitable
 
-    g = globals()
-    # kernels call each other by their global names: compile the helpers first, then rebind them
     for name in _ORDER:
-        jitted = njit(cache=True, error_model="numpy")(_PLAIN[name])
-        _compiled[name] = jitted
-        g[name] = jitted
+        if name.startswith("_"):
+            register_jitable(_PLAIN[name])
+        else:
+            _compiled[name] = njit(cache=True, error_model="numpy")(_PLAIN[name])
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -547,6 +550,13 @@ _ORDER = ["_div", "_near_at", "_steps_row_outer", "soft_select", "soft_steps", "
 # numpy-side wrappers: shapes and dtypes as the kernels want them
 
 
+def _fresh(values: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``values`` (float) broadcast to ``shape`` as a writeable C-contiguous array (a read-only view would
+    be another signature to compile)."""
+    v = np.asarray(values, dtype=np.float64)
+    return np.ascontiguousarray(v) if v.shape == shape else np.array(np.broadcast_to(v, shape))
+
+
 def select_soft(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None,
                 need: np.ndarray | None = None) -> np.ndarray:
     """``chains.select(lane, m, SOFT, exist)`` (``& need``) by the kernel: m (rows, ..., lanes)."""
@@ -557,11 +567,12 @@ def select_soft(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None,
     if exist is None:
         e2 = np.zeros((1, 1))
     else:
-        e2 = np.ascontiguousarray(np.broadcast_to(exist, shape), dtype=np.float64).reshape(n_b, n)
+        e2 = _fresh(exist, shape).reshape(n_b, n)
     if need is None:
         nd = np.ones((n_b, n), np.bool_)
-    else:
-        nd = np.ascontiguousarray(np.broadcast_to(need, shape)).reshape(n_b, n)
+    else:  # a fresh array where broadcast (broadcast_to's views are read-only: another signature)
+        nd = (np.ascontiguousarray(need) if need.shape == shape else np.array(np.broadcast_to(need, shape)))
+        nd = nd.reshape(n_b, n)
     keep = kernel("soft_select")(np.ascontiguousarray(lane, dtype=np.int64), m3, e2, exist is not None, nd)
     return keep.reshape(shape)
 
@@ -572,8 +583,7 @@ def steps_soft(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None) -> np.
     n = shape[-1]
     m3 = np.ascontiguousarray(m, dtype=np.float64).reshape(m.shape[0], -1, n)
     n_b = m3.shape[1]
-    e2 = (np.zeros((1, 1)) if exist is None
-          else np.ascontiguousarray(np.broadcast_to(exist, shape), dtype=np.float64).reshape(n_b, n))
+    e2 = np.zeros((1, 1)) if exist is None else _fresh(exist, shape).reshape(n_b, n)
     out = kernel("soft_steps")(np.ascontiguousarray(lane, dtype=np.int64), m3, e2, exist is not None)
     return out.reshape(shape[:-1] + (n - 1,))
 

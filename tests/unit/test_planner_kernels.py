@@ -119,8 +119,20 @@ def test_mod_two_pi_is_numpys():
                         [0.0, -0.0, two_pi, -two_pi, 2 * two_pi, -2 * two_pi, np.nextafter(two_pi, 0),
                          np.nextafter(-two_pi, 0), np.nextafter(2 * two_pi, 0), 1e300, -1e-320,
                          np.inf, -np.inf, np.nan]])
-    mod = kernels.kernel("_mod2pi")
-    got = np.array([mod(float(v)) for v in x])
+    from numba import njit
+
+    kernels.kernel("direct_eval")  # the helpers registered for compiled code
+    helper = kernels._mod2pi
+
+    @njit
+    def mods(values):
+        out = np.empty_like(values)
+        for i in range(values.size):
+            out[i] = helper(values[i])
+        return out
+
+    got = mods(x)
+    assert np.array_equal(got, np.array([helper(float(v)) for v in x]), equal_nan=True)  # plain Python
     with np.errstate(invalid="ignore"):
         want = np.mod(x, two_pi)
     assert np.array_equal(got, want, equal_nan=True)
