@@ -497,15 +497,16 @@ def first_arcs(
     h = np.sqrt(np.maximum(r * r - 0.25 * k_i * k_i, 0.0))
     ux, uy = dx_i / k_i, py / k_i
     mx, my = x_i + 0.5 * dx_i, 0.5 * py
-    for c in centres:
-        if not kernels.ENABLED:
+    geo = kernels.first_arcs_of(x_i, px, py, r, centres, bevels) if kernels.ENABLED else None
+    for ci, c in enumerate(centres):
+        if geo is None:
             ox = mx - c * h * uy
             oy = my + c * h * ux
             phi0 = np.arctan2(0.0 - oy, x_i - ox)
             sweep0 = np.mod(phi0 - np.arctan2(py - oy, px - ox), TWO_PI)
-        for s in bevels:
-            if kernels.ENABLED:  # the kernel's numbers (its atan2): those of the direct evaluation's kernel
-                _far, ox, oy, phi0, hy, heading, sweep, length = kernels.first_arc(x_i, px, py, r, c, s)
+        for si, s in enumerate(bevels):
+            if geo is not None:  # the kernel's numbers (its atan2): those of the direct evaluation's kernel
+                _far, ox, oy, phi0, hy, heading, sweep, length = geo[ci, si]
             else:
                 # heading = s * rot90(P0 - O) / r ; it must point into the tissue (y component > 0)
                 hx = s * oy / r

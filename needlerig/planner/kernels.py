@@ -450,9 +450,9 @@ def to_go_rows(qx, qy, left, cx, cy, phi0, sweep, sign, r):
 
 
 @_plain
-def _first1(xi, px, py, r, c, s):
-    """``chains.first_arcs`` at one port x (centre side c, bevel s): (far, ox, oy, phi0, hy, heading,
-    sweep, length)."""
+def _first_circle(xi, px, py, r, c):
+    """``chains.first_arcs``' circle through the port x and the target on centre side c: (far, ox, oy,
+    phi0, sweep0)."""
     dx = px - xi
     k = math.hypot(dx, py)
     far = 2.0 * r - k
@@ -463,22 +463,38 @@ def _first1(xi, px, py, r, c, s):
     ox = mx - c * h * uy
     oy = my + c * h * ux
     phi0 = math.atan2(0.0 - oy, xi - ox)
-    sweep0 = _mod2pi(phi0 - math.atan2(py - oy, px - ox))
+    return far, ox, oy, phi0, _mod2pi(phi0 - math.atan2(py - oy, px - ox))
+
+
+@_plain
+def _first_bevel(xi, ox, oy, sweep0, r, s):
+    """``chains.first_arcs``' arc on that circle with bevel s: (hy, heading, sweep, length)."""
     hx = s * oy / r
     hy = s * (xi - ox) / r
     heading = math.atan2(hy, hx)
     sweep = sweep0 if s < 0 else _mod2pi(-sweep0)
-    return far, ox, oy, phi0, hy, heading, sweep, r * sweep
+    return hy, heading, sweep, r * sweep
 
 
 @_plain
-def first_arc_rows(x, px, py, r, c, s):
-    """``_first1`` at every port x: (8, lanes)."""
-    out = np.empty((8, x.shape[0]))
-    for i in range(x.shape[0]):
-        v = _first1(x[i], px, py, r, c, s)
-        for k in range(8):
-            out[k, i] = v[k]
+def first_arc_rows(x, px, py, r, centres, bevels):
+    """``chains.first_arcs``' geometry for every centre side and bevel at every port x: (centres, bevels,
+    8: far, ox, oy, phi0, hy, heading, sweep, length; lanes)."""
+    n = x.shape[0]
+    out = np.empty((centres.shape[0], bevels.shape[0], 8, n))
+    for ci in range(centres.shape[0]):
+        for i in range(n):
+            far, ox, oy, phi0, sweep0 = _first_circle(x[i], px, py, r, centres[ci])
+            for si in range(bevels.shape[0]):
+                hy, heading, sweep, length = _first_bevel(x[i], ox, oy, sweep0, r, bevels[si])
+                out[ci, si, 0, i] = far
+                out[ci, si, 1, i] = ox
+                out[ci, si, 2, i] = oy
+                out[ci, si, 3, i] = phi0
+                out[ci, si, 4, i] = hy
+                out[ci, si, 5, i] = heading
+                out[ci, si, 6, i] = sweep
+                out[ci, si, 7, i] = length
     return out
 
 
@@ -502,8 +518,8 @@ def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle
     for i in range(n):
         xi = x[i]
         s = first_bevel
-        p0 = visited[0]
-        far, ox, oy, phi0, hy, heading, sweep, length = _first1(xi, tx[p0], ty[p0], r, cc[0], s)
+        far, ox, oy, phi0, sweep0 = _first_circle(xi, tx[visited[0]], ty[visited[0]], r, cc[0])
+        hy, heading, sweep, length = _first_bevel(xi, ox, oy, sweep0, r, s)
         margins[0, i] = far
         margins[1, i] = hy
         margins[2, i] = heading - angle_min_rad
@@ -543,7 +559,7 @@ def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle
 
 _ORDER = ["_div", "_near_at", "_steps_row_outer", "soft_select", "soft_steps", "lower_bound_rows",
           "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "turn_flat", "to_go_rows",
-          "_first1", "first_arc_rows", "direct_eval"]
+          "_first_circle", "_first_bevel", "first_arc_rows", "direct_eval"]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -623,8 +639,8 @@ def to_go_of(qx: np.ndarray, qy: np.ndarray, left: np.ndarray, arcs, r: float) -
                                 cx, cy, phi0, sweep, sign, float(r))
 
 
-def first_arc(x: np.ndarray, px: float, py: float, r: float, c: int, s: int) -> np.ndarray:
-    """``chains.first_arcs``' geometry for one centre side and bevel by the kernel: (8, lanes), see
-    ``_first1``."""
+def first_arcs_of(x: np.ndarray, px: float, py: float, r: float, centres: tuple[int, ...],
+                  bevels: tuple[int, ...]) -> np.ndarray:
+    """``chains.first_arcs``' geometry by the kernel: (centres, bevels, 8, lanes), see ``first_arc_rows``."""
     return kernel("first_arc_rows")(np.ascontiguousarray(x, dtype=np.float64), float(px), float(py), float(r),
-                                    float(c), float(s))
+                                    np.array(centres, dtype=np.float64), np.array(bevels, dtype=np.float64))

@@ -281,3 +281,25 @@ def test_no_numba_environment_variable_runs_the_numpy_planner():
     assert not enabled and not imported
     here = plan_numbers(plan(targets, 150.0, entry_range_mm=(-100.0, 300.0), constraints=cons))
     assert same_plan((*numbers[:3], tuple(numbers[3]), numbers[4]), here)
+
+
+@pytest.mark.parametrize("mode", [SOFT, "strict"])
+def test_first_arcs_with_the_kernel_are_the_numpy_ones(mode, numpy_only):
+    from needlerig.planner.chains import Limits, first_arcs
+
+    rng = np.random.default_rng(5)
+    x = np.sort(rng.uniform(-100.0, 300.0, 500))
+    lane = np.arange(x.size)
+    limits = Limits(angle_min_rad=0.3, angle_max_rad=2.8, max_depth_mm=200.0)
+    for target in ((60.0, 40.0), (130.0, 5.0), (20.0, 99.0)):
+        got = first_arcs(x, lane, target, 0, 150.0, limits, check_track=False, mode=mode)
+        with numpy_only:
+            want = first_arcs(x, lane, target, 0, 150.0, limits, check_track=False, mode=mode)
+        assert [(c.bevel, c.choices) for c in got] == [(c.bevel, c.choices) for c in want]
+        for g, w in zip(got, want):
+            assert np.array_equal(g.lane, w.lane)
+            assert close(g.damage, w.damage) and close(g.heading0, w.heading0)
+            assert all(close(a, b) for a, b in zip(g.margins, w.margins))
+            for ga, wa in zip(g.arcs, w.arcs):
+                assert close(ga.cx, wa.cx) and close(ga.cy, wa.cy) and close(ga.phi0, wa.phi0)
+                assert close(ga.sweep, wa.sweep)
