@@ -44,6 +44,7 @@ ANGLE_EPS = 1e-12  # ``obstacles.ANGLE_EPS``
 
 _compiled: dict[str, Callable[..., Any]] = {}
 _PLAIN: dict[str, Callable[..., Any]] = {}
+_done: set[str] = set()
 
 
 def _plain(f: Callable[..., Any]) -> Callable[..., Any]:
@@ -65,6 +66,11 @@ def plain(name: str) -> Callable[..., Any]:
     return _PLAIN[name]
 
 
+def register(helpers: list[str], names: list[str]) -> None:
+    """Kernels of another module (``kernels_clearance``), defined with ``_plain``: compiled like these."""
+    _ORDER.extend(helpers + names)
+
+
 def _compile_all() -> None:
     """The kernels (names without a leading underscore) as numba dispatchers, cached on disk; the helpers
     they call (a leading underscore) compiled into them (``register_jitable``: no dispatcher or cache
@@ -73,6 +79,9 @@ def _compile_all() -> None:
     from numba.extending import register_jitable
 
     for name in _ORDER:
+        if name in _done:
+            continue
+        _done.add(name)
         if name.startswith("_"):
             register_jitable(_PLAIN[name])
         else:

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from needlerig.errors import PlanError
+from needlerig.planner import kernels
+from needlerig.planner.kernels_clearance import arc_clearance_of
 
 TWO_PI = 2.0 * math.pi
 #: angular slack (rad) when deciding whether a polar angle lies on an arc
@@ -309,6 +311,28 @@ def _scene(obstacles: tuple) -> _Scene:
                   cxyr, np.array(polygons, int), edges, np.asarray(starts, int), padded, real)  # type: ignore[arg-type]
 
 
+@functools.lru_cache(maxsize=32)
+def _kernel_scene(obstacles: tuple) -> tuple[np.ndarray, ...]:
+    """The obstacles as ``kernels_clearance``'s arrays (kind, bound, circ, e_start, e_count, edges)."""
+    kind = np.array([0 if isinstance(ob, Circle) else 1 for ob in obstacles], np.int64)
+    bound = np.array([ob.bounding_circle() for ob in obstacles], float).reshape(-1, 3)
+    circ = np.array([(*ob.center_mm, ob.radius_mm) if isinstance(ob, Circle) else (0.0, 0.0, 0.0)
+                     for ob in obstacles], float).reshape(-1, 3)
+    starts: list[int] = []
+    counts: list[int] = []
+    rows: list[tuple[float, float, float, float]] = []
+    for ob in obstacles:
+        starts.append(len(rows))
+        if isinstance(ob, Circle):
+            counts.append(0)
+            continue
+        ax, ay, bx, by = ob._edges()
+        counts.append(int(ax.size))
+        rows.extend(zip(ax.tolist(), ay.tolist(), bx.tolist(), by.tolist()))
+    edges = np.array(rows, dtype=np.float64).reshape(-1, 4)
+    return kind, bound, circ, np.array(starts, np.int64), np.array(counts, np.int64), edges
+
+
 def arc_clearance(obstacles, cx, cy, r, phi0, sweep, sign,
                   within: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
     """(distance to the nearest obstacle, its index) per arc; (inf, -1) with no obstacles.
@@ -318,6 +342,8 @@ def arc_clearance(obstacles, cx, cy, r, phi0, sweep, sign,
     half a turn) than the circle on its chord as diameter is (every point of a minor arc sees its
     chord at an angle >= 90 deg), so only arc-obstacle pairs that pass both tests within ``within``
     are measured exactly. All obstacles are handled in one vectorised pass."""
+    if obstacles and kernels.ENABLED:
+        return arc_clearance_of(_kernel_scene(tuple(obstacles)), cx, cy, r, phi0, sweep, sign, within)
     arrays = np.broadcast_arrays(*(np.asarray(v, float) for v in (cx, cy, r, phi0, sweep, sign)))
     shape = arrays[0].shape
     if not obstacles:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import needlerig.planner.kernels as kernels
+from needlerig.errors import PlanError
 from needlerig.planner import Constraints, plan
 from needlerig.planner import chains as chains_mod
 from needlerig.planner.chains import SOFT, BodyArc, Chain, select, steps
@@ -303,3 +304,37 @@ def test_first_arcs_with_the_kernel_are_the_numpy_ones(mode, numpy_only):
             for ga, wa in zip(g.arcs, w.arcs):
                 assert close(ga.cx, wa.cx) and close(ga.cy, wa.cy) and close(ga.phi0, wa.phi0)
                 assert close(ga.sweep, wa.sweep)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_clearance_kernel_is_the_numpy_clearance(seed, numpy_only):
+    """``obstacles.arc_clearance`` by the kernel (``kernels_clearance``): the distances and the nearest
+    obstacle of the numpy code, exact where measured and the same bounds beyond ``within``."""
+    from needlerig.planner.obstacles import arc_clearance
+
+    rng = np.random.default_rng(seed)
+    obstacles: list = []
+    while len(obstacles) < int(rng.integers(1, 9)):
+        c = rng.uniform((30.0, 10.0), (170.0, 110.0))
+        if len(obstacles) % 2 == 0:
+            obstacles.append(Circle((float(c[0]), float(c[1])), float(rng.uniform(2, 6))))
+            continue
+        k = int(rng.integers(4, 7))
+        ang, rad = np.sort(rng.uniform(0, 2 * np.pi, k)), rng.uniform(3, 8, k)
+        try:  # some not convex; a self-crossing one is refused
+            obstacles.append(Polygon(tuple((float(c[0] + a * math.cos(b)), float(c[1] + a * math.sin(b)))
+                                           for a, b in zip(rad, ang))))
+        except PlanError:
+            continue
+    n = 2000
+    cx, cy = rng.uniform(-100, 300, n), rng.uniform(-150, 150, n)
+    r = 150.0 if seed % 2 else rng.uniform(100, 200, n)  # one radius, or one per arc (the band)
+    phi0 = rng.uniform(-7, 7, n)
+    sweep = rng.uniform(0, 2 * math.pi, n) * (rng.random(n) < 0.8) * rng.random(n)  # some 0
+    sign = rng.choice([1.0, -1.0], n)
+    for within in (math.inf, 1.0, 3.0):
+        d_got, k_got = arc_clearance(tuple(obstacles), cx, cy, r, phi0, sweep, sign, within)
+        with numpy_only:
+            d_want, k_want = arc_clearance(tuple(obstacles), cx, cy, r, phi0, sweep, sign, within)
+        assert close(d_got, d_want) and np.array_equal(k_got, k_want)
+        assert np.any(d_want < within) and np.any(d_want == 0.0)  # near arcs and arcs through one
