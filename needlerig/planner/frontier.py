@@ -46,11 +46,13 @@ class _Nodes:
     choices: list[tuple[tuple[int, int], ...]] = field(default_factory=list)
     seen: list[int] = field(default_factory=list)
 
-    def add(self, visited: tuple[int, ...], bevel: int, choices: tuple[tuple[int, int], ...]) -> int:
+    def add(self, visited: tuple[int, ...], bevel: int, choices: tuple[tuple[int, int], ...],
+            seen: int | None = None) -> int:
+        """A node (``seen``: its visited targets' bit mask when known, e.g. its parent's and one more)."""
         self.visited.append(visited)
         self.bevel.append(bevel)
         self.choices.append(choices)
-        self.seen.append(sum(1 << t for t in visited))
+        self.seen.append(sum(1 << t for t in visited) if seen is None else seen)
         return len(self.visited) - 1
 
 
@@ -287,7 +289,8 @@ def level_search(targets: np.ndarray, radius_mm: float, limits: Limits, grid_x: 
                 bounds = np.r_[starts, parent.size]
                 for s, e in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
                     p = int(parent[s])
-                    ids[s:e] = nodes.add(nodes.visited[p] + (t,), bevel0, nodes.choices[p] + ((j, c),))
+                    ids[s:e] = nodes.add(nodes.visited[p] + (t,), bevel0, nodes.choices[p] + ((j, c),),
+                                         nodes.seen[p] | (1 << t))
                 groups.setdefault((bevel0, len(child.arcs)), []).append((child, ids))
         if not groups:
             break
