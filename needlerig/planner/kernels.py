@@ -1,19 +1,25 @@
 """Compiled kernels (numba) for the planner's hot loops, with numpy as the fallback.
 
-Why: at a few targets the planner's time went to numpy's per-call overhead and to the many
-temporary arrays of its lane-wise logic (the SOFT lane selection ``chains.steps`` / ``peaks`` makes
-some 40 passes over every margin; issue 23). Each kernel here computes, lane by lane in one pass, the
-numbers of one numpy function of the planner (named in its doc); the callers use the kernel when
-``ENABLED`` and the numpy function otherwise (a test holds the two equal on seeded random inputs).
+Why: at a few targets the planner's time went to numpy's per-call overhead (the search's nodes hold
+~100-200 lanes) and to the many temporary arrays of its lane-wise logic (the SOFT lane selection
+``chains.steps`` / ``peaks`` makes some 40 passes over every margin; issue 23). Each kernel here
+computes, lane by lane in one pass, the numbers of one numpy function of the planner (named in its
+doc); the callers use the kernel when ``ENABLED`` and the numpy code otherwise (test_planner_kernels
+holds the two equal on seeded random inputs). ``kernels_clearance`` holds the obstacle distances'.
 
-``ENABLED``: numba is importable and the environment variable ``NEEDLERIG_NO_NUMBA`` is not "1".
-The kernels are compiled on first use, not at import (``cache=True``: the machine code is kept in
-numba's cache beside this file, ``__pycache__``, so a later process loads it instead of compiling).
+``ENABLED``: numba is importable and the environment variable ``NEEDLERIG_NO_NUMBA`` is not "1"; a
+live switch (read at each call; set it False to run the numpy code, e.g. for a one-shot process:
+importing numba and loading the cached kernels takes ~0.5 s). The kernels are compiled on first use,
+not at import, with ``cache=True``: numba keeps the machine code beside this file (``__pycache__``,
+or its user cache where that is not writable), so only the first run after an install or an edit
+compiles (~11 s); a later process loads it.
 
-Every kernel is written as plain Python over scalars (``math`` only); ``kernel(name)`` returns it
-compiled. The selection kernels use only + - * / and comparisons, so they give numpy's numbers bit for
-bit; the geometry kernels use ``math.atan2`` / ``math.hypot`` (the C library's), which may differ
-from numpy's vectorised ones by an ulp.
+Every kernel is written as plain Python over scalars (``math`` only; ``plain(name)`` returns it so),
+``kernel(name)`` compiled; the helpers they call (a leading underscore) are compiled into them. The
+selection kernels use only + - * / and comparisons: numpy's numbers bit for bit. The geometry kernels
+use the C library's atan2, which is an ulp from numpy's vectorised one on some inputs; so that a plan
+is checked with the numbers it was found with, every path of the planner takes the first arcs and the
+turns from the kernels when they are enabled (``chains.first_arcs``, ``turns.turn``).
 """
 from __future__ import annotations
 
