@@ -275,6 +275,12 @@ def main() -> int:
     rng = np.random.default_rng(args.seed)
     old = None if args.old == "none" else load_old(args.old)
     sections = set(args.sections.split(","))
+    # one untimed plan each first (its own rng: the scenes are those of the seed): the planner's
+    # compiled kernels load (or, after an edit, compile) on the first plan of a process
+    warm = random_targets(np.random.default_rng(12345), 3)
+    timed_plan(warm)
+    if old is not None:
+        timed_plan(warm, planner=old)
     cases = ({(3, 0): 10, (3, 5): 10, (5, 10): 5, (7, 0): 3} if not args.quick
              else {(3, 0): 3, (3, 5): 4, (5, 10): 2, (7, 0): 1})
     free_step = 0.01 if not args.quick else 0.1
