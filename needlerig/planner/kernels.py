@@ -7,12 +7,12 @@ computes, lane by lane in one pass, the numbers of one numpy function of the pla
 doc); the callers use the kernel when ``ENABLED`` and the numpy code otherwise (test_planner_kernels
 holds the two equal on seeded random inputs). ``kernels_clearance`` holds the obstacle distances'.
 
-``ENABLED``: numba is importable and the environment variable ``NEEDLERIG_NO_NUMBA`` is not "1"; a
-live switch (read at each call; set it False to run the numpy code, e.g. for a one-shot process:
-importing numba and loading the cached kernels takes ~0.5 s). The kernels are compiled on first use,
-not at import, with ``cache=True``: numba keeps the machine code beside this file (``__pycache__``,
-or its user cache where that is not writable), so only the first run after an install or an edit
-compiles (~11 s); a later process loads it.
+``ENABLED``: numba imports and the environment variable ``NEEDLERIG_NO_NUMBA`` is not "1" (decided
+on its first read, the first plan); a live switch (read at each call; set it False to run the numpy
+code, e.g. for a one-shot process: importing numba and loading the cached kernels takes ~0.5 s).
+The kernels are compiled on first use, not at import, with ``cache=True``: numba keeps the machine
+code beside this file (``__pycache__``, or its user cache where that is not writable), so only the
+first run after an install or an edit compiles (~11 s); a later process loads it.
 
 Every kernel is written as plain Python over scalars (``math`` only; ``plain(name)`` returns it so),
 ``kernel(name)`` compiled; the helpers they call (a leading underscore) are compiled into them. The
@@ -30,15 +30,27 @@ from typing import Any
 
 import numpy as np
 
-#: numba is wanted (not switched off by NEEDLERIG_NO_NUMBA=1) and importable
-ENABLED = False
-if os.environ.get("NEEDLERIG_NO_NUMBA", "") != "1":
-    try:
-        import importlib.util
 
-        ENABLED = importlib.util.find_spec("numba") is not None
-    except (ImportError, ValueError):
-        ENABLED = False
+def _numba_usable() -> bool:
+    """Not switched off (NEEDLERIG_NO_NUMBA=1) and numba imports (it refuses numpy versions it does not
+    support with an ImportError)."""
+    if os.environ.get("NEEDLERIG_NO_NUMBA", "") == "1":
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def __getattr__(name: str) -> Any:
+    """``ENABLED`` decided on its first read (the first plan: numba is imported then, not when the
+    planner is), then an ordinary module attribute."""
+    if name == "ENABLED":
+        value = _numba_usable()
+        globals()["ENABLED"] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 #: ``chains`` constants, repeated here so that this module imports nothing of the planner (a test holds
 #: them equal)

@@ -338,3 +338,26 @@ def test_clearance_kernel_is_the_numpy_clearance(seed, numpy_only):
             d_want, k_want = arc_clearance(tuple(obstacles), cx, cy, r, phi0, sweep, sign, within)
         assert close(d_got, d_want) and np.array_equal(k_got, k_want)
         assert np.any(d_want < within) and np.any(d_want == 0.0)  # near arcs and arcs through one
+
+
+def test_numba_that_does_not_import_leaves_the_numpy_planner():
+    """numba present but refusing to import (it raises ImportError for a numpy it does not support):
+    ``ENABLED`` is False at the first plan and the plan is found by the numpy code."""
+    code = ("import importlib.abc, json, sys\n"
+            "class Refuse(importlib.abc.MetaPathFinder):\n"
+            "    def find_spec(self, name, path, target=None):\n"
+            "        if name.split('.')[0] == 'numba':\n"
+            "            raise ImportError('numba refuses this numpy')\n"
+            "sys.meta_path.insert(0, Refuse())\n"
+            "import needlerig.planner.kernels as k\n"
+            "from needlerig.planner import plan\n"
+            "p = plan([(60.0, 40.0), (95.0, 70.0), (130.0, 55.0)], 150.0, entry_range_mm=(-100.0, 300.0))\n"
+            "print(json.dumps([k.ENABLED, p.tissue_damage_mm]))\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("NEEDLERIG_NO_NUMBA", None)
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=300, check=False)
+    assert run.returncode == 0, run.stderr
+    enabled, damage = json.loads(run.stdout.strip().splitlines()[-1])
+    assert enabled is False
+    assert abs(damage - plan(T3, 150.0, entry_range_mm=(-100.0, 300.0)).tissue_damage_mm) <= 1e-9
