@@ -1,0 +1,673 @@
+"""Compiled kernels (numba) for the planner's hot loops, with numpy as the fallback.
+
+Why: at a few targets the planner's time went to numpy's per-call overhead (the search's nodes hold
+~100-200 lanes) and to the many temporary arrays of its lane-wise logic (the SOFT lane selection
+``chains.steps`` / ``peaks`` makes some 40 passes over every margin; issue 23). Each kernel here
+computes, lane by lane in one pass, the numbers of one numpy function of the planner (named in its
+doc); the callers use the kernel when ``ENABLED`` and the numpy code otherwise (test_planner_kernels
+holds the two equal on seeded random inputs). ``kernels_clearance`` holds the obstacle distances'.
+
+``ENABLED``: numba imports and the environment variable ``NEEDLERIG_NO_NUMBA`` is not "1" (decided
+on its first read, the first plan); a live switch (read at each call; set it False to run the numpy
+code, e.g. for a one-shot process: importing numba and loading the cached kernels takes ~0.5 s).
+The kernels are compiled on first use, not at import, with ``cache=True``: numba keeps the machine
+code beside this file (``__pycache__``, or its user cache where that is not writable), so only the
+first run after an install or an edit compiles (~11 s); a later process loads it.
+
+Every kernel is written as plain Python over scalars (``math`` only; ``plain(name)`` returns it so),
+``kernel(name)`` compiled; the helpers they call (a leading underscore) are compiled into them. The
+selection kernels use only + - * / and comparisons: numpy's numbers bit for bit. The geometry kernels
+use the C library's atan2, which is an ulp from numpy's vectorised one on some inputs; so that a plan
+is checked with the numbers it was found with, every path of the planner takes the first arcs and the
+turns from the kernels when they are enabled (``chains.first_arcs``, ``turns.turn``).
+"""
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+
+def _numba_usable() -> bool:
+    """Not switched off (NEEDLERIG_NO_NUMBA=1) and numba imports (it refuses numpy versions it does not
+    support with an ImportError)."""
+    if os.environ.get("NEEDLERIG_NO_NUMBA", "") == "1":
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def __getattr__(name: str) -> Any:
+    """``ENABLED`` decided on its first read (the first plan: numba is imported then, not when the
+    planner is), then an ordinary module attribute."""
+    if name == "ENABLED":
+        value = _numba_usable()
+        globals()["ENABLED"] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+#: ``chains`` constants, repeated here so that this module imports nothing of the planner (a test holds
+#: them equal)
+CELL_SLACK = 0.25
+PEAK_SLACK = 0.25
+EDGE_FACTOR = 4.0
+BOUND_SLACK_MM = 0.1
+ANGLE_EPS = 1e-12  # ``obstacles.ANGLE_EPS``
+
+_compiled: dict[str, Callable[..., Any]] = {}
+_PLAIN: dict[str, Callable[..., Any]] = {}
+_done: set[str] = set()
+
+
+def _plain(f: Callable[..., Any]) -> Callable[..., Any]:
+    _PLAIN[f.__name__] = f
+    return f
+
+
+def kernel(name: str) -> Callable[..., Any]:
+    """The kernel ``name`` compiled (numba, cached on disk); compiles every kernel on first use."""
+    f = _compiled.get(name)
+    if f is None:
+        _compile_all()
+        f = _compiled[name]
+    return f
+
+
+def plain(name: str) -> Callable[..., Any]:
+    """The kernel ``name`` as plain Python (slow: for tests on small inputs)."""
+    return _PLAIN[name]
+
+
+def register(helpers: list[str], names: list[str]) -> None:
+    """Kernels of another module (``kernels_clearance``), defined with ``_plain``: compiled like these."""
+    _ORDER.extend(helpers + names)
+
+
+def _compile_all() -> None:
+    """The kernels (names without a leading underscore) as numba dispatchers, cached on disk; the helpers
+    they call (a leading underscore) compiled into them (``register_jitable``: no dispatcher or cache
+    file of their own, which halves the time a new process takes to load the kernels)."""
+    from numba import njit
+    from numba.extending import register_jitable
+
+    for name in _ORDER:
+        if name in _done:
+            continue
+        _done.add(name)
+        if name.startswith("_"):
+            register_jitable(_PLAIN[name])
+        else:
+            _compiled[name] = njit(cache=True, error_model="numpy")(_PLAIN[name])
+
+
+# ---------------------------------------------------------------------------------------------------
+# the SOFT lane selection (``chains.peaks``, ``chains.steps``, ``chains._near``)
+
+
+@_plain
+def _near_at(m, lane, r, b, j):
+    """``chains.peaks`` at middle lane j (1 <= j <= n - 2) of row r, branch b."""
+    n = m.shape[2]
+    if not (lane[j] == lane[j - 1] + 1 and lane[j + 1] == lane[j] + 1):
+        return False
+    m0, m1, m2 = m[r, b, j - 1], m[r, b, j], m[r, b, j + 1]
+    if not (m1 < 0):
+        return False
+    s2 = m0 - 2.0 * m1 + m2
+    slope = 0.5 * (m2 - m0)
+    concave = s2 < 0
+    tv = -slope / (s2 if concave else -1.0)
+    if concave and abs(tv) <= 1.0:
+        peak = m1 + 0.5 * slope * tv
+    elif m0 != m0 or m2 != m2:
+        peak = math.nan  # np.maximum propagates NaN
+    else:
+        peak = max(m0, m2)
+    if not (peak + PEAK_SLACK * abs(s2) + 1e-12 * abs(m1) >= 0):
+        return False
+    if n < 4:
+        return True
+    # the third difference over j - 2 .. j + 1 and j - 1 .. j + 2 (where all four are neighbours)
+    best = math.inf
+    for i in (j - 2, j - 1):
+        if i < 0 or i + 3 > n - 1:
+            continue
+        if lane[i + 3] != lane[i] + 3 or lane[i + 1] != lane[i] + 1 or lane[i + 2] != lane[i] + 2:
+            continue
+        a0, a1, a2, a3 = m[r, b, i], m[r, b, i + 1], m[r, b, i + 2], m[r, b, i + 3]
+        e0, e1, e2 = a1 - a0, a2 - a1, a3 - a2
+        d3 = abs((e2 - e1) - (e1 - e0))
+        if d3 != d3:
+            best = math.nan
+        elif best == best and d3 < best:
+            best = d3
+    if not math.isfinite(best):
+        return True  # no smooth stretch to judge by (np.isfinite: inf and NaN alike)
+    return best <= 0.5 * abs(s2)
+
+
+@_plain
+def _div(a, b):
+    """a / b as numpy divides with the errors ignored (inf, nan)."""
+    if b == 0.0:
+        if a == 0.0 or a != a:
+            return math.nan
+        return math.inf if (a > 0) == (math.copysign(1.0, b) > 0) else -math.inf
+    return a / b
+
+
+@_plain
+def _steps_row_outer(m, lane, exist, has_exist, b, want, cache, lo_max, hi_min, bad, both, step):
+    """``chains.steps`` for every grid step i (between lanes i and i + 1) of branch b where ``want[i]``,
+    into ``step``; ``cache`` (rows, lanes; int8): ``_near_at`` of branch b where known (-1: not yet)."""
+    n_r, _n_b, n = m.shape
+    for i in range(n - 1):
+        lo_max[i] = -math.inf
+        hi_min[i] = math.inf
+        bad[i] = not want[i] or lane[i + 1] != lane[i] + 1
+        both[i] = False
+    for r in range(n_r):
+        for i in range(n - 1):
+            if bad[i]:
+                continue
+            a = m[r, b, i]
+            bb = m[r, b, i + 1]
+            ea = True
+            edge = False
+            if has_exist:
+                ea = exist[b, i] >= 0
+                edge = ea != (exist[b, i + 1] >= 0)
+            if edge:
+                near_end = a if ea else bb
+                if ea:
+                    prev = m[r, b, i - 1] if i >= 1 and lane[i] == lane[i - 1] + 1 else math.nan
+                else:
+                    prev = m[r, b, i + 2] if i + 2 <= n - 1 and lane[i + 2] == lane[i + 1] + 1 else math.nan
+                may = near_end >= 0 or prev != prev or abs(near_end) <= EDGE_FACTOR * abs(near_end - prev)
+                lo = 0.0 if may else 1.0
+                hi = 1.0 if may else 0.0
+            elif a >= 0:
+                lo = 0.0
+                hi = 1.0 if bb >= 0 else _div(a, a - bb)
+            elif bb >= 0:
+                lo = _div(a, a - bb)
+                hi = 1.0
+            elif a < 0 and bb < 0:
+                both[i] = True  # judged below, by ``peaks``
+                continue
+            else:
+                lo, hi = 1.0, 0.0  # NaN at an end
+            if lo != lo or hi != hi:
+                bad[i] = True  # np.max / np.min propagate NaN: the comparison fails
+                continue
+            if lo > lo_max[i]:
+                lo_max[i] = lo
+            if hi < hi_min[i]:
+                hi_min[i] = hi
+            if not (lo_max[i] <= hi_min[i] + CELL_SLACK):
+                bad[i] = True  # fails whatever the other rows hold
+    for r in range(n_r):
+        for i in range(n - 1):
+            if bad[i] or not both[i]:
+                continue
+            if has_exist and (exist[b, i] >= 0) != (exist[b, i + 1] >= 0):
+                continue
+            if not (m[r, b, i] < 0 and m[r, b, i + 1] < 0):
+                continue
+            # a possible narrow window (lo 0, hi 1: changes nothing here) or none (lo 1, hi 0)
+            near = False
+            if i + 1 <= n - 2:
+                if cache[r, i + 1] < 0:
+                    cache[r, i + 1] = 1 if _near_at(m, lane, r, b, i + 1) else 0
+                near = cache[r, i + 1] == 1
+            if not near and i >= 1:
+                if cache[r, i] < 0:
+                    cache[r, i] = 1 if _near_at(m, lane, r, b, i) else 0
+                near = cache[r, i] == 1
+            if not near:
+                bad[i] = True
+    for i in range(n - 1):
+        step[i] = not bad[i]
+
+
+@_plain
+def soft_select(lane, m, exist, has_exist, need):
+    """``chains.select(lane, m, SOFT, exist) & need`` for m of shape (rows, branches, lanes), exist and
+    need (branches, lanes); only the lanes where ``need`` holds are computed, each grid step once."""
+    n_r, n_b, n = m.shape
+    out = np.zeros((n_b, n), np.bool_)
+    ok = np.empty(n, np.bool_)
+    want = np.zeros(max(n - 1, 1), np.bool_)
+    lo_max = np.empty(max(n - 1, 1))
+    hi_min = np.empty(max(n - 1, 1))
+    bad = np.empty(max(n - 1, 1), np.bool_)
+    both = np.empty(max(n - 1, 1), np.bool_)
+    step = np.zeros(max(n - 1, 1), np.bool_)
+    cache = np.empty((n_r, n), np.int8)
+    for b in range(n_b):
+        any_need = False
+        for i in range(n):
+            ok[i] = need[b, i]
+            any_need = any_need or need[b, i]
+        if not any_need:
+            continue
+        for r in range(n_r):
+            for i in range(n):
+                if ok[i] and not (m[r, b, i] >= 0):
+                    ok[i] = False
+        for i in range(n):
+            if ok[i]:
+                out[b, i] = True
+        if n < 2:
+            continue
+        for i in range(n - 1):
+            want[i] = (need[b, i] and not ok[i]) or (need[b, i + 1] and not ok[i + 1])
+        cache[:] = -1
+        _steps_row_outer(m, lane, exist, has_exist, b, want, cache, lo_max, hi_min, bad, both, step)
+        for i in range(n):
+            if need[b, i] and not ok[i]:
+                out[b, i] = (i >= 1 and step[i - 1]) or (i + 1 < n and step[i])
+    return out
+
+
+@_plain
+def soft_steps(lane, m, exist, has_exist):
+    """``chains.steps(lane, m, exist)`` for m of shape (rows, branches, lanes): (branches, lanes - 1)."""
+    n_r, n_b, n = m.shape
+    out = np.zeros((n_b, max(n - 1, 0)), np.bool_)
+    if n < 2:
+        return out
+    want = np.ones(n - 1, np.bool_)
+    lo_max = np.empty(n - 1)
+    hi_min = np.empty(n - 1)
+    bad = np.empty(n - 1, np.bool_)
+    both = np.empty(n - 1, np.bool_)
+    step = np.zeros(n - 1, np.bool_)
+    cache = np.empty((n_r, n), np.int8)
+    for b in range(n_b):
+        cache[:] = -1
+        _steps_row_outer(m, lane, exist, has_exist, b, want, cache, lo_max, hi_min, bad, both, step)
+        for i in range(n - 1):
+            out[b, i] = step[i]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# the damage bound (``domains.lower_bound``, ``children._lower_bound``)
+
+
+@_plain
+def lower_bound_rows(lane, damage, margin_mm, slack_mm):
+    """``children._lower_bound`` (``domains.lower_bound`` with slack BOUND_SLACK_MM) on damage of shape
+    (rows, lanes), the lanes' adjacency from ``lane``."""
+    n_b, n = damage.shape
+    out = np.empty((n_b, n))
+    for b in range(n_b):
+        for i in range(n):
+            both = math.nan
+            if i >= 1 and lane[i] == lane[i - 1] + 1:
+                s = abs(damage[b, i] - damage[b, i - 1])
+                if s == s:
+                    both = s
+            if i + 1 < n and lane[i + 1] == lane[i] + 1:
+                s = abs(damage[b, i + 1] - damage[b, i])
+                if s == s and not (both >= s):
+                    both = s
+            out[b, i] = damage[b, i] - (margin_mm if both != both else both + slack_mm)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# geometry (``turns.turn_reach`` + ``turns.turn``, ``obstacles.arc_point_distance``, ``children.to_go``,
+# ``domains.BranchFunction._direct``); np.minimum / np.maximum propagate NaN, so do these
+
+
+@_plain
+def _nmin(a, b):
+    if a != a or b != b:
+        return math.nan
+    return a if a < b else b
+
+
+@_plain
+def _nmax(a, b):
+    if a != a or b != b:
+        return math.nan
+    return a if a > b else b
+
+
+@_plain
+def _mod2pi(a):
+    """np.mod(a, 2 pi): numpy's C fmod, then + 2 pi if negative (Python's float %, numba's too). Within
+    two turns of 0 without fmod (slow): there a - 2 pi and a + 2 pi are exact (Sterbenz), so fmod's
+    result is found exactly."""
+    b = 2.0 * math.pi
+    if a >= 0:
+        if a < b:
+            return a if a != 0 else 0.0
+        if a < 2.0 * b:
+            return a - b
+    elif a < 0:
+        if a > -b:
+            return a + b
+        if a > -2.0 * b:
+            m = a + b
+            return m + b if m != 0 else 0.0
+    return a % b
+
+
+@_plain
+def _turn1(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign):
+    """``turns.turn_reach`` and ``turns.turn`` at one point: (near, far, ox, oy, ty, pos, on_track,
+    phi0_new, sweep_new, in_tissue)."""
+    two_pi = 2.0 * math.pi
+    vx, vy = px - cx, py - cy
+    d = math.hypot(vx, vy)
+    d_safe = d if d > 0 else 2.0 * r
+    a = (d_safe * d_safe + 3.0 * r * r) / (2.0 * d_safe)
+    h = math.sqrt(_nmax(4.0 * r * r - a * a, 0.0))
+    ux, uy = vx / d_safe, vy / d_safe
+    ox = (cx + a * ux) - c * (h * uy)
+    oy = (cy + a * uy) + c * (h * ux)
+    phi_t = math.atan2(oy - cy, ox - cx)
+    pos = _mod2pi(sign * (phi_t - phi0))
+    if pos > 0.5 * (sweep + two_pi):
+        pos = pos - two_pi
+    on_track = _nmin(pos + 1e-12, sweep + 1e-12 - pos)
+    pos = _nmin(_nmax(pos, 0.0), sweep)
+    phi0_new = phi_t + math.pi
+    sweep_new = _mod2pi(new_sign * (math.atan2(py - oy, px - ox) - phi0_new))
+    if sweep_new > two_pi - 1e-12:
+        sweep_new = 0.0
+    to_bottom = _mod2pi(new_sign * (-0.5 * math.pi - phi0_new))
+    in_tissue = _nmax(oy - r, to_bottom - sweep_new)
+    return d - r, 3.0 * r - d, ox, oy, 0.5 * (cy + oy), pos, on_track, phi0_new, sweep_new, in_tissue
+
+
+@_plain
+def turn_grid(cx, cy, phi0, sweep, before, damage, sign, px, py, r, new_sign, max_depth_mm, min_turn_y_mm):
+    """``children.next_arcs_all``'s geometry: turning arcs j (rows of cx, cy, phi0, sweep, before: the
+    body length before them; (J, lanes)), targets (px, py) and centres +1 / -1, as (J, T, 2, lanes):
+    margins (6, ...: near, far, on_track, in_tissue, depth, turn depth), the new arcs (5, ...: ox, oy,
+    pos, phi0_new, sweep_new) and the damage (``damage``: the chain's, per lane)."""
+    n_j, n = cx.shape
+    n_t = px.shape[0]
+    cols = np.empty((6, n_j, n_t, 2, n))
+    geo = np.empty((5, n_j, n_t, 2, n))
+    dmg = np.empty((n_j, n_t, 2, n))
+    for j in range(n_j):
+        for t in range(n_t):
+            for ci in range(2):
+                c = 1.0 if ci == 0 else -1.0
+                for i in range(n):
+                    near, far, ox, oy, ty, pos, on_track, phi0_new, sweep_new, in_tissue = _turn1(
+                        cx[j, i], cy[j, i], phi0[j, i], sweep[j, i], sign, c, px[t], py[t], r, new_sign)
+                    cols[0, j, t, ci, i] = near
+                    cols[1, j, t, ci, i] = far
+                    cols[2, j, t, ci, i] = on_track
+                    cols[3, j, t, ci, i] = in_tissue
+                    cols[4, j, t, ci, i] = max_depth_mm - (before[j, i] + r * pos + r * sweep_new)
+                    cols[5, j, t, ci, i] = ty - min_turn_y_mm
+                    geo[0, j, t, ci, i] = ox
+                    geo[1, j, t, ci, i] = oy
+                    geo[2, j, t, ci, i] = pos
+                    geo[3, j, t, ci, i] = phi0_new
+                    geo[4, j, t, ci, i] = sweep_new
+                    dmg[j, t, ci, i] = damage[i] + r * sweep_new
+    return cols, geo, dmg
+
+
+@_plain
+def turn_flat(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign):
+    """``turns.turn_reach`` + ``turns.turn`` on flat arrays (c, px, py per entry too): (10, entries) in
+    ``_turn1``'s order."""
+    n = cx.shape[0]
+    out = np.empty((10, n))
+    for i in range(n):
+        v = _turn1(cx[i], cy[i], phi0[i], sweep[i], sign, c[i], px[i], py[i], r, new_sign)
+        for k in range(10):
+            out[k, i] = v[k]
+    return out
+
+
+@_plain
+def to_go_rows(qx, qy, left, cx, cy, phi0, sweep, sign, r):
+    """``frontier._to_go`` / ``children.to_go``: per lane the largest over the targets (qx, qy) it has
+    ``left`` ((T, lanes)) of their least distance (``obstacles.arc_point_distance``) to the body's arcs
+    ((A, lanes), ``sign`` (A,)), 0 with none left."""
+    two_pi = 2.0 * math.pi
+    n_a, n = cx.shape
+    n_t = qx.shape[0]
+    out = np.zeros(n)
+    near = np.empty(n_t)
+    for i in range(n):
+        for t in range(n_t):
+            near[t] = math.inf
+        for a in range(n_a):
+            c_x, c_y, p0, sw, sg = cx[a, i], cy[a, i], phi0[a, i], sweep[a, i], sign[a]
+            sx, sy = c_x + r * math.cos(p0), c_y + r * math.sin(p0)
+            phi1 = p0 + sg * sw
+            ex, ey = c_x + r * math.cos(phi1), c_y + r * math.sin(phi1)
+            for t in range(n_t):
+                if not left[t, i]:
+                    continue
+                dx, dy = qx[t] - c_x, qy[t] - c_y
+                rho = math.hypot(dx, dy)
+                radial = abs(rho - r)
+                ends = _nmin(math.hypot(qx[t] - sx, qy[t] - sy), math.hypot(qx[t] - ex, qy[t] - ey))
+                if radial >= ends:
+                    d = ends  # min(radial, ends) or ends: the same
+                else:
+                    pos = _mod2pi(sg * (math.atan2(dy, dx) - p0))
+                    on = pos <= sw + ANGLE_EPS or pos >= two_pi - ANGLE_EPS
+                    d = _nmin(radial, ends) if on or rho == 0 else ends
+                near[t] = _nmin(near[t], d)
+        best = 0.0
+        for t in range(n_t):
+            if left[t, i]:
+                best = _nmax(best, near[t])
+        out[i] = best
+    return out
+
+
+@_plain
+def _first_circle(xi, px, py, r, c):
+    """``chains.first_arcs``' circle through the port x and the target on centre side c: (far, ox, oy,
+    phi0, sweep0)."""
+    dx = px - xi
+    k = math.hypot(dx, py)
+    far = 2.0 * r - k
+    k_i = _nmax(k, 1e-300)
+    h = math.sqrt(_nmax(r * r - 0.25 * k_i * k_i, 0.0))
+    ux, uy = dx / k_i, py / k_i
+    mx, my = xi + 0.5 * dx, 0.5 * py
+    ox = mx - c * h * uy
+    oy = my + c * h * ux
+    phi0 = math.atan2(0.0 - oy, xi - ox)
+    return far, ox, oy, phi0, _mod2pi(phi0 - math.atan2(py - oy, px - ox))
+
+
+@_plain
+def _first_bevel(xi, ox, oy, sweep0, r, s):
+    """``chains.first_arcs``' arc on that circle with bevel s: (hy, heading, sweep, length)."""
+    hx = s * oy / r
+    hy = s * (xi - ox) / r
+    heading = math.atan2(hy, hx)
+    sweep = sweep0 if s < 0 else _mod2pi(-sweep0)
+    return hy, heading, sweep, r * sweep
+
+
+@_plain
+def first_arc_rows(x, px, py, r, centres, bevels):
+    """``chains.first_arcs``' geometry for every centre side and bevel at every port x: (centres, bevels,
+    8: far, ox, oy, phi0, hy, heading, sweep, length; lanes)."""
+    n = x.shape[0]
+    out = np.empty((centres.shape[0], bevels.shape[0], 8, n))
+    for ci in range(centres.shape[0]):
+        for i in range(n):
+            far, ox, oy, phi0, sweep0 = _first_circle(x[i], px, py, r, centres[ci])
+            for si in range(bevels.shape[0]):
+                hy, heading, sweep, length = _first_bevel(x[i], ox, oy, sweep0, r, bevels[si])
+                out[ci, si, 0, i] = far
+                out[ci, si, 1, i] = ox
+                out[ci, si, 2, i] = oy
+                out[ci, si, 3, i] = phi0
+                out[ci, si, 4, i] = hy
+                out[ci, si, 5, i] = heading
+                out[ci, si, 6, i] = sweep
+                out[ci, si, 7, i] = length
+    return out
+
+
+@_plain
+def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
+                min_turn_y_mm):
+    """``domains.BranchFunction._direct`` without the clearance: the branch (order ``visited``, per step
+    the turning arc ``cj`` and centre ``cc``; step 0's centre is the first arc's) at every port x.
+    Returns the damage (lanes,), the margins (5 + 6 (steps - 1), lanes) in ``_direct``'s row order and
+    the newest arc of each step (steps, 4: cx, cy, phi0, sweep; lanes)."""
+    n = x.shape[0]
+    n_s = visited.shape[0]
+    damage = np.empty(n)
+    margins = np.empty((5 + 6 * (n_s - 1), n))
+    newest = np.empty((n_s, 4, n))
+    bcx = np.empty(n_s)
+    bcy = np.empty(n_s)
+    bphi = np.empty(n_s)
+    bsw = np.empty(n_s)
+    bsg = np.empty(n_s)
+    for i in range(n):
+        xi = x[i]
+        s = first_bevel
+        far, ox, oy, phi0, sweep0 = _first_circle(xi, tx[visited[0]], ty[visited[0]], r, cc[0])
+        hy, heading, sweep, length = _first_bevel(xi, ox, oy, sweep0, r, s)
+        margins[0, i] = far
+        margins[1, i] = hy
+        margins[2, i] = heading - angle_min_rad
+        margins[3, i] = angle_max_rad - heading
+        margins[4, i] = max_depth_mm - length
+        bcx[0], bcy[0], bphi[0], bsw[0], bsg[0] = ox, oy, phi0, sweep, s
+        newest[0, 0, i], newest[0, 1, i], newest[0, 2, i], newest[0, 3, i] = ox, oy, phi0, sweep
+        dmg = length
+        bevel = s
+        row = 5
+        for q in range(1, n_s):
+            px, py = tx[visited[q]], ty[visited[q]]
+            j, c = cj[q], cc[q]
+            new_sign = -bevel
+            depth_before = 0.0
+            for b in range(1, j + 1):
+                depth_before = depth_before + r * bsw[b - 1]
+            near, far, ox, oy, tyy, pos, on_track, phi0_new, sweep_new, in_tissue = _turn1(
+                bcx[j], bcy[j], bphi[j], bsw[j], bsg[j], c, px, py, r, new_sign)
+            depth = depth_before + r * pos + r * sweep_new
+            margins[row, i] = near
+            margins[row + 1, i] = far
+            margins[row + 2, i] = on_track
+            margins[row + 3, i] = in_tissue
+            margins[row + 4, i] = max_depth_mm - depth
+            margins[row + 5, i] = tyy - min_turn_y_mm
+            row += 6
+            bsw[j] = pos
+            bcx[j + 1], bcy[j + 1], bphi[j + 1] = ox, oy, phi0_new
+            bsw[j + 1], bsg[j + 1] = sweep_new, new_sign
+            newest[q, 0, i], newest[q, 1, i], newest[q, 2, i], newest[q, 3, i] = ox, oy, phi0_new, sweep_new
+            dmg = dmg + r * sweep_new
+            bevel = new_sign
+        damage[i] = dmg
+    return damage, margins, newest
+
+
+_ORDER = ["_div", "_near_at", "_steps_row_outer", "soft_select", "soft_steps", "lower_bound_rows",
+          "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "turn_flat", "to_go_rows",
+          "_first_circle", "_first_bevel", "first_arc_rows", "direct_eval"]
+
+
+# ---------------------------------------------------------------------------------------------------
+# numpy-side wrappers: shapes and dtypes as the kernels want them
+
+
+def _fresh(values: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``values`` (float) broadcast to ``shape`` as a writeable C-contiguous array (a read-only view would
+    be another signature to compile)."""
+    v = np.asarray(values, dtype=np.float64)
+    return np.ascontiguousarray(v) if v.shape == shape else np.array(np.broadcast_to(v, shape))
+
+
+def select_soft(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None,
+                need: np.ndarray | None = None) -> np.ndarray:
+    """``chains.select(lane, m, SOFT, exist)`` (``& need``) by the kernel: m (rows, ..., lanes)."""
+    shape = m.shape[1:]
+    n = shape[-1] if shape else 0
+    m3 = np.ascontiguousarray(m, dtype=np.float64).reshape(m.shape[0], -1, n)
+    n_b = m3.shape[1]
+    if exist is None:
+        e2 = np.zeros((1, 1))
+    else:
+        e2 = _fresh(exist, shape).reshape(n_b, n)
+    if need is None:
+        nd = np.ones((n_b, n), np.bool_)
+    else:  # a fresh array where broadcast (broadcast_to's views are read-only: another signature)
+        nd = (np.ascontiguousarray(need) if need.shape == shape else np.array(np.broadcast_to(need, shape)))
+        nd = nd.reshape(n_b, n)
+    keep = kernel("soft_select")(np.ascontiguousarray(lane, dtype=np.int64), m3, e2, exist is not None, nd)
+    return keep.reshape(shape)
+
+
+def steps_soft(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None) -> np.ndarray:
+    """``chains.steps(lane, m, exist)`` by the kernel: m (rows, ..., lanes)."""
+    shape = m.shape[1:]
+    n = shape[-1]
+    m3 = np.ascontiguousarray(m, dtype=np.float64).reshape(m.shape[0], -1, n)
+    n_b = m3.shape[1]
+    e2 = np.zeros((1, 1)) if exist is None else _fresh(exist, shape).reshape(n_b, n)
+    out = kernel("soft_steps")(np.ascontiguousarray(lane, dtype=np.int64), m3, e2, exist is not None)
+    return out.reshape(shape[:-1] + (n - 1,))
+
+
+def lower_bound_of(lane: np.ndarray, damage: np.ndarray, margin_mm: float,
+                   slack_mm: float = BOUND_SLACK_MM) -> np.ndarray:
+    """``children._lower_bound`` / ``domains.lower_bound`` by the kernel: damage (..., lanes)."""
+    n = damage.shape[-1]
+    d2 = np.ascontiguousarray(damage, dtype=np.float64).reshape(-1, n)
+    out = kernel("lower_bound_rows")(np.ascontiguousarray(lane, dtype=np.int64), d2, float(margin_mm),
+                                     float(slack_mm))
+    return out.reshape(damage.shape)
+
+
+def turn_of(cx, cy, phi0, sweep, sign: int, c, px, py, r: float, new_sign: int) -> np.ndarray:
+    """``turns.turn_reach`` + ``turns.turn`` by the kernel, every input broadcast to one shape: (10,
+    shape) in ``_turn1``'s order."""
+    values = [np.asarray(v, dtype=np.float64) for v in (cx, cy, phi0, sweep, c, px, py)]
+    shape = np.broadcast_shapes(*(v.shape for v in values))
+    # fresh writeable arrays (numba warns on every call about np.broadcast_arrays' views)
+    flat = [np.ascontiguousarray(v).reshape(-1) if v.shape == shape
+            else np.array(np.broadcast_to(v, shape)).reshape(-1) for v in values]
+    out = kernel("turn_flat")(flat[0], flat[1], flat[2], flat[3], float(sign), flat[4], flat[5], flat[6],
+                              float(r), float(new_sign))
+    return out.reshape((10,) + shape)
+
+
+def to_go_of(qx: np.ndarray, qy: np.ndarray, left: np.ndarray, arcs, r: float) -> np.ndarray:
+    """``to_go_rows`` on a chain's body arcs (``chains.BodyArc``)."""
+    cx = np.array([a.cx for a in arcs], dtype=np.float64)
+    cy = np.array([a.cy for a in arcs], dtype=np.float64)
+    phi0 = np.array([a.phi0 for a in arcs], dtype=np.float64)
+    sweep = np.array([a.sweep for a in arcs], dtype=np.float64)
+    sign = np.array([float(a.sign) for a in arcs])
+    return kernel("to_go_rows")(np.ascontiguousarray(qx, dtype=np.float64),
+                                np.ascontiguousarray(qy, dtype=np.float64), np.ascontiguousarray(left),
+                                cx, cy, phi0, sweep, sign, float(r))
+
+
+def first_arcs_of(x: np.ndarray, px: float, py: float, r: float, centres: tuple[int, ...],
+                  bevels: tuple[int, ...]) -> np.ndarray:
+    """``chains.first_arcs``' geometry by the kernel: (centres, bevels, 8, lanes), see ``first_arc_rows``."""
+    return kernel("first_arc_rows")(np.ascontiguousarray(x, dtype=np.float64), float(px), float(py), float(r),
+                                    np.array(centres, dtype=np.float64), np.array(bevels, dtype=np.float64))
