@@ -44,7 +44,16 @@ ROOT_POINTS = 63
 ROOT_COARSE = 31
 ROOT_FOCUS = 64.0
 ZOOM_POINTS = 129
+#: points per round after the first (the first finds the minimum among ZOOM_POINTS over the whole
+#: interval; the later ones only narrow the two steps round it)
+ZOOM_NEXT_POINTS = 17
 POLISH_POINTS = 41
+#: the root finding and the zooms by the compiled kernels where they apply (``_Points.branch_args``)
+REFINE_KERNELS = True
+_ROOT_U = np.ascontiguousarray(np.linspace(0.0, 1.0, ROOT_COARSE + 2)[1:-1])
+_ROOT_V = np.linspace(-1.0, 1.0, ROOT_POINTS - ROOT_COARSE)
+_ZOOM_U = np.linspace(0.0, 1.0, ZOOM_POINTS)
+_ZOOM_NEXT_U = np.linspace(0.0, 1.0, ZOOM_NEXT_POINTS)
 POLISH_HALF_WIDTH_MM = 0.02
 
 
@@ -77,7 +86,7 @@ class BranchFunction:
         self.radius_mm = radius_mm
         self.limits = limits
         self.calls = 0
-        self._arrays: tuple[np.ndarray, ...] | None = None  # the branch as arrays (``_direct_kernel``)
+        self._arrays: tuple | None = None  # the branch as the kernels take it (``kernel_args``)
 
     def evaluate(self, x: np.ndarray | float, check_track: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(damage, margins) at every x: margins has one row per condition (>= 0: met)."""
@@ -167,18 +176,10 @@ class BranchFunction:
     def _direct_kernel(self, x: np.ndarray, clearance: bool, need_row: np.ndarray | None,
                        sign_only: bool) -> tuple[np.ndarray, np.ndarray]:
         """``_direct`` by ``kernels.direct_eval`` (the clearance rows as there)."""
-        r, lim, b = self.radius_mm, self.limits, self.branch
-        if self._arrays is None:
-            self._arrays = (np.ascontiguousarray(self.targets[:, 0], dtype=float),
-                            np.ascontiguousarray(self.targets[:, 1], dtype=float),
-                            np.array(b.visited, dtype=np.int64),
-                            np.array([j for j, _c in b.choices], np.int64),
-                            np.array([float(c) for _j, c in b.choices]))
-        tx, ty, visited, cj, cc = self._arrays
+        b = self.branch
+        tx, ty, visited, cj, cc, fb, r, amin, amax, maxd, minty = self.kernel_args()
         damage, margins, arcs = kernels.kernel("direct_eval")(
-            np.ascontiguousarray(x, dtype=float), tx, ty, visited, cj, cc, int(b.first_bevel), float(r),
-            float(lim.angle_min_rad), float(lim.angle_max_rad), float(lim.max_depth_mm),
-            float(lim.min_turn_y_mm))
+            np.ascontiguousarray(x, dtype=float), tx, ty, visited, cj, cc, fb, r, amin, amax, maxd, minty)
         if not clearance:
             return damage, margins
         groups = [list(margins[:5])] + [list(margins[5 + 6 * q:11 + 6 * q]) for q in range(len(visited) - 1)]
@@ -187,6 +188,20 @@ class BranchFunction:
             newest.append(BodyArc(arcs[q, 0], arcs[q, 1], arcs[q, 2], arcs[q, 3], sign))
             sign = -sign
         return self._with_clearance(damage, groups, newest, x, clearance, need_row, sign_only)
+
+    def kernel_args(self) -> tuple:
+        """The branch and its limits as the kernels take them (``kernels.direct_eval``'s arguments after
+        the ports)."""
+        if self._arrays is None:
+            b, lim = self.branch, self.limits
+            self._arrays = (np.ascontiguousarray(self.targets[:, 0], dtype=float),
+                            np.ascontiguousarray(self.targets[:, 1], dtype=float),
+                            np.array(b.visited, dtype=np.int64),
+                            np.array([j for j, _c in b.choices], np.int64),
+                            np.array([float(c) for _j, c in b.choices]),
+                            int(b.first_bevel), float(self.radius_mm), float(lim.angle_min_rad),
+                            float(lim.angle_max_rad), float(lim.max_depth_mm), float(lim.min_turn_y_mm))
+        return self._arrays
 
     def _with_clearance(self, damage: np.ndarray, groups: list[list[np.ndarray]], newest: list[BodyArc],
                         x: np.ndarray, clearance: bool, need_row: np.ndarray | None,
@@ -274,7 +289,7 @@ def _zoom_rows(values_at, a: np.ndarray, b: np.ndarray, tol: float, stop=None):
     best_x, best_v = a.copy(), np.full(a.size, np.inf)
     width = b - a
     active = k_all
-    u = np.linspace(0.0, 1.0, ZOOM_POINTS)
+    u = _ZOOM_U
     while active.size:
         xs = a[active, None] + (b[active] - a[active])[:, None] * u[None, :]
         vals = values_at(xs, active)
@@ -286,12 +301,13 @@ def _zoom_rows(values_at, a: np.ndarray, b: np.ndarray, tol: float, stop=None):
         best_x[active] = np.where(better, xs[rows, i], best_x[active])
         width[active] = b[active] - a[active]
         lo = xs[rows, np.maximum(i - 1, 0)]
-        hi = xs[rows, np.minimum(i + 1, ZOOM_POINTS - 1)]
+        hi = xs[rows, np.minimum(i + 1, u.size - 1)]
         a[active], b[active] = lo, hi
         done = (width[active] <= tol) | ~np.isfinite(v)
         if stop is not None:
             done |= stop(best_v[active])
         active = active[~done]
+        u = _ZOOM_NEXT_U
     return best_x, best_v, width
 
 
@@ -300,6 +316,30 @@ class _Points:
 
     def __init__(self, fun: BranchFunction) -> None:
         self.fun = fun
+
+    def branch_args(self) -> tuple | None:
+        """The branch as ``kernels.branch_roots`` / ``branch_zoom`` take it, where they apply: with the
+        kernels, and margins without clearance rows (no obstacles, no radius band), else None."""
+        fun = self.fun
+        if not (kernels.ENABLED and REFINE_KERNELS) or fun.limits.obstacles or fun.limits.radius_tolerance > 0:
+            return None
+        fun.calls += 1
+        return fun.kernel_args()
+
+    def zoom(self, a: np.ndarray, b: np.ndarray, tol: float, rows: np.ndarray | None = None):
+        """``_zoom_rows`` of the damage (``rows`` None) or of minus margin ``rows[k]`` (stopping at <= 0)
+        over [a_k, b_k]: by ``kernels.branch_zoom`` where it applies, else by numpy."""
+        args = self.branch_args()
+        if args is None:
+            if rows is None:
+                return _zoom_rows(lambda xx, k: self.damage(xx), a, b, tol)
+            return _zoom_rows(lambda x, k: -self.margin_rows(x, rows[k]), a, b, tol, stop=lambda v: v <= 0)
+        a, b = a.astype(float).copy(), b.astype(float).copy()
+        best_x, best_v, width = a.copy(), np.full(a.size, np.inf), b - a
+        row = np.full(a.size, -1, np.int64) if rows is None else np.asarray(rows, np.int64)
+        kernels.kernel("branch_zoom")(a, b, float(tol), _ZOOM_U, _ZOOM_NEXT_U, row, rows is not None, best_x, best_v, width,
+                                      *args)
+        return best_x, best_v, width
 
     def margin_rows(self, xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """Margin ``rows[k]`` at ``xs[k, :]`` for every candidate k (the clearance of an arc only where
@@ -344,8 +384,7 @@ def _peak_brackets(pts: _Points, margins: np.ndarray, xs: np.ndarray, adj: np.nd
     if not rows.size:
         return None
     a, b = xs[cols], xs[cols + 2]
-    x_top, v_top, _w = _zoom_rows(lambda x, k: -pts.margin_rows(x, rows[k]), a, b, ROOT_TOL_MM,
-                                  stop=lambda v: v <= 0)
+    x_top, v_top, _w = pts.zoom(a, b, ROOT_TOL_MM, rows)
     hit = v_top <= 0  # a point where the margin is >= 0
     if not np.any(hit):
         return None
@@ -365,8 +404,13 @@ def _roots(pts: _Points, lo, hi, f_lo, f_hi, rows) -> tuple[np.ndarray, np.ndarr
     evenly spread multisection: 64-fold; the 3-target benchmark scenes need 91 margin evaluations
     instead of 126). Returns the final brackets (lo, hi), each end on its own side of the root."""
     lo, hi, f_lo, f_hi = (np.array(v, dtype=float) for v in (lo, hi, f_lo, f_hi))
-    u = np.linspace(0.0, 1.0, ROOT_COARSE + 2)[1:-1]
-    v = np.linspace(-1.0, 1.0, ROOT_POINTS - ROOT_COARSE)
+    u, v = _ROOT_U, _ROOT_V
+    branch_args = getattr(pts, "branch_args", None)
+    args = branch_args() if branch_args is not None else None
+    if args is not None:  # the same multisection point for point, compiled
+        kernels.kernel("branch_roots")(lo, hi, f_lo, f_hi, np.asarray(rows, np.int64), u, v, ROOT_TOL_MM,
+                                       ROOT_ITERATIONS, ROOT_FOCUS, *args)
+        return lo, hi
     for _ in range(ROOT_ITERATIONS):
         act = np.flatnonzero(hi - lo > ROOT_TOL_MM)
         if not act.size:
@@ -481,7 +525,7 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     if not cand_a:
         return None
     a, b = np.array(cand_a), np.array(cand_b)
-    x, v, w = _zoom_rows(lambda xx, k: pts.damage(xx), a, b, tol)
+    x, v, w = pts.zoom(a, b, tol)
     lo_e, hi_e = np.array(edge_lo), np.array(edge_hi)
     half = np.minimum(POLISH_HALF_WIDTH_MM, 0.5 * np.minimum(x - lo_e, hi_e - x))
     inner = np.flatnonzero(np.isfinite(v) & (half > 1e-5))

@@ -526,6 +526,55 @@ def first_arc_rows(x, px, py, r, centres, bevels):
 
 
 @_plain
+def _branch1(xi, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
+             min_turn_y_mm, margins, i, newest, bcx, bcy, bphi, bsw, bsg):
+    """``direct_eval`` at one port ``xi``: its margins into column ``i`` of ``margins`` (and, with a
+    ``newest`` of more than one column, its newest arcs into column ``i`` of that); returns the damage.
+    ``bcx``.. ``bsg``: scratch (one entry per step)."""
+    n_s = visited.shape[0]
+    keep_arcs = newest.shape[2] > 1
+    s = first_bevel
+    far, ox, oy, phi0, sweep0 = _first_circle(xi, tx[visited[0]], ty[visited[0]], r, cc[0])
+    hy, heading, sweep, length = _first_bevel(xi, ox, oy, sweep0, r, s)
+    margins[0, i] = far
+    margins[1, i] = hy
+    margins[2, i] = heading - angle_min_rad
+    margins[3, i] = angle_max_rad - heading
+    margins[4, i] = max_depth_mm - length
+    bcx[0], bcy[0], bphi[0], bsw[0], bsg[0] = ox, oy, phi0, sweep, s
+    if keep_arcs:
+        newest[0, 0, i], newest[0, 1, i], newest[0, 2, i], newest[0, 3, i] = ox, oy, phi0, sweep
+    dmg = length
+    bevel = s
+    row = 5
+    for q in range(1, n_s):
+        px, py = tx[visited[q]], ty[visited[q]]
+        j, c = cj[q], cc[q]
+        new_sign = -bevel
+        depth_before = 0.0
+        for b in range(1, j + 1):
+            depth_before = depth_before + r * bsw[b - 1]
+        near, far, ox, oy, tyy, pos, on_track, phi0_new, sweep_new, in_tissue = _turn1(
+            bcx[j], bcy[j], bphi[j], bsw[j], bsg[j], c, px, py, r, new_sign)
+        depth = depth_before + r * pos + r * sweep_new
+        margins[row, i] = near
+        margins[row + 1, i] = far
+        margins[row + 2, i] = on_track
+        margins[row + 3, i] = in_tissue
+        margins[row + 4, i] = max_depth_mm - depth
+        margins[row + 5, i] = tyy - min_turn_y_mm
+        row += 6
+        bsw[j] = pos
+        bcx[j + 1], bcy[j + 1], bphi[j + 1] = ox, oy, phi0_new
+        bsw[j + 1], bsg[j + 1] = sweep_new, new_sign
+        if keep_arcs:
+            newest[q, 0, i], newest[q, 1, i], newest[q, 2, i], newest[q, 3, i] = ox, oy, phi0_new, sweep_new
+        dmg = dmg + r * sweep_new
+        bevel = new_sign
+    return dmg
+
+
+@_plain
 def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
                 min_turn_y_mm):
     """``domains.BranchFunction._direct`` without the clearance: the branch (order ``visited``, per step
@@ -536,57 +585,137 @@ def direct_eval(x, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle
     n_s = visited.shape[0]
     damage = np.empty(n)
     margins = np.empty((5 + 6 * (n_s - 1), n))
-    newest = np.empty((n_s, 4, n))
+    newest = np.empty((n_s, 4, max(n, 2)))
     bcx = np.empty(n_s)
     bcy = np.empty(n_s)
     bphi = np.empty(n_s)
     bsw = np.empty(n_s)
     bsg = np.empty(n_s)
     for i in range(n):
-        xi = x[i]
-        s = first_bevel
-        far, ox, oy, phi0, sweep0 = _first_circle(xi, tx[visited[0]], ty[visited[0]], r, cc[0])
-        hy, heading, sweep, length = _first_bevel(xi, ox, oy, sweep0, r, s)
-        margins[0, i] = far
-        margins[1, i] = hy
-        margins[2, i] = heading - angle_min_rad
-        margins[3, i] = angle_max_rad - heading
-        margins[4, i] = max_depth_mm - length
-        bcx[0], bcy[0], bphi[0], bsw[0], bsg[0] = ox, oy, phi0, sweep, s
-        newest[0, 0, i], newest[0, 1, i], newest[0, 2, i], newest[0, 3, i] = ox, oy, phi0, sweep
-        dmg = length
-        bevel = s
-        row = 5
-        for q in range(1, n_s):
-            px, py = tx[visited[q]], ty[visited[q]]
-            j, c = cj[q], cc[q]
-            new_sign = -bevel
-            depth_before = 0.0
-            for b in range(1, j + 1):
-                depth_before = depth_before + r * bsw[b - 1]
-            near, far, ox, oy, tyy, pos, on_track, phi0_new, sweep_new, in_tissue = _turn1(
-                bcx[j], bcy[j], bphi[j], bsw[j], bsg[j], c, px, py, r, new_sign)
-            depth = depth_before + r * pos + r * sweep_new
-            margins[row, i] = near
-            margins[row + 1, i] = far
-            margins[row + 2, i] = on_track
-            margins[row + 3, i] = in_tissue
-            margins[row + 4, i] = max_depth_mm - depth
-            margins[row + 5, i] = tyy - min_turn_y_mm
-            row += 6
-            bsw[j] = pos
-            bcx[j + 1], bcy[j + 1], bphi[j + 1] = ox, oy, phi0_new
-            bsw[j + 1], bsg[j + 1] = sweep_new, new_sign
-            newest[q, 0, i], newest[q, 1, i], newest[q, 2, i], newest[q, 3, i] = ox, oy, phi0_new, sweep_new
-            dmg = dmg + r * sweep_new
-            bevel = new_sign
-        damage[i] = dmg
-    return damage, margins, newest
+        damage[i] = _branch1(x[i], tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad,
+                             max_depth_mm, min_turn_y_mm, margins, i, newest, bcx, bcy, bphi, bsw, bsg)
+    return damage, margins, newest[:, :, :n]
+
+
+@_plain
+def _clip(x, lo, hi):
+    """np.clip(x, lo, hi) of one finite x (lo <= hi)."""
+    if x < lo:
+        return lo
+    if x > hi:
+        return hi
+    return x
+
+
+@_plain
+def _branch_at(xi, row, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
+               min_turn_y_mm, m1, no_arcs, bcx, bcy, bphi, bsw, bsg):
+    """The branch at one port: margin ``row`` of it (``row`` < 0: the damage where every margin is >= 0,
+    else inf: ``domains._Points.damage``). ``m1``: scratch (rows, 1)."""
+    d = _branch1(xi, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
+                 min_turn_y_mm, m1, 0, no_arcs, bcx, bcy, bphi, bsw, bsg)
+    if row >= 0:
+        return m1[row, 0]
+    for k in range(m1.shape[0]):
+        if not (m1[k, 0] >= 0):
+            return math.inf
+    return d
+
+
+@_plain
+def branch_roots(lo, hi, f_lo, f_hi, rows, u, v, root_tol_mm, iterations, focus, tx, ty, visited, cj, cc,
+                 first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm, min_turn_y_mm):
+    """``domains._roots`` on a branch without clearance rows (``direct_eval``'s margins): every bracket
+    (lo, hi, f_lo, f_hi, margin row) narrowed by the same multisection, point for point; lo .. f_hi are
+    updated in place."""
+    n_s = visited.shape[0]
+    m1 = np.empty((5 + 6 * (n_s - 1), 1))
+    no_arcs = np.empty((n_s, 4, 1))
+    bcx, bcy, bphi, bsw, bsg = np.empty(n_s), np.empty(n_s), np.empty(n_s), np.empty(n_s), np.empty(n_s)
+    n_u, n_v = u.shape[0], v.shape[0]
+    n_p = n_u + n_v
+    xs = np.empty(n_p)
+    fs = np.empty(n_p)
+    for q in range(lo.shape[0]):
+        row = rows[q]
+        for _it in range(iterations):
+            a, b, fa, fb = lo[q], hi[q], f_lo[q], f_hi[q]
+            if not (b - a > root_tol_mm):
+                break
+            w = b - a
+            est = a + w * _div(fa, fa - fb)
+            if est - est == 0.0:
+                est = _clip(est, a, b)
+            else:
+                est = a + 0.5 * w
+            wf = w / focus
+            for k in range(n_u):
+                xs[k] = a + w * u[k]
+            for k in range(n_v):
+                xs[n_u + k] = _clip(est + wf * v[k], a, b)
+            xs.sort()
+            pos_a = fa >= 0
+            k_first = n_p
+            for k in range(n_p):
+                fs[k] = _branch_at(xs[k], row, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad,
+                                   angle_max_rad, max_depth_mm, min_turn_y_mm, m1, no_arcs, bcx, bcy, bphi,
+                                   bsw, bsg)
+                if (fs[k] >= 0) != pos_a:
+                    k_first = k
+                    break
+            if k_first > 0:
+                lo[q], f_lo[q] = xs[k_first - 1], fs[k_first - 1]
+            if k_first < n_p:
+                hi[q], f_hi[q] = xs[k_first], fs[k_first]
+
+
+@_plain
+def branch_zoom(a, b, tol, u_first, u_next, row, stop_at_zero, best_x, best_v, width, tx, ty, visited, cj, cc, first_bevel,
+                r, angle_min_rad, angle_max_rad, max_depth_mm, min_turn_y_mm):
+    """``domains._zoom_rows`` on a branch without clearance rows: per candidate the minimum over [a, b]
+    of its damage where feasible (``row`` < 0) or of minus margin ``row`` (with ``stop_at_zero``: a
+    candidate stops once its best is <= 0), zoomed the same way point for point (the points of
+    ``u_first`` in the first round, of ``u_next`` after); a, b and the results (best_x, best_v,
+    width) updated in place."""
+    n_s = visited.shape[0]
+    m1 = np.empty((5 + 6 * (n_s - 1), 1))
+    no_arcs = np.empty((n_s, 4, 1))
+    bcx, bcy, bphi, bsw, bsg = np.empty(n_s), np.empty(n_s), np.empty(n_s), np.empty(n_s), np.empty(n_s)
+    xs = np.empty(max(u_first.shape[0], u_next.shape[0]))
+    for q in range(a.shape[0]):
+        r_q = row[q]
+        u = u_first
+        while True:
+            n_z = u.shape[0]
+            aq, bq = a[q], b[q]
+            i_best = -1
+            v = math.inf
+            for k in range(n_z):
+                xs[k] = aq + (bq - aq) * u[k]
+                f = _branch_at(xs[k], r_q, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad,
+                               angle_max_rad, max_depth_mm, min_turn_y_mm, m1, no_arcs, bcx, bcy, bphi,
+                               bsw, bsg)
+                if r_q >= 0:
+                    f = -f
+                if i_best < 0 or (v == v and (f < v or f != f)):  # np.argmin: the first minimum, NaN first
+                    i_best, v = k, f
+            if v < best_v[q]:
+                best_v[q] = v
+                best_x[q] = xs[i_best]
+            width[q] = bq - aq
+            a[q] = xs[max(i_best - 1, 0)]
+            b[q] = xs[min(i_best + 1, n_z - 1)]
+            if width[q] <= tol or not (v - v == 0.0):
+                break
+            if stop_at_zero and best_v[q] <= 0:
+                break
+            u = u_next
 
 
 _ORDER = ["_div", "_near_at", "_steps_row_outer", "soft_select", "soft_steps", "lower_bound_rows",
           "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "turn_flat", "to_go_rows",
-          "_first_circle", "_first_bevel", "first_arc_rows", "direct_eval"]
+          "_first_circle", "_first_bevel", "first_arc_rows", "_branch1", "direct_eval", "_clip", "_branch_at",
+          "branch_roots", "branch_zoom"]
 
 
 # ---------------------------------------------------------------------------------------------------

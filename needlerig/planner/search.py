@@ -103,8 +103,8 @@ COARSE_MIN_PORTS = 16
 
 #: the grid of ports: at most this far apart, and at most radius / GRID_PER_RADIUS (the margins of the
 #: conditions and the damage are smooth at that scale: the domains between are found exactly)
-GRID_STEP_MM = 0.5
-GRID_PER_RADIUS = 300.0
+GRID_STEP_MM = 1.0
+GRID_PER_RADIUS = 150.0
 
 
 def grid_for(lo: float, hi: float, radius_mm: float = math.inf) -> np.ndarray:

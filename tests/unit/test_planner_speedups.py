@@ -185,7 +185,9 @@ def test_coarse_incumbent_leaves_the_plan_unchanged(monkeypatch):
     monkeypatch.setattr(search, "COARSE_TARGETS", 6)
     fast = plan(targets, 150.0, entry_range_mm=(-100.0, 300.0), constraints=cons)
     (n_coarse, spread, incumbent), (n_fine, _s, _i) = calls
-    assert (n_coarse, spread, n_fine) == (101, 2, 801)  # the coarse search ran, inside the fine one
+    grid = search.grid_for(-100.0, 300.0, 150.0)
+    # the coarse search ran on every COARSE_EVERY-th port, inside the fine one
+    assert (n_coarse, spread, n_fine) == (grid[::search.COARSE_EVERY].size, 2, grid.size)
     assert math.isfinite(incumbent) and incumbent >= fast.tissue_damage_mm - 1e-9  # a plan's damage
     monkeypatch.setattr(search, "COARSE_TARGETS", 99)
     plain = plan(targets, 150.0, entry_range_mm=(-100.0, 300.0), constraints=cons)
