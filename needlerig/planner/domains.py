@@ -321,7 +321,8 @@ class _Points:
         """The branch as ``kernels.branch_roots`` / ``branch_zoom`` take it, where they apply: with the
         kernels, and margins without clearance rows (no obstacles, no radius band), else None."""
         fun = self.fun
-        if not (kernels.ENABLED and REFINE_KERNELS) or fun.limits.obstacles or fun.limits.radius_tolerance > 0:
+        lim = fun.limits
+        if not (kernels.ENABLED and REFINE_KERNELS) or lim.obstacles or lim.radius_tolerance > 0:
             return None
         fun.calls += 1
         return fun.kernel_args()
@@ -337,8 +338,8 @@ class _Points:
         a, b = a.astype(float).copy(), b.astype(float).copy()
         best_x, best_v, width = a.copy(), np.full(a.size, np.inf), b - a
         row = np.full(a.size, -1, np.int64) if rows is None else np.asarray(rows, np.int64)
-        kernels.kernel("branch_zoom")(a, b, float(tol), _ZOOM_U, _ZOOM_NEXT_U, row, rows is not None, best_x, best_v, width,
-                                      *args)
+        kernels.kernel("branch_zoom")(a, b, float(tol), _ZOOM_U, _ZOOM_NEXT_U, row, rows is not None, best_x,
+                                      best_v, width, *args)
         return best_x, best_v, width
 
     def margin_rows(self, xs: np.ndarray, rows: np.ndarray) -> np.ndarray:

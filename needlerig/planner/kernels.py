@@ -670,8 +670,8 @@ def branch_roots(lo, hi, f_lo, f_hi, rows, u, v, root_tol_mm, iterations, focus,
 
 
 @_plain
-def branch_zoom(a, b, tol, u_first, u_next, row, stop_at_zero, best_x, best_v, width, tx, ty, visited, cj, cc, first_bevel,
-                r, angle_min_rad, angle_max_rad, max_depth_mm, min_turn_y_mm):
+def branch_zoom(a, b, tol, u_first, u_next, row, stop_at_zero, best_x, best_v, width, tx, ty, visited, cj, cc,
+                first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm, min_turn_y_mm):
     """``domains._zoom_rows`` on a branch without clearance rows: per candidate the minimum over [a, b]
     of its damage where feasible (``row`` < 0) or of minus margin ``row`` (with ``stop_at_zero``: a
     candidate stops once its best is <= 0), zoomed the same way point for point (the points of
