@@ -13,10 +13,14 @@ import math
 import numpy as np
 
 from needlerig.planner import kernels
-from needlerig.planner.chains import STRICT, BodyArc, Chain, Limits
+from needlerig.planner.chains import SOFT, STRICT, BodyArc, Chain, Limits
 from needlerig.planner.lanes import select_where
 from needlerig.planner.obstacles import arc_point_distance
 from needlerig.planner.turns import turn, turn_reach
+
+#: placeholders for ``kernels.extend_soft``'s optional inputs
+_NO_LANES = np.zeros(1)
+_NO_ALLOWED = np.zeros((1, 1), bool)
 
 
 def _lower_bound(adj: np.ndarray, damage: np.ndarray, margin_mm: float, slack_mm: float,
@@ -79,51 +83,70 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
         use.append(4)
     if not fold_margins or math.isfinite(limits.min_turn_y_mm):
         use.append(5)
-    if kernels.ENABLED:
-        all_cols, geo5, damage = kernels.kernel("turn_grid")(
+    if kernels.ENABLED and mode == SOFT and fold_margins:
+        # geometry, bound, selection and the folded margin in one kernel call
+        has_prev = bool(chain.margins)
+        prev = (np.min(np.array(chain.margins), axis=0) if len(chain.margins) > 1 else chain.margins[0]) \
+            if has_prev else _NO_LANES
+        keep, hit_k, geo5, damage, least = kernels.kernel("extend_soft")(
             cx.reshape(n_j, n_l), cy.reshape(n_j, n_l), phi0.reshape(n_j, n_l), sweep_j.reshape(n_j, n_l),
             before.reshape(n_j, n_l), np.asarray(chain.damage, float), float(sign_j),
             np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), r, float(new_sign),
-            float(limits.max_depth_mm),
-            float(limits.min_turn_y_mm))
-        ox, oy, pos, phi0_new, sweep_new = geo5
-        near_m, far_m = all_cols[0], all_cols[1]
-        cols = all_cols if len(use) == 6 else all_cols[use]
+            float(limits.max_depth_mm), float(limits.min_turn_y_mm), np.array(use, np.int64),
+            np.ascontiguousarray(lane, dtype=np.int64), float(best_mm), float(margin_mm), float(slack_mm),
+            _NO_ALLOWED if allowed is None else np.ascontiguousarray(allowed), allowed is not None,
+            np.ascontiguousarray(prev, dtype=float), has_prev)
+        hit = np.flatnonzero(hit_k)
+        if not hit.size:
+            return []
+        pos, ox, oy, phi0_new, sweep_new = geo5[2], geo5[0], geo5[1], geo5[3], geo5[4]
+        k_all = n_j * n_t * 2
     else:
-        geo = turn_reach(cx, cy, px, py, r)
-        near_m, far_m = geo[0], geo[1]
-        tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, cs, px, py, r, new_sign)
-        ox, oy, pos, on_track = tn.ox, tn.oy, tn.pos, tn.on_track
-        phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
-        rows = [near_m, far_m, on_track, in_tissue,
-                limits.max_depth_mm - (before + r * pos + r * sweep_new), tn.ty - limits.min_turn_y_mm]
-        cols = np.empty((len(use),) + full)
-        for i, k in enumerate(use):
-            cols[i] = rows[k]
-        damage = chain.damage + r * sweep_new
-    exist = np.minimum(near_m, far_m)
-    if mode == STRICT:
-        reach = (cols[0] >= 0) & (cols[1] >= 0)
-        cols[:2] = np.where(reach, cols[:2], -1.0)
-    # the damage bound first: the lane selection is computed only where it leaves something
-    need = np.ones(full, bool)
-    if math.isfinite(best_mm):
-        need &= _lower_bound(adj, damage, margin_mm, slack_mm, lane) <= best_mm
-    if allowed is not None:
-        need &= allowed[None, :, None, :]
-    keep = select_where(lane, cols, mode, exist, need)
-    k_all = n_j * n_t * 2
-    keep = keep.reshape(k_all, n_l)
-    hit = np.flatnonzero(keep.any(axis=1))
-    if not hit.size:
-        return []
-    flat = [c.reshape(k_all, n_l) for c in (pos, ox, oy, phi0_new, sweep_new, damage)]
-    pos, ox, oy, phi0_new, sweep_new, damage = flat
-    cols = cols.reshape(len(use), k_all, n_l)
-    if fold_margins:
-        least = np.min(cols, axis=0)
-        if chain.margins:
-            least = np.minimum(least, np.min(np.array(chain.margins), axis=0))
+        if kernels.ENABLED:
+            all_cols, geo5, damage = kernels.kernel("turn_grid")(
+                cx.reshape(n_j, n_l), cy.reshape(n_j, n_l), phi0.reshape(n_j, n_l), sweep_j.reshape(n_j, n_l),
+                before.reshape(n_j, n_l), np.asarray(chain.damage, float), float(sign_j),
+                np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), r, float(new_sign),
+                float(limits.max_depth_mm),
+                float(limits.min_turn_y_mm))
+            ox, oy, pos, phi0_new, sweep_new = geo5
+            near_m, far_m = all_cols[0], all_cols[1]
+            cols = all_cols if len(use) == 6 else all_cols[use]
+        else:
+            geo = turn_reach(cx, cy, px, py, r)
+            near_m, far_m = geo[0], geo[1]
+            tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, cs, px, py, r, new_sign)
+            ox, oy, pos, on_track = tn.ox, tn.oy, tn.pos, tn.on_track
+            phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
+            rows = [near_m, far_m, on_track, in_tissue,
+                    limits.max_depth_mm - (before + r * pos + r * sweep_new), tn.ty - limits.min_turn_y_mm]
+            cols = np.empty((len(use),) + full)
+            for i, k in enumerate(use):
+                cols[i] = rows[k]
+            damage = chain.damage + r * sweep_new
+        exist = np.minimum(near_m, far_m)
+        if mode == STRICT:
+            reach = (cols[0] >= 0) & (cols[1] >= 0)
+            cols[:2] = np.where(reach, cols[:2], -1.0)
+        # the damage bound first: the lane selection is computed only where it leaves something
+        need = np.ones(full, bool)
+        if math.isfinite(best_mm):
+            need &= _lower_bound(adj, damage, margin_mm, slack_mm, lane) <= best_mm
+        if allowed is not None:
+            need &= allowed[None, :, None, :]
+        keep = select_where(lane, cols, mode, exist, need)
+        k_all = n_j * n_t * 2
+        keep = keep.reshape(k_all, n_l)
+        hit = np.flatnonzero(keep.any(axis=1))
+        if not hit.size:
+            return []
+        flat = [c.reshape(k_all, n_l) for c in (pos, ox, oy, phi0_new, sweep_new, damage)]
+        pos, ox, oy, phi0_new, sweep_new, damage = flat
+        cols = cols.reshape(len(use), k_all, n_l)
+        if fold_margins:
+            least = np.min(cols, axis=0)
+            if chain.margins:
+                least = np.minimum(least, np.min(np.array(chain.margins), axis=0))
     out: list[Chain] = []
     for k in hit.tolist():
         jj, rest = divmod(k, 2 * n_t)

@@ -61,6 +61,8 @@ BOUND_SLACK_MM = 0.1
 ANGLE_EPS = 1e-12  # ``obstacles.ANGLE_EPS``
 
 _compiled: dict[str, Callable[..., Any]] = {}
+#: kernels that other kernels call (compiled into them as well)
+_CALLED = {"soft_select", "lower_bound_rows", "turn_grid"}
 _PLAIN: dict[str, Callable[..., Any]] = {}
 _done: set[str] = set()
 
@@ -103,6 +105,8 @@ def _compile_all() -> None:
         if name.startswith("_"):
             register_jitable(_PLAIN[name])
         else:
+            if name in _CALLED:
+                register_jitable(_PLAIN[name])
             _compiled[name] = njit(cache=True, error_model="numpy")(_PLAIN[name])
 
 
@@ -424,6 +428,59 @@ def turn_grid(cx, cy, phi0, sweep, before, damage, sign, px, py, r, new_sign, ma
 
 
 @_plain
+def extend_soft(cx, cy, phi0, sweep, before, damage, sign, px, py, r, new_sign, max_depth_mm, min_turn_y_mm,
+                use, lane, best_mm, margin_mm, slack_mm, allowed, has_allowed, prev_least, has_prev):
+    """``children.next_arcs_all`` in SOFT mode with the margins folded, in one call: ``turn_grid``'s
+    geometry for the combinations k = (turning arc, target, centre) of shape (J, T, 2) laid out flat,
+    the damage bound (``lower_bound_rows`` <= ``best_mm``; none when it is inf) and ``allowed``
+    ((T, lanes), with ``has_allowed``) as what is needed, and ``soft_select`` on the margin rows
+    ``use``. Returns keep (K, lanes), whether each k keeps any lane (K,), the new arcs (5, K, lanes),
+    the damage (K, lanes) and the least margin (K, lanes; with ``has_prev``, of ``prev_least`` (lanes,)
+    too), NaN as np.min propagates it."""
+    all_cols, geo, dmg = turn_grid(cx, cy, phi0, sweep, before, damage, sign, px, py, r, new_sign,
+                                   max_depth_mm, min_turn_y_mm)
+    n_j, n_t = cx.shape[0], px.shape[0]
+    n = cx.shape[1]
+    k_all = n_j * n_t * 2
+    n_use = use.shape[0]
+    flat = all_cols.reshape(6, k_all, n)
+    m3 = np.empty((n_use, k_all, n))
+    for q in range(n_use):
+        m3[q] = flat[use[q]]
+    exist = np.empty((k_all, n))
+    least = np.empty((k_all, n))
+    for k in range(k_all):
+        for i in range(n):
+            exist[k, i] = _nmin(flat[0, k, i], flat[1, k, i])
+            v = m3[0, k, i]
+            for q in range(1, n_use):
+                v = _nmin(v, m3[q, k, i])
+            if has_prev:
+                v = _nmin(v, prev_least[i])
+            least[k, i] = v
+    d2 = dmg.reshape(k_all, n)
+    need = np.ones((k_all, n), np.bool_)
+    if best_mm < math.inf:
+        lb = lower_bound_rows(lane, d2, margin_mm, slack_mm)
+        for k in range(k_all):
+            for i in range(n):
+                need[k, i] = lb[k, i] <= best_mm
+    if has_allowed:
+        for k in range(k_all):
+            t = (k // 2) % n_t
+            for i in range(n):
+                need[k, i] = need[k, i] and allowed[t, i]
+    keep = soft_select(lane, m3, exist, True, need)
+    hit = np.zeros(k_all, np.bool_)
+    for k in range(k_all):
+        for i in range(n):
+            if keep[k, i]:
+                hit[k] = True
+                break
+    return keep, hit, geo.reshape(5, k_all, n), d2, least
+
+
+@_plain
 def turn_flat(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign):
     """``turns.turn_reach`` + ``turns.turn`` on flat arrays (c, px, py per entry too): (10, entries) in
     ``_turn1``'s order."""
@@ -713,7 +770,7 @@ def branch_zoom(a, b, tol, u_first, u_next, row, stop_at_zero, best_x, best_v, w
 
 
 _ORDER = ["_div", "_near_at", "_steps_row_outer", "soft_select", "soft_steps", "lower_bound_rows",
-          "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "turn_flat", "to_go_rows",
+          "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "extend_soft", "turn_flat", "to_go_rows",
           "_first_circle", "_first_bevel", "first_arc_rows", "_branch1", "direct_eval", "_clip", "_branch_at",
           "branch_roots", "branch_zoom"]
 
