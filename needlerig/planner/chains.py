@@ -494,10 +494,19 @@ def first_arcs(
     else:
         x_i, lane_i, dx_i, k_i, far_i = x, lane, dx, np.maximum(k, 1e-300), far
     chains: list[Chain] = []
-    h = np.sqrt(np.maximum(r * r - 0.25 * k_i * k_i, 0.0))
-    ux, uy = dx_i / k_i, py / k_i
-    mx, my = x_i + 0.5 * dx_i, 0.5 * py
-    geo = kernels.first_arcs_of(x_i, px, py, r, centres, bevels) if kernels.ENABLED else None
+    fused = kernels.ENABLED and mode == SOFT and rejections is None
+    if fused:  # the geometry, the margins and the selection in one kernel call
+        geo, soft_m, soft_keep = kernels.kernel("first_soft")(
+            np.ascontiguousarray(x_i, dtype=float), np.ascontiguousarray(lane_i, dtype=np.int64), float(px),
+            float(py), float(r), np.array(centres, dtype=float), np.array(bevels, dtype=float),
+            float(limits.angle_min_rad), float(limits.angle_max_rad), float(limits.max_depth_mm))
+    elif kernels.ENABLED:
+        geo = kernels.first_arcs_of(x_i, px, py, r, centres, bevels)
+    else:
+        geo = None
+        h = np.sqrt(np.maximum(r * r - 0.25 * k_i * k_i, 0.0))
+        ux, uy = dx_i / k_i, py / k_i
+        mx, my = x_i + 0.5 * dx_i, 0.5 * py
     for ci, c in enumerate(centres):
         if geo is None:
             ox = mx - c * h * uy
@@ -514,11 +523,16 @@ def first_arcs(
                 heading = np.arctan2(hy, hx)
                 sweep = sweep0 if s < 0 else np.mod(-sweep0, TWO_PI)
                 length = r * sweep
-            cols = [far_i, hy, heading - limits.angle_min_rad, limits.angle_max_rad - heading,
-                    limits.max_depth_mm - length]
-            _count(rejections, target_index, cols[1:],
-                   ["first_side", "first_angle", "first_angle", "first_depth"])
-            keep = select(lane_i, cols, mode, exist=far_i)
+            if fused:
+                k_cs = ci * len(bevels) + si
+                cols = list(soft_m[:, k_cs])
+                keep = soft_keep[k_cs]
+            else:
+                cols = [far_i, hy, heading - limits.angle_min_rad, limits.angle_max_rad - heading,
+                        limits.max_depth_mm - length]
+                _count(rejections, target_index, cols[1:],
+                       ["first_side", "first_angle", "first_angle", "first_depth"])
+                keep = select(lane_i, cols, mode, exist=far_i)
 
             def arcs_of(idx, ox=ox, oy=oy, phi0=phi0, sweep=sweep, s=s):
                 return [BodyArc(ox[idx], oy[idx], phi0[idx], sweep[idx], s)]

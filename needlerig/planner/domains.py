@@ -376,11 +376,15 @@ def _peak_brackets(pts: _Points, margins: np.ndarray, xs: np.ndarray, adj: np.nd
     grid but rises to >= 0 between grid points (found by zooming on the maximum)."""
     if margins.shape[1] < 3:
         return None
-    near = peaks(margins, adj)
-    if near is None:
-        return None
-    m0, m1, m2 = margins[:, :-2], margins[:, 1:-1], margins[:, 2:]
-    cand = near & (m1 >= m0) & (m1 >= m2)
+    if kernels.ENABLED:
+        cand = kernels.kernel("peak_candidates")(np.ascontiguousarray(margins, dtype=float),
+                                                 np.ascontiguousarray(adj))
+    else:
+        near = peaks(margins, adj)
+        if near is None:
+            return None
+        m0, m1, m2 = margins[:, :-2], margins[:, 1:-1], margins[:, 2:]
+        cand = near & (m1 >= m0) & (m1 >= m2)
     rows, cols = np.nonzero(cand)
     if not rows.size:
         return None

@@ -62,7 +62,7 @@ ANGLE_EPS = 1e-12  # ``obstacles.ANGLE_EPS``
 
 _compiled: dict[str, Callable[..., Any]] = {}
 #: kernels that other kernels call (compiled into them as well)
-_CALLED = {"soft_select", "lower_bound_rows", "turn_grid"}
+_CALLED = {"soft_select", "lower_bound_rows", "turn_grid", "first_arc_rows"}
 _PLAIN: dict[str, Callable[..., Any]] = {}
 _done: set[str] = set()
 
@@ -154,6 +154,51 @@ def _near_at(m, lane, r, b, j):
     if not math.isfinite(best):
         return True  # no smooth stretch to judge by (np.isfinite: inf and NaN alike)
     return best <= 0.5 * abs(s2)
+
+
+@_plain
+def peak_candidates(m, adj):
+    """``domains._peak_brackets``' candidates: ``chains.peaks(m, adj) & (m1 >= m0) & (m1 >= m2)`` for m of
+    shape (rows, n) and ``adj`` (n - 1): per row and middle point j (index j - 1), a grid maximum that
+    fails but may rise to >= 0 near j. (peaks' early answer, no failing point beside a failing one,
+    cannot differ here: a failing maximum's neighbours fail too.)"""
+    n_r, n = m.shape
+    out = np.zeros((n_r, max(n - 2, 0)), np.bool_)
+    for r in range(n_r):
+        for j in range(1, n - 1):
+            if not (adj[j - 1] and adj[j]):
+                continue
+            m0, m1, m2 = m[r, j - 1], m[r, j], m[r, j + 1]
+            if not (m1 < 0 and m1 >= m0 and m1 >= m2):
+                continue
+            s2 = m0 - 2.0 * m1 + m2
+            slope = 0.5 * (m2 - m0)
+            concave = s2 < 0
+            tv = -slope / (s2 if concave else -1.0)
+            if concave and abs(tv) <= 1.0:
+                peak = m1 + 0.5 * slope * tv
+            else:
+                peak = max(m0, m2)  # both are numbers here (m1 >= each)
+            if not (peak + PEAK_SLACK * abs(s2) + 1e-12 * abs(m1) >= 0):
+                continue
+            if n >= 4:
+                best = math.inf
+                for i in (j - 2, j - 1):
+                    if i < 0 or i + 3 > n - 1:
+                        continue
+                    if not (adj[i] and adj[i + 1] and adj[i + 2]):
+                        continue
+                    a0, a1, a2, a3 = m[r, i], m[r, i + 1], m[r, i + 2], m[r, i + 3]
+                    e0, e1, e2 = a1 - a0, a2 - a1, a3 - a2
+                    d3 = abs((e2 - e1) - (e1 - e0))
+                    if d3 != d3:
+                        best = math.nan
+                    elif best == best and d3 < best:
+                        best = d3
+                if math.isfinite(best) and not (best <= 0.5 * abs(s2)):
+                    continue
+            out[r, j - 1] = True
+    return out
 
 
 @_plain
@@ -583,6 +628,31 @@ def first_arc_rows(x, px, py, r, centres, bevels):
 
 
 @_plain
+def first_soft(x, lane, px, py, r, centres, bevels, angle_min_rad, angle_max_rad, max_depth_mm):
+    """``chains.first_arcs`` in SOFT mode without the track check, in one call: ``first_arc_rows``'
+    geometry (centres, bevels, 8, lanes), the margins of each centre and bevel (centres * bevels, 5:
+    far, hy, heading - min, max - heading, depth; lanes) and ``soft_select`` of them with the circle's
+    existence (far) (centres * bevels, lanes)."""
+    geo = first_arc_rows(x, px, py, r, centres, bevels)
+    n_c, n_s, _e, n = geo.shape
+    m = np.empty((5, n_c * n_s, n))
+    exist = np.empty((n_c * n_s, n))
+    for ci in range(n_c):
+        for si in range(n_s):
+            k = ci * n_s + si
+            for i in range(n):
+                heading = geo[ci, si, 5, i]
+                m[0, k, i] = geo[ci, si, 0, i]
+                m[1, k, i] = geo[ci, si, 4, i]
+                m[2, k, i] = heading - angle_min_rad
+                m[3, k, i] = angle_max_rad - heading
+                m[4, k, i] = max_depth_mm - geo[ci, si, 7, i]
+                exist[k, i] = geo[ci, si, 0, i]
+    keep = soft_select(lane, m, exist, True, np.ones((n_c * n_s, n), np.bool_))
+    return geo, m, keep
+
+
+@_plain
 def _branch1(xi, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
              min_turn_y_mm, margins, i, newest, bcx, bcy, bphi, bsw, bsg):
     """``direct_eval`` at one port ``xi``: its margins into column ``i`` of ``margins`` (and, with a
@@ -769,10 +839,10 @@ def branch_zoom(a, b, tol, u_first, u_next, row, stop_at_zero, best_x, best_v, w
             u = u_next
 
 
-_ORDER = ["_div", "_near_at", "_steps_row_outer", "soft_select", "soft_steps", "lower_bound_rows",
-          "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "extend_soft", "turn_flat", "to_go_rows",
-          "_first_circle", "_first_bevel", "first_arc_rows", "_branch1", "direct_eval", "_clip", "_branch_at",
-          "branch_roots", "branch_zoom"]
+_ORDER = ["_div", "_near_at", "peak_candidates", "_steps_row_outer", "soft_select", "soft_steps",
+          "lower_bound_rows", "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "extend_soft",
+          "turn_flat", "to_go_rows", "_first_circle", "_first_bevel", "first_arc_rows", "first_soft",
+          "_branch1", "direct_eval", "_clip", "_branch_at", "branch_roots", "branch_zoom"]
 
 
 # ---------------------------------------------------------------------------------------------------
