@@ -54,6 +54,16 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
     js = [j for j, arc in enumerate(chain.arcs) if arc.sign == -new_sign]
     if not js:
         return []
+    # a condition without a limit (inf) is met everywhere: with the margins folded it changes nothing
+    # (the geometry is finite), so it is left out (``select`` would drop it)
+    use = [0, 1, 2, 3]
+    if not fold_margins or math.isfinite(limits.max_depth_mm):
+        use.append(4)
+    if not fold_margins or math.isfinite(limits.min_turn_y_mm):
+        use.append(5)
+    if kernels.ENABLED and mode == SOFT and fold_margins:  # one kernel call, the children's lanes gathered
+        return _next_arcs_kernel(chain, js, new_sign, target_indices, targets, r, limits, use, best_mm,
+                                 margin_mm, slack_mm, allowed)
     lane = chain.lane
     n_l = lane.size
     adj = lane[1:] == lane[:-1] + 1
@@ -76,77 +86,51 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
     before = before_all[js].reshape(n_j, 1, 1, n_l)
     sign_j = -new_sign
     full = (n_j, n_t, 2, n_l)
-    # a condition without a limit (inf) is met everywhere: with the margins folded it changes nothing
-    # (the geometry is finite), so it is left out (``select`` would drop it)
-    use = [0, 1, 2, 3]
-    if not fold_margins or math.isfinite(limits.max_depth_mm):
-        use.append(4)
-    if not fold_margins or math.isfinite(limits.min_turn_y_mm):
-        use.append(5)
-    if kernels.ENABLED and mode == SOFT and fold_margins:
-        # geometry, bound, selection and the folded margin in one kernel call
-        has_prev = bool(chain.margins)
-        prev = (np.min(np.array(chain.margins), axis=0) if len(chain.margins) > 1 else chain.margins[0]) \
-            if has_prev else _NO_LANES
-        keep, hit_k, geo5, damage, least = kernels.kernel("extend_soft")(
+    if kernels.ENABLED:
+        all_cols, geo5, damage = kernels.kernel("turn_grid")(
             cx.reshape(n_j, n_l), cy.reshape(n_j, n_l), phi0.reshape(n_j, n_l), sweep_j.reshape(n_j, n_l),
             before.reshape(n_j, n_l), np.asarray(chain.damage, float), float(sign_j),
             np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), r, float(new_sign),
-            float(limits.max_depth_mm), float(limits.min_turn_y_mm), np.array(use, np.int64),
-            np.ascontiguousarray(lane, dtype=np.int64), float(best_mm), float(margin_mm), float(slack_mm),
-            _NO_ALLOWED if allowed is None else np.ascontiguousarray(allowed), allowed is not None,
-            np.ascontiguousarray(prev, dtype=float), has_prev)
-        hit = np.flatnonzero(hit_k)
-        if not hit.size:
-            return []
-        pos, ox, oy, phi0_new, sweep_new = geo5[2], geo5[0], geo5[1], geo5[3], geo5[4]
-        k_all = n_j * n_t * 2
+            float(limits.max_depth_mm),
+            float(limits.min_turn_y_mm))
+        ox, oy, pos, phi0_new, sweep_new = geo5
+        near_m, far_m = all_cols[0], all_cols[1]
+        cols = all_cols if len(use) == 6 else all_cols[use]
     else:
-        if kernels.ENABLED:
-            all_cols, geo5, damage = kernels.kernel("turn_grid")(
-                cx.reshape(n_j, n_l), cy.reshape(n_j, n_l), phi0.reshape(n_j, n_l), sweep_j.reshape(n_j, n_l),
-                before.reshape(n_j, n_l), np.asarray(chain.damage, float), float(sign_j),
-                np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), r, float(new_sign),
-                float(limits.max_depth_mm),
-                float(limits.min_turn_y_mm))
-            ox, oy, pos, phi0_new, sweep_new = geo5
-            near_m, far_m = all_cols[0], all_cols[1]
-            cols = all_cols if len(use) == 6 else all_cols[use]
-        else:
-            geo = turn_reach(cx, cy, px, py, r)
-            near_m, far_m = geo[0], geo[1]
-            tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, cs, px, py, r, new_sign)
-            ox, oy, pos, on_track = tn.ox, tn.oy, tn.pos, tn.on_track
-            phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
-            rows = [near_m, far_m, on_track, in_tissue,
-                    limits.max_depth_mm - (before + r * pos + r * sweep_new), tn.ty - limits.min_turn_y_mm]
-            cols = np.empty((len(use),) + full)
-            for i, k in enumerate(use):
-                cols[i] = rows[k]
-            damage = chain.damage + r * sweep_new
-        exist = np.minimum(near_m, far_m)
-        if mode == STRICT:
-            reach = (cols[0] >= 0) & (cols[1] >= 0)
-            cols[:2] = np.where(reach, cols[:2], -1.0)
-        # the damage bound first: the lane selection is computed only where it leaves something
-        need = np.ones(full, bool)
-        if math.isfinite(best_mm):
-            need &= _lower_bound(adj, damage, margin_mm, slack_mm, lane) <= best_mm
-        if allowed is not None:
-            need &= allowed[None, :, None, :]
-        keep = select_where(lane, cols, mode, exist, need)
-        k_all = n_j * n_t * 2
-        keep = keep.reshape(k_all, n_l)
-        hit = np.flatnonzero(keep.any(axis=1))
-        if not hit.size:
-            return []
-        flat = [c.reshape(k_all, n_l) for c in (pos, ox, oy, phi0_new, sweep_new, damage)]
-        pos, ox, oy, phi0_new, sweep_new, damage = flat
-        cols = cols.reshape(len(use), k_all, n_l)
-        if fold_margins:
-            least = np.min(cols, axis=0)
-            if chain.margins:
-                least = np.minimum(least, np.min(np.array(chain.margins), axis=0))
+        geo = turn_reach(cx, cy, px, py, r)
+        near_m, far_m = geo[0], geo[1]
+        tn = turn(cx, cy, phi0, sweep_j, sign_j, geo, cs, px, py, r, new_sign)
+        ox, oy, pos, on_track = tn.ox, tn.oy, tn.pos, tn.on_track
+        phi0_new, sweep_new, in_tissue = tn.phi0_new, tn.sweep_new, tn.in_tissue
+        rows = [near_m, far_m, on_track, in_tissue,
+                limits.max_depth_mm - (before + r * pos + r * sweep_new), tn.ty - limits.min_turn_y_mm]
+        cols = np.empty((len(use),) + full)
+        for i, k in enumerate(use):
+            cols[i] = rows[k]
+        damage = chain.damage + r * sweep_new
+    exist = np.minimum(near_m, far_m)
+    if mode == STRICT:
+        reach = (cols[0] >= 0) & (cols[1] >= 0)
+        cols[:2] = np.where(reach, cols[:2], -1.0)
+    # the damage bound first: the lane selection is computed only where it leaves something
+    need = np.ones(full, bool)
+    if math.isfinite(best_mm):
+        need &= _lower_bound(adj, damage, margin_mm, slack_mm, lane) <= best_mm
+    if allowed is not None:
+        need &= allowed[None, :, None, :]
+    keep = select_where(lane, cols, mode, exist, need)
+    k_all = n_j * n_t * 2
+    keep = keep.reshape(k_all, n_l)
+    hit = np.flatnonzero(keep.any(axis=1))
+    if not hit.size:
+        return []
+    flat = [c.reshape(k_all, n_l) for c in (pos, ox, oy, phi0_new, sweep_new, damage)]
+    pos, ox, oy, phi0_new, sweep_new, damage = flat
+    cols = cols.reshape(len(use), k_all, n_l)
+    if fold_margins:
+        least = np.min(cols, axis=0)
+        if chain.margins:
+            least = np.minimum(least, np.min(np.array(chain.margins), axis=0))
     out: list[Chain] = []
     for k in hit.tolist():
         jj, rest = divmod(k, 2 * n_t)
@@ -196,3 +180,47 @@ def to_go(chain: Chain, target_indices: list[int], targets: np.ndarray, radius_m
     d = arc_point_distance(pts[:, 0, None, None], pts[:, 1, None, None], cx, cy, radius_mm, phi0, sweep, sign)
     bound = np.max(np.min(d, axis=1), axis=0)
     return bound
+
+
+def _next_arcs_kernel(chain: Chain, js: list[int], new_sign: int, target_indices: list[int],
+                      targets: np.ndarray, r: float, limits: Limits, use: list[int], best_mm: float,
+                      margin_mm: float, slack_mm: float, allowed: np.ndarray | None) -> list[Chain]:
+    """``next_arcs_all`` (SOFT, margins folded) by ``kernels.extend_pack``: the children's arrays are
+    views of one gathered block."""
+    arcs = chain.arcs
+    body = np.array([(a.cx, a.cy, a.phi0, a.sweep) for a in arcs], dtype=float)
+    pts = targets[np.asarray(target_indices)]
+    margins = chain.margins
+    has_prev = bool(margins)
+    prev = (np.min(np.array(margins), axis=0) if len(margins) > 1 else margins[0]) if has_prev else _NO_LANES
+    hits, starts, packed, lanes = kernels.kernel("extend_pack")(
+        body, np.array(js, np.int64), np.asarray(chain.damage, float),
+        np.ascontiguousarray(chain.lane, np.int64),
+        np.ascontiguousarray(chain.x, float), np.ascontiguousarray(chain.heading0, float),
+        np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]), float(r), float(new_sign),
+        float(limits.max_depth_mm), float(limits.min_turn_y_mm), np.array(use, np.int64), float(best_mm),
+        float(margin_mm), float(slack_mm), _NO_ALLOWED if allowed is None else np.ascontiguousarray(allowed),
+        allowed is not None, np.ascontiguousarray(prev, dtype=float), has_prev)
+    n_t = len(target_indices)
+    out: list[Chain] = []
+    for q, k in enumerate(hits.tolist()):
+        blk = packed[:, int(starts[q]):int(starts[q + 1])]
+        jj, rest = divmod(k, 2 * n_t)
+        ti, ci = divmod(rest, 2)
+        j = js[jj]
+        body_arcs = [BodyArc(blk[4 + 4 * b], blk[5 + 4 * b], blk[6 + 4 * b], blk[7 + 4 * b], arcs[b].sign)
+                     for b in range(j + 1)]
+        body_arcs.append(BodyArc(blk[8 + 4 * j], blk[9 + 4 * j], blk[10 + 4 * j], blk[11 + 4 * j], new_sign))
+        out.append(Chain(
+            lane=lanes[int(starts[q]):int(starts[q + 1])],
+            x=blk[0],
+            heading0=blk[1],
+            arcs=body_arcs,
+            bevel=new_sign,
+            damage=blk[2],
+            visited=chain.visited + (int(target_indices[ti]),),
+            choices=chain.choices + ((j, 1 if ci == 0 else -1),),
+            fixed=min(chain.fixed, j + 1),
+            margins=[blk[3]],
+        ))
+    return out

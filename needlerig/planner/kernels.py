@@ -62,7 +62,7 @@ ANGLE_EPS = 1e-12  # ``obstacles.ANGLE_EPS``
 
 _compiled: dict[str, Callable[..., Any]] = {}
 #: kernels that other kernels call (compiled into them as well)
-_CALLED = {"soft_select", "lower_bound_rows", "turn_grid", "first_arc_rows"}
+_CALLED = {"soft_select", "lower_bound_rows", "turn_grid", "first_arc_rows", "extend_soft"}
 _PLAIN: dict[str, Callable[..., Any]] = {}
 _done: set[str] = set()
 
@@ -526,6 +526,78 @@ def extend_soft(cx, cy, phi0, sweep, before, damage, sign, px, py, r, new_sign, 
 
 
 @_plain
+def extend_pack(body, js, damage, lane, x, heading0, px, py, r, new_sign, max_depth_mm, min_turn_y_mm, use,
+                best_mm, margin_mm, slack_mm, allowed, has_allowed, prev_least, has_prev):
+    """``extend_soft`` on a chain's body ((arcs, 4: cx, cy, phi0, sweep; lanes)) turning on its arcs
+    ``js``, with every child's lanes gathered: returns the combinations k that keep a lane (in order),
+    where each one's columns start in ``packed`` (one more: the end), the packed columns (rows: port x,
+    heading0, damage, least margin, then per body arc of the child, the turning arc's sweep cut to the
+    turning point and the new arc last: cx, cy, phi0, sweep) and the kept lanes."""
+    n_a = body.shape[0]
+    n = body.shape[2]
+    n_j = js.shape[0]
+    cx = np.empty((n_j, n))
+    cy = np.empty((n_j, n))
+    phi0 = np.empty((n_j, n))
+    sweep = np.empty((n_j, n))
+    before = np.empty((n_j, n))
+    for q in range(n_j):
+        j = js[q]
+        for i in range(n):
+            cx[q, i], cy[q, i] = body[j, 0, i], body[j, 1, i]
+            phi0[q, i], sweep[q, i] = body[j, 2, i], body[j, 3, i]
+            acc = 0.0
+            for b in range(j):  # np.cumsum's order
+                acc = r * body[b, 3, i] if b == 0 else acc + r * body[b, 3, i]
+            before[q, i] = acc
+    keep, hit, geo, d2, least = extend_soft(cx, cy, phi0, sweep, before, damage, -new_sign, px, py, r,
+                                            new_sign, max_depth_mm, min_turn_y_mm, use, lane, best_mm,
+                                            margin_mm, slack_mm, allowed, has_allowed, prev_least, has_prev)
+    n_t = px.shape[0]
+    k_all = n_j * n_t * 2
+    n_hit = 0
+    total = 0
+    for k in range(k_all):
+        if hit[k]:
+            n_hit += 1
+            for i in range(n):
+                if keep[k, i]:
+                    total += 1
+    hits = np.empty(n_hit, np.int64)
+    starts = np.empty(n_hit + 1, np.int64)
+    packed = np.empty((4 + 4 * (n_a + 1), total))
+    lanes = np.empty(total, np.int64)
+    col = 0
+    q = 0
+    for k in range(k_all):
+        if not hit[k]:
+            continue
+        hits[q] = k
+        starts[q] = col
+        q += 1
+        j = js[k // (2 * n_t)]
+        for i in range(n):
+            if not keep[k, i]:
+                continue
+            lanes[col] = lane[i]
+            packed[0, col] = x[i]
+            packed[1, col] = heading0[i]
+            packed[2, col] = d2[k, i]
+            packed[3, col] = least[k, i]
+            for b in range(j + 1):
+                for f in range(4):
+                    packed[4 + 4 * b + f, col] = body[b, f, i]
+            packed[7 + 4 * j, col] = geo[2, k, i]  # the turning arc ends at the turning point
+            packed[8 + 4 * j, col] = geo[0, k, i]
+            packed[9 + 4 * j, col] = geo[1, k, i]
+            packed[10 + 4 * j, col] = geo[3, k, i]
+            packed[11 + 4 * j, col] = geo[4, k, i]
+            col += 1
+    starts[n_hit] = col
+    return hits, starts, packed, lanes
+
+
+@_plain
 def turn_flat(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign):
     """``turns.turn_reach`` + ``turns.turn`` on flat arrays (c, px, py per entry too): (10, entries) in
     ``_turn1``'s order."""
@@ -841,8 +913,8 @@ def branch_zoom(a, b, tol, u_first, u_next, row, stop_at_zero, best_x, best_v, w
 
 _ORDER = ["_div", "_near_at", "peak_candidates", "_steps_row_outer", "soft_select", "soft_steps",
           "lower_bound_rows", "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "extend_soft",
-          "turn_flat", "to_go_rows", "_first_circle", "_first_bevel", "first_arc_rows", "first_soft",
-          "_branch1", "direct_eval", "_clip", "_branch_at", "branch_roots", "branch_zoom"]
+          "extend_pack", "turn_flat", "to_go_rows", "_first_circle", "_first_bevel", "first_arc_rows",
+          "first_soft", "_branch1", "direct_eval", "_clip", "_branch_at", "branch_roots", "branch_zoom"]
 
 
 # ---------------------------------------------------------------------------------------------------
