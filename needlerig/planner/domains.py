@@ -474,6 +474,16 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     search met it."""
     n = grid_x.size
     lo_l, hi_l = max(int(lanes.min()) - 2, 0), min(int(lanes.max()) + 3, n)
+    pts = _Points(fun)
+    args = pts.branch_args()
+    if args is not None:  # everything up to the zoom in one kernel call, the same numbers
+        found, a, b, lo_e, hi_e = kernels.kernel("refine_core")(
+            np.ascontiguousarray(grid_x, dtype=float), lo_l, hi_l, float(threshold_mm), float(margin_mm),
+            BOUND_SLACK_MM, _ROOT_U, _ROOT_V, ROOT_TOL_MM, ROOT_ITERATIONS, ROOT_FOCUS, _ZOOM_U, _ZOOM_NEXT_U,
+            *args)
+        if not found or not a.size:
+            return None
+        return _best_of(pts, fun, a, b, lo_e, hi_e, tol)
     idx = np.arange(lo_l, hi_l)
     track = fun.limits.checks_track
     damage, margins = fun.evaluate(grid_x[idx], check_track=False)
@@ -490,7 +500,6 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     # only the grid steps where every condition may hold somewhere matter (chains.steps)
     exist = np.min(margins[fun.exist_rows(track)], axis=0)
     adj = adj & (kernels.steps_soft(idx, margins, exist) if kernels.ENABLED else steps(idx, margins, exist))
-    pts = _Points(fun)
     parts = [_sign_brackets(margins, xs, adj)]
     peaks = _peak_brackets(pts, margins, xs, adj)
     if peaks is not None:
@@ -529,9 +538,14 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
             edge_hi.append(all_x[e])
     if not cand_a:
         return None
-    a, b = np.array(cand_a), np.array(cand_b)
+    return _best_of(pts, fun, np.array(cand_a), np.array(cand_b), np.array(edge_lo), np.array(edge_hi), tol)
+
+
+def _best_of(pts: _Points, fun: BranchFunction, a: np.ndarray, b: np.ndarray, lo_e: np.ndarray,
+             hi_e: np.ndarray, tol: float) -> Optimum | None:
+    """``refine``'s optimum from its candidates [a_k, b_k] (local minima of the damage sampled on feasible
+    intervals [lo_e_k, hi_e_k]): each zoomed on, the interior ones polished."""
     x, v, w = pts.zoom(a, b, tol)
-    lo_e, hi_e = np.array(edge_lo), np.array(edge_hi)
     half = np.minimum(POLISH_HALF_WIDTH_MM, 0.5 * np.minimum(x - lo_e, hi_e - x))
     inner = np.flatnonzero(np.isfinite(v) & (half > 1e-5))
     if inner.size:

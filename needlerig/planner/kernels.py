@@ -62,7 +62,8 @@ ANGLE_EPS = 1e-12  # ``obstacles.ANGLE_EPS``
 
 _compiled: dict[str, Callable[..., Any]] = {}
 #: kernels that other kernels call (compiled into them as well)
-_CALLED = {"soft_select", "lower_bound_rows", "turn_grid", "first_arc_rows", "extend_soft"}
+_CALLED = {"soft_select", "soft_steps", "lower_bound_rows", "turn_grid", "first_arc_rows", "extend_soft",
+           "peak_candidates", "direct_eval", "branch_roots", "branch_zoom"}
 _PLAIN: dict[str, Callable[..., Any]] = {}
 _done: set[str] = set()
 
@@ -911,10 +912,201 @@ def branch_zoom(a, b, tol, u_first, u_next, row, stop_at_zero, best_x, best_v, w
             u = u_next
 
 
+@_plain
+def refine_core(grid_x, lo_l, hi_l, threshold_mm, margin_mm, slack_mm, root_u, root_v, root_tol_mm,
+                iterations, focus, zoom_u, zoom_next_u, tx, ty, visited, cj, cc, first_bevel, r,
+                angle_min_rad, angle_max_rad, max_depth_mm, min_turn_y_mm):
+    """``domains.refine`` up to the zoom on its candidates, on a branch without clearance rows, in one
+    call and with the same numbers: the grid points lo_l .. hi_l - 1 where the damage may be within
+    ``threshold_mm``, their steps where every condition may hold (``soft_steps``), every sign change
+    and every peak (``peak_candidates`` zoomed by ``branch_zoom``) bracketed and narrowed
+    (``branch_roots``), and the feasible intervals' local minima. Returns (found: the bound left any
+    point, candidate a, b, their interval's edges lo, hi)."""
+    n_s = visited.shape[0]
+    n_m = 5 + 6 * (n_s - 1)
+    x0 = grid_x[lo_l:hi_l].copy()
+    lane0 = np.arange(lo_l, hi_l)
+    d0, m0, _arcs = direct_eval(x0, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad,
+                                max_depth_mm, min_turn_y_mm)
+    n0 = x0.shape[0]
+    lb = lower_bound_rows(lane0, d0.reshape(1, n0), margin_mm, slack_mm)
+    near = np.zeros(n0, np.bool_)
+    for i in range(n0):
+        if lb[0, i] <= threshold_mm:
+            for q in range(max(i - 2, 0), min(i + 3, n0)):
+                near[q] = True
+    n = 0
+    for i in range(n0):
+        if near[i]:
+            n += 1
+    empty = np.empty(0)
+    if n == 0:
+        return False, empty, empty, empty, empty
+    idx = np.empty(n, np.int64)
+    xs = np.empty(n)
+    damage = np.empty(n)
+    margins = np.empty((n_m, n))
+    q = 0
+    for i in range(n0):
+        if near[i]:
+            idx[q], xs[q], damage[q] = lane0[i], x0[i], d0[i]
+            for k in range(n_m):
+                margins[k, q] = m0[k, i]
+            q += 1
+    # the steps where every condition may hold somewhere (``chains.steps``)
+    exist = np.empty((1, n))
+    for i in range(n):
+        v = margins[0, i]
+        for k in range(n_s - 1):
+            v = _nmin(v, margins[5 + 6 * k, i])
+            v = _nmin(v, margins[6 + 6 * k, i])
+        exist[0, i] = v
+    adj = np.zeros(max(n - 1, 0), np.bool_)
+    if n >= 2:
+        st = soft_steps(idx, margins.reshape(n_m, 1, n), exist, True)
+        for i in range(n - 1):
+            adj[i] = idx[i + 1] == idx[i] + 1 and st[0, i]
+    # brackets: sign changes (rows outer, as np.nonzero), then peaks (their left halves, then right)
+    n_b = 0
+    for k in range(n_m):
+        for i in range(n - 1):
+            if adj[i] and ((margins[k, i] >= 0) != (margins[k, i + 1] >= 0)):
+                n_b += 1
+    n_pk = 0
+    cand = np.zeros((n_m, max(n - 2, 0)), np.bool_)
+    if n >= 3:
+        cand = peak_candidates(margins, adj)
+        for k in range(n_m):
+            for i in range(n - 2):
+                if cand[k, i]:
+                    n_pk += 1
+    pa = np.empty(n_pk)
+    pb = np.empty(n_pk)
+    prow = np.empty(n_pk, np.int64)
+    pcol = np.empty(n_pk, np.int64)
+    q = 0
+    for k in range(n_m):
+        for i in range(n - 2):
+            if cand[k, i]:
+                pa[q], pb[q], prow[q], pcol[q] = xs[i], xs[i + 2], k, i
+                q += 1
+    top_x = pa.copy()
+    top_v = np.full(n_pk, math.inf)
+    top_w = pb - pa
+    za, zb = pa.copy(), pb.copy()
+    if n_pk:
+        branch_zoom(za, zb, root_tol_mm, zoom_u, zoom_next_u, prow, True, top_x, top_v, top_w, tx, ty,
+                    visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
+                    min_turn_y_mm)
+    n_hit = 0
+    for q in range(n_pk):
+        if top_v[q] <= 0:
+            n_hit += 1
+    n_all = n_b + 2 * n_hit
+    lo = np.empty(n_all)
+    hi = np.empty(n_all)
+    f_lo = np.empty(n_all)
+    f_hi = np.empty(n_all)
+    rows = np.empty(n_all, np.int64)
+    q = 0
+    for k in range(n_m):
+        for i in range(n - 1):
+            if adj[i] and ((margins[k, i] >= 0) != (margins[k, i + 1] >= 0)):
+                lo[q], hi[q], rows[q] = xs[i], xs[i + 1], k
+                f_lo[q], f_hi[q] = margins[k, i], margins[k, i + 1]
+                q += 1
+    for half in range(2):
+        for p in range(n_pk):
+            if not (top_v[p] <= 0):
+                continue
+            k, i = prow[p], pcol[p]
+            if half == 0:
+                lo[q], hi[q], f_lo[q], f_hi[q] = pa[p], top_x[p], margins[k, i], -top_v[p]
+            else:
+                lo[q], hi[q], f_lo[q], f_hi[q] = top_x[p], pb[p], -top_v[p], margins[k, i + 2]
+            rows[q] = k
+            q += 1
+    if n_all:
+        branch_roots(lo, hi, f_lo, f_hi, rows, root_u, root_v, root_tol_mm, iterations, focus, tx, ty,
+                     visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
+                     min_turn_y_mm)
+    # every point: the grid's and both ends of every root's bracket (all lo, then all hi)
+    n_x = n + 2 * n_all
+    all_x = np.empty(n_x)
+    all_d = np.empty(n_x)
+    all_ok = np.empty(n_x, np.bool_)
+    for i in range(n):
+        all_x[i], all_d[i] = xs[i], damage[i]
+        ok = True
+        for k in range(n_m):
+            if not (margins[k, i] >= 0):
+                ok = False
+                break
+        all_ok[i] = ok
+    m1 = np.empty((n_m, 1))
+    no_arcs = np.empty((n_s, 4, 1))
+    bcx, bcy, bphi, bsw, bsg = np.empty(n_s), np.empty(n_s), np.empty(n_s), np.empty(n_s), np.empty(n_s)
+    for q in range(2 * n_all):
+        xq = lo[q] if q < n_all else hi[q - n_all]
+        all_x[n + q] = xq
+        d = _branch1(xq, tx, ty, visited, cj, cc, first_bevel, r, angle_min_rad, angle_max_rad, max_depth_mm,
+                     min_turn_y_mm, m1, 0, no_arcs, bcx, bcy, bphi, bsw, bsg)
+        ok = True
+        for k in range(n_m):
+            if not (m1[k, 0] >= 0):
+                ok = False
+                break
+        all_d[n + q], all_ok[n + q] = d, ok
+    # runs of grid points (a gap: lanes never met, or beyond the threshold), points sorted by (run, x)
+    run_of = np.zeros(n, np.int64)
+    for i in range(1, n):
+        run_of[i] = run_of[i - 1] + (0 if adj[i - 1] else 1)
+    run = np.empty(n_x, np.int64)
+    for q in range(n_x):
+        c = np.searchsorted(xs, all_x[q], side="right") - 1
+        c = min(max(c, 0), n - 1)
+        run[q] = run_of[c]
+    order = np.arange(n_x)
+    for a in range(1, n_x):  # a stable insertion sort (np.lexsort's order)
+        o = order[a]
+        b = a - 1
+        while b >= 0 and (run[order[b]] > run[o] or (run[order[b]] == run[o] and all_x[order[b]] > all_x[o])):
+            order[b + 1] = order[b]
+            b -= 1
+        order[b + 1] = o
+    sx = all_x[order]
+    sd = all_d[order]
+    sok = all_ok[order]
+    srun = run[order]
+    # feasible intervals (consecutive feasible points of one run) and their local minima
+    ca = np.empty(n_x)
+    cb = np.empty(n_x)
+    el = np.empty(n_x)
+    eh = np.empty(n_x)
+    n_c = 0
+    for s0 in range(n_x):
+        if not sok[s0] or (s0 > 0 and sok[s0 - 1] and srun[s0] == srun[s0 - 1]):
+            continue
+        e = s0
+        while e + 1 < n_x and sok[e + 1] and srun[e + 1] == srun[s0]:
+            e += 1
+        for q in range(e - s0 + 1):
+            dq = sd[s0 + q]
+            if (q > 0 and dq > sd[s0 + q - 1]) or (q < e - s0 and dq > sd[s0 + q + 1]):
+                continue
+            ca[n_c] = sx[s0 + max(q - 1, 0)]
+            cb[n_c] = sx[s0 + min(q + 1, e - s0)]
+            el[n_c] = sx[s0]
+            eh[n_c] = sx[e]
+            n_c += 1
+    return True, ca[:n_c].copy(), cb[:n_c].copy(), el[:n_c].copy(), eh[:n_c].copy()
+
+
 _ORDER = ["_div", "_near_at", "peak_candidates", "_steps_row_outer", "soft_select", "soft_steps",
           "lower_bound_rows", "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "extend_soft",
           "extend_pack", "turn_flat", "to_go_rows", "_first_circle", "_first_bevel", "first_arc_rows",
-          "first_soft", "_branch1", "direct_eval", "_clip", "_branch_at", "branch_roots", "branch_zoom"]
+          "first_soft", "_branch1", "direct_eval", "_clip", "_branch_at", "branch_roots", "branch_zoom",
+          "refine_core"]
 
 
 # ---------------------------------------------------------------------------------------------------
