@@ -243,8 +243,10 @@ class BranchFunction:
 
 
 #: added to the damage's change between neighbouring grid points in ``lower_bound`` (covers a
-#: curvature of the damage up to 8 BOUND_SLACK_MM / h^2 per mm^2 between them)
-BOUND_SLACK_MM = 0.1
+#: curvature of the damage up to 8 BOUND_SLACK_MM / h^2 per mm^2 between them: 3.2 / mm^2 on the
+#: search's grid of at most 1 mm; the damage's minima inside a domain curve by at most 0.05 / mm^2 on
+#: 384 branches of random 1-4 target scenes, sampled every 5 um)
+BOUND_SLACK_MM = 0.4
 
 
 def lower_bound(lane: np.ndarray, damage: np.ndarray, margin_mm: float) -> np.ndarray:

@@ -57,7 +57,7 @@ def __getattr__(name: str) -> Any:
 CELL_SLACK = 0.25
 PEAK_SLACK = 0.25
 EDGE_FACTOR = 4.0
-BOUND_SLACK_MM = 0.1
+BOUND_SLACK_MM = 0.4
 ANGLE_EPS = 1e-12  # ``obstacles.ANGLE_EPS``
 
 _compiled: dict[str, Callable[..., Any]] = {}

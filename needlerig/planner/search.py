@@ -102,7 +102,10 @@ COARSE_EVERY = 8
 COARSE_MIN_PORTS = 16
 
 #: the grid of ports: at most this far apart, and at most radius / GRID_PER_RADIUS (the margins of the
-#: conditions and the damage are smooth at that scale: the domains between are found exactly)
+#: conditions and the damage are smooth at that scale: the domains between are found exactly; the
+#: damage bound's slack, ``domains.BOUND_SLACK_MM``, covers its curvature over a step this long).
+#: 1 mm and r / 150 since the compiled kernels (0.5 mm and r / 300 before: 1.3x slower at 3 targets,
+#: 1.7x at 7, the same plans)
 GRID_STEP_MM = 1.0
 GRID_PER_RADIUS = 150.0
 

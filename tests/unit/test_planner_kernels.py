@@ -361,3 +361,99 @@ def test_numba_that_does_not_import_leaves_the_numpy_planner():
     enabled, damage = json.loads(run.stdout.strip().splitlines()[-1])
     assert enabled is False
     assert abs(damage - plan(T3, 150.0, entry_range_mm=(-100.0, 300.0)).tissue_damage_mm) <= 1e-9
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_extension_kernel_gives_the_numpy_children(seed, numpy_only):
+    """``next_arcs_all`` SOFT with the margins folded (what the search runs: ``kernels.extend_pack``, the
+    children gathered in one block) against its numpy code: the same children, lanes, damage, folded
+    margin and body, with a bound, with none, and on stacked nodes (``allowed``)."""
+    from needlerig.planner.chains import Limits, first_arcs
+    from needlerig.planner.children import next_arcs_all
+
+    rng = np.random.default_rng(seed)
+    targets = np.column_stack([rng.uniform(40, 160, 4), rng.uniform(15, 100, 4)])
+    limits = Limits(max_depth_mm=float(rng.choice([np.inf, 260.0])),
+                    min_turn_y_mm=float(rng.choice([-np.inf, 6.0])))
+    grid = np.linspace(-100.0, 300.0, 401)
+    compared = 0
+    frontier = first_arcs(grid, np.arange(grid.size), tuple(targets[0]), 0, 150.0, limits, check_track=False,
+                          mode=SOFT)
+    for _depth in range(2):
+        nxt = []
+        for c in frontier:
+            todo = [t for t in range(4) if t not in c.visited]
+            best = float(rng.choice([np.inf, float(np.nanmin(c.damage)) + rng.uniform(100, 400)]))
+            allowed = rng.random((len(todo), c.lane.size)) < 0.8 if rng.random() < 0.3 else None
+            got = next_arcs_all(c, todo, targets, 150.0, limits, SOFT, best, 5.0, 0.4, fold_margins=True,
+                                allowed=allowed)
+            with numpy_only:
+                want = next_arcs_all(c, todo, targets, 150.0, limits, SOFT, best, 5.0, 0.4, fold_margins=True,
+                                     allowed=allowed)
+            assert [(g.visited, g.choices) for g in got] == [(w.visited, w.choices) for w in want]
+            for g, w in zip(got, want):
+                assert np.array_equal(g.lane, w.lane) and close(g.x, w.x) and close(g.heading0, w.heading0)
+                assert close(g.damage, w.damage) and len(g.margins) == len(w.margins) == 1
+                assert close(g.margins[0], w.margins[0])
+                assert [a.sign for a in g.arcs] == [a.sign for a in w.arcs] and g.fixed == w.fixed
+                for ga, wa in zip(g.arcs, w.arcs):
+                    assert close(ga.cx, wa.cx) and close(ga.cy, wa.cy) and close(ga.phi0, wa.phi0)
+                    assert close(ga.sweep, wa.sweep)
+                compared += 1
+            nxt.extend(got)
+        frontier = nxt[:6]
+    assert compared >= 4
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_peak_candidates_kernel_is_the_numpy_one(seed):
+    from needlerig.planner.chains import peaks
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 40))
+    m = margins(rng, 4, 1, np.arange(n))[:, 0, :]
+    adj = rng.random(n - 1) < 0.9
+    near = peaks(m, adj)
+    want = (np.zeros((4, n - 2), bool) if near is None
+            else near & (m[:, 1:-1] >= m[:, :-2]) & (m[:, 1:-1] >= m[:, 2:]))
+    got = kernels.kernel("peak_candidates")(np.ascontiguousarray(m), np.ascontiguousarray(adj))
+    assert np.array_equal(got, want)
+
+
+def test_peak_candidates_kernel_finds_a_peak_between_grid_points():
+    """A margin negative on the grid whose parabola peaks above 0 between two grid points is a
+    candidate; lowered well below 0 it is not (the test above can tell the two apart)."""
+    x = np.arange(9.0)
+    m = 0.02 - 0.3 * (x - 4.4) ** 2  # -0.028 at 4, -0.088 at 5, +0.02 at 4.4
+    adj = np.ones(8, bool)
+    got = kernels.kernel("peak_candidates")(m[None, :].copy(), adj)
+    assert got[0, 3] and got.sum() == 1  # the grid maximum, middle point 4 (index 3)
+    assert not kernels.kernel("peak_candidates")((m - 1.0)[None, :].copy(), adj).any()
+
+
+@pytest.mark.parametrize("scene", [0, 2, 3])
+def test_refinement_kernels_give_the_numpy_refinement(scene, monkeypatch):
+    """``domains.refine`` by ``kernels.refine_core`` (and its zoom by ``branch_zoom``) against the
+    numpy refinement with the same evaluations: every leaf's optimum the same to the bit (the scenes
+    without obstacles: with them the refinement is numpy's either way)."""
+    from needlerig.planner import domains
+    from needlerig.planner.domains import refine
+
+    targets, cons = SCENES[scene]
+    problem = make_problem(targets, 150.0, entry_range_mm=(-100.0, 300.0), constraints=cons)
+    result, _best = solve(problem)
+    grid = problem.grid()
+    found = 0
+    for branch, lanes, damage in result.leaves[:25]:
+        fun = BranchFunction(branch, problem.targets, problem.radius_mm, problem.limits)
+        for threshold in (math.inf, float(np.nanmin(damage)) + 1.0):
+            got = refine(fun, grid, lanes, threshold_mm=threshold, margin_mm=20.0)
+            monkeypatch.setattr(domains, "REFINE_KERNELS", False)
+            want = refine(fun, grid, lanes, threshold_mm=threshold, margin_mm=20.0)
+            monkeypatch.setattr(domains, "REFINE_KERNELS", True)
+            assert (got is None) == (want is None)
+            if got is not None:
+                assert (got.x_mm, got.damage_mm, got.x_bracket_mm) == (want.x_mm, want.damage_mm,
+                                                                       want.x_bracket_mm)
+                found += 1
+    assert found >= 2
