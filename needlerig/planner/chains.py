@@ -525,8 +525,18 @@ def first_arcs(
                 length = r * sweep
             if fused:
                 k_cs = ci * len(bevels) + si
-                cols = list(soft_m[:, k_cs])
                 keep = soft_keep[k_cs]
+                if not (check_track and limits.checks_track):  # gathered in one indexing per array
+                    idx_f = np.flatnonzero(keep)
+                    if not idx_f.size:
+                        continue
+                    g = geo[ci, si][:, idx_f]  # far, ox, oy, phi0, hy, heading, sweep, length
+                    chains.append(Chain(lane=lane_i[idx_f], x=x_i[idx_f], heading0=g[5],
+                                        arcs=[BodyArc(g[1], g[2], g[3], g[6], s)], bevel=s, damage=g[7],
+                                        visited=(target_index,), choices=((-1, c),),
+                                        margins=list(soft_m[:, k_cs][:, idx_f])))
+                    continue
+                cols = list(soft_m[:, k_cs])
             else:
                 cols = [far_i, hy, heading - limits.angle_min_rad, limits.angle_max_rad - heading,
                         limits.max_depth_mm - length]

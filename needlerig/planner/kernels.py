@@ -63,7 +63,7 @@ ANGLE_EPS = 1e-12  # ``obstacles.ANGLE_EPS``
 _compiled: dict[str, Callable[..., Any]] = {}
 #: kernels that other kernels call (compiled into them as well)
 _CALLED = {"soft_select", "soft_steps", "lower_bound_rows", "turn_grid", "first_arc_rows", "extend_soft",
-           "peak_candidates", "direct_eval", "branch_roots", "branch_zoom"}
+           "peak_candidates", "direct_eval", "branch_roots", "branch_zoom", "to_go_rows"}
 _PLAIN: dict[str, Callable[..., Any]] = {}
 _done: set[str] = set()
 
@@ -652,6 +652,23 @@ def to_go_rows(qx, qy, left, cx, cy, phi0, sweep, sign, r):
 
 
 @_plain
+def prune_keep(body, sign, damage, lane, qx, qy, r, best_mm, margin_mm, slack_mm):
+    """``search.branch_and_bound``'s SOFT prune in one call: the lanes whose damage plus what is still to
+    come (``to_go_rows`` to the targets (qx, qy), every one left) may be within ``best_mm``
+    (``lower_bound_rows``); body (arcs, 4: cx, cy, phi0, sweep; lanes), ``sign`` (arcs,)."""
+    n = damage.shape[0]
+    left = np.ones((qx.shape[0], n), np.bool_)
+    ahead = to_go_rows(qx, qy, left, body[:, 0, :], body[:, 1, :], body[:, 2, :], body[:, 3, :], sign, r)
+    for i in range(n):
+        ahead[i] = damage[i] + ahead[i]
+    lb = lower_bound_rows(lane, ahead.reshape(1, n), margin_mm, slack_mm)
+    keep = np.empty(n, np.bool_)
+    for i in range(n):
+        keep[i] = lb[0, i] <= best_mm
+    return keep
+
+
+@_plain
 def _first_circle(xi, px, py, r, c):
     """``chains.first_arcs``' circle through the port x and the target on centre side c: (far, ox, oy,
     phi0, sweep0)."""
@@ -1104,9 +1121,9 @@ def refine_core(grid_x, lo_l, hi_l, threshold_mm, margin_mm, slack_mm, root_u, r
 
 _ORDER = ["_div", "_near_at", "peak_candidates", "_steps_row_outer", "soft_select", "soft_steps",
           "lower_bound_rows", "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "extend_soft",
-          "extend_pack", "turn_flat", "to_go_rows", "_first_circle", "_first_bevel", "first_arc_rows",
-          "first_soft", "_branch1", "direct_eval", "_clip", "_branch_at", "branch_roots", "branch_zoom",
-          "refine_core"]
+          "extend_pack", "turn_flat", "to_go_rows", "prune_keep", "_first_circle", "_first_bevel",
+          "first_arc_rows", "first_soft", "_branch1", "direct_eval", "_clip", "_branch_at", "branch_roots",
+          "branch_zoom", "refine_core"]
 
 
 # ---------------------------------------------------------------------------------------------------

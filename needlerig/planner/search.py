@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from needlerig.errors import InfeasiblePlanError, ObstacleBlockedError, PlanError
+from needlerig.planner import kernels
 from needlerig.planner.chains import (
     BAND_TISSUE,
     REASONS,
@@ -162,7 +163,16 @@ def branch_and_bound(
     def prune(chain: Chain) -> Chain | None:
         """Drop lanes beyond the bound, then (obstacles, radius band) lanes whose newest arc fails
         the track check: it runs only on what the bound leaves, which is most of its saving."""
-        if mode == SOFT:
+        if mode == SOFT and kernels.ENABLED:  # the bound in one kernel call
+            todo = [t for t in range(n) if t not in chain.visited]
+            keep = kernels.kernel("prune_keep")(
+                np.array([(a.cx, a.cy, a.phi0, a.sweep) for a in chain.arcs], dtype=float),
+                np.array([float(a.sign) for a in chain.arcs]),
+                np.ascontiguousarray(chain.damage, dtype=float),
+                np.ascontiguousarray(chain.lane, dtype=np.int64), np.ascontiguousarray(targets[todo, 0]),
+                np.ascontiguousarray(targets[todo, 1]), float(radius_mm), float(state.best), float(margin_mm),
+                BOUND_SLACK_MM)
+        elif mode == SOFT:
             todo = [t for t in range(n) if t not in chain.visited]
             ahead = chain.damage + to_go(chain, todo, targets, radius_mm)
             keep = lower_bound(chain.lane, ahead, margin_mm) <= state.best
