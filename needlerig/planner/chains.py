@@ -482,7 +482,7 @@ def first_arcs(
     r = radius_mm
     px, py = target
     dx = px - x
-    k = np.hypot(dx, py)
+    k = kernels.hyp(dx, py)
     far = 2.0 * r - k
     if mode == STRICT:
         inside = (far >= 0) & (k > 0)

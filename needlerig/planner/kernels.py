@@ -17,9 +17,16 @@ first run after an install or an edit compiles (~11 s); a later process loads it
 Every kernel is written as plain Python over scalars (``math`` only; ``plain(name)`` returns it so),
 ``kernel(name)`` compiled; the helpers they call (a leading underscore) are compiled into them. The
 selection kernels use only + - * / and comparisons: numpy's numbers bit for bit. The geometry kernels
-use the C library's atan2, which is an ulp from numpy's vectorised one on some inputs; so that a plan
+use the C library's atan2, which is an ulp from numpy's vectorised one on some inputs, and
+sqrt(x^2 + y^2) for lengths (``_hyp``; hypot is 8x slower), an ulp from numpy's hypot; so that a plan
 is checked with the numbers it was found with, every path of the planner takes the first arcs and the
-turns from the kernels when they are enabled (``chains.first_arcs``, ``turns.turn``).
+turns from the kernels when they are enabled (``chains.first_arcs``, ``turns.turn``), and the lengths
+numpy computes beside them the kernels' way (``hyp``).
+
+What runs here (issue 23): a search node's extension (``extend_pack``: turn geometry, damage bound,
+SOFT selection, folded margin, the children gathered), its prune (``prune_keep``), the first arcs
+(``first_soft``), the refinement up to its zoom (``refine_core``: the grid's brackets, peaks, roots and
+feasible intervals) and the zooms (``branch_zoom``), besides the numpy functions' kernels.
 """
 from __future__ import annotations
 
@@ -379,6 +386,14 @@ def lower_bound_rows(lane, damage, margin_mm, slack_mm):
 
 
 @_plain
+def _hyp(x, y):
+    """sqrt(x^2 + y^2) (the C library's hypot guards against overflow and is 8x slower; the planner's lengths,
+    mm, neither overflow nor underflow: within an ulp of it). Every geometry kernel uses this one, so a
+    plan is checked with the numbers it was found with."""
+    return math.sqrt(x * x + y * y)
+
+
+@_plain
 def _nmin(a, b):
     if a != a or b != b:
         return math.nan
@@ -418,7 +433,7 @@ def _turn1(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign):
     phi0_new, sweep_new, in_tissue)."""
     two_pi = 2.0 * math.pi
     vx, vy = px - cx, py - cy
-    d = math.hypot(vx, vy)
+    d = _hyp(vx, vy)
     d_safe = d if d > 0 else 2.0 * r
     a = (d_safe * d_safe + 3.0 * r * r) / (2.0 * d_safe)
     h = math.sqrt(_nmax(4.0 * r * r - a * a, 0.0))
@@ -633,9 +648,9 @@ def to_go_rows(qx, qy, left, cx, cy, phi0, sweep, sign, r):
                 if not left[t, i]:
                     continue
                 dx, dy = qx[t] - c_x, qy[t] - c_y
-                rho = math.hypot(dx, dy)
+                rho = _hyp(dx, dy)
                 radial = abs(rho - r)
-                ends = _nmin(math.hypot(qx[t] - sx, qy[t] - sy), math.hypot(qx[t] - ex, qy[t] - ey))
+                ends = _nmin(_hyp(qx[t] - sx, qy[t] - sy), _hyp(qx[t] - ex, qy[t] - ey))
                 if radial >= ends:
                     d = ends  # min(radial, ends) or ends: the same
                 else:
@@ -673,7 +688,7 @@ def _first_circle(xi, px, py, r, c):
     """``chains.first_arcs``' circle through the port x and the target on centre side c: (far, ox, oy,
     phi0, sweep0)."""
     dx = px - xi
-    k = math.hypot(dx, py)
+    k = _hyp(dx, py)
     far = 2.0 * r - k
     k_i = _nmax(k, 1e-300)
     h = math.sqrt(_nmax(r * r - 0.25 * k_i * k_i, 0.0))
@@ -1120,7 +1135,7 @@ def refine_core(grid_x, lo_l, hi_l, threshold_mm, margin_mm, slack_mm, root_u, r
 
 
 _ORDER = ["_div", "_near_at", "peak_candidates", "_steps_row_outer", "soft_select", "soft_steps",
-          "lower_bound_rows", "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "extend_soft",
+          "lower_bound_rows", "_hyp", "_nmin", "_nmax", "_mod2pi", "_turn1", "turn_grid", "extend_soft",
           "extend_pack", "turn_flat", "to_go_rows", "prune_keep", "_first_circle", "_first_bevel",
           "first_arc_rows", "first_soft", "_branch1", "direct_eval", "_clip", "_branch_at", "branch_roots",
           "branch_zoom", "refine_core"]
@@ -1135,6 +1150,16 @@ def _fresh(values: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     be another signature to compile)."""
     v = np.asarray(values, dtype=np.float64)
     return np.ascontiguousarray(v) if v.shape == shape else np.array(np.broadcast_to(v, shape))
+
+
+def hyp(x, y) -> np.ndarray:
+    """The length of (x, y) as the kernels compute it (``_hyp``: sqrt(x^2 + y^2), the same numbers to the
+    bit) where they are enabled, else numpy's hypot: the margins numpy computes alongside kernel
+    geometry agree with it."""
+    enabled = globals()["ENABLED"] if "ENABLED" in globals() else __getattr__("ENABLED")
+    if enabled:
+        return np.sqrt(x * x + y * y)
+    return np.hypot(x, y)
 
 
 def select_soft(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None,

@@ -39,7 +39,7 @@ def turn_reach(cx, cy, px, py, r: float) -> tuple[np.ndarray, ...]:
     the unit direction (ux, uy) to the target and h aside; beyond the distance limits the nearest
     circle, on the line of the centres)."""
     vx, vy = px - cx, py - cy
-    d = np.hypot(vx, vy)
+    d = kernels.hyp(vx, vy)
     d_safe = np.where(d > 0, d, 2.0 * r)
     a = (d_safe * d_safe + 3.0 * r * r) / (2.0 * d_safe)
     h = np.sqrt(np.maximum(4.0 * r * r - a * a, 0.0))

@@ -167,7 +167,8 @@ def test_to_go_per_lane_targets_left_as_without_the_shortcut():
         d = np.min(np.array([arc_point_distance(targets[:, 0, None], targets[:, 1, None], a.cx, a.cy, 150.0,
                                                 a.phi0, a.sweep, float(a.sign)) for a in arcs]), axis=0)
         want = np.max(np.where(left, d, 0.0), axis=0)
-        assert np.array_equal(_to_go(chain, seen, targets, 150.0), want)
+        # the kernels' lengths (sqrt(x^2 + y^2)) are within an ulp of numpy's hypot
+        assert np.allclose(_to_go(chain, seen, targets, 150.0), want, rtol=0.0, atol=1e-9)
 
 
 def test_coarse_incumbent_leaves_the_plan_unchanged(monkeypatch):
