@@ -544,8 +544,10 @@ def with_clearance(built, limits: Limits):
     from needlerig.planner.clearance import band_clearance, track_clearance
 
     args = (built.entry_mm, built.insertion_angle_deg, built.initial_bevel, built.steps, built.radius_mm)
-    nominal, _k, _low = track_clearance(limits.obstacles, *args)
-    worst, _r, low = band_clearance(limits.obstacles, *args, limits.radius_tolerance)
+    nominal, _k, low = track_clearance(limits.obstacles, *args)
+    worst = nominal
+    if limits.radius_tolerance > 0:  # without a band, band_clearance is this same track_clearance
+        worst, _r, low = band_clearance(limits.obstacles, *args, limits.radius_tolerance)
     built.extras["band_min_y_mm"] = low
     if not limits.obstacles:
         return built
