@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from needlerig.planner import kernels
+from needlerig.planner import kernels, kernels_geometry
 from needlerig.planner.obstacles import arc_clearance, arc_min_y
 from needlerig.planner.turns import turn, turn_reach
 
@@ -494,14 +494,8 @@ def first_arcs(
     else:
         x_i, lane_i, dx_i, k_i, far_i = x, lane, dx, np.maximum(k, 1e-300), far
     chains: list[Chain] = []
-    fused = kernels.ENABLED and mode == SOFT and rejections is None
-    if fused:  # the geometry, the margins and the selection in one kernel call
-        geo, soft_m, soft_keep = kernels.kernel("first_soft")(
-            np.ascontiguousarray(x_i, dtype=float), np.ascontiguousarray(lane_i, dtype=np.int64), float(px),
-            float(py), float(r), np.array(centres, dtype=float), np.array(bevels, dtype=float),
-            float(limits.angle_min_rad), float(limits.angle_max_rad), float(limits.max_depth_mm))
-    elif kernels.ENABLED:
-        geo = kernels.first_arcs_of(x_i, px, py, r, centres, bevels)
+    if kernels.ENABLED:  # (SOFT without the track check: ``children.first_arcs_soft``, one kernel call)
+        geo = kernels_geometry.first_arcs_of(x_i, px, py, r, centres, bevels)
     else:
         geo = None
         h = np.sqrt(np.maximum(r * r - 0.25 * k_i * k_i, 0.0))
@@ -523,26 +517,11 @@ def first_arcs(
                 heading = np.arctan2(hy, hx)
                 sweep = sweep0 if s < 0 else np.mod(-sweep0, TWO_PI)
                 length = r * sweep
-            if fused:
-                k_cs = ci * len(bevels) + si
-                keep = soft_keep[k_cs]
-                if not (check_track and limits.checks_track):  # gathered in one indexing per array
-                    idx_f = np.flatnonzero(keep)
-                    if not idx_f.size:
-                        continue
-                    g = geo[ci, si][:, idx_f]  # far, ox, oy, phi0, hy, heading, sweep, length
-                    chains.append(Chain(lane=lane_i[idx_f], x=x_i[idx_f], heading0=g[5],
-                                        arcs=[BodyArc(g[1], g[2], g[3], g[6], s)], bevel=s, damage=g[7],
-                                        visited=(target_index,), choices=((-1, c),),
-                                        margins=list(soft_m[:, k_cs][:, idx_f])))
-                    continue
-                cols = list(soft_m[:, k_cs])
-            else:
-                cols = [far_i, hy, heading - limits.angle_min_rad, limits.angle_max_rad - heading,
-                        limits.max_depth_mm - length]
-                _count(rejections, target_index, cols[1:],
-                       ["first_side", "first_angle", "first_angle", "first_depth"])
-                keep = select(lane_i, cols, mode, exist=far_i)
+            cols = [far_i, hy, heading - limits.angle_min_rad, limits.angle_max_rad - heading,
+                    limits.max_depth_mm - length]
+            _count(rejections, target_index, cols[1:],
+                   ["first_side", "first_angle", "first_angle", "first_depth"])
+            keep = select(lane_i, cols, mode, exist=far_i)
 
             def arcs_of(idx, ox=ox, oy=oy, phi0=phi0, sweep=sweep, s=s):
                 return [BodyArc(ox[idx], oy[idx], phi0[idx], sweep[idx], s)]

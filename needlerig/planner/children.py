@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
-from needlerig.planner import kernels
-from needlerig.planner.chains import SOFT, STRICT, BodyArc, Chain, Limits
+from needlerig.planner import kernels, kernels_geometry
+from needlerig.planner.chains import SOFT, STRICT, BodyArc, Chain, Limits, first_arcs
 from needlerig.planner.lanes import select_where
 from needlerig.planner.obstacles import arc_point_distance
 from needlerig.planner.turns import turn, turn_reach
@@ -170,7 +170,7 @@ def to_go(chain: Chain, target_indices: list[int], targets: np.ndarray, radius_m
     if kernels.ENABLED:
         pts = targets[np.asarray(target_indices)]
         every = np.ones((len(pts), chain.x.size), bool)
-        return kernels.to_go_of(pts[:, 0], pts[:, 1], every, arcs, radius_mm)
+        return kernels_geometry.to_go_of(pts[:, 0], pts[:, 1], every, arcs, radius_mm)
     cx = np.array([a.cx for a in arcs])
     cy = np.array([a.cy for a in arcs])
     phi0 = np.array([a.phi0 for a in arcs])
@@ -223,4 +223,31 @@ def _next_arcs_kernel(chain: Chain, js: list[int], new_sign: int, target_indices
             fixed=min(chain.fixed, j + 1),
             margins=[blk[3]],
         ))
+    return out
+
+
+def first_arcs_soft(x: np.ndarray, lane: np.ndarray, target: tuple[float, float], target_index: int,
+                    radius_mm: float, limits: Limits, bevels: tuple[int, ...] = (1, -1),
+                    centres: tuple[int, ...] = (1, -1)) -> list[Chain]:
+    """``chains.first_arcs`` in SOFT mode without the track check (the search's roots): with the kernels
+    the geometry, the margins and the selection in one call (``kernels_geometry.first_soft``) and each
+    chain gathered with one indexing per array; the same chains."""
+    if not kernels.ENABLED:
+        return first_arcs(x, lane, target, target_index, radius_mm, limits, bevels, None, centres,
+                          check_track=False, mode=SOFT)
+    geo, soft_m, soft_keep = kernels.kernel("first_soft")(
+        np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(lane, dtype=np.int64), float(target[0]),
+        float(target[1]), float(radius_mm), np.array(centres, dtype=float), np.array(bevels, dtype=float),
+        float(limits.angle_min_rad), float(limits.angle_max_rad), float(limits.max_depth_mm))
+    out: list[Chain] = []
+    for ci, c in enumerate(centres):
+        for si, s in enumerate(bevels):
+            k = ci * len(bevels) + si
+            idx = np.flatnonzero(soft_keep[k])
+            if not idx.size:
+                continue
+            g = geo[ci, si][:, idx]  # far, ox, oy, phi0, hy, heading, sweep, length
+            out.append(Chain(lane=lane[idx], x=x[idx], heading0=g[5],
+                             arcs=[BodyArc(g[1], g[2], g[3], g[6], s)], bevel=s, damage=g[7],
+                             visited=(target_index,), choices=((-1, c),), margins=list(soft_m[:, k][:, idx])))
     return out

@@ -30,7 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needlerig.planner import kernels
+from needlerig.planner import (
+    kernels,
+    kernels_refine,  # noqa: F401 (registers the branch kernels)
+)
 from needlerig.planner.chains import ALL, TWO_PI, BodyArc, Limits, follow, peaks, steps
 from needlerig.planner.lanes import batched_track, nominal_track
 from needlerig.planner.turns import turn, turn_reach
@@ -244,8 +247,8 @@ class BranchFunction:
 
 #: added to the damage's change between neighbouring grid points in ``lower_bound`` (covers a
 #: curvature of the damage up to 8 BOUND_SLACK_MM / h^2 per mm^2 between them: 3.2 / mm^2 on the
-#: search's grid of at most 1 mm; the damage's minima inside a domain curve by at most 0.05 / mm^2 on
-#: 384 branches of random 1-4 target scenes, sampled every 5 um)
+#: search's grid of at most 1 mm; the damage curves by at most 0.05 / mm^2 at the 51 minima inside a
+#: domain on the leaf branches of 96 random 1-4 target scenes, sampled every 5 um)
 BOUND_SLACK_MM = 0.4
 
 

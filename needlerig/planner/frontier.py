@@ -20,16 +20,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from needlerig.planner import kernels
+from needlerig.planner import kernels, kernels_geometry
 from needlerig.planner.chains import (
     SOFT,
     BodyArc,
     Chain,
     Limits,
-    first_arcs,
     select,
     track_margins,
 )
+from needlerig.planner.children import first_arcs_soft
 from needlerig.planner.domains import Branch, lower_bound
 from needlerig.planner.lanes import select_where
 from needlerig.planner.obstacles import arc_point_distance
@@ -100,7 +100,7 @@ def _to_go(chain: Chain, seen: np.ndarray, targets: np.ndarray, radius_mm: float
         return np.zeros(chain.x.shape)
     arcs = chain.arcs
     if kernels.ENABLED:
-        return kernels.to_go_of(targets[:, 0], targets[:, 1], left, arcs, radius_mm)
+        return kernels_geometry.to_go_of(targets[:, 0], targets[:, 1], left, arcs, radius_mm)
     cx = np.array([a.cx for a in arcs])
     cy = np.array([a.cy for a in arcs])
     phi0 = np.array([a.phi0 for a in arcs])
@@ -182,7 +182,7 @@ def _extend(chain: Chain, allowed: np.ndarray, targets: np.ndarray, radius_mm: f
     px, py = targets[et, 0], targets[et, 1]
     sign_j = -new_sign
     if kernels.ENABLED:
-        near_m, far_m, ox, oy, ty, pos, on_track, phi0_new, sweep_new, in_tissue = kernels.turn_of(
+        near_m, far_m, ox, oy, ty, pos, on_track, phi0_new, sweep_new, in_tissue = kernels_geometry.turn_of(
             cx, cy, phi0, sweep_j, sign_j, ec, px, py, r, new_sign)
     else:
         geo = turn_reach(cx, cy, px, py, r)
@@ -240,8 +240,7 @@ def level_search(targets: np.ndarray, radius_mm: float, limits: Limits, grid_x: 
     for t in range(n):
         if not allowed((t,)):
             continue
-        for chain in first_arcs(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels, None,
-                                check_track=False, mode=SOFT):
+        for chain in first_arcs_soft(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels):
             node = nodes.add((t,), chain.bevel, chain.choices)
             chain = _fold(chain)
             groups.setdefault((chain.bevel, 1), []).append((chain, np.full(chain.size, node)))

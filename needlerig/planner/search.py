@@ -20,7 +20,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from needlerig.errors import InfeasiblePlanError, ObstacleBlockedError, PlanError
-from needlerig.planner import kernels
+from needlerig.planner import (
+    kernels,
+    kernels_geometry,  # noqa: F401 (registers prune_keep)
+)
 from needlerig.planner.chains import (
     BAND_TISSUE,
     REASONS,
@@ -33,7 +36,7 @@ from needlerig.planner.chains import (
     first_arcs,
     next_arcs,
 )
-from needlerig.planner.children import next_arcs_all, to_go
+from needlerig.planner.children import first_arcs_soft, next_arcs_all, to_go
 from needlerig.planner.domains import (
     BOUND_SLACK_MM,
     X_TOL_MM,
@@ -221,8 +224,11 @@ def branch_and_bound(
     for t in range(n):
         if not allowed((t,)):
             continue
-        for chain in first_arcs(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels, rej,
-                                check_track=False, mode=mode):
+        firsts = (first_arcs_soft(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels)
+                  if mode == SOFT and rej is None
+                  else first_arcs(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels, rej,
+                                  check_track=False, mode=mode))
+        for chain in firsts:
             roots.append((chain, chain.bevel))
     roots.sort(key=lambda cb: float(cb[0].damage.min()))
     ahead_track([c for c, _b in roots])

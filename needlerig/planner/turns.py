@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from needlerig.planner import kernels
+from needlerig.planner import kernels, kernels_geometry
 
 TWO_PI = 2.0 * math.pi
 
@@ -52,7 +52,7 @@ def turn(cx, cy, phi0, sweep, sign: int, reach: tuple[np.ndarray, ...], c, px, p
     (centre, start angle, sweep, bevel ``sign``) to the target (px, py), ``reach`` from
     :func:`turn_reach`."""
     if kernels.ENABLED:  # the kernel's numbers (its atan2), as the other kernels find them
-        v = kernels.turn_of(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign)
+        v = kernels_geometry.turn_of(cx, cy, phi0, sweep, sign, c, px, py, r, new_sign)
         return Turn(v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9])
     _near, _far, a, h, ux, uy = reach
     ox = (cx + a * ux) - c * (h * uy)

@@ -117,6 +117,21 @@ def _digest_view(config: RigConfig) -> dict[str, Any]:
             "calibration": config.calibration_as_written()}
 
 
+def _warm_planner() -> None:
+    """The planner's compiled kernels loaded (or, the first time after an install, compiled: ~30 s) while
+    the operator sets up, so that the first plan does not wait for them; a failure only means the
+    first plan loads them itself."""
+    try:
+        from needlerig.planner.warm import warm
+
+        seconds = warm()
+    except Exception as exc:  # the planner still works: it loads them on its first plan
+        _LOG.warning("planner kernels not loaded ahead: %s", exc)
+        return
+    if seconds:
+        _LOG.info("planner kernels ready in %.1f s", seconds)
+
+
 def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -> int:
     """Run until SIGTERM/SIGINT (or ``stop``); 0 on a clean stop. Raises DaemonError and the like."""
     stop = stop or threading.Event()
@@ -140,6 +155,7 @@ def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -
         server = ControlServer(service, socket_path, group=group, tcp=tcp, token=ctl.token,
                                limits=options.limits).start()
         service.start_watchdog()
+        threading.Thread(target=_warm_planner, name="planner-kernels", daemon=True).start()
         tcp_bound = server.tcp_address
         _LOG.info("serving on %s%s", socket_path, f" and 127.0.0.1:{tcp_bound[1]}" if tcp_bound else "")
         if config.view.http is not None:

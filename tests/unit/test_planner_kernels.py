@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import needlerig.planner.kernels as kernels
+import needlerig.planner.kernels_geometry as kernels_geometry
 from needlerig.errors import PlanError
 from needlerig.planner import Constraints, plan
 from needlerig.planner import chains as chains_mod
@@ -166,7 +167,7 @@ def test_turn_kernel_is_the_numpy_turn(seed):
         tn = turn(cx, cy, phi0, sweep, sign, reach, c, px, py, r, -sign)
     want = [reach[0], reach[1], tn.ox, tn.oy, tn.ty, tn.pos, tn.on_track, tn.phi0_new, tn.sweep_new,
             tn.in_tissue]
-    got = kernels.turn_of(cx, cy, phi0, sweep, sign, c, px, py, r, -sign)
+    got = kernels_geometry.turn_of(cx, cy, phi0, sweep, sign, c, px, py, r, -sign)
     for k, w in enumerate(want):
         assert close(got[k], w), k
 
@@ -457,3 +458,28 @@ def test_refinement_kernels_give_the_numpy_refinement(scene, monkeypatch):
                                                                        want.x_bracket_mm)
                 found += 1
     assert found >= 2
+
+
+def test_first_arcs_in_one_kernel_call_are_the_numpy_ones(numpy_only):
+    """The search's roots (``children.first_arcs_soft``: ``kernels_geometry.first_soft``) against
+    ``chains.first_arcs`` SOFT in numpy."""
+    from needlerig.planner.chains import Limits, first_arcs
+    from needlerig.planner.children import first_arcs_soft
+
+    rng = np.random.default_rng(6)
+    x = np.linspace(-100.0, 300.0, 401)
+    lane = np.arange(x.size) * 2
+    limits = Limits(angle_min_rad=0.3, angle_max_rad=2.8, max_depth_mm=200.0)
+    for target in ((60.0, 40.0), (130.0, 5.0), tuple(rng.uniform([20, 10], [180, 110]))):
+        got = first_arcs_soft(x, lane, target, 2, 150.0, limits)
+        with numpy_only:
+            want = first_arcs(x, lane, target, 2, 150.0, limits, check_track=False, mode=SOFT)
+        assert got and [(c.bevel, c.choices, c.visited) for c in got] == [(c.bevel, c.choices, c.visited)
+                                                                          for c in want]
+        for g, w in zip(got, want):
+            assert np.array_equal(g.lane, w.lane) and np.array_equal(g.x, w.x)
+            assert close(g.damage, w.damage) and close(g.heading0, w.heading0)
+            assert len(g.margins) == len(w.margins) and all(close(a, b) for a, b in zip(g.margins, w.margins))
+            (ga,), (wa,) = g.arcs, w.arcs
+            assert ga.sign == wa.sign and close(ga.cx, wa.cx) and close(ga.cy, wa.cy)
+            assert close(ga.phi0, wa.phi0) and close(ga.sweep, wa.sweep)
