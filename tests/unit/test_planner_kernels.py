@@ -483,3 +483,14 @@ def test_first_arcs_in_one_kernel_call_are_the_numpy_ones(numpy_only):
             (ga,), (wa,) = g.arcs, w.arcs
             assert ga.sign == wa.sign and close(ga.cx, wa.cx) and close(ga.cy, wa.cy)
             assert close(ga.phi0, wa.phi0) and close(ga.sweep, wa.sweep)
+
+
+def test_warm_loads_every_kernel_the_planner_runs():
+    """``planner.warm`` (``python -m needlerig.planner``, ``make``, the daemon): after it, the kernels of
+    the four paths it plans (empty tissue, obstacles, a radius band, the search by depth) are compiled."""
+    from needlerig.planner.warm import warm
+
+    assert warm() > 0.0
+    for name in ("extend_pack", "prune_keep", "first_soft", "refine_core", "branch_zoom", "direct_eval",
+                 "turn_flat", "to_go_rows", "soft_select", "clearance_rows"):
+        assert kernels.kernel(name).signatures, name
