@@ -128,14 +128,10 @@ def _compile_all() -> None:
 
 
 @_plain
-def _near_at(m, lane, r, b, j):
-    """``chains.peaks`` at middle lane j (1 <= j <= n - 2) of row r, branch b."""
-    n = m.shape[2]
-    if not (lane[j] == lane[j - 1] + 1 and lane[j + 1] == lane[j] + 1):
-        return False
-    m0, m1, m2 = m[r, b, j - 1], m[r, b, j], m[r, b, j + 1]
-    if not (m1 < 0):
-        return False
+def _rises(m0, m1, m2):
+    """``chains.peaks``' parabola test at a failing middle point m1 between m0 and m2: whether the
+    parabola through them peaks within a step no lower than PEAK_SLACK times its second difference
+    below 0 (np.maximum's NaN propagated); and that second difference's size."""
     s2 = m0 - 2.0 * m1 + m2
     slope = 0.5 * (m2 - m0)
     concave = s2 < 0
@@ -146,7 +142,33 @@ def _near_at(m, lane, r, b, j):
         peak = math.nan  # np.maximum propagates NaN
     else:
         peak = max(m0, m2)
-    if not (peak + PEAK_SLACK * abs(s2) + 1e-12 * abs(m1) >= 0):
+    return peak + PEAK_SLACK * abs(s2) + 1e-12 * abs(m1) >= 0, abs(s2)
+
+
+@_plain
+def _least_d3(best, a0, a1, a2, a3):
+    """``best`` and the third difference over a0 .. a3 (numpy's np.diff three times), the lesser, NaN
+    as np.minimum propagates it."""
+    e0, e1, e2 = a1 - a0, a2 - a1, a3 - a2
+    d3 = abs((e2 - e1) - (e1 - e0))
+    if d3 != d3:
+        return math.nan
+    if best == best and d3 < best:
+        return d3
+    return best
+
+
+@_plain
+def _near_at(m, lane, r, b, j):
+    """``chains.peaks`` at middle lane j (1 <= j <= n - 2) of row r, branch b."""
+    n = m.shape[2]
+    if not (lane[j] == lane[j - 1] + 1 and lane[j + 1] == lane[j] + 1):
+        return False
+    m1 = m[r, b, j]
+    if not (m1 < 0):
+        return False
+    rises, s2_abs = _rises(m[r, b, j - 1], m1, m[r, b, j + 1])
+    if not rises:
         return False
     if n < 4:
         return True
@@ -157,16 +179,10 @@ def _near_at(m, lane, r, b, j):
             continue
         if lane[i + 3] != lane[i] + 3 or lane[i + 1] != lane[i] + 1 or lane[i + 2] != lane[i] + 2:
             continue
-        a0, a1, a2, a3 = m[r, b, i], m[r, b, i + 1], m[r, b, i + 2], m[r, b, i + 3]
-        e0, e1, e2 = a1 - a0, a2 - a1, a3 - a2
-        d3 = abs((e2 - e1) - (e1 - e0))
-        if d3 != d3:
-            best = math.nan
-        elif best == best and d3 < best:
-            best = d3
+        best = _least_d3(best, m[r, b, i], m[r, b, i + 1], m[r, b, i + 2], m[r, b, i + 3])
     if not math.isfinite(best):
         return True  # no smooth stretch to judge by (np.isfinite: inf and NaN alike)
-    return best <= 0.5 * abs(s2)
+    return best <= 0.5 * s2_abs
 
 
 @_plain
@@ -184,31 +200,15 @@ def peak_candidates(m, adj):
             m0, m1, m2 = m[r, j - 1], m[r, j], m[r, j + 1]
             if not (m1 < 0 and m1 >= m0 and m1 >= m2):
                 continue
-            s2 = m0 - 2.0 * m1 + m2
-            slope = 0.5 * (m2 - m0)
-            concave = s2 < 0
-            tv = -slope / (s2 if concave else -1.0)
-            if concave and abs(tv) <= 1.0:
-                peak = m1 + 0.5 * slope * tv
-            else:
-                peak = max(m0, m2)  # both are numbers here (m1 >= each)
-            if not (peak + PEAK_SLACK * abs(s2) + 1e-12 * abs(m1) >= 0):
+            rises, s2_abs = _rises(m0, m1, m2)
+            if not rises:
                 continue
             if n >= 4:
                 best = math.inf
                 for i in (j - 2, j - 1):
-                    if i < 0 or i + 3 > n - 1:
-                        continue
-                    if not (adj[i] and adj[i + 1] and adj[i + 2]):
-                        continue
-                    a0, a1, a2, a3 = m[r, i], m[r, i + 1], m[r, i + 2], m[r, i + 3]
-                    e0, e1, e2 = a1 - a0, a2 - a1, a3 - a2
-                    d3 = abs((e2 - e1) - (e1 - e0))
-                    if d3 != d3:
-                        best = math.nan
-                    elif best == best and d3 < best:
-                        best = d3
-                if math.isfinite(best) and not (best <= 0.5 * abs(s2)):
+                    if i >= 0 and i + 3 <= n - 1 and adj[i] and adj[i + 1] and adj[i + 2]:
+                        best = _least_d3(best, m[r, i], m[r, i + 1], m[r, i + 2], m[r, i + 3])
+                if math.isfinite(best) and not (best <= 0.5 * s2_abs):
                     continue
             out[r, j - 1] = True
     return out
@@ -442,8 +442,8 @@ def _clip(x, lo, hi):
     return x
 
 
-_ORDER = ["_div", "_near_at", "peak_candidates", "_steps_row_outer", "soft_select", "soft_steps",
-          "lower_bound_rows", "_hyp", "_nmin", "_nmax", "_mod2pi", "_clip"]
+_ORDER = ["_div", "_rises", "_least_d3", "_near_at", "peak_candidates", "_steps_row_outer", "soft_select",
+          "soft_steps", "lower_bound_rows", "_hyp", "_nmin", "_nmax", "_mod2pi", "_clip"]
 
 
 # ---------------------------------------------------------------------------------------------------
