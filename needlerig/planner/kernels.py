@@ -16,7 +16,7 @@ on its first read, the first plan); a live switch (read at each call; set it Fal
 code, e.g. for a one-shot process: importing numba and loading the cached kernels takes ~0.8 s).
 The kernels are compiled on first use, not at import, with ``cache=True``: numba keeps the machine
 code beside these files (``__pycache__``, or its user cache where that is not writable), so only the
-first run after an install or an edit compiles (~30-40 s); a later process loads it
+first run after an install or an edit compiles (30-50 s); a later process loads it
 (``planner.warm``: ahead of the first plan).
 
 Every kernel is written as plain Python over scalars (``math`` only; ``plain(name)`` returns it so),
@@ -390,12 +390,19 @@ def lower_bound_rows(lane, damage, margin_mm, slack_mm):
 # np.minimum / np.maximum propagate NaN, so do these
 
 
+#: within these the squares of a length's parts neither overflow nor lose precision
+HYP_SMALL, HYP_LARGE = 1e-150, 1e150
+
+
 @_plain
 def _hyp(x, y):
-    """sqrt(x^2 + y^2) (the C library's hypot guards against overflow and is 8x slower; the planner's
-    lengths, mm, neither overflow nor underflow: within an ulp of it). Every geometry kernel uses this
-    one, so a plan is checked with the numbers it was found with."""
-    return math.sqrt(x * x + y * y)
+    """The length of (x, y): sqrt(x^2 + y^2) where the larger part lies within HYP_SMALL .. HYP_LARGE
+    (within an ulp of hypot there, and 8x faster than the C library's hypot), hypot outside (or 0).
+    Every geometry kernel uses this one, so a plan is checked with the numbers it was found with."""
+    m = max(abs(x), abs(y))
+    if HYP_SMALL <= m <= HYP_LARGE:
+        return math.sqrt(x * x + y * y)
+    return math.hypot(x, y)
 
 
 @_plain
@@ -458,13 +465,17 @@ def _fresh(values: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def hyp(x, y) -> np.ndarray:
-    """The length of (x, y) as the kernels compute it (``_hyp``: sqrt(x^2 + y^2), the same numbers to the
-    bit) where they are enabled, else numpy's hypot: the margins numpy computes alongside kernel
-    geometry agree with it."""
+    """The length of (x, y) as the kernels compute it (``_hyp``: the same numbers to the bit) where they
+    are enabled, else numpy's hypot: the margins numpy computes beside kernel geometry agree with it."""
     enabled = globals()["ENABLED"] if "ENABLED" in globals() else __getattr__("ENABLED")
-    if enabled:
-        return np.sqrt(x * x + y * y)
-    return np.hypot(x, y)
+    if not enabled:
+        return np.hypot(x, y)
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    m = np.maximum(np.abs(x), np.abs(y))
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        plain = np.sqrt(x * x + y * y)
+    extreme = ~((m >= HYP_SMALL) & (m <= HYP_LARGE))
+    return np.where(extreme, np.hypot(x, y), plain) if extreme.any() else plain
 
 
 def select_soft(lane: np.ndarray, m: np.ndarray, exist: np.ndarray | None,

@@ -494,3 +494,26 @@ def test_warm_loads_every_kernel_the_planner_runs():
     for name in ("extend_pack", "prune_keep", "first_soft", "refine_core", "branch_zoom", "direct_eval",
                  "turn_flat", "to_go_rows", "soft_select", "clearance_rows"):
         assert kernels.kernel(name).signatures, name
+
+
+def test_lengths_are_the_numpy_sides_at_any_scale():
+    """``kernels._hyp`` (compiled) and ``kernels.hyp`` (numpy, beside kernel geometry) agree to the bit
+    from subnormal to huge parts, inf and NaN included (sqrt(x^2 + y^2) only where the squares are
+    safe), and a target 1e-232 mm from the port is planned (its length is not 0: hypothesis found a
+    port the search kept that the check rejected when it was)."""
+    import numba
+
+    from needlerig.planner.kernels import _hyp, hyp
+
+    kernels.kernel("lower_bound_rows")  # the helpers registered for compiled code
+    length = numba.njit(lambda a, b: _hyp(a, b))
+    rng = np.random.default_rng(0)
+    vals = np.concatenate([rng.normal(size=300) * 10.0 ** rng.uniform(-320, 308, 300),
+                           [0.0, -0.0, np.inf, -np.inf, np.nan, 1e-200, 1e200, 5e-324, 3.0, 4.0]])
+    a, b = np.meshgrid(vals, vals[::7])
+    want = hyp(a.ravel(), b.ravel())
+    got = np.array([length(x, y) for x, y in zip(a.ravel(), b.ravel())])
+    assert np.array_equal(got, want, equal_nan=True)
+    assert hyp(np.array([3.0]), np.array([4.0]))[0] == 5.0
+    p = plan([(0.0, 2.36561242492846e-232)], 1.0, entry_range_mm=(0.0, 0.0))
+    assert p.entry_mm[0] == 0.0
