@@ -390,18 +390,19 @@ def lower_bound_rows(lane, damage, margin_mm, slack_mm):
 # np.minimum / np.maximum propagate NaN, so do these
 
 
-#: within these the squares of a length's parts neither overflow nor lose precision
-HYP_SMALL, HYP_LARGE = 1e-150, 1e150
+#: where x^2 + y^2 lies within these, neither square overflowed nor lost precision that matters
+HYP_SMALL, HYP_LARGE = 1e-300, 1e300
 
 
 @_plain
 def _hyp(x, y):
-    """The length of (x, y): sqrt(x^2 + y^2) where the larger part lies within HYP_SMALL .. HYP_LARGE
-    (within an ulp of hypot there, and 8x faster than the C library's hypot), hypot outside (or 0).
-    Every geometry kernel uses this one, so a plan is checked with the numbers it was found with."""
-    m = max(abs(x), abs(y))
-    if HYP_SMALL <= m <= HYP_LARGE:
-        return math.sqrt(x * x + y * y)
+    """The length of (x, y): sqrt(x^2 + y^2) where that sum lies within HYP_SMALL .. HYP_LARGE (within an
+    ulp of hypot there, and 8x faster than the C library's hypot), hypot outside (0, tiny or huge
+    parts, inf, NaN). Every geometry kernel uses this one, so a plan is checked with the numbers it
+    was found with."""
+    s = x * x + y * y
+    if HYP_SMALL <= s <= HYP_LARGE:
+        return math.sqrt(s)
     return math.hypot(x, y)
 
 
@@ -471,10 +472,10 @@ def hyp(x, y) -> np.ndarray:
     if not enabled:
         return np.hypot(x, y)
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    m = np.maximum(np.abs(x), np.abs(y))
     with np.errstate(over="ignore", under="ignore", invalid="ignore"):
-        plain = np.sqrt(x * x + y * y)
-    extreme = ~((m >= HYP_SMALL) & (m <= HYP_LARGE))
+        s = x * x + y * y
+        plain = np.sqrt(s)
+    extreme = ~((s >= HYP_SMALL) & (s <= HYP_LARGE))
     return np.where(extreme, np.hypot(x, y), plain) if extreme.any() else plain
 
 
