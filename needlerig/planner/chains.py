@@ -32,6 +32,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from needlerig.planner import kernels, kernels_geometry
 from needlerig.planner.obstacles import arc_clearance, arc_min_y
 from needlerig.planner.turns import turn, turn_reach
 
@@ -406,6 +407,8 @@ def select(lane: np.ndarray, cols: list[np.ndarray] | np.ndarray, mode: str,
     m = np.asarray(cols)
     if mode == STRICT:
         return np.all(m >= 0, axis=0)
+    if kernels.ENABLED:
+        return kernels.select_soft(lane, m, exist)
     # conditions met everywhere here (no limit: inf) cannot exclude a lane
     ok = m >= 0
     met = ok.reshape(ok.shape[0], -1).all(axis=1)
@@ -479,7 +482,7 @@ def first_arcs(
     r = radius_mm
     px, py = target
     dx = px - x
-    k = np.hypot(dx, py)
+    k = kernels.hyp(dx, py)
     far = 2.0 * r - k
     if mode == STRICT:
         inside = (far >= 0) & (k > 0)
@@ -491,21 +494,29 @@ def first_arcs(
     else:
         x_i, lane_i, dx_i, k_i, far_i = x, lane, dx, np.maximum(k, 1e-300), far
     chains: list[Chain] = []
-    h = np.sqrt(np.maximum(r * r - 0.25 * k_i * k_i, 0.0))
-    ux, uy = dx_i / k_i, py / k_i
-    mx, my = x_i + 0.5 * dx_i, 0.5 * py
-    for c in centres:
-        ox = mx - c * h * uy
-        oy = my + c * h * ux
-        phi0 = np.arctan2(0.0 - oy, x_i - ox)
-        sweep0 = np.mod(phi0 - np.arctan2(py - oy, px - ox), TWO_PI)
-        for s in bevels:
-            # heading = s * rot90(P0 - O) / r ; it must point into the tissue (y component > 0)
-            hx = s * oy / r
-            hy = s * (x_i - ox) / r
-            heading = np.arctan2(hy, hx)
-            sweep = sweep0 if s < 0 else np.mod(-sweep0, TWO_PI)
-            length = r * sweep
+    if kernels.ENABLED:  # (SOFT without the track check: ``children.first_arcs_soft``, one kernel call)
+        geo = kernels_geometry.first_arcs_of(x_i, px, py, r, centres, bevels)
+    else:
+        geo = None
+        h = np.sqrt(np.maximum(r * r - 0.25 * k_i * k_i, 0.0))
+        ux, uy = dx_i / k_i, py / k_i
+        mx, my = x_i + 0.5 * dx_i, 0.5 * py
+    for ci, c in enumerate(centres):
+        if geo is None:
+            ox = mx - c * h * uy
+            oy = my + c * h * ux
+            phi0 = np.arctan2(0.0 - oy, x_i - ox)
+            sweep0 = np.mod(phi0 - np.arctan2(py - oy, px - ox), TWO_PI)
+        for si, s in enumerate(bevels):
+            if geo is not None:  # the kernel's numbers (its atan2): those of the direct evaluation's kernel
+                _far, ox, oy, phi0, hy, heading, sweep, length = geo[ci, si]
+            else:
+                # heading = s * rot90(P0 - O) / r ; it must point into the tissue (y component > 0)
+                hx = s * oy / r
+                hy = s * (x_i - ox) / r
+                heading = np.arctan2(hy, hx)
+                sweep = sweep0 if s < 0 else np.mod(-sweep0, TWO_PI)
+                length = r * sweep
             cols = [far_i, hy, heading - limits.angle_min_rad, limits.angle_max_rad - heading,
                     limits.max_depth_mm - length]
             _count(rejections, target_index, cols[1:],

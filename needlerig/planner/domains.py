@@ -30,6 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from needlerig.planner import (
+    kernels,
+    kernels_refine,  # noqa: F401 (registers the branch kernels)
+)
 from needlerig.planner.chains import ALL, TWO_PI, BodyArc, Limits, follow, peaks, steps
 from needlerig.planner.lanes import batched_track, nominal_track
 from needlerig.planner.turns import turn, turn_reach
@@ -43,7 +47,16 @@ ROOT_POINTS = 63
 ROOT_COARSE = 31
 ROOT_FOCUS = 64.0
 ZOOM_POINTS = 129
+#: points per round after the first (the first finds the minimum among ZOOM_POINTS over the whole
+#: interval; the later ones only narrow the two steps round it)
+ZOOM_NEXT_POINTS = 17
 POLISH_POINTS = 41
+#: the root finding and the zooms by the compiled kernels where they apply (``_Points.branch_args``)
+REFINE_KERNELS = True
+_ROOT_U = np.ascontiguousarray(np.linspace(0.0, 1.0, ROOT_COARSE + 2)[1:-1])
+_ROOT_V = np.linspace(-1.0, 1.0, ROOT_POINTS - ROOT_COARSE)
+_ZOOM_U = np.linspace(0.0, 1.0, ZOOM_POINTS)
+_ZOOM_NEXT_U = np.linspace(0.0, 1.0, ZOOM_NEXT_POINTS)
 POLISH_HALF_WIDTH_MM = 0.02
 
 
@@ -76,6 +89,7 @@ class BranchFunction:
         self.radius_mm = radius_mm
         self.limits = limits
         self.calls = 0
+        self._arrays: tuple | None = None  # the branch as the kernels take it (``kernel_args``)
 
     def evaluate(self, x: np.ndarray | float, check_track: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(damage, margins) at every x: margins has one row per condition (>= 0: met)."""
@@ -109,6 +123,8 @@ class BranchFunction:
         of every arc in one pass when ``clearance``: with ``need_row`` (per point, the one row wanted
         there) an arc's clearance row only at the points that want it (NaN elsewhere); with
         ``sign_only`` the clearance rows only as far as their signs (``lanes.nominal_track``)."""
+        if kernels.ENABLED:
+            return self._direct_kernel(x, clearance, need_row, sign_only)
         r = self.radius_mm
         lim = self.limits
         visited, choices = self.branch.visited, self.branch.choices
@@ -158,6 +174,43 @@ class BranchFunction:
             newest.append(new)
             damage = damage + r * sweep_new
             bevel = new_sign
+        return self._with_clearance(damage, groups, newest, x, clearance, need_row, sign_only)
+
+    def _direct_kernel(self, x: np.ndarray, clearance: bool, need_row: np.ndarray | None,
+                       sign_only: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``_direct`` by ``kernels.direct_eval`` (the clearance rows as there)."""
+        b = self.branch
+        tx, ty, visited, cj, cc, fb, r, amin, amax, maxd, minty = self.kernel_args()
+        damage, margins, arcs = kernels.kernel("direct_eval")(
+            np.ascontiguousarray(x, dtype=float), tx, ty, visited, cj, cc, fb, r, amin, amax, maxd, minty)
+        if not clearance:
+            return damage, margins
+        groups = [list(margins[:5])] + [list(margins[5 + 6 * q:11 + 6 * q]) for q in range(len(visited) - 1)]
+        newest, sign = [], b.first_bevel
+        for q in range(len(visited)):
+            newest.append(BodyArc(arcs[q, 0], arcs[q, 1], arcs[q, 2], arcs[q, 3], sign))
+            sign = -sign
+        return self._with_clearance(damage, groups, newest, x, clearance, need_row, sign_only)
+
+    def kernel_args(self) -> tuple:
+        """The branch and its limits as the kernels take them (``kernels.direct_eval``'s arguments after
+        the ports)."""
+        if self._arrays is None:
+            b, lim = self.branch, self.limits
+            self._arrays = (np.ascontiguousarray(self.targets[:, 0], dtype=float),
+                            np.ascontiguousarray(self.targets[:, 1], dtype=float),
+                            np.array(b.visited, dtype=np.int64),
+                            np.array([j for j, _c in b.choices], np.int64),
+                            np.array([float(c) for _j, c in b.choices]),
+                            int(b.first_bevel), float(self.radius_mm), float(lim.angle_min_rad),
+                            float(lim.angle_max_rad), float(lim.max_depth_mm), float(lim.min_turn_y_mm))
+        return self._arrays
+
+    def _with_clearance(self, damage: np.ndarray, groups: list[list[np.ndarray]], newest: list[BodyArc],
+                        x: np.ndarray, clearance: bool, need_row: np.ndarray | None,
+                        sign_only: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``_direct``'s (damage, margins) with the clearance row of each arc after its conditions."""
+        r, lim = self.radius_mm, self.limits
         if clearance and need_row is None:
             for g, nominal in zip(groups, nominal_track(newest, r, lim, sign_only)):
                 g.append(nominal)
@@ -193,8 +246,10 @@ class BranchFunction:
 
 
 #: added to the damage's change between neighbouring grid points in ``lower_bound`` (covers a
-#: curvature of the damage up to 8 BOUND_SLACK_MM / h^2 per mm^2 between them)
-BOUND_SLACK_MM = 0.1
+#: curvature of the damage up to 8 BOUND_SLACK_MM / h^2 per mm^2 between them: 3.2 / mm^2 on the
+#: search's grid of at most 1 mm; the damage curves by at most 0.05 / mm^2 at the 51 minima inside a
+#: domain on the leaf branches of 96 random 1-4 target scenes, sampled every 5 um)
+BOUND_SLACK_MM = 0.4
 
 
 def lower_bound(lane: np.ndarray, damage: np.ndarray, margin_mm: float) -> np.ndarray:
@@ -205,6 +260,8 @@ def lower_bound(lane: np.ndarray, damage: np.ndarray, margin_mm: float) -> np.nd
     n = lane.size
     if n < 2:
         return damage - margin_mm
+    if kernels.ENABLED:
+        return kernels.lower_bound_of(lane, damage, margin_mm, BOUND_SLACK_MM)
     adj = lane[1:] == lane[:-1] + 1
     with np.errstate(invalid="ignore"):
         step = np.where(adj, np.abs(damage[1:] - damage[:-1]), np.nan)
@@ -237,7 +294,7 @@ def _zoom_rows(values_at, a: np.ndarray, b: np.ndarray, tol: float, stop=None):
     best_x, best_v = a.copy(), np.full(a.size, np.inf)
     width = b - a
     active = k_all
-    u = np.linspace(0.0, 1.0, ZOOM_POINTS)
+    u = _ZOOM_U
     while active.size:
         xs = a[active, None] + (b[active] - a[active])[:, None] * u[None, :]
         vals = values_at(xs, active)
@@ -249,12 +306,13 @@ def _zoom_rows(values_at, a: np.ndarray, b: np.ndarray, tol: float, stop=None):
         best_x[active] = np.where(better, xs[rows, i], best_x[active])
         width[active] = b[active] - a[active]
         lo = xs[rows, np.maximum(i - 1, 0)]
-        hi = xs[rows, np.minimum(i + 1, ZOOM_POINTS - 1)]
+        hi = xs[rows, np.minimum(i + 1, u.size - 1)]
         a[active], b[active] = lo, hi
         done = (width[active] <= tol) | ~np.isfinite(v)
         if stop is not None:
             done |= stop(best_v[active])
         active = active[~done]
+        u = _ZOOM_NEXT_U
     return best_x, best_v, width
 
 
@@ -263,6 +321,31 @@ class _Points:
 
     def __init__(self, fun: BranchFunction) -> None:
         self.fun = fun
+
+    def branch_args(self) -> tuple | None:
+        """The branch as ``kernels.branch_roots`` / ``branch_zoom`` take it, where they apply: with the
+        kernels, and margins without clearance rows (no obstacles, no radius band), else None."""
+        fun = self.fun
+        lim = fun.limits
+        if not (kernels.ENABLED and REFINE_KERNELS) or lim.obstacles or lim.radius_tolerance > 0:
+            return None
+        fun.calls += 1
+        return fun.kernel_args()
+
+    def zoom(self, a: np.ndarray, b: np.ndarray, tol: float, rows: np.ndarray | None = None):
+        """``_zoom_rows`` of the damage (``rows`` None) or of minus margin ``rows[k]`` (stopping at <= 0)
+        over [a_k, b_k]: by ``kernels.branch_zoom`` where it applies, else by numpy."""
+        args = self.branch_args()
+        if args is None:
+            if rows is None:
+                return _zoom_rows(lambda xx, k: self.damage(xx), a, b, tol)
+            return _zoom_rows(lambda x, k: -self.margin_rows(x, rows[k]), a, b, tol, stop=lambda v: v <= 0)
+        a, b = a.astype(float).copy(), b.astype(float).copy()
+        best_x, best_v, width = a.copy(), np.full(a.size, np.inf), b - a
+        row = np.full(a.size, -1, np.int64) if rows is None else np.asarray(rows, np.int64)
+        kernels.kernel("branch_zoom")(a, b, float(tol), _ZOOM_U, _ZOOM_NEXT_U, row, rows is not None, best_x,
+                                      best_v, width, *args)
+        return best_x, best_v, width
 
     def margin_rows(self, xs: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """Margin ``rows[k]`` at ``xs[k, :]`` for every candidate k (the clearance of an arc only where
@@ -298,17 +381,20 @@ def _peak_brackets(pts: _Points, margins: np.ndarray, xs: np.ndarray, adj: np.nd
     grid but rises to >= 0 between grid points (found by zooming on the maximum)."""
     if margins.shape[1] < 3:
         return None
-    near = peaks(margins, adj)
-    if near is None:
-        return None
-    m0, m1, m2 = margins[:, :-2], margins[:, 1:-1], margins[:, 2:]
-    cand = near & (m1 >= m0) & (m1 >= m2)
+    if kernels.ENABLED:
+        cand = kernels.kernel("peak_candidates")(np.ascontiguousarray(margins, dtype=float),
+                                                 np.ascontiguousarray(adj))
+    else:
+        near = peaks(margins, adj)
+        if near is None:
+            return None
+        m0, m1, m2 = margins[:, :-2], margins[:, 1:-1], margins[:, 2:]
+        cand = near & (m1 >= m0) & (m1 >= m2)
     rows, cols = np.nonzero(cand)
     if not rows.size:
         return None
     a, b = xs[cols], xs[cols + 2]
-    x_top, v_top, _w = _zoom_rows(lambda x, k: -pts.margin_rows(x, rows[k]), a, b, ROOT_TOL_MM,
-                                  stop=lambda v: v <= 0)
+    x_top, v_top, _w = pts.zoom(a, b, ROOT_TOL_MM, rows)
     hit = v_top <= 0  # a point where the margin is >= 0
     if not np.any(hit):
         return None
@@ -328,8 +414,13 @@ def _roots(pts: _Points, lo, hi, f_lo, f_hi, rows) -> tuple[np.ndarray, np.ndarr
     evenly spread multisection: 64-fold; the 3-target benchmark scenes need 91 margin evaluations
     instead of 126). Returns the final brackets (lo, hi), each end on its own side of the root."""
     lo, hi, f_lo, f_hi = (np.array(v, dtype=float) for v in (lo, hi, f_lo, f_hi))
-    u = np.linspace(0.0, 1.0, ROOT_COARSE + 2)[1:-1]
-    v = np.linspace(-1.0, 1.0, ROOT_POINTS - ROOT_COARSE)
+    u, v = _ROOT_U, _ROOT_V
+    branch_args = getattr(pts, "branch_args", None)
+    args = branch_args() if branch_args is not None else None
+    if args is not None:  # the same multisection point for point, compiled
+        kernels.kernel("branch_roots")(lo, hi, f_lo, f_hi, np.asarray(rows, np.int64), u, v, ROOT_TOL_MM,
+                                       ROOT_ITERATIONS, ROOT_FOCUS, *args)
+        return lo, hi
     for _ in range(ROOT_ITERATIONS):
         act = np.flatnonzero(hi - lo > ROOT_TOL_MM)
         if not act.size:
@@ -388,6 +479,16 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     search met it."""
     n = grid_x.size
     lo_l, hi_l = max(int(lanes.min()) - 2, 0), min(int(lanes.max()) + 3, n)
+    pts = _Points(fun)
+    args = pts.branch_args()
+    if args is not None:  # everything up to the zoom in one kernel call, the same numbers
+        found, a, b, lo_e, hi_e = kernels.kernel("refine_core")(
+            np.ascontiguousarray(grid_x, dtype=float), lo_l, hi_l, float(threshold_mm), float(margin_mm),
+            BOUND_SLACK_MM, _ROOT_U, _ROOT_V, ROOT_TOL_MM, ROOT_ITERATIONS, ROOT_FOCUS, _ZOOM_U, _ZOOM_NEXT_U,
+            *args)
+        if not found or not a.size:
+            return None
+        return _best_of(pts, fun, a, b, lo_e, hi_e, tol)
     idx = np.arange(lo_l, hi_l)
     track = fun.limits.checks_track
     damage, margins = fun.evaluate(grid_x[idx], check_track=False)
@@ -403,8 +504,7 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
     adj = idx[1:] == idx[:-1] + 1
     # only the grid steps where every condition may hold somewhere matter (chains.steps)
     exist = np.min(margins[fun.exist_rows(track)], axis=0)
-    adj = adj & steps(idx, margins, exist)
-    pts = _Points(fun)
+    adj = adj & (kernels.steps_soft(idx, margins, exist) if kernels.ENABLED else steps(idx, margins, exist))
     parts = [_sign_brackets(margins, xs, adj)]
     peaks = _peak_brackets(pts, margins, xs, adj)
     if peaks is not None:
@@ -443,9 +543,14 @@ def refine(fun: BranchFunction, grid_x: np.ndarray, lanes: np.ndarray, tol: floa
             edge_hi.append(all_x[e])
     if not cand_a:
         return None
-    a, b = np.array(cand_a), np.array(cand_b)
-    x, v, w = _zoom_rows(lambda xx, k: pts.damage(xx), a, b, tol)
-    lo_e, hi_e = np.array(edge_lo), np.array(edge_hi)
+    return _best_of(pts, fun, np.array(cand_a), np.array(cand_b), np.array(edge_lo), np.array(edge_hi), tol)
+
+
+def _best_of(pts: _Points, fun: BranchFunction, a: np.ndarray, b: np.ndarray, lo_e: np.ndarray,
+             hi_e: np.ndarray, tol: float) -> Optimum | None:
+    """``refine``'s optimum from its candidates [a_k, b_k] (local minima of the damage sampled on feasible
+    intervals [lo_e_k, hi_e_k]): each zoomed on, the interior ones polished."""
+    x, v, w = pts.zoom(a, b, tol)
     half = np.minimum(POLISH_HALF_WIDTH_MM, 0.5 * np.minimum(x - lo_e, hi_e - x))
     inner = np.flatnonzero(np.isfinite(v) & (half > 1e-5))
     if inner.size:

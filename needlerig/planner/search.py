@@ -20,6 +20,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from needlerig.errors import InfeasiblePlanError, ObstacleBlockedError, PlanError
+from needlerig.planner import (
+    kernels,
+    kernels_geometry,  # noqa: F401 (registers prune_keep)
+)
 from needlerig.planner.chains import (
     BAND_TISSUE,
     REASONS,
@@ -32,7 +36,7 @@ from needlerig.planner.chains import (
     first_arcs,
     next_arcs,
 )
-from needlerig.planner.children import next_arcs_all, to_go
+from needlerig.planner.children import first_arcs_soft, next_arcs_all, to_go
 from needlerig.planner.domains import (
     BOUND_SLACK_MM,
     X_TOL_MM,
@@ -102,9 +106,12 @@ COARSE_EVERY = 8
 COARSE_MIN_PORTS = 16
 
 #: the grid of ports: at most this far apart, and at most radius / GRID_PER_RADIUS (the margins of the
-#: conditions and the damage are smooth at that scale: the domains between are found exactly)
-GRID_STEP_MM = 0.5
-GRID_PER_RADIUS = 300.0
+#: conditions and the damage are smooth at that scale: the domains between are found exactly; the
+#: damage bound's slack, ``domains.BOUND_SLACK_MM``, covers its curvature over a step this long).
+#: 1 mm and r / 150 since the compiled kernels (0.5 mm and r / 300 before: 1.3x slower at 3 targets,
+#: 1.7x at 7, the same plans)
+GRID_STEP_MM = 1.0
+GRID_PER_RADIUS = 150.0
 
 
 def grid_for(lo: float, hi: float, radius_mm: float = math.inf) -> np.ndarray:
@@ -159,7 +166,16 @@ def branch_and_bound(
     def prune(chain: Chain) -> Chain | None:
         """Drop lanes beyond the bound, then (obstacles, radius band) lanes whose newest arc fails
         the track check: it runs only on what the bound leaves, which is most of its saving."""
-        if mode == SOFT:
+        if mode == SOFT and kernels.ENABLED:  # the bound in one kernel call
+            todo = [t for t in range(n) if t not in chain.visited]
+            keep = kernels.kernel("prune_keep")(
+                np.array([(a.cx, a.cy, a.phi0, a.sweep) for a in chain.arcs], dtype=float),
+                np.array([float(a.sign) for a in chain.arcs]),
+                np.ascontiguousarray(chain.damage, dtype=float),
+                np.ascontiguousarray(chain.lane, dtype=np.int64), np.ascontiguousarray(targets[todo, 0]),
+                np.ascontiguousarray(targets[todo, 1]), float(radius_mm), float(state.best), float(margin_mm),
+                BOUND_SLACK_MM)
+        elif mode == SOFT:
             todo = [t for t in range(n) if t not in chain.visited]
             ahead = chain.damage + to_go(chain, todo, targets, radius_mm)
             keep = lower_bound(chain.lane, ahead, margin_mm) <= state.best
@@ -208,8 +224,11 @@ def branch_and_bound(
     for t in range(n):
         if not allowed((t,)):
             continue
-        for chain in first_arcs(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels, rej,
-                                check_track=False, mode=mode):
+        firsts = (first_arcs_soft(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels)
+                  if mode == SOFT and rej is None
+                  else first_arcs(grid_x, lane, tuple(targets[t]), t, radius_mm, limits, bevels, rej,
+                                  check_track=False, mode=mode))
+        for chain in firsts:
             roots.append((chain, chain.bevel))
     roots.sort(key=lambda cb: float(cb[0].damage.min()))
     ahead_track([c for c, _b in roots])
@@ -531,8 +550,10 @@ def with_clearance(built, limits: Limits):
     from needlerig.planner.clearance import band_clearance, track_clearance
 
     args = (built.entry_mm, built.insertion_angle_deg, built.initial_bevel, built.steps, built.radius_mm)
-    nominal, _k, _low = track_clearance(limits.obstacles, *args)
-    worst, _r, low = band_clearance(limits.obstacles, *args, limits.radius_tolerance)
+    nominal, _k, low = track_clearance(limits.obstacles, *args)
+    worst = nominal
+    if limits.radius_tolerance > 0:  # without a band, band_clearance is this same track_clearance
+        worst, _r, low = band_clearance(limits.obstacles, *args, limits.radius_tolerance)
     built.extras["band_min_y_mm"] = low
     if not limits.obstacles:
         return built
