@@ -441,6 +441,27 @@ def _mod2pi(a):
 
 
 @_plain
+def _on_arc(phi, phi0, sweep, sign):
+    """``obstacles.on_arc``: whether polar angle phi lies on the arc (start phi0, sweep, side sign)."""
+    pos = _mod2pi(sign * (phi - phi0))
+    return pos <= sweep + ANGLE_EPS or pos >= 2.0 * math.pi - ANGLE_EPS
+
+
+@_plain
+def _near_arc(dx, dy, rho, ends, r, phi0, sweep, sign):
+    """``obstacles.arc_point_distance`` from a point's offset (dx, dy) from the arc's centre, its length
+    rho and its least distance ``ends`` to the arc's ends (the caller's lengths): the radial distance
+    where the point's angle lies on the arc (or rho is 0) and it is the nearer, else ``ends``. The
+    angle is needed only when the radial distance is the nearer."""
+    radial = abs(rho - r)
+    if radial >= ends:
+        return ends
+    if rho == 0 or _on_arc(math.atan2(dy, dx), phi0, sweep, sign):
+        return _nmin(radial, ends)
+    return ends
+
+
+@_plain
 def _clip(x, lo, hi):
     """np.clip(x, lo, hi) of one finite x (lo <= hi)."""
     if x < lo:
@@ -451,7 +472,8 @@ def _clip(x, lo, hi):
 
 
 _ORDER = ["_div", "_rises", "_least_d3", "_near_at", "peak_candidates", "_steps_row_outer", "soft_select",
-          "soft_steps", "lower_bound_rows", "_hyp", "_nmin", "_nmax", "_mod2pi", "_clip"]
+          "soft_steps", "lower_bound_rows", "_hyp", "_nmin", "_nmax", "_mod2pi", "_on_arc", "_near_arc",
+          "_clip"]
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -8,28 +8,15 @@ import math
 import numpy as np
 
 from needlerig.planner import kernels
-from needlerig.planner.kernels import _mod2pi, _nmax, _nmin, _plain
-
-ANGLE_EPS = kernels.ANGLE_EPS
-
-
-@_plain
-def _on_arc(phi, phi0, sweep, sign):
-    """``obstacles.on_arc``."""
-    pos = _mod2pi(sign * (phi - phi0))
-    return pos <= sweep + ANGLE_EPS or pos >= 2.0 * math.pi - ANGLE_EPS
+from needlerig.planner.kernels import _near_arc, _nmax, _nmin, _on_arc, _plain
 
 
 @_plain
 def _point_arc(qx, qy, cx, cy, r, phi0, sweep, sign, sx, sy, ex, ey):
     """``obstacles.arc_point_distance`` with the arc's ends known."""
     dx, dy = qx - cx, qy - cy
-    rho = math.hypot(dx, dy)
-    radial = abs(rho - r)
     ends = _nmin(math.hypot(qx - sx, qy - sy), math.hypot(qx - ex, qy - ey))
-    if _on_arc(math.atan2(dy, dx), phi0, sweep, sign) or rho == 0:
-        return _nmin(radial, ends)
-    return ends
+    return _near_arc(dx, dy, math.hypot(dx, dy), ends, r, phi0, sweep, sign)
 
 
 @_plain
@@ -136,7 +123,7 @@ def clearance_rows(cx, cy, r, phi0, sweep, sign, within, kind, bound, circ, e_st
     return best, which
 
 
-kernels.register(["_on_arc", "_point_arc", "_point_segment", "_arc_segment"], ["clearance_rows"])
+kernels.register(["_point_arc", "_point_segment", "_arc_segment"], ["clearance_rows"])
 
 
 def arc_clearance_of(scene: tuple[np.ndarray, ...], cx, cy, r, phi0, sweep, sign,

@@ -11,9 +11,9 @@ import numpy as np
 
 from needlerig.planner import kernels
 from needlerig.planner.kernels import (
-    ANGLE_EPS,
     _hyp,
     _mod2pi,
+    _near_arc,
     _nmax,
     _nmin,
     _plain,
@@ -227,7 +227,6 @@ def to_go_rows(qx, qy, left, cx, cy, phi0, sweep, sign, r):
     """``frontier._to_go`` / ``children.to_go``: per lane the largest over the targets (qx, qy) it has
     ``left`` ((T, lanes)) of their least distance (``obstacles.arc_point_distance``) to the body's arcs
     ((A, lanes), ``sign`` (A,)), 0 with none left."""
-    two_pi = 2.0 * math.pi
     n_a, n = cx.shape
     n_t = qx.shape[0]
     out = np.zeros(n)
@@ -244,16 +243,8 @@ def to_go_rows(qx, qy, left, cx, cy, phi0, sweep, sign, r):
                 if not left[t, i]:
                     continue
                 dx, dy = qx[t] - c_x, qy[t] - c_y
-                rho = _hyp(dx, dy)
-                radial = abs(rho - r)
                 ends = _nmin(_hyp(qx[t] - sx, qy[t] - sy), _hyp(qx[t] - ex, qy[t] - ey))
-                if radial >= ends:
-                    d = ends  # min(radial, ends) or ends: the same
-                else:
-                    pos = _mod2pi(sg * (math.atan2(dy, dx) - p0))
-                    on = pos <= sw + ANGLE_EPS or pos >= two_pi - ANGLE_EPS
-                    d = _nmin(radial, ends) if on or rho == 0 else ends
-                near[t] = _nmin(near[t], d)
+                near[t] = _nmin(near[t], _near_arc(dx, dy, _hyp(dx, dy), ends, r, p0, sw, sg))
         best = 0.0
         for t in range(n_t):
             if left[t, i]:
