@@ -23,6 +23,7 @@ from needlerig.errors import InfeasiblePlanError, ObstacleBlockedError, PlanErro
 from needlerig.planner import (
     kernels,
     kernels_geometry,  # noqa: F401 (registers prune_keep)
+    kernels_search,  # noqa: F401 (registers dfs_soft)
 )
 from needlerig.planner.chains import (
     BAND_TISSUE,
@@ -91,6 +92,9 @@ class SearchResult:
 #: 0.037, 5 + 10 obstacles 0.23 against 0.27).
 BY_LEVEL = True
 BY_LEVEL_TARGETS = 6
+#: depth first search without obstacles or radius band as one kernel (``kernels_search``; False: the
+#: Python search, node by node, also what runs without numba)
+COMPILED_SEARCH = True
 DIVE_NODES_PER_TARGET = 4
 DIVE_ROOTS = 4
 
@@ -149,6 +153,9 @@ def branch_and_bound(
     ``margin_mm`` (an incumbent search: the leaves are not the branches of the grid's domains).
     """
     n = len(targets)
+    if compiled_search(limits, orders, mode, explain, n):
+        return _compiled_search(targets, radius_mm, limits, grid_x, orders, bevels, margin_mm, incumbent_mm,
+                                spread)
     rej = Rejections() if explain else None
     state = _State(best=incumbent_mm)
     leaves: list[tuple[Branch, np.ndarray, np.ndarray]] = []
@@ -255,6 +262,44 @@ def branch_and_bound(
                 else float(d.min()) <= state.best + margin_mm)]
     return SearchResult(None, grid_x, rej or Rejections(), state.deepest, kept, state.nodes,
                         state.best)
+
+
+def compiled_search(limits: Limits, orders: list[tuple[int, ...]] | None, mode: str, explain: bool,
+                    n: int) -> bool:
+    """Whether ``branch_and_bound`` runs as one kernel (``kernels_search.dfs_soft``): SOFT, kernels
+    enabled, no obstacles or radius band, free order or one order, depth first, no reasons wanted."""
+    return (COMPILED_SEARCH and mode == SOFT and not explain and not limits.checks_track
+            and (orders is None or len(orders) == 1) and not (BY_LEVEL and n >= BY_LEVEL_TARGETS)
+            and kernels.ENABLED)
+
+
+def _compiled_search(targets: np.ndarray, radius_mm: float, limits: Limits, grid_x: np.ndarray,
+                     orders: list[tuple[int, ...]] | None, bevels: tuple[int, ...], margin_mm: float,
+                     incumbent_mm: float, spread: int) -> SearchResult:
+    """``branch_and_bound`` by ``kernels_search.dfs_soft``: the same leaves, incumbent, nodes and deepest
+    prefix."""
+    n = len(targets)
+    use = [0, 1, 2, 3] + ([4] if math.isfinite(limits.max_depth_mm) else []) + (
+        [5] if math.isfinite(limits.min_turn_y_mm) else [])
+    order = np.array(orders[0] if orders else range(n), dtype=np.int64)
+    paths, offsets, lanes, damage, best, nodes, deepest = kernels.kernel("dfs_soft")(
+        np.ascontiguousarray(grid_x, dtype=float), np.arange(grid_x.size, dtype=np.int64) * spread,
+        np.ascontiguousarray(targets[:, 0], dtype=float), np.ascontiguousarray(targets[:, 1], dtype=float),
+        float(radius_mm), np.array([1.0, -1.0]), np.array(bevels, dtype=float), float(limits.angle_min_rad),
+        float(limits.angle_max_rad), float(limits.max_depth_mm), float(limits.min_turn_y_mm),
+        np.array(use, dtype=np.int64), float(margin_mm), BOUND_SLACK_MM, float(incumbent_mm), order,
+        orders is not None)
+    meta = kernels_search.META
+    leaves = []
+    for q, path in enumerate(paths.tolist()):
+        visited = tuple(path[meta:meta + n])
+        choices = tuple(zip(path[meta + n:meta + 2 * n], path[meta + 2 * n:meta + 3 * n]))
+        s, e = int(offsets[q]), int(offsets[q + 1])
+        leaves.append((Branch(visited, path[1], choices), lanes[s:e], damage[s:e]))
+    best = float(best)
+    kept = [(b, l_, d) for b, l_, d in leaves if float(lower_bound(l_, d, margin_mm).min()) <= best]
+    return SearchResult(None, grid_x, Rejections(), tuple(deepest[1:1 + int(deepest[0])].tolist()), kept,
+                        int(nodes), best)
 
 
 def explain_infeasible(result: SearchResult, radius_mm: float, limits: Limits | None = None) -> str:
