@@ -114,6 +114,7 @@ def _compile_all() -> None:
     from numba import njit
     from numba.extending import register_jitable
 
+    new = []
     for name in _ORDER:
         if name in _done:
             continue
@@ -124,6 +125,62 @@ def _compile_all() -> None:
             if name in _CALLED:
                 register_jitable(_PLAIN[name])
             _compiled[name] = njit(cache=True, error_model="numpy")(_PLAIN[name])
+            new.append(_compiled[name])
+    flush_stale(new, sources_digest())
+
+
+def kernel_sources() -> list[str]:
+    """The files of every module that defines kernels or their helpers."""
+    import sys
+
+    return sorted({sys.modules[f.__module__].__file__ or "" for f in _PLAIN.values()})
+
+
+def sources_digest() -> str:
+    """A digest of every kernel module's source and numba's version."""
+    import hashlib
+
+    import numba
+
+    h = hashlib.sha256(numba.__version__.encode())
+    for path in kernel_sources():
+        h.update(path.encode())
+        with open(path, "rb") as fh:
+            h.update(fh.read())
+    return h.hexdigest()
+
+
+#: beside numba's cache files of the kernels: the ``sources_digest`` they were compiled from
+DIGEST_FILE = "needlerig-kernels.sha256"
+
+
+def flush_stale(dispatchers: list[Any], digest: str) -> None:
+    """Empty the disk caches of ``dispatchers`` unless their directory holds ``digest`` (then record it).
+    numba checks only the source file of the function it caches, not that of a function compiled into
+    it: a kernel of one module keeps the old code of another module's kernel that has changed, until
+    its own file does. The digest covers every kernel module, so any change recompiles them all."""
+    dirs: dict[str, list[Any]] = {}
+    for d in dispatchers:
+        cache = getattr(d, "_cache", None)
+        path = getattr(cache, "cache_path", None)
+        if path:
+            dirs.setdefault(path, []).append(cache)
+    for path, caches in dirs.items():
+        stamp = os.path.join(path, DIGEST_FILE)
+        try:
+            with open(stamp) as fh:
+                if fh.read().strip() == digest:
+                    continue
+        except OSError:
+            pass
+        for cache in caches:
+            cache.flush()
+        try:
+            os.makedirs(path, exist_ok=True)
+            with open(stamp, "w") as fh:
+                fh.write(digest + "\n")
+        except OSError:
+            pass  # not writable: numba's own cache would not be either
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -124,3 +124,39 @@ def test_children_are_ordered_as_python_sorts_them(values):
     Python does)."""
     want = sorted(range(len(values)), key=values.__getitem__)
     assert kernels_search._py_order(np.array(values, dtype=float)).tolist() == want
+
+
+def test_every_kernel_module_is_in_the_cache_digest():
+    import needlerig.planner.kernels_clearance  # noqa: F401
+    import needlerig.planner.kernels_refine  # noqa: F401
+
+    names = {p.rsplit("/", 1)[-1] for p in kernels.kernel_sources()}
+    assert names == {"kernels.py", "kernels_geometry.py", "kernels_refine.py", "kernels_clearance.py",
+                     "kernels_search.py"}
+
+
+def test_a_changed_kernel_source_empties_the_disk_cache(tmp_path):
+    """numba tracks only a cached function's own file; ``flush_stale`` empties the caches when the
+    digest of every kernel module differs from the one recorded beside them (here a tiny kernel, in
+    fresh processes: hit, hit, miss after the digest changed, hit)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "tinyk.py").write_text("from numba import njit\n\n\n@njit(cache=True)\n"
+                                       "def f(x):\n    return x + 1\n")
+    script = ("import sys\nsys.path.insert(0, sys.argv[2])\nimport tinyk\n"
+              "from needlerig.planner.kernels import flush_stale\nflush_stale([tinyk.f], sys.argv[1])\n"
+              "assert tinyk.f(1) == 2\n"
+              "print(sum(tinyk.f.stats.cache_hits.values()), sum(tinyk.f.stats.cache_misses.values()))\n")
+    root = Path(__file__).resolve().parents[2]
+
+    def run(digest):
+        out = subprocess.run([sys.executable, "-c", script, digest, str(tmp_path)], cwd=root, check=True,
+                             capture_output=True, text=True, timeout=120).stdout.split()
+        return tuple(int(v) for v in out)
+
+    assert run("a") == (0, 1)  # nothing cached yet
+    assert run("a") == (1, 0)
+    assert run("b") == (0, 1)  # the digest changed: compiled again
+    assert run("b") == (1, 0)
