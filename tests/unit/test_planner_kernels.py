@@ -491,8 +491,8 @@ def test_warm_loads_every_kernel_the_planner_runs():
     from needlerig.planner.warm import warm
 
     assert warm() > 0.0
-    for name in ("extend_pack", "prune_keep", "first_soft", "refine_core", "branch_zoom", "direct_eval",
-                 "turn_flat", "to_go_rows", "soft_select", "clearance_rows"):
+    for name in ("dfs_soft", "extend_pack", "prune_keep", "first_soft", "refine_core", "branch_zoom",
+                 "direct_eval", "turn_flat", "to_go_rows", "soft_select", "clearance_rows"):
         assert kernels.kernel(name).signatures, name
 
 
