@@ -30,7 +30,7 @@ numpy computes beside them the kernels' way (``hyp``).
 
 What runs compiled (issue 23): a search node's extension (``extend_pack``: turn geometry, damage
 bound, SOFT selection, folded margin, the children gathered), its prune (``prune_keep``), the first
-arcs (``first_soft``), the whole depth-first search without obstacles or radius band
+arcs (``first_soft``), the whole depth-first search without a radius band
 (``kernels_search.dfs_soft``, those three node by node), the refinement up to its zoom
 (``refine_core``: the grid's brackets, peaks, roots and feasible intervals) and the zooms
 (``branch_zoom``), besides the numpy functions' kernels.
@@ -78,7 +78,7 @@ _compiled: dict[str, Callable[..., Any]] = {}
 #: kernels that other kernels call (compiled into them as well)
 _CALLED = {"soft_select", "soft_steps", "lower_bound_rows", "turn_grid", "first_arc_rows", "extend_soft",
            "peak_candidates", "direct_eval", "branch_roots", "branch_zoom", "to_go_rows", "extend_pack",
-           "prune_keep", "first_soft"}
+           "prune_keep", "first_soft", "clearance_rows"}
 _PLAIN: dict[str, Callable[..., Any]] = {}
 _done: set[str] = set()
 

@@ -1,10 +1,12 @@
 """The planner's depth-first search as one kernel (numba; see ``kernels``, whose machinery compiles it):
-``search.branch_and_bound`` in SOFT mode for a tissue without obstacles or radius band, free order or
-one fixed order, depth first throughout (fewer than ``search.BY_LEVEL_TARGETS`` targets). Its nodes
-are extended by ``kernels_geometry.extend_pack`` and pruned by ``prune_keep``, as the Python search's
-are, in the same order: the same leaves, lanes and damages, the same incumbent, nodes and deepest
-prefix (``test_planner_search_kernel`` holds the two equal). What it saves is the Python around each
-node (its chains, lists and small arrays): at 3 targets about half the search's time.
+``search.branch_and_bound`` in SOFT mode without a radius band (with or without obstacles: the newest
+arc's nominal clearance), free order or one fixed order, depth first throughout (fewer than
+``search.BY_LEVEL_TARGETS`` targets). Its nodes are extended by ``kernels_geometry.extend_pack``,
+pruned by ``prune_keep`` and their newest arcs' clearance kept by ``kernels_clearance.clearance_rows``,
+as the Python search's are, in the same order: the same leaves, lanes and damages, the same
+incumbent, nodes and deepest prefix (``test_planner_search_kernel`` holds the two equal). What it
+saves is the Python around each node (its chains, lists and small arrays): at 3 targets about half
+the search's time.
 
 A node is a block of columns, one per lane (rows: port x, heading0, damage, least margin, then per
 body arc cx, cy, phi0, sweep: ``extend_pack``'s packing; the arcs' signs alternate from the first
@@ -18,7 +20,8 @@ import math
 import numpy as np
 
 from needlerig.planner import kernels
-from needlerig.planner.kernels import _nmin, _plain
+from needlerig.planner.kernels import _nmin, _plain, soft_select
+from needlerig.planner.kernels_clearance import clearance_rows
 from needlerig.planner.kernels_geometry import extend_pack, first_soft, prune_keep
 
 #: a node's path: number of body arcs, first bevel, bevel (the last arc's sign), targets visited; then
@@ -86,10 +89,14 @@ def _body_of(block, n_arcs, first_bevel):
 
 @_plain
 def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max_rad, max_depth_mm,
-             min_turn_y_mm, use, margin_mm, slack_mm, best_mm, order, has_order):
-    """``search.branch_and_bound`` (SOFT, no track check, depth first) from the ports ``grid_x`` (lanes
-    ``lane0``) to the targets (tx, ty); ``use``: the margin rows its extensions fold (``next_arcs_all``);
-    ``order`` (targets) the one order allowed when ``has_order``. Returns the leaves' paths (leaves,
+             min_turn_y_mm, use, margin_mm, slack_mm, best_mm, order, has_order, has_track, within_mm,
+             clear_mm, kind, bound, circ, e_start, e_count, edges):
+    """``search.branch_and_bound`` (SOFT, depth first) from the ports ``grid_x`` (lanes ``lane0``) to the
+    targets (tx, ty); ``use``: the margin rows its extensions fold (``next_arcs_all``); ``order``
+    (targets) the one order allowed when ``has_order``. With ``has_track`` each node's newest arc
+    keeps its clearance (``chains.apply_track`` with ``lanes.nominal_track``: the distance to the
+    obstacles (``kernels_clearance``' arrays, exact within ``within_mm``) less ``clear_mm``, SOFT
+    selected and folded into the node's margin) after the bound. Returns the leaves' paths (leaves,
     META + 3 n), where each one's lanes start in ``leaf_lanes`` / ``leaf_damage`` (one more: the end),
     those, the incumbent, the nodes and the deepest prefix (its length first)."""
     n = tx.shape[0]
@@ -208,6 +215,35 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
                         q += 1
                 block, lanes = kept, kept_lanes
                 body, sign = _body_of(block, n_arcs, first_bevel)
+            if has_track:  # the newest arc's clearance (``apply_track``), on what the bound left
+                n_l = lanes.shape[0]
+                last = n_arcs - 1
+                dist, _which = clearance_rows(body[last, 0].copy(), body[last, 1].copy(), np.full(n_l, r),
+                                              body[last, 2].copy(), body[last, 3].copy(),
+                                              np.full(n_l, sign[last]), within_mm, kind, bound, circ, e_start,
+                                              e_count, edges)
+                track = np.empty((1, 1, n_l))
+                for i in range(n_l):
+                    track[0, 0, i] = dist[i] - clear_mm
+                near = soft_select(lanes, track, np.zeros((1, 1)), False, np.ones((1, n_l), np.bool_))
+                count = 0
+                for i in range(n_l):
+                    block[3, i] = _nmin(block[3, i], track[0, 0, i])
+                    if near[0, i]:
+                        count += 1
+                if count == 0:
+                    continue
+                if count < n_l:
+                    kept = np.empty((block.shape[0], count))
+                    kept_lanes = np.empty(count, np.int64)
+                    q = 0
+                    for i in range(n_l):
+                        if near[0, i]:
+                            kept[:, q] = block[:, i]
+                            kept_lanes[q] = lanes[i]
+                            q += 1
+                    block, lanes = kept, kept_lanes
+                    body, sign = _body_of(block, n_arcs, first_bevel)
             # the node
             nodes += 1
             if depth > deepest[0]:
@@ -297,3 +333,7 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
 
 
 kernels.register(["_py_order", "_min_nan", "_body_of"], ["dfs_soft"])
+
+#: ``dfs_soft``'s obstacle arrays when there are none (``obstacles._kernel_scene`` of ())
+NO_SCENE = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64),
+            np.zeros(0, np.int64), np.zeros((0, 4)))

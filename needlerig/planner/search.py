@@ -27,6 +27,7 @@ from needlerig.planner import (
 )
 from needlerig.planner.chains import (
     BAND_TISSUE,
+    CLEAR_EPS_MM,
     REASONS,
     SOFT,
     STRICT,
@@ -49,7 +50,7 @@ from needlerig.planner.domains import (
 )
 from needlerig.planner.frontier import level_search
 from needlerig.planner.lanes import batched_track, nominal_track
-from needlerig.planner.obstacles import parse_obstacle
+from needlerig.planner.obstacles import _kernel_scene, parse_obstacle
 
 __all__ = ["X_TOL_MM", "Branch", "BranchFunction", "Optimum", "SearchResult", "branch_and_bound",
            "cost_curves", "make_problem", "plan", "refine", "solve"]
@@ -92,7 +93,7 @@ class SearchResult:
 #: 0.037, 5 + 10 obstacles 0.23 against 0.27).
 BY_LEVEL = True
 BY_LEVEL_TARGETS = 6
-#: depth first search without obstacles or radius band as one kernel (``kernels_search``; False: the
+#: depth first search without a radius band as one kernel (``kernels_search``; False: the
 #: Python search, node by node, also what runs without numba)
 COMPILED_SEARCH = True
 DIVE_NODES_PER_TARGET = 4
@@ -267,8 +268,10 @@ def branch_and_bound(
 def compiled_search(limits: Limits, orders: list[tuple[int, ...]] | None, mode: str, explain: bool,
                     n: int) -> bool:
     """Whether ``branch_and_bound`` runs as one kernel (``kernels_search.dfs_soft``): SOFT, kernels
-    enabled, no obstacles or radius band, free order or one order, depth first, no reasons wanted."""
-    return (COMPILED_SEARCH and mode == SOFT and not explain and not limits.checks_track
+    enabled, no radius band (obstacles or not), free order or one order, depth first, no reasons
+    wanted."""
+    return (COMPILED_SEARCH and mode == SOFT and not explain
+            and (not limits.checks_track or batched_track(limits))
             and (orders is None or len(orders) == 1) and not (BY_LEVEL and n >= BY_LEVEL_TARGETS)
             and kernels.ENABLED)
 
@@ -282,13 +285,16 @@ def _compiled_search(targets: np.ndarray, radius_mm: float, limits: Limits, grid
     use = [0, 1, 2, 3] + ([4] if math.isfinite(limits.max_depth_mm) else []) + (
         [5] if math.isfinite(limits.min_turn_y_mm) else [])
     order = np.array(orders[0] if orders else range(n), dtype=np.int64)
+    track = bool(limits.obstacles)
+    scene = _kernel_scene(tuple(limits.obstacles)) if track else kernels_search.NO_SCENE
     paths, offsets, lanes, damage, best, nodes, deepest = kernels.kernel("dfs_soft")(
         np.ascontiguousarray(grid_x, dtype=float), np.arange(grid_x.size, dtype=np.int64) * spread,
         np.ascontiguousarray(targets[:, 0], dtype=float), np.ascontiguousarray(targets[:, 1], dtype=float),
         float(radius_mm), np.array([1.0, -1.0]), np.array(bevels, dtype=float), float(limits.angle_min_rad),
         float(limits.angle_max_rad), float(limits.max_depth_mm), float(limits.min_turn_y_mm),
         np.array(use, dtype=np.int64), float(margin_mm), BOUND_SLACK_MM, float(incumbent_mm), order,
-        orders is not None)
+        orders is not None, track, 2.0 * limits.clearance_mm + 1.0, max(limits.clearance_mm, CLEAR_EPS_MM),
+        *scene)
     meta = kernels_search.META
     leaves = []
     for q, path in enumerate(paths.tolist()):

@@ -1,7 +1,8 @@
 """The depth-first search as one kernel (``planner.kernels_search.dfs_soft``) is the Python search node
 for node: the same leaves (branches, lanes, damages), incumbent, node count and deepest prefix, on
-seeded random scenes of 1-5 targets with and without a fixed order, one bevel, depth limits, an
-incumbent and spread lanes; and it runs only where the Python search would not check tracks."""
+seeded random scenes of 1-5 targets with and without a fixed order, one bevel, depth limits,
+obstacles (circles and polygons, some in the way), an incumbent and spread lanes; and it runs only
+where the Python search would not check a radius band or count reasons."""
 import math
 
 import numpy as np
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 
 import needlerig.planner.kernels as kernels
 import needlerig.planner.kernels_search as kernels_search
+from needlerig.errors import PlanError
 from needlerig.planner import Constraints, plan, search
 from needlerig.planner.chains import SOFT
 from needlerig.planner.search import branch_and_bound, compiled_search, make_problem
@@ -19,7 +21,28 @@ pytest.importorskip("numba")
 pytestmark = pytest.mark.skipif(not kernels.ENABLED, reason="kernels switched off (NEEDLERIG_NO_NUMBA=1)")
 
 
-def random_scene(rng):
+def random_obstacles(rng, t: np.ndarray, m: int) -> list[dict]:
+    """``m`` circles and polygons (some not convex) between the targets, clear of them by 2 mm."""
+    out: list[dict] = []
+    while len(out) < m:
+        c = np.array([rng.uniform(40, 160), rng.uniform(10, 110)])
+        if len(out) % 2 == 0:
+            rad = float(rng.uniform(2, 6))
+            if np.min(np.hypot(*(t - c).T)) > rad + 2.0:
+                out.append({"circle": [float(c[0]), float(c[1]), rad]})
+            continue
+        k = int(rng.integers(4, 7))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+        if np.max(np.diff(np.r_[ang, ang[0] + 2 * np.pi])) > 0.9 * np.pi:
+            continue  # the centre would not see every edge: the polygon could cross itself
+        rad_v = rng.uniform(3, 8, k)
+        verts = c + np.column_stack([rad_v * np.cos(ang), rad_v * np.sin(ang)])
+        if np.min(np.hypot(*(t - c).T)) > rad_v.max() + 2.0:
+            out.append({"polygon": verts.tolist()})
+    return out
+
+
+def random_scene(rng, obstacles: bool = False):
     n = int(rng.integers(1, 6))
     while True:
         t = np.column_stack([rng.uniform(50, 150, n), rng.uniform(20, 100, n)])
@@ -31,8 +54,10 @@ def random_scene(rng):
         kw["order"] = [int(i) + 1 for i in rng.permutation(n)]
     if rng.random() < 0.2:
         kw["bevel"] = ["left", "right"][int(rng.integers(2))]
+    obs = random_obstacles(rng, t, int(rng.integers(1, 8))) if obstacles else []
     cons = Constraints(max_depth_mm=float(rng.uniform(120, 400)) if rng.random() < 0.5 else None,
-                       min_turn_depth_mm=float(rng.uniform(0, 25)) if rng.random() < 0.5 else None)
+                       min_turn_depth_mm=float(rng.uniform(0, 25)) if rng.random() < 0.5 else None,
+                       obstacles=obs, clearance_mm=float(rng.uniform(0.5, 2.0)))
     return make_problem(t, float(rng.uniform(60, 200)), entry_range_mm=(-100, 300), constraints=cons, **kw)
 
 
@@ -56,10 +81,11 @@ def assert_same(a, b):
 
 
 @pytest.mark.parametrize("seed", range(12))
-def test_compiled_search_is_the_python_search(seed, monkeypatch):
-    rng = np.random.default_rng([seed, 41])
+@pytest.mark.parametrize("obstacles", [False, True])
+def test_compiled_search_is_the_python_search(seed, obstacles, monkeypatch):
+    rng = np.random.default_rng([seed, 41, obstacles])
     for _ in range(3):
-        problem = random_scene(rng)
+        problem = random_scene(rng, obstacles)
         assert compiled_search(problem.limits, problem.orders, SOFT, False, len(problem.targets))
         python = searched(problem, False, monkeypatch)
         compiled = searched(problem, True, monkeypatch)
@@ -71,7 +97,7 @@ def test_compiled_search_is_the_python_search(seed, monkeypatch):
 def test_compiled_search_with_an_incumbent_and_spread_lanes(seed, monkeypatch):
     """As the coarse incumbent search calls it (every 8th port, spread 2) and with a known incumbent."""
     rng = np.random.default_rng([seed, 43])
-    problem = random_scene(rng)
+    problem = random_scene(rng, obstacles=seed % 2 == 1)
     full = searched(problem, False, monkeypatch)
     for kw in ({"spread": 2, "every": 8}, {"incumbent": full.incumbent_mm + 0.5}):
         assert_same(searched(problem, False, monkeypatch, **kw), searched(problem, True, monkeypatch, **kw))
@@ -88,7 +114,7 @@ def test_compiled_search_can_tell_a_difference(monkeypatch):
             assert_same(a, b)
 
 
-def test_obstacles_a_band_and_many_targets_take_the_python_search():
+def test_a_band_reasons_and_many_targets_take_the_python_search():
     free = make_problem([(80, 60), (110, 40)], 150.0)
     assert compiled_search(free.limits, free.orders, SOFT, False, 2)
     assert not compiled_search(free.limits, free.orders, SOFT, True, 2)  # the reasons are wanted
@@ -96,21 +122,26 @@ def test_obstacles_a_band_and_many_targets_take_the_python_search():
     assert not compiled_search(free.limits, free.orders, SOFT, False, search.BY_LEVEL_TARGETS)
     walled = make_problem([(80, 60), (110, 40)], 150.0,
                           constraints=Constraints(obstacles=[{"circle": [95, 50, 3]}]))
-    assert not compiled_search(walled.limits, walled.orders, SOFT, False, 2)
-    band = make_problem([(80, 60), (110, 40)], 150.0, constraints=Constraints(radius_tolerance=0.05))
-    assert not compiled_search(band.limits, band.orders, SOFT, False, 2)
+    assert compiled_search(walled.limits, walled.orders, SOFT, False, 2)
+    for obs in ([], [{"circle": [95, 50, 3]}]):
+        band = make_problem([(80, 60), (110, 40)], 150.0,
+                            constraints=Constraints(radius_tolerance=0.05, obstacles=obs))
+        assert not compiled_search(band.limits, band.orders, SOFT, False, 2)
 
 
 def test_plans_are_the_same_with_the_compiled_search(monkeypatch):
     rng = np.random.default_rng(47)
-    for _ in range(4):
-        problem = random_scene(rng)
-        targets = [tuple(t) for t in problem.targets]
-        monkeypatch.setattr(search, "COMPILED_SEARCH", False)
-        a = plan(targets, problem.radius_mm, entry_range_mm=(-100, 300))
-        monkeypatch.setattr(search, "COMPILED_SEARCH", True)
-        b = plan(targets, problem.radius_mm, entry_range_mm=(-100, 300))
-        assert a.to_dict() == b.to_dict()
+    for k in range(6):
+        targets = [tuple(t) for t in random_scene(rng).targets]
+        cons = Constraints(obstacles=random_obstacles(rng, np.array(targets), 5) if k % 2 else [])
+        plans = []
+        for compiled in (False, True):
+            monkeypatch.setattr(search, "COMPILED_SEARCH", compiled)
+            try:
+                plans.append(plan(targets, 150.0, entry_range_mm=(-100, 300), constraints=cons).to_dict())
+            except PlanError as exc:
+                plans.append(str(exc))
+        assert plans[0] == plans[1]
 
 
 keys = st.lists(st.one_of(st.sampled_from([0.0, 1.0, -1.0, 2.5, math.nan, math.inf]),
