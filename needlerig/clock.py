@@ -68,3 +68,80 @@ class FakeClock:
     def sleep(self, seconds: float) -> None:
         if seconds > 0:
             self.advance(seconds)
+
+
+class SignalStop:
+    """Sets ``stop`` (a threading.Event) when one of ``signals`` arrives, without a lock in the handler.
+
+    A Python signal handler runs between two bytecodes of the main thread, which may hold the lock of
+    the Event's Condition at that moment (Event.wait takes it again when a timed wait ends), and
+    Event.set takes the same lock: a handler that sets the Event itself can hang the process for ever
+    (``needlerig rig`` was found so after SIGTERM, its daemon and emulator still running). Here the
+    handler only records the signal (``caught``) and writes a byte to a pipe; a thread that reads the
+    pipe sets the Event. ``install`` (main thread only) and ``restore``, or use it as a context."""
+
+    def __init__(self, stop: threading.Event, signals: tuple[int, ...] | None = None) -> None:
+        import signal
+
+        self.stop = stop
+        self.signals = signals if signals is not None else (signal.SIGINT, signal.SIGTERM)
+        self.caught: list[int] = []
+        self._previous: dict[int, object] = {}
+        self._pipe: tuple[int, int] | None = None
+        self._thread: threading.Thread | None = None
+
+    def install(self) -> "SignalStop":
+        import os
+        import signal
+
+        r, w = os.pipe()
+        os.set_blocking(w, False)
+        self._pipe = (r, w)
+        self._thread = threading.Thread(target=self._watch, args=(r,), name="signal-stop", daemon=True)
+        self._thread.start()
+        self._previous = {sig: signal.signal(sig, self._handle) for sig in self.signals}
+        return self
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        import os
+
+        self.caught.append(signum)
+        if self._pipe is not None:
+            try:
+                os.write(self._pipe[1], b"s")
+            except OSError:  # full (a byte already waits) or closed (restoring)
+                pass
+
+    def _watch(self, r: int) -> None:
+        import os
+
+        while True:
+            try:
+                data = os.read(r, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            self.stop.set()
+
+    def restore(self) -> None:
+        """The previous handlers back; the pipe and its thread closed."""
+        import os
+        import signal
+
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]
+        self._previous = {}
+        if self._pipe is not None:
+            r, w = self._pipe
+            self._pipe = None
+            os.close(w)  # the thread reads the end
+            if self._thread is not None:
+                self._thread.join(1.0)
+            os.close(r)
+
+    def __enter__(self) -> "SignalStop":
+        return self.install()
+
+    def __exit__(self, *exc: object) -> None:
+        self.restore()

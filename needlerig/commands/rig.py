@@ -40,6 +40,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+from needlerig.clock import SignalStop
 from needlerig.errors import CommandError
 
 #: AF_UNIX socket paths are limited to 108 bytes (with the terminating NUL)
@@ -306,13 +307,7 @@ def run(args: argparse.Namespace) -> int:
     rig = EmulatedRig(Path(args.dir).resolve())
     rig.prepare()
     stop = threading.Event()
-    caught: list[int] = []
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        caught.append(signum)
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    signals = SignalStop(stop).install()
     try:
         reused = rig.find_emulator()
         if not reused:
@@ -345,5 +340,4 @@ def run(args: argparse.Namespace) -> int:
         rig.stop(emulator=rig.emulator is not None)  # an emulator found running is left as it was found
         raise
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        signals.restore()

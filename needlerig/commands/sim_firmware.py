@@ -8,10 +8,10 @@ exits 0. Exit 2 for a bad option or config, 1 when the port cannot be opened.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 
+from needlerig.clock import SignalStop
 from needlerig.errors import CommandError
 
 
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("sim.clock.kind: 'fake' needs a test to step it; use 'real' or 'scaled' here", 2)
 
     stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    signals = SignalStop(stop).install()
     try:
         try:
             if tcp is not None:
@@ -70,6 +70,5 @@ def run(args: argparse.Namespace) -> int:
         finally:
             rig.stop()
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        signals.restore()
     return 0

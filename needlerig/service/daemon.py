@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from needlerig.clock import SignalStop
 from needlerig.errors import RigError
 from needlerig.procedure.recovery.startup import WAIT_TIMEOUT_S
 from needlerig.rig_config import RigConfig
@@ -139,15 +140,9 @@ def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -
     ctl = config.control
     socket_path = options.socket_path or ctl.socket_path or DEFAULT_SOCKET_PATH
     tcp = ("127.0.0.1", ctl.tcp_port) if ctl.tcp_port is not None else None
-    caught: list[int] = []
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        caught.append(signum)
-        stop.set()
-
-    previous = {}
+    signals = SignalStop(stop, (signal.SIGTERM, signal.SIGINT))
     if threading.current_thread() is threading.main_thread():
-        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        signals.install()
     server = None
     view = None
     try:
@@ -167,7 +162,7 @@ def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -
             _LOG.info("live page on %s", view.url)
         sd_notify("READY=1")
         stop.wait()
-        name = signal.Signals(caught[0]).name if caught else "request"
+        name = signal.Signals(signals.caught[0]).name if signals.caught else "request"
         sd_notify("STOPPING=1")
         shutdown(service, server, reason=f"daemon stopped by {name}")
         return 0
@@ -183,8 +178,7 @@ def run_daemon(options: DaemonOptions, *, stop: threading.Event | None = None) -
         journal = service.procedure.journal
         if journal is not None:
             journal.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        signals.restore()
 
 
 def shutdown(service: ProcedureService, server: ControlServer | None, *, reason: str) -> None:
