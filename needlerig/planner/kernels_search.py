@@ -88,6 +88,32 @@ def _body_of(block, n_arcs, first_bevel):
 
 
 @_plain
+def _no_nodes(width):
+    """Three empty lists of nodes: blocks, lanes and paths (typed by a first item taken off)."""
+    blocks = [np.zeros((1, 1))]
+    lanes = [np.zeros(1, np.int64)]
+    paths = [np.zeros(width, np.int64)]
+    blocks.pop()
+    lanes.pop()
+    paths.pop()
+    return blocks, lanes, paths
+
+
+@_plain
+def _take(block, lanes, keep, count):
+    """The ``count`` columns of a node's block and lanes where ``keep``."""
+    kept = np.empty((block.shape[0], count))
+    kept_lanes = np.empty(count, np.int64)
+    q = 0
+    for i in range(keep.shape[0]):
+        if keep[i]:
+            kept[:, q] = block[:, i]
+            kept_lanes[q] = lanes[i]
+            q += 1
+    return kept, kept_lanes
+
+
+@_plain
 def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max_rad, max_depth_mm,
              min_turn_y_mm, use, margin_mm, slack_mm, best_mm, order, has_order, has_track, within_mm,
              clear_mm, kind, bound, circ, e_start, e_count, edges):
@@ -97,7 +123,7 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
     keeps its clearance (``chains.apply_track`` with ``lanes.nominal_track``: the distance to the
     obstacles (``kernels_clearance``' arrays, exact within ``within_mm``) less ``clear_mm``, SOFT
     selected and folded into the node's margin) after the bound. Returns the leaves' paths (leaves,
-    META + 3 n), where each one's lanes start in ``leaf_lanes`` / ``leaf_damage`` (one more: the end),
+    META + 3 n), where each one's lanes start in the lanes / damages returned (one more: the end),
     those, the incumbent, the nodes and the deepest prefix (its length first)."""
     n = tx.shape[0]
     width = META + 3 * n
@@ -106,19 +132,9 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
     deepest = np.full(n + 1, -1, np.int64)
     deepest[0] = 0
     no_allowed = np.zeros((1, 1), np.bool_)
-    leaf_paths = [np.zeros(width, np.int64)]
-    leaf_lanes = [np.zeros(1, np.int64)]
-    leaf_damage = [np.zeros(1)]
-    leaf_paths.pop()
-    leaf_lanes.pop()
-    leaf_damage.pop()
+    leaf_blocks, leaf_lanes, leaf_paths = _no_nodes(width)
     # the roots: every first target, centre and bevel, each with the lanes SOFT keeps
-    root_blocks = [np.zeros((1, 1))]
-    root_lanes = [np.zeros(1, np.int64)]
-    root_paths = [np.zeros(width, np.int64)]
-    root_blocks.pop()
-    root_lanes.pop()
-    root_paths.pop()
+    root_blocks, root_lanes, root_paths = _no_nodes(width)
     n_b = bevels.shape[0]
     for t in range(n):
         if has_order and order[0] != t:
@@ -167,12 +183,7 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
     keys = np.empty(len(root_blocks))
     for q in range(len(root_blocks)):
         keys[q] = _min_nan(root_blocks[q][2])
-    stack_blocks = [np.zeros((1, 1))]
-    stack_lanes = [np.zeros(1, np.int64)]
-    stack_paths = [np.zeros(width, np.int64)]
-    stack_blocks.pop()
-    stack_lanes.pop()
-    stack_paths.pop()
+    stack_blocks, stack_lanes, stack_paths = _no_nodes(width)
     for root in _py_order(keys):
         stack_blocks.append(root_blocks[root])
         stack_lanes.append(root_lanes[root])
@@ -205,15 +216,7 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
             if count == 0:
                 continue
             if count < keep.shape[0]:
-                kept = np.empty((block.shape[0], count))
-                kept_lanes = np.empty(count, np.int64)
-                q = 0
-                for i in range(keep.shape[0]):
-                    if keep[i]:
-                        kept[:, q] = block[:, i]
-                        kept_lanes[q] = lanes[i]
-                        q += 1
-                block, lanes = kept, kept_lanes
+                block, lanes = _take(block, lanes, keep, count)
                 body, sign = _body_of(block, n_arcs, first_bevel)
             if has_track:  # the newest arc's clearance (``apply_track``), on what the bound left
                 n_l = lanes.shape[0]
@@ -234,15 +237,7 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
                 if count == 0:
                     continue
                 if count < n_l:
-                    kept = np.empty((block.shape[0], count))
-                    kept_lanes = np.empty(count, np.int64)
-                    q = 0
-                    for i in range(n_l):
-                        if near[0, i]:
-                            kept[:, q] = block[:, i]
-                            kept_lanes[q] = lanes[i]
-                            q += 1
-                    block, lanes = kept, kept_lanes
+                    block, lanes = _take(block, lanes, near[0], count)
                     body, sign = _body_of(block, n_arcs, first_bevel)
             # the node
             nodes += 1
@@ -253,7 +248,7 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
             if depth == n:
                 leaf_paths.append(path)
                 leaf_lanes.append(lanes.copy())
-                leaf_damage.append(block[2].copy())
+                leaf_blocks.append(block[2:3].copy())
                 low = math.inf
                 found = False
                 for i in range(lanes.shape[0]):
@@ -328,11 +323,11 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
     all_damage = np.empty(offsets[n_leaf])
     for q in range(n_leaf):
         all_lanes[offsets[q]:offsets[q + 1]] = leaf_lanes[q]
-        all_damage[offsets[q]:offsets[q + 1]] = leaf_damage[q]
+        all_damage[offsets[q]:offsets[q + 1]] = leaf_blocks[q][0]
     return paths, offsets, all_lanes, all_damage, best, nodes, deepest
 
 
-kernels.register(["_py_order", "_min_nan", "_body_of"], ["dfs_soft"])
+kernels.register(["_py_order", "_min_nan", "_body_of", "_no_nodes", "_take"], ["dfs_soft"])
 
 #: ``dfs_soft``'s obstacle arrays when there are none (``obstacles._kernel_scene`` of ())
 NO_SCENE = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64),
