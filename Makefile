@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
-	$(BIN)/python -m needlerig.planner  # compiles the planner's kernels once (30-50 s), cached beside the code
+	$(BIN)/python -m needlerig.planner  # compiles the planner's kernels once (45-60 s), cached beside the code
 	touch $(STAMP)
 
 demo: $(STAMP)

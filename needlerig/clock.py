@@ -7,6 +7,8 @@ All times are in seconds.
 """
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 from typing import Protocol
@@ -81,8 +83,6 @@ class SignalStop:
     pipe sets the Event. ``install`` (main thread only) and ``restore``, or use it as a context."""
 
     def __init__(self, stop: threading.Event, signals: tuple[int, ...] | None = None) -> None:
-        import signal
-
         self.stop = stop
         self.signals = signals if signals is not None else (signal.SIGINT, signal.SIGTERM)
         self.caught: list[int] = []
@@ -91,9 +91,6 @@ class SignalStop:
         self._thread: threading.Thread | None = None
 
     def install(self) -> "SignalStop":
-        import os
-        import signal
-
         r, w = os.pipe()
         os.set_blocking(w, False)
         self._pipe = (r, w)
@@ -103,8 +100,6 @@ class SignalStop:
         return self
 
     def _handle(self, signum: int, _frame: object) -> None:
-        import os
-
         self.caught.append(signum)
         if self._pipe is not None:
             try:
@@ -113,8 +108,6 @@ class SignalStop:
                 pass
 
     def _watch(self, r: int) -> None:
-        import os
-
         while True:
             try:
                 data = os.read(r, 64)
@@ -126,9 +119,6 @@ class SignalStop:
 
     def restore(self) -> None:
         """The previous handlers back; the pipe and its thread closed."""
-        import os
-        import signal
-
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)  # type: ignore[arg-type]
         self._previous = {}

@@ -37,6 +37,14 @@ def _lower_bound(adj: np.ndarray, damage: np.ndarray, margin_mm: float, slack_mm
     return damage - np.where(np.isnan(both), margin_mm, both + slack_mm)
 
 
+def folded_rows(limits: Limits) -> list[int]:
+    """The margin rows of an extension that matter when they are folded into one: a condition without
+    a limit (inf: depth 4, turn depth 5) is met everywhere and changes nothing (the geometry is finite),
+    so it is left out (``select`` would drop it)."""
+    return [0, 1, 2, 3] + ([4] if math.isfinite(limits.max_depth_mm) else []) + (
+        [5] if math.isfinite(limits.min_turn_y_mm) else [])
+
+
 def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, radius_mm: float,
                   limits: Limits, mode: str, best_mm: float = math.inf, margin_mm: float = math.inf,
                   slack_mm: float = 0.1, fold_margins: bool = False,
@@ -54,13 +62,7 @@ def next_arcs_all(chain: Chain, target_indices: list[int], targets: np.ndarray, 
     js = [j for j, arc in enumerate(chain.arcs) if arc.sign == -new_sign]
     if not js:
         return []
-    # a condition without a limit (inf) is met everywhere: with the margins folded it changes nothing
-    # (the geometry is finite), so it is left out (``select`` would drop it)
-    use = [0, 1, 2, 3]
-    if not fold_margins or math.isfinite(limits.max_depth_mm):
-        use.append(4)
-    if not fold_margins or math.isfinite(limits.min_turn_y_mm):
-        use.append(5)
+    use = folded_rows(limits) if fold_margins else [0, 1, 2, 3, 4, 5]
     if kernels.ENABLED and mode == SOFT and fold_margins:  # one kernel call, the children's lanes gathered
         return _next_arcs_kernel(chain, js, new_sign, target_indices, targets, r, limits, use, best_mm,
                                  margin_mm, slack_mm, allowed)

@@ -194,16 +194,15 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
             path = stack_paths.pop()
             n_arcs, first_bevel, bevel, depth = path[0], path[1], path[2], path[3]
             # the prune: the lanes whose damage and what is still to come may be within the incumbent
+            seen = np.zeros(n, np.bool_)
+            for d in range(depth):
+                seen[path[META + d]] = True
             n_left = n - depth
             qx = np.empty(n_left)
             qy = np.empty(n_left)
             q = 0
             for t in range(n):
-                seen = False
-                for d in range(depth):
-                    if path[META + d] == t:
-                        seen = True
-                if not seen:
+                if not seen[t]:
                     qx[q] = tx[t]
                     qy[q] = ty[t]
                     q += 1
@@ -264,11 +263,7 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
             for t in range(n):
                 if has_order and order[depth] != t:
                     continue
-                seen = False
-                for d in range(depth):
-                    if path[META + d] == t:
-                        seen = True
-                if not seen:
+                if not seen[t]:
                     todo[n_todo] = t
                     n_todo += 1
             new_sign = -bevel
@@ -328,7 +323,3 @@ def dfs_soft(grid_x, lane0, tx, ty, r, centres, bevels, angle_min_rad, angle_max
 
 
 kernels.register(["_py_order", "_min_nan", "_body_of", "_no_nodes", "_take"], ["dfs_soft"])
-
-#: ``dfs_soft``'s obstacle arrays when there are none (``obstacles._kernel_scene`` of ())
-NO_SCENE = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64),
-            np.zeros(0, np.int64), np.zeros((0, 4)))

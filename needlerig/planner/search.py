@@ -38,7 +38,7 @@ from needlerig.planner.chains import (
     first_arcs,
     next_arcs,
 )
-from needlerig.planner.children import first_arcs_soft, next_arcs_all, to_go
+from needlerig.planner.children import first_arcs_soft, folded_rows, next_arcs_all, to_go
 from needlerig.planner.domains import (
     BOUND_SLACK_MM,
     X_TOL_MM,
@@ -258,9 +258,8 @@ def branch_and_bound(
         leaves, state.best = levels.leaves, levels.best
         state.nodes += levels.nodes
         state.deepest = max(state.deepest, levels.deepest, key=len)
-    kept = [(b, l_, d) for b, l_, d in leaves
-            if (float(lower_bound(l_, d, margin_mm).min()) <= state.best if mode == SOFT
-                else float(d.min()) <= state.best + margin_mm)]
+    kept = (_soft_kept(leaves, margin_mm, state.best) if mode == SOFT
+            else [(b, l_, d) for b, l_, d in leaves if float(d.min()) <= state.best + margin_mm])
     return SearchResult(None, grid_x, rej or Rejections(), state.deepest, kept, state.nodes,
                         state.best)
 
@@ -282,19 +281,15 @@ def _compiled_search(targets: np.ndarray, radius_mm: float, limits: Limits, grid
     """``branch_and_bound`` by ``kernels_search.dfs_soft``: the same leaves, incumbent, nodes and deepest
     prefix."""
     n = len(targets)
-    use = [0, 1, 2, 3] + ([4] if math.isfinite(limits.max_depth_mm) else []) + (
-        [5] if math.isfinite(limits.min_turn_y_mm) else [])
     order = np.array(orders[0] if orders else range(n), dtype=np.int64)
-    track = bool(limits.obstacles)
-    scene = _kernel_scene(tuple(limits.obstacles)) if track else kernels_search.NO_SCENE
     paths, offsets, lanes, damage, best, nodes, deepest = kernels.kernel("dfs_soft")(
         np.ascontiguousarray(grid_x, dtype=float), np.arange(grid_x.size, dtype=np.int64) * spread,
         np.ascontiguousarray(targets[:, 0], dtype=float), np.ascontiguousarray(targets[:, 1], dtype=float),
         float(radius_mm), np.array([1.0, -1.0]), np.array(bevels, dtype=float), float(limits.angle_min_rad),
         float(limits.angle_max_rad), float(limits.max_depth_mm), float(limits.min_turn_y_mm),
-        np.array(use, dtype=np.int64), float(margin_mm), BOUND_SLACK_MM, float(incumbent_mm), order,
-        orders is not None, track, 2.0 * limits.clearance_mm + 1.0, max(limits.clearance_mm, CLEAR_EPS_MM),
-        *scene)
+        np.array(folded_rows(limits), dtype=np.int64), float(margin_mm), BOUND_SLACK_MM, float(incumbent_mm),
+        order, orders is not None, bool(limits.obstacles), 2.0 * limits.clearance_mm + 1.0,
+        max(limits.clearance_mm, CLEAR_EPS_MM), *_kernel_scene(tuple(limits.obstacles)))
     meta = kernels_search.META
     leaves = []
     for q, path in enumerate(paths.tolist()):
@@ -303,9 +298,14 @@ def _compiled_search(targets: np.ndarray, radius_mm: float, limits: Limits, grid
         s, e = int(offsets[q]), int(offsets[q + 1])
         leaves.append((Branch(visited, path[1], choices), lanes[s:e], damage[s:e]))
     best = float(best)
-    kept = [(b, l_, d) for b, l_, d in leaves if float(lower_bound(l_, d, margin_mm).min()) <= best]
-    return SearchResult(None, grid_x, Rejections(), tuple(deepest[1:1 + int(deepest[0])].tolist()), kept,
-                        int(nodes), best)
+    return SearchResult(None, grid_x, Rejections(), tuple(deepest[1:1 + int(deepest[0])].tolist()),
+                        _soft_kept(leaves, margin_mm, best), int(nodes), best)
+
+
+def _soft_kept(leaves: list[tuple[Branch, np.ndarray, np.ndarray]], margin_mm: float,
+               best_mm: float) -> list[tuple[Branch, np.ndarray, np.ndarray]]:
+    """The SOFT search's leaves whose damage bound may be within ``best_mm``."""
+    return [(b, l_, d) for b, l_, d in leaves if float(lower_bound(l_, d, margin_mm).min()) <= best_mm]
 
 
 def explain_infeasible(result: SearchResult, radius_mm: float, limits: Limits | None = None) -> str:

@@ -9,7 +9,7 @@ from needlerig.planner.obstacles import Circle, Polygon
 
 
 def warm() -> float:
-    """Compile (the first time after an install or an edit, ~30 s) or load (~1 s) the kernels every
+    """Compile (the first time after an install or an edit, 45-60 s) or load (~1 s) the kernels every
     path of the planner runs, by planning a few small scenes: empty tissue, obstacles, a radius band and
     six targets (the search by depth). Returns the seconds it took; 0 without the kernels."""
     if not kernels.ENABLED:

@@ -119,7 +119,7 @@ def _digest_view(config: RigConfig) -> dict[str, Any]:
 
 
 def _warm_planner() -> None:
-    """The planner's compiled kernels loaded (or, the first time after an install, compiled: ~30 s) while
+    """The planner's compiled kernels loaded (or, the first time after an install, compiled: 45-60 s) while
     the operator sets up, so that the first plan does not wait for them; a failure only means the
     first plan loads them itself."""
     try:
